@@ -45,9 +45,11 @@ pub struct Airframe {
     pub torque_per_thrust_m: f64,
     /// Time constant of a rotor's thrust following its command.
     pub motor_time_constant_s: f64,
-    /// Linear drag against the air in body axes, N per m/s.
+    /// Linear drag against the air along north, east and down, N per m/s. Taken in
+    /// NED rather than body axes: a tilted body-frame drag would also lift, which PX4's
+    /// controllers (and real quads, to first order) do not see.
     pub drag_linear: Vector3<f64>,
-    /// Quadratic drag against the air in body axes, N per (m/s)^2.
+    /// Quadratic drag against the air along north, east and down, N per (m/s)^2.
     pub drag_quadratic: Vector3<f64>,
     /// Rotational damping, N m per rad/s.
     pub angular_damping: f64,
@@ -179,11 +181,11 @@ impl Multicopter {
 
         let s = &mut self.state;
         let body_from_ned = s.ned_from_body.inverse();
-        let air_rel_in_body = body_from_ned * (s.vel_in_ned - air_vel_in_ned);
-        let drag_in_body = -(af.drag_linear.component_mul(&air_rel_in_body)
-            + af.drag_quadratic.component_mul(&air_rel_in_body.abs().component_mul(&air_rel_in_body)));
+        let air_rel_in_ned = s.vel_in_ned - air_vel_in_ned;
+        let drag_in_ned = -(af.drag_linear.component_mul(&air_rel_in_ned)
+            + af.drag_quadratic.component_mul(&air_rel_in_ned.abs().component_mul(&air_rel_in_ned)));
         let thrust_in_body = Vector3::new(0.0, 0.0, -thrust_total);
-        let non_gravity_in_body = thrust_in_body + drag_in_body + body_from_ned * contact_force_in_ned;
+        let non_gravity_in_body = thrust_in_body + body_from_ned * (drag_in_ned + contact_force_in_ned);
         self.specific_force_in_body = non_gravity_in_body / af.mass_kg;
 
         let accel_in_ned =

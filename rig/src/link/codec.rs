@@ -1,0 +1,173 @@
+//! MAVLink 2 bytes to messages and back, without I/O. Datagrams and stream chunks may
+//! hold several frames, garbage between them, or a frame cut short.
+
+use mavlink::dialects::common::MavMessage;
+use mavlink::{MavHeader, MavlinkVersion, Message as _};
+
+use crate::vehicle::autopilot::Outgoing;
+
+/// COMMAND_ACK's CRC extra, for acks whose command number the encoder writes itself.
+const COMMAND_ACK_CRC_EXTRA: u8 = 143;
+const COMMAND_ACK_ID: u32 = 77;
+
+#[derive(Debug, Clone)]
+pub enum Decoded {
+    Message(MavHeader, MavMessage),
+    /// A COMMAND_LONG or COMMAND_INT with a command number outside the dialect.
+    UnknownCommand { header: MavHeader, command_id: u16, target_system: u8, target_component: u8 },
+}
+
+/// What a decode pass found, besides the messages.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DecodeStats {
+    pub frames: u64,
+    /// Frames whose CRC held but whose payload the dialect refused (unknown message,
+    /// bad enum value).
+    pub unparsed: u64,
+}
+
+/// Decodes every CRC-valid frame in `bytes`, skipping anything else.
+pub fn decode(bytes: &[u8], out: &mut Vec<Decoded>) -> DecodeStats {
+    let mut stats = DecodeStats::default();
+    let mut reader = mavlink::MavlinkReader::new(bytes);
+    // Each successful read consumes at least one frame's worth of bytes, so this ends.
+    loop {
+        let raw = match reader.read_any_raw_message::<MavMessage>() {
+            Ok(raw) => raw,
+            Err(mavlink::error::MessageReadError::Io(_)) => break,
+            Err(mavlink::error::MessageReadError::Parse(_)) => {
+                stats.unparsed += 1;
+                continue;
+            }
+        };
+        stats.frames += 1;
+        let header = MavHeader { system_id: raw.system_id(), component_id: raw.component_id(), sequence: raw.sequence() };
+        let id = raw.message_id();
+        match MavMessage::parse(raw.version(), id, raw.payload()) {
+            Ok(message) => out.push(Decoded::Message(header, message)),
+            Err(_) if id == 76 || id == 75 => {
+                // COMMAND_LONG / COMMAND_INT: command at byte 28, targets at 30 and 31
+                // (MAVLink 2 trims trailing zeros, so pad).
+                let mut payload = [0u8; 64];
+                let p = raw.payload();
+                payload[..p.len().min(64)].copy_from_slice(&p[..p.len().min(64)]);
+                out.push(Decoded::UnknownCommand {
+                    header,
+                    command_id: u16::from_le_bytes([payload[28], payload[29]]),
+                    target_system: payload[30],
+                    target_component: payload[31],
+                });
+            }
+            Err(_) => stats.unparsed += 1,
+        }
+    }
+    stats
+}
+
+/// Encodes outgoing messages of one link, numbering them in sequence.
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    system_id: u8,
+    component_id: u8,
+    sequence: u8,
+}
+
+impl Encoder {
+    pub fn new(system_id: u8, component_id: u8) -> Self {
+        Self { system_id, component_id, sequence: 0 }
+    }
+
+    /// The sequence number the next message will carry.
+    pub fn next_sequence(&self) -> u8 {
+        self.sequence
+    }
+
+    /// Appends one MAVLink 2 frame to `buf`; returns its sequence number.
+    pub fn encode(&mut self, outgoing: &Outgoing, buf: &mut Vec<u8>) -> u8 {
+        let sequence = self.sequence;
+        self.sequence = self.sequence.wrapping_add(1);
+        let header = MavHeader { system_id: self.system_id as u32, component_id: self.component_id, sequence };
+        let start = buf.len();
+        // Writing to a Vec cannot fail.
+        let _ = mavlink::write_versioned_msg(buf, MavlinkVersion::V2, header, &outgoing.message);
+        if let Some(command_id) = outgoing.command_id_override {
+            patch_command_ack(&mut buf[start..], command_id);
+        }
+        sequence
+    }
+}
+
+/// Writes `command_id` into an encoded COMMAND_ACK frame and mends its CRC.
+fn patch_command_ack(frame: &mut [u8], command_id: u16) {
+    // MAVLink 2: STX, len, incompat, compat, seq, sysid, compid, msgid[3], payload, crc[2].
+    if frame.len() < 12 || frame[0] != mavlink::MAV_STX_V2 {
+        return;
+    }
+    let len = frame[1] as usize;
+    let id = u32::from_le_bytes([frame[7], frame[8], frame[9], 0]);
+    if id != COMMAND_ACK_ID || len < 2 || frame.len() < 10 + len + 2 {
+        return;
+    }
+    frame[10..12].copy_from_slice(&command_id.to_le_bytes());
+    let crc = mavlink::calculate_crc(&frame[1..10 + len], COMMAND_ACK_CRC_EXTRA);
+    frame[10 + len..12 + len].copy_from_slice(&crc.to_le_bytes());
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::*;
+    use rand::{Rng, SeedableRng};
+
+    fn heartbeat() -> Outgoing {
+        Outgoing { link: None, message: MavMessage::HEARTBEAT(HEARTBEAT_DATA::DEFAULT), command_id_override: None }
+    }
+
+    #[test]
+    fn round_trip_several_frames_with_garbage_between() {
+        let mut enc = Encoder::new(1, 1);
+        let mut buf = vec![0x00, 0xFD, 0x13];
+        enc.encode(&heartbeat(), &mut buf);
+        buf.extend_from_slice(&[0xFE, 0xFD, 1, 2, 3]);
+        enc.encode(&heartbeat(), &mut buf);
+        let mut out = Vec::new();
+        let stats = decode(&buf, &mut out);
+        assert_eq!(out.len(), 2, "{stats:?}");
+        match &out[1] {
+            Decoded::Message(h, MavMessage::HEARTBEAT(_)) => assert_eq!(h.sequence, 1),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn random_bytes_never_panic() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut out = Vec::new();
+        for _ in 0..2000 {
+            let len = rng.random_range(0..600);
+            let mut bytes: Vec<u8> = (0..len).map(|_| rng.random()).collect();
+            // Sprinkle start markers so the parser tries hard.
+            for i in (0..bytes.len()).step_by(37) {
+                bytes[i] = 0xFD;
+            }
+            decode(&bytes, &mut out);
+        }
+    }
+
+    #[test]
+    fn unknown_command_ack_carries_its_number() {
+        let mut enc = Encoder::new(1, 1);
+        let header = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
+        let mut ack = super::super::super::vehicle::autopilot::tests_support::unsupported_ack_for(31337, &header);
+        ack.link = Some(0);
+        let mut buf = Vec::new();
+        enc.encode(&ack, &mut buf);
+        // A generic MAVLink parser (CRC checked) reads the frame back; the dialect
+        // cannot name command 31337, so check the raw payload.
+        let mut reader = mavlink::MavlinkReader::new(&buf[..]);
+        let raw = reader.read_any_raw_message::<MavMessage>().expect("valid CRC");
+        assert_eq!(raw.message_id(), 77);
+        assert_eq!(u16::from_le_bytes([raw.payload()[0], raw.payload()[1]]), 31337);
+        assert_eq!(raw.payload()[2], MavResult::MAV_RESULT_UNSUPPORTED as u8);
+    }
+}

@@ -1,0 +1,99 @@
+//! PX4's flight modes as the heartbeat reports them: `custom_mode = main << 16 | sub << 24`.
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FlightMode {
+    Manual,
+    Altctl,
+    Posctl,
+    Offboard,
+    Stabilized,
+    Takeoff,
+    Hold,
+    Rtl,
+    Land,
+    Precland,
+}
+
+impl FlightMode {
+    pub fn main_sub(self) -> (u8, u8) {
+        match self {
+            FlightMode::Manual => (1, 0),
+            FlightMode::Altctl => (2, 0),
+            FlightMode::Posctl => (3, 0),
+            FlightMode::Offboard => (6, 0),
+            FlightMode::Stabilized => (7, 0),
+            FlightMode::Takeoff => (4, 2),
+            FlightMode::Hold => (4, 3),
+            FlightMode::Rtl => (4, 5),
+            FlightMode::Land => (4, 6),
+            FlightMode::Precland => (4, 9),
+        }
+    }
+
+    pub fn custom_mode(self) -> u32 {
+        let (main, sub) = self.main_sub();
+        (main as u32) << 16 | (sub as u32) << 24
+    }
+
+    pub fn from_main_sub(main: u8, sub: u8) -> Option<Self> {
+        Some(match (main, sub) {
+            (1, _) => FlightMode::Manual,
+            (2, _) => FlightMode::Altctl,
+            (3, _) => FlightMode::Posctl,
+            (6, _) => FlightMode::Offboard,
+            (7, _) => FlightMode::Stabilized,
+            (4, 2) => FlightMode::Takeoff,
+            (4, 3) => FlightMode::Hold,
+            (4, 5) => FlightMode::Rtl,
+            (4, 6) => FlightMode::Land,
+            (4, 9) => FlightMode::Precland,
+            _ => return None,
+        })
+    }
+
+    pub fn from_custom_mode(custom_mode: u32) -> Option<Self> {
+        Self::from_main_sub((custom_mode >> 16) as u8, (custom_mode >> 24) as u8)
+    }
+
+    /// Modes that need a stick stream, which the built-in vehicle never has: like PX4
+    /// without MANUAL_CONTROL, it accepts the command and stays where it is.
+    pub fn needs_manual_control(self) -> bool {
+        matches!(self, FlightMode::Manual | FlightMode::Altctl | FlightMode::Stabilized)
+    }
+
+    pub fn is_auto(self) -> bool {
+        matches!(self, FlightMode::Takeoff | FlightMode::Hold | FlightMode::Rtl | FlightMode::Land | FlightMode::Precland)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            FlightMode::Manual => "MANUAL",
+            FlightMode::Altctl => "ALTCTL",
+            FlightMode::Posctl => "POSCTL",
+            FlightMode::Offboard => "OFFBOARD",
+            FlightMode::Stabilized => "STABILIZED",
+            FlightMode::Takeoff => "AUTO.TAKEOFF",
+            FlightMode::Hold => "AUTO.LOITER",
+            FlightMode::Rtl => "AUTO.RTL",
+            FlightMode::Land => "AUTO.LAND",
+            FlightMode::Precland => "AUTO.PRECLAND",
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn custom_modes_match_px4() {
+        assert_eq!(FlightMode::Offboard.custom_mode(), 393216);
+        assert_eq!(FlightMode::Hold.custom_mode(), 50593792);
+        assert_eq!(FlightMode::Land.custom_mode(), 100925440);
+        assert_eq!(FlightMode::Takeoff.custom_mode(), 33816576);
+        assert_eq!(FlightMode::Precland.custom_mode(), 151257088);
+        for m in [FlightMode::Posctl, FlightMode::Rtl, FlightMode::Stabilized] {
+            assert_eq!(FlightMode::from_custom_mode(m.custom_mode()), Some(m));
+        }
+    }
+}
