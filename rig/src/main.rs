@@ -1,1 +1,182 @@
-fn main() {}
+//! `rig`: the landing rig's command line.
+//!
+//! Exit status: 0 success, 1 a run or check failed, 2 bad input or usage.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use tokio_util::sync::CancellationToken;
+
+use rig::config::SimConfig;
+use rig::link::udp::{self, ServeOptions, UdpLinkConfig};
+use rig::vehicle::telemetry::LinkProfile;
+use rig::vehicle::BuiltinVehicle;
+use rig::world::wind::SteadyWind;
+
+#[derive(Parser)]
+#[command(name = "rig", version, about = "Hardware-in-the-loop test rig for vision landing on moving platforms")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the built-in vehicle in real time (or --speed N) and serve MAVLink as PX4 SITL does.
+    Vehicle(VehicleArgs),
+    /// Print the rig's performance figures, one `name: value unit` per line.
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct VehicleArgs {
+    /// World file (TOML): seed, [vehicle], [wind], [platform].
+    #[arg(long)]
+    world: Option<PathBuf>,
+    /// Simulated seconds per wall-clock second.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Stop after this many simulated seconds (default: run until Ctrl-C).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Local address of the offboard API link (PX4 binds 14580).
+    #[arg(long, default_value = "127.0.0.1:14580")]
+    api_bind: SocketAddr,
+    /// Where the API link sends before anyone talks to it (PX4: 14540); "none" for nowhere.
+    #[arg(long, default_value = "127.0.0.1:14540")]
+    api_peer: String,
+    /// Local address of the GCS link (PX4 binds 18570).
+    #[arg(long, default_value = "127.0.0.1:18570")]
+    gcs_bind: SocketAddr,
+    /// Where the GCS link sends (PX4: 14550); "none" for nowhere.
+    #[arg(long, default_value = "127.0.0.1:14550")]
+    gcs_peer: String,
+    /// Steady wind speed, m/s (overrides the world file).
+    #[arg(long)]
+    wind_speed: Option<f64>,
+    /// Where the steady wind comes from, degrees clockwise from north.
+    #[arg(long, default_value_t = 0.0)]
+    wind_from: f64,
+    /// Seed of everything random (overrides the world file).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Print the vehicle's parameters and their defaults, and exit.
+    #[arg(long)]
+    list_params: bool,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Simulated seconds of flight per figure.
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f64,
+}
+
+/// Input errors exit with status 2; everything else with 1.
+struct BadInput(anyhow::Error);
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() { ExitCode::from(2) } else { ExitCode::SUCCESS };
+        }
+    };
+    let result = match cli.command {
+        Command::Vehicle(args) => run_vehicle(args),
+        Command::Bench(args) => run_bench(args).map_err(BadInput),
+    };
+    match result {
+        Ok(code) => code,
+        Err(BadInput(e)) => {
+            eprintln!("rig: error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn parse_peer(text: &str, flag: &str) -> Result<Option<SocketAddr>, BadInput> {
+    if text == "none" {
+        return Ok(None);
+    }
+    text.parse()
+        .map(Some)
+        .map_err(|e| BadInput(anyhow::anyhow!("--{flag} {text}: expected HOST:PORT or \"none\" ({e})")))
+}
+
+fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, BadInput> {
+    if args.list_params {
+        for e in rig::vehicle::params::ParamStore::default().entries() {
+            println!("{} {:?}", e.name, e.value);
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
+    let mut config = match &args.world {
+        Some(path) => SimConfig::load(path).map_err(|e| BadInput(e.into()))?,
+        None => SimConfig::default(),
+    };
+    if let Some(speed) = args.wind_speed {
+        if !(speed.is_finite() && (0.0..=60.0).contains(&speed)) {
+            return Err(BadInput(anyhow::anyhow!("--wind-speed {speed}: expected 0 to 60 m/s")));
+        }
+        config.wind.steady = Some(SteadyWind { speed_mps: speed, from_deg: args.wind_from });
+    }
+    if let Some(seed) = args.seed {
+        config.seed = seed;
+    }
+    if !(args.speed.is_finite() && args.speed > 0.0) {
+        return Err(BadInput(anyhow::anyhow!("--speed {}: expected a positive factor", args.speed)));
+    }
+    let links = vec![
+        UdpLinkConfig { name: "api".into(), bind: args.api_bind, peer: parse_peer(&args.api_peer, "api-peer")?, profile: LinkProfile::Onboard },
+        UdpLinkConfig { name: "gcs".into(), bind: args.gcs_bind, peer: parse_peer(&args.gcs_peer, "gcs-peer")?, profile: LinkProfile::Normal },
+    ];
+    let profiles: Vec<LinkProfile> = links.iter().map(|l| l.profile).collect();
+    let vehicle = BuiltinVehicle::new(&config, &profiles).map_err(|e| BadInput(e.into()))?;
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| BadInput(e.into()))?;
+    runtime.block_on(async move {
+        let sockets = udp::bind_links(&links).await.map_err(|e| BadInput(e.into()))?;
+        for ((_, local), link) in sockets.iter().zip(&links) {
+            // Machine-readable: tests and scripts read the bound ports from here.
+            println!("link {} {} -> {}", link.name, local, link.peer.map_or("none".into(), |p| p.to_string()));
+        }
+        let cancel = CancellationToken::new();
+        spawn_signal_handler(cancel.clone());
+        let options = ServeOptions { speed: args.speed, duration_s: args.duration };
+        let summary = udp::serve(vehicle, &links, sockets, &options, cancel)
+            .await
+            .context("serving the vehicle")
+            .map_err(BadInput)?;
+        println!(
+            "stopped at {:.3} s simulated: {} frames in ({} unparsed), {} datagrams out",
+            summary.sim_time_s, summary.frames_received, summary.frames_unparsed, summary.datagrams_sent
+        );
+        Ok(ExitCode::SUCCESS)
+    })
+}
+
+/// Ctrl-C and SIGTERM both cancel the one token every task watches.
+fn spawn_signal_handler(cancel: CancellationToken) {
+    tokio::spawn(async move {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
+        }
+        cancel.cancel();
+    });
+}
+
+fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
+    let figure = rig::bench::builtin_vehicle_speed(args.seconds)?;
+    println!("{figure}");
+    Ok(ExitCode::SUCCESS)
+}

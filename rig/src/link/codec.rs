@@ -21,25 +21,58 @@ pub enum Decoded {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct DecodeStats {
     pub frames: u64,
-    /// Frames whose CRC held but whose payload the dialect refused (unknown message,
-    /// bad enum value).
+    /// Frames whose CRC held but whose payload the dialect refused (bad enum value).
+    /// Frames of messages the dialect does not know fail their CRC check (the CRC
+    /// extra is per message) and are skipped like garbage.
     pub unparsed: u64,
 }
 
-/// Decodes every CRC-valid frame in `bytes`, skipping anything else.
+/// Length of the frame that would start at `bytes[0]`, from its header alone.
+fn candidate_frame_len(bytes: &[u8]) -> Option<usize> {
+    match bytes.first()? {
+        &mavlink::MAV_STX_V2 => {
+            let len = *bytes.get(1)? as usize;
+            let signed = bytes.get(2)? & 0x01 != 0;
+            Some(12 + len + if signed { 13 } else { 0 })
+        }
+        &mavlink::MAV_STX => Some(8 + *bytes.get(1)? as usize),
+        _ => None,
+    }
+}
+
+fn raw_frame_len(raw: &mavlink::MAVLinkMessageRaw) -> usize {
+    match raw {
+        mavlink::MAVLinkMessageRaw::V1(m) => m.raw_bytes().len(),
+        mavlink::MAVLinkMessageRaw::V2(m) => m.raw_bytes().len(),
+    }
+}
+
+/// Decodes every CRC-valid frame in `bytes`, skipping anything else. Each candidate
+/// frame is checked on its own, so a stray start byte cannot swallow the frames after
+/// it.
 pub fn decode(bytes: &[u8], out: &mut Vec<Decoded>) -> DecodeStats {
     let mut stats = DecodeStats::default();
-    let mut reader = mavlink::MavlinkReader::new(bytes);
-    // Each successful read consumes at least one frame's worth of bytes, so this ends.
-    loop {
+    let mut i = 0;
+    while i < bytes.len() {
+        let Some(len) = candidate_frame_len(&bytes[i..]) else {
+            i += 1;
+            continue;
+        };
+        if i + len > bytes.len() {
+            i += 1;
+            continue;
+        }
+        let mut reader = mavlink::MavlinkReader::new(&bytes[i..i + len]);
+        // The reader resynchronises by itself; only a frame that fills the whole
+        // window is the one that starts at `i`.
         let raw = match reader.read_any_raw_message::<MavMessage>() {
-            Ok(raw) => raw,
-            Err(mavlink::error::MessageReadError::Io(_)) => break,
-            Err(mavlink::error::MessageReadError::Parse(_)) => {
-                stats.unparsed += 1;
+            Ok(raw) if raw_frame_len(&raw) == len => raw,
+            _ => {
+                i += 1;
                 continue;
             }
         };
+        i += len;
         stats.frames += 1;
         let header = MavHeader { system_id: raw.system_id(), component_id: raw.component_id(), sequence: raw.sequence() };
         let id = raw.message_id();

@@ -17,6 +17,9 @@ use crate::vehicle::BuiltinVehicle;
 
 /// How many remote addresses a link remembers and sends to.
 const MAX_PEERS: usize = 8;
+/// Frames are packed into datagrams up to this size, as PX4 sends its buffer once per
+/// cycle: a receiver's socket buffer then holds seconds of telemetry, not a fraction.
+const DATAGRAM_BYTES: usize = 1400;
 /// Largest lag the pacer catches up at once, so a stalled process does not spin.
 const MAX_CATCH_UP_US: u64 = 200_000;
 
@@ -49,6 +52,22 @@ struct Link {
     socket: UdpSocket,
     peers: Vec<SocketAddr>,
     encoder: Encoder,
+    pending: Vec<u8>,
+}
+
+impl Link {
+    fn flush(&mut self, summary: &mut ServeSummary) {
+        if self.pending.is_empty() {
+            return;
+        }
+        for peer in &self.peers {
+            match self.socket.try_send_to(&self.pending, *peer) {
+                Ok(_) => summary.datagrams_sent += 1,
+                Err(_) => summary.send_errors += 1,
+            }
+        }
+        self.pending.clear();
+    }
 }
 
 /// Binds every link's socket; returns the bound addresses (port 0 resolved).
@@ -75,7 +94,12 @@ pub async fn serve(
     let mut links: Vec<Link> = sockets
         .into_iter()
         .zip(configs)
-        .map(|((socket, _), c)| Link { socket, peers: c.peer.into_iter().collect(), encoder: Encoder::new(SYSTEM_ID, COMPONENT_ID) })
+        .map(|((socket, _), c)| Link {
+            socket,
+            peers: c.peer.into_iter().collect(),
+            encoder: Encoder::new(SYSTEM_ID, COMPONENT_ID),
+            pending: Vec::with_capacity(DATAGRAM_BYTES + 300),
+        })
         .collect();
     let mut summary = ServeSummary::default();
     let mut buf = vec![0u8; 65_536];
@@ -124,14 +148,15 @@ pub async fn serve(
                     let link = &mut links[i];
                     frame.clear();
                     link.encoder.encode(&out, &mut frame);
-                    for peer in &link.peers {
-                        match link.socket.try_send_to(&frame, *peer) {
-                            Ok(_) => summary.datagrams_sent += 1,
-                            Err(_) => summary.send_errors += 1,
-                        }
+                    if link.pending.len() + frame.len() > DATAGRAM_BYTES {
+                        link.flush(&mut summary);
                     }
+                    link.pending.extend_from_slice(&frame);
                 }
             }
+        }
+        for link in &mut links {
+            link.flush(&mut summary);
         }
         if end_us.is_some_and(|e| vehicle.time_us() >= e) {
             break;

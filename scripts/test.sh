@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The whole test suite: Rust unit and integration tests, then the end-to-end tests that
+# fly the real `rig` binary with stock MAVLink clients.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+scripts/setup.sh
+cargo test --workspace --release
+.venv/bin/python -m pytest tests -v -rs

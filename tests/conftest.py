@@ -1,0 +1,120 @@
+"""End-to-end harness: starts the real `rig` binary on 127.0.0.1 with port 0 and, when
+a test fails, prints the command, its working folder and both outputs."""
+
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+RIG = ROOT / "target" / "release" / "rig"
+
+
+class RigProcess:
+    """A running `rig` with its output captured in the background."""
+
+    def __init__(self, args, cwd):
+        self.args = [str(RIG), *args]
+        self.cwd = cwd
+        self.stdout_lines = []
+        self.stderr_lines = []
+        self.proc = subprocess.Popen(
+            self.args, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        self._readers = [
+            threading.Thread(target=self._pump, args=(self.proc.stdout, self.stdout_lines), daemon=True),
+            threading.Thread(target=self._pump, args=(self.proc.stderr, self.stderr_lines), daemon=True),
+        ]
+        for r in self._readers:
+            r.start()
+
+    @staticmethod
+    def _pump(stream, lines):
+        for line in stream:
+            lines.append(line.rstrip("\n"))
+
+    def wait_for_line(self, prefix, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for line in list(self.stdout_lines):
+                if line.startswith(prefix):
+                    return line
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.02)
+        raise AssertionError(f"`{prefix}` never printed\n{self.report()}")
+
+    def link_port(self, name):
+        line = self.wait_for_line(f"link {name} ")
+        address = line.split()[2]
+        return int(address.rsplit(":", 1)[1])
+
+    def stop(self, timeout=10.0):
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        for r in self._readers:
+            r.join(timeout=2)
+        return self.proc.returncode
+
+    def report(self):
+        return (
+            f"command: {' '.join(self.args)}\ncwd: {self.cwd}\nexit: {self.proc.poll()}\n"
+            f"--- stdout ---\n" + "\n".join(self.stdout_lines[-50:]) + "\n"
+            f"--- stderr ---\n" + "\n".join(self.stderr_lines[-80:])
+        )
+
+
+@pytest.hookimpl(tryfirst=True, hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    rep = outcome.get_result()
+    setattr(item, "rep_" + rep.when, rep)
+
+
+@pytest.fixture
+def rig(request, tmp_path):
+    """Starts `rig ARGS...`; stops it at the end, printing its outputs on failure."""
+    if not RIG.exists():
+        pytest.fail(f"{RIG} is missing: run scripts/setup.sh first")
+    started = []
+
+    def start(*args):
+        p = RigProcess(list(args), tmp_path)
+        started.append(p)
+        return p
+
+    yield start
+    for p in started:
+        p.stop()
+        rep = getattr(request.node, "rep_call", None)
+        if rep is not None and rep.failed:
+            print(p.report())
+
+
+@pytest.fixture
+def vehicle(rig):
+    """The built-in vehicle in real time on ephemeral ports, sending nowhere until a
+    client talks to it (the clients below connect to it, as to a remote PX4)."""
+
+    def start(*extra):
+        p = rig(
+            "vehicle",
+            "--api-bind", "127.0.0.1:0", "--api-peer", "none",
+            "--gcs-bind", "127.0.0.1:0", "--gcs-peer", "none",
+            *extra,
+        )
+        return p, p.link_port("api"), p.link_port("gcs")
+
+    return start
+
+
+os.environ.setdefault("MAVLINK20", "1")
