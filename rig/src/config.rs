@@ -12,7 +12,7 @@ use crate::vehicle::params::{ParamSetError, ParamStore};
 use crate::world::platform::{PlatformConfig, Segment};
 use crate::world::wind::WindConfig;
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SimConfig {
     #[serde(default)]
@@ -25,7 +25,7 @@ pub struct SimConfig {
     pub platform: PlatformConfig,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct HomeConfig {
     pub lat_deg: f64,
@@ -33,13 +33,15 @@ pub struct HomeConfig {
     pub alt_amsl_m: f64,
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VehicleConfig {
     /// PX4 parameters to change from their defaults, by name.
     #[serde(default)]
     pub params: BTreeMap<String, f64>,
+    /// Where the take-off point is on the Earth (default: PX4 SITL's Zurich).
     #[serde(default, with = "home_serde")]
+    #[schemars(with = "Option<HomeConfig>")]
     pub home: GeoOrigin,
 }
 
@@ -71,6 +73,11 @@ impl VehicleConfig {
         }
         Ok(store)
     }
+}
+
+/// The JSON Schema of world files, as `schemas/world.schema.json` holds it.
+pub fn world_schema() -> serde_json::Value {
+    serde_json::to_value(schemars::schema_for!(SimConfig)).unwrap_or_default()
 }
 
 impl SimConfig {

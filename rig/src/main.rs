@@ -29,6 +29,12 @@ enum Command {
     Vehicle(VehicleArgs),
     /// Print the rig's performance figures, one `name: value unit` per line.
     Bench(BenchArgs),
+    /// Print the JSON Schema of a file format (the copies in schemas/ are checked current).
+    Schema {
+        /// Which format: world.
+        #[arg(value_parser = ["world"])]
+        name: String,
+    },
 }
 
 #[derive(Args)]
@@ -93,6 +99,13 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Vehicle(args) => run_vehicle(args),
         Command::Bench(args) => run_bench(args).map_err(BadInput),
+        Command::Schema { name } => {
+            // clap admits only the names listed above; "world" is the one so far.
+            debug_assert_eq!(name, "world");
+            let schema = rig::config::world_schema();
+            println!("{}", serde_json::to_string_pretty(&schema).unwrap_or_default());
+            Ok(ExitCode::SUCCESS)
+        }
     };
     match result {
         Ok(code) => code,

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::frames::wrap_pi;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlatformConfig {
     /// Where the pad's centre starts, metres north and east of the take-off point.
@@ -70,7 +70,7 @@ impl Default for PlatformConfig {
 }
 
 /// One piece of the rover's path, driven in order from where the last one ended.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum Segment {
     Straight { length_m: f64, speed_mps: f64 },

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::frames::toward_from_bearing;
 use crate::error::{Error, Result};
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct WindConfig {
     pub steady: Option<SteadyWind>,
@@ -24,7 +24,7 @@ pub struct WindConfig {
 }
 
 /// A constant wind. `from_deg` is where the wind comes from, clockwise from north.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SteadyWind {
     pub speed_mps: f64,
@@ -33,14 +33,14 @@ pub struct SteadyWind {
 
 /// Dryden turbulence (MIL-F-8785C low-altitude form). `intensity_mps` is the horizontal
 /// standard deviation; the vertical one follows from the altitude as in the standard.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Turbulence {
     pub intensity_mps: f64,
 }
 
 /// A discrete 1-cosine gust that peaks half-way through its duration.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Gust {
     pub start_s: f64,

@@ -1,0 +1,20 @@
+//! The JSON Schemas in `schemas/` are generated from the Rust types; this test fails
+//! when they are out of date. `UPDATE_SCHEMAS=1 cargo test --test schemas` rewrites them.
+
+use std::path::PathBuf;
+
+fn check(file: &str, generated: serde_json::Value) {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../schemas").join(file);
+    let text = serde_json::to_string_pretty(&generated).unwrap() + "\n";
+    if std::env::var_os("UPDATE_SCHEMAS").is_some() {
+        std::fs::write(&path, &text).unwrap();
+        return;
+    }
+    let stored = std::fs::read_to_string(&path).unwrap_or_default();
+    assert!(stored == text, "{} is out of date: run UPDATE_SCHEMAS=1 cargo test --test schemas", path.display());
+}
+
+#[test]
+fn world_schema_is_current() {
+    check("world.schema.json", rig::config::world_schema());
+}

@@ -1,0 +1,59 @@
+"""The `rig` command line: bad input exits 2 naming file, line and field; good input
+runs; the bench prints `name: value unit` lines."""
+
+import re
+import subprocess
+
+from conftest import RIG, ROOT
+
+
+def run(*args, timeout=60):
+    return subprocess.run([str(RIG), *args], capture_output=True, text=True, timeout=timeout)
+
+
+EPHEMERAL = ["--api-bind", "127.0.0.1:0", "--api-peer", "none", "--gcs-bind", "127.0.0.1:0", "--gcs-peer", "none"]
+
+
+def test_world_file_runs_faster_than_real_time():
+    r = run("vehicle", "--world", str(ROOT / "fixtures/worlds/gusty-rover.toml"), *EPHEMERAL, "--speed", "50", "--duration", "20")
+    assert r.returncode == 0, r.stderr
+    assert "stopped at 20.000 s simulated" in r.stdout
+
+
+def test_bad_wind_csv_names_file_and_line(tmp_path):
+    (tmp_path / "wind.csv").write_text("t,north,east,down\n0,0,0,0\n1,2,oops,0\n")
+    world = tmp_path / "world.toml"
+    world.write_text('[wind]\ncsv = "wind.csv"\n')
+    r = run("vehicle", "--world", str(world), *EPHEMERAL, "--duration", "1")
+    assert r.returncode == 2, r
+    assert "wind.csv" in r.stderr and "line 3" in r.stderr, r.stderr
+
+
+def test_malformed_world_file_names_line_and_field(tmp_path):
+    world = tmp_path / "world.toml"
+    world.write_text("seed = 1\n[platform]\ndeck_height_m = 0.3\nspeed = 2\n")
+    r = run("vehicle", "--world", str(world), *EPHEMERAL, "--duration", "1")
+    assert r.returncode == 2
+    assert "world.toml" in r.stderr and "line 4" in r.stderr and "speed" in r.stderr, r.stderr
+    world.write_text("[[platform.path]]\nkind = \"arc\"\nradius_m = -1\nangle_deg = 90\nspeed_mps = 1\n")
+    r = run("vehicle", "--world", str(world), *EPHEMERAL, "--duration", "1")
+    assert r.returncode == 2 and "platform.path[0].radius_m" in r.stderr, r.stderr
+    r = run("vehicle", "--world", str(tmp_path / "missing.toml"), *EPHEMERAL)
+    assert r.returncode == 2 and "missing.toml" in r.stderr
+
+
+def test_bad_flags_exit_2():
+    assert run("vehicle", "--speed", "-3", *EPHEMERAL).returncode == 2
+    assert run("vehicle", "--api-peer", "nowhere", "--duration", "1").returncode == 2
+    assert run("no-such-command").returncode == 2
+
+
+def test_bench_prints_name_value_unit():
+    r = run("bench", "--seconds", "20")
+    assert r.returncode == 0, r.stderr
+    lines = [l for l in r.stdout.splitlines() if l.strip()]
+    assert lines, r.stdout
+    for line in lines:
+        assert re.fullmatch(r"[a-z0-9_]+: [0-9.]+ \S+", line), line
+    factor = float(next(l for l in lines if l.startswith("builtin_vehicle_realtime_factor")).split()[1])
+    assert factor > 0.0
