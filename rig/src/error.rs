@@ -31,6 +31,12 @@ pub enum Error {
         line: u64,
         message: String,
     },
+    /// The renderer (OpenCV) failed.
+    #[error("render: {0}")]
+    Render(String),
+    /// A contract file (pad layout, camera model) or the frame stream failed.
+    #[error(transparent)]
+    Contract(#[from] vision_contract::Error),
     /// A network address could not be used.
     #[error("address {address}: {message}")]
     Address { address: String, message: String },

@@ -1,6 +1,7 @@
 //! landing-rig's ground side: the world, the built-in vehicle and the links it serves.
 
 pub mod bench;
+pub mod camera;
 pub mod config;
 pub mod error;
 pub mod link;

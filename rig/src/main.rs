@@ -29,10 +29,13 @@ enum Command {
     Vehicle(VehicleArgs),
     /// Print the rig's performance figures, one `name: value unit` per line.
     Bench(BenchArgs),
+    /// Render the downward camera's view of the pad: one frame from a level camera above
+    /// it, or a flight's frames into a folder.
+    Render(RenderArgs),
     /// Print the JSON Schema of a file format (the copies in schemas/ are checked current).
     Schema {
-        /// Which format: world.
-        #[arg(value_parser = ["world"])]
+        /// Which format.
+        #[arg(value_parser = ["world", "pad", "camera"])]
         name: String,
     },
 }
@@ -74,6 +77,8 @@ struct VehicleArgs {
     list_params: bool,
 }
 
+use rig::camera::cli::RenderArgs;
+
 #[derive(Args)]
 struct BenchArgs {
     /// Simulated seconds of flight per figure.
@@ -99,10 +104,13 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Vehicle(args) => run_vehicle(args),
         Command::Bench(args) => run_bench(args).map_err(BadInput),
+        Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(BadInput),
         Command::Schema { name } => {
-            // clap admits only the names listed above; "world" is the one so far.
-            debug_assert_eq!(name, "world");
-            let schema = rig::config::world_schema();
+            let schema = match name.as_str() {
+                "pad" => vision_contract::pad::schema(),
+                "camera" => vision_contract::camera::schema(),
+                _ => rig::config::world_schema(),
+            };
             println!("{}", serde_json::to_string_pretty(&schema).unwrap_or_default());
             Ok(ExitCode::SUCCESS)
         }

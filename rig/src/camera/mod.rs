@@ -1,0 +1,5 @@
+//! The downward camera: tag bitmaps and the renderer of what the camera sees.
+
+pub mod cli;
+pub mod render;
+pub mod tags;

@@ -1,0 +1,518 @@
+//! The downward camera's view: ground and pad textures mapped through the true camera
+//! and platform poses with the camera's lens distortion, then motion blur, lighting and
+//! sensor noise. OpenCV does the per-pixel sampling.
+//!
+//! Both surfaces are planes, so each output pixel's texture coordinate is a homography
+//! of its undistorted viewing ray. The rays are computed once per camera; a frame costs
+//! two homography passes, two `remap`s and the effects.
+
+use nalgebra::{Isometry3, Matrix3, Vector2, Vector3};
+use opencv::core::{self, Mat, Scalar, Size, CV_32F, CV_8U};
+use opencv::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use vision_contract::camera::CameraModel;
+use vision_contract::pad::PadLayout;
+use vision_contract::stream::PixelFormat;
+
+use super::tags;
+use crate::error::{Error, Result};
+
+/// Pad texture resolution at the finest level: 0.25 mm per texel.
+const PAD_TEXELS_PER_M: f64 = 4000.0;
+/// Ground texture: 2 cm per texel, tiling every 20.48 m.
+const GROUND_TEXELS_PER_M: f64 = 50.0;
+const GROUND_TEXELS: i32 = 1024;
+/// Offsets into the precomputed noise pattern are drawn from this range.
+const NOISE_SLACK: usize = 8192;
+
+/// Scene lighting as the sensor sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Lighting {
+    /// Multiplies the signal (exposure and sensor gain).
+    pub gain: f64,
+    /// Scales contrast about mid-grey (1 = as printed; overcast skies flatten it).
+    pub contrast: f64,
+    /// Applied after contrast (above 1 darkens the mid-tones).
+    pub gamma: f64,
+}
+
+/// Named lighting: the paper flew under constant overcast.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LightingPreset {
+    Sunny,
+    Overcast,
+    Dusk,
+}
+
+impl LightingPreset {
+    pub fn lighting(self) -> Lighting {
+        match self {
+            LightingPreset::Sunny => Lighting { gain: 1.0, contrast: 1.0, gamma: 1.0 },
+            LightingPreset::Overcast => Lighting { gain: 0.8, contrast: 0.55, gamma: 1.15 },
+            LightingPreset::Dusk => Lighting { gain: 0.4, contrast: 0.5, gamma: 1.4 },
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RenderSettings {
+    pub format: PixelFormat,
+    pub lighting: Lighting,
+    /// Standard deviation of the sensor's noise, in grey levels (0 = off).
+    pub noise_sigma: f64,
+    pub seed: u64,
+}
+
+impl Default for RenderSettings {
+    fn default() -> Self {
+        Self { format: PixelFormat::Mono8, lighting: LightingPreset::Sunny.lighting(), noise_sigma: 0.0, seed: 0 }
+    }
+}
+
+/// Where the pad is: its centre on its surface in NED, and its heading.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PadPose {
+    pub centre_in_ned: Vector3<f64>,
+    pub heading: f64,
+}
+
+/// A tag's true corners in the image (OpenCV pixel convention).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TagInView {
+    pub id: u32,
+    pub bundle: String,
+    pub corners: [[f64; 2]; 4],
+    /// All four corners inside the image.
+    pub in_view: bool,
+}
+
+fn cv(e: opencv::Error) -> Error {
+    Error::Render(e.to_string())
+}
+
+pub struct Renderer {
+    camera: CameraModel,
+    /// Undistorted normalised coordinates of every output pixel, row-major.
+    rays: Vec<[f32; 2]>,
+    pad_levels: Vec<Mat>,
+    pad_texels: i32,
+    ground_levels: Vec<Mat>,
+    maps: [Mat; 4],
+    frame: Mat,
+    scratch: Mat,
+    lut: Mat,
+    noise: Vec<i8>,
+    rng: ChaCha8Rng,
+}
+
+impl Renderer {
+    pub fn new(camera: &CameraModel, layout: &PadLayout, settings: RenderSettings) -> Result<Self> {
+        if settings.format == PixelFormat::None {
+            return Err(Error::Render("a renderer needs a pixel format with pixels".into()));
+        }
+        let (w, h) = (camera.width as i32, camera.height as i32);
+        let mut rays = Vec::with_capacity((w * h) as usize);
+        for v in 0..h {
+            for u in 0..w {
+                let (x, y) = camera.undistort((u as f64 - camera.cx) / camera.fx, (v as f64 - camera.cy) / camera.fy);
+                rays.push([x as f32, y as f32]);
+            }
+        }
+        let channels = settings.format.channels() as i32;
+        let pad_texels = ((layout.size_m * PAD_TEXELS_PER_M).round() as i32).max(8);
+        let pad = pad_texture(layout, pad_texels, channels)?;
+        let ground = ground_texture(settings.seed, channels)?;
+        let make_map = || Mat::new_rows_cols_with_default(h, w, CV_32F, Scalar::all(0.0)).map_err(cv);
+        let maps = [make_map()?, make_map()?, make_map()?, make_map()?];
+        let mut rng = ChaCha8Rng::seed_from_u64(settings.seed ^ 0x6e6f_6973_65);
+        let noise_len = (w * h * channels) as usize + NOISE_SLACK;
+        let noise = if settings.noise_sigma > 0.0 {
+            (0..noise_len)
+                .map(|_| {
+                    let n: f64 = rng.sample(StandardNormal);
+                    (n * settings.noise_sigma).round().clamp(-127.0, 127.0) as i8
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        Ok(Self {
+            camera: camera.clone(),
+            rays,
+            pad_levels: pyramid(pad, 8)?,
+            pad_texels,
+            ground_levels: pyramid(ground, 6)?,
+            maps,
+            frame: Mat::default(),
+            scratch: Mat::default(),
+            lut: lighting_lut(&settings.lighting)?,
+            noise,
+            rng,
+        })
+    }
+
+    pub fn camera(&self) -> &CameraModel {
+        &self.camera
+    }
+
+    /// Renders the view from `ned_from_camera` (the pose in the middle of the exposure).
+    /// `blur_px` is the image motion during the exposure (see `motion_blur_px`).
+    pub fn render(&mut self, ned_from_camera: &Isometry3<f64>, pad: &PadPose, blur_px: Vector2<f64>) -> Result<&Mat> {
+        let c = ned_from_camera.translation.vector;
+        let m = ned_from_camera.rotation.to_rotation_matrix().into_inner();
+        let focal = self.camera.fx.max(self.camera.fy);
+        // Pad plane.
+        let pad_depth = (pad.centre_in_ned.z - c.z).abs().max(1e-3);
+        let pad_level = level_for(pad_depth / focal * PAD_TEXELS_PER_M, self.pad_levels.len());
+        let scale = (1u32 << pad_level) as f64;
+        let tc = (self.pad_texels - 1) as f64 / 2.0;
+        let (s, co) = pad.heading.sin_cos();
+        let o = pad.centre_in_ned;
+        let k = PAD_TEXELS_PER_M;
+        // texture (col, row) from world (x, y): q = R(-heading)(p - o); col = tc + k q_y;
+        // row = tc - k q_x; then divided by the level's scale.
+        let a_pad = Matrix3::new(
+            -s * k, co * k, tc + k * (s * o.x - co * o.y),
+            -co * k, -s * k, tc + k * (co * o.x + s * o.y),
+            0.0, 0.0, scale,
+        ) / scale;
+        let h_pad = a_pad * plane_homography(&c, &m, pad.centre_in_ned.z);
+        // Ground plane (z = 0), tiled.
+        let ground_depth = (0.0 - c.z).abs().max(1e-3);
+        let ground_level = level_for(ground_depth / focal * GROUND_TEXELS_PER_M, self.ground_levels.len());
+        let gs = (1u32 << ground_level) as f64;
+        let kg = GROUND_TEXELS_PER_M;
+        let a_ground = Matrix3::new(0.0, kg / gs, 0.0, -kg / gs, 0.0, 0.0, 0.0, 0.0, 1.0);
+        let h_ground = a_ground * plane_homography(&c, &m, 0.0);
+        self.fill_maps(&h_ground, &h_pad)?;
+
+        let [gx, gy, px, py] = &self.maps;
+        opencv::imgproc::remap(&self.ground_levels[ground_level], &mut self.frame, gx, gy, opencv::imgproc::INTER_LINEAR, core::BORDER_WRAP, Scalar::all(0.0))
+            .map_err(cv)?;
+        opencv::imgproc::remap(&self.pad_levels[pad_level], &mut self.frame, px, py, opencv::imgproc::INTER_LINEAR, core::BORDER_TRANSPARENT, Scalar::all(0.0))
+            .map_err(cv)?;
+        if blur_px.norm() > 0.5 {
+            let kernel = line_kernel(blur_px)?;
+            opencv::imgproc::filter_2d(&self.frame, &mut self.scratch, -1, &kernel, core::Point::new(-1, -1), 0.0, core::BORDER_REFLECT)
+                .map_err(cv)?;
+            std::mem::swap(&mut self.frame, &mut self.scratch);
+        }
+        core::lut(&self.frame, &self.lut, &mut self.scratch).map_err(cv)?;
+        std::mem::swap(&mut self.frame, &mut self.scratch);
+        if !self.noise.is_empty() {
+            let offset = self.rng.random_range(0..NOISE_SLACK);
+            let bytes = self.frame.data_bytes_mut().map_err(cv)?;
+            for (p, n) in bytes.iter_mut().zip(&self.noise[offset..]) {
+                *p = p.saturating_add_signed(*n);
+            }
+        }
+        Ok(&self.frame)
+    }
+
+    fn fill_maps(&mut self, h_ground: &Matrix3<f64>, h_pad: &Matrix3<f64>) -> Result<()> {
+        let hg: [f32; 9] = std::array::from_fn(|i| h_ground[(i / 3, i % 3)] as f32);
+        let hp: [f32; 9] = std::array::from_fn(|i| h_pad[(i / 3, i % 3)] as f32);
+        let [gx, gy, px, py] = &mut self.maps;
+        let gx = gx.data_typed_mut::<f32>().map_err(cv)?;
+        let gy = gy.data_typed_mut::<f32>().map_err(cv)?;
+        let px = px.data_typed_mut::<f32>().map_err(cv)?;
+        let py = py.data_typed_mut::<f32>().map_err(cv)?;
+        for (i, &[x, y]) in self.rays.iter().enumerate() {
+            let w = hg[6] * x + hg[7] * y + hg[8];
+            let inv = if w > 1e-9 { 1.0 / w } else { 0.0 };
+            gx[i] = (hg[0] * x + hg[1] * y + hg[2]) * inv;
+            gy[i] = (hg[3] * x + hg[4] * y + hg[5]) * inv;
+            let w = hp[6] * x + hp[7] * y + hp[8];
+            if w > 1e-9 {
+                let inv = 1.0 / w;
+                px[i] = (hp[0] * x + hp[1] * y + hp[2]) * inv;
+                py[i] = (hp[3] * x + hp[4] * y + hp[5]) * inv;
+            } else {
+                // Behind the camera: outside the texture, so the ground stays.
+                px[i] = -1e6;
+                py[i] = -1e6;
+            }
+        }
+        Ok(())
+    }
+
+    /// Image motion during the exposure of a world point (e.g. the pad centre): where it
+    /// is at the end minus where it was at the start.
+    pub fn motion_blur_px(&self, start: &Isometry3<f64>, end: &Isometry3<f64>, point_in_ned: &Vector3<f64>) -> Vector2<f64> {
+        let a = self.camera.project(&(start.inverse() * nalgebra::Point3::from(*point_in_ned)).coords);
+        let b = self.camera.project(&(end.inverse() * nalgebra::Point3::from(*point_in_ned)).coords);
+        match (a, b) {
+            (Some(a), Some(b)) => b - a,
+            _ => Vector2::zeros(),
+        }
+    }
+
+    /// Every tag's true corners in the image of a camera at `ned_from_camera`.
+    pub fn tags_in_view(&self, layout: &PadLayout, ned_from_camera: &Isometry3<f64>, pad: &PadPose) -> Vec<TagInView> {
+        let camera_from_ned = ned_from_camera.inverse();
+        let ned_from_pad = Isometry3::new(pad.centre_in_ned, Vector3::z() * pad.heading);
+        let mut out = Vec::new();
+        for (bundle, tag) in layout.tags() {
+            let mut corners = [[f64::NAN; 2]; 4];
+            let mut in_view = true;
+            for (k, c) in tag.corners_in_pad().iter().enumerate() {
+                let p = camera_from_ned * (ned_from_pad * nalgebra::Point3::from(*c));
+                match self.camera.project(&p.coords) {
+                    Some(px) => {
+                        in_view &= self.camera.in_image(&px);
+                        corners[k] = [px.x, px.y];
+                    }
+                    None => in_view = false,
+                }
+            }
+            out.push(TagInView { id: tag.id, bundle: bundle.name.clone(), corners, in_view });
+        }
+        out
+    }
+}
+
+/// Maps a viewing ray in the camera frame (x, y, 1) to homogeneous world (x, y) on the
+/// plane z = `plane_z`, scaled so that the third component is positive exactly when
+/// the ray meets the plane in front of the camera.
+fn plane_homography(c: &Vector3<f64>, m: &Matrix3<f64>, plane_z: f64) -> Matrix3<f64> {
+    let delta = plane_z - c.z;
+    let delta = if delta.abs() < 1e-6 { 1e-6_f64.copysign(delta) } else { delta };
+    let mz = m.row(2) / delta;
+    let gx = mz * c.x + m.row(0);
+    let gy = mz * c.y + m.row(1);
+    Matrix3::from_rows(&[gx, gy, mz])
+}
+
+/// The finest pyramid level whose texel is no smaller than a pixel's footprint.
+fn level_for(texels_per_pixel: f64, levels: usize) -> usize {
+    if texels_per_pixel <= 1.0 {
+        0
+    } else {
+        (texels_per_pixel.log2().floor() as usize).min(levels - 1)
+    }
+}
+
+fn pyramid(base: Mat, levels: usize) -> Result<Vec<Mat>> {
+    let mut out = vec![base];
+    while out.len() < levels {
+        let last = out.last().expect("not empty");
+        let (w, h) = (last.cols(), last.rows());
+        if w < 16 || h < 16 || w % 2 != 0 || h % 2 != 0 {
+            break;
+        }
+        let mut next = Mat::default();
+        opencv::imgproc::pyr_down(last, &mut next, Size::new(w / 2, h / 2), core::BORDER_REFLECT_101).map_err(cv)?;
+        out.push(next);
+    }
+    Ok(out)
+}
+
+/// The pad: white, with every tag's bitmap at its place (nearest cell per texel).
+fn pad_texture(layout: &PadLayout, texels: i32, channels: i32) -> Result<Mat> {
+    let mut grey = vec![235u8; (texels * texels) as usize];
+    let k = texels as f64 / layout.size_m;
+    let tc = (texels - 1) as f64 / 2.0;
+    for (_, tag) in layout.tags() {
+        let bitmap = tags::bitmap(layout.family, tag.id).ok_or_else(|| Error::Render(format!("no bitmap for tag {}", tag.id)))?;
+        let (inner, outer) = layout.family.cells();
+        let cell_m = tag.size_m / inner as f64;
+        let half = tag.outer_half_m(layout.family);
+        let (s, c) = tag.yaw_deg.to_radians().sin_cos();
+        // Texel range covering the tag's outer square.
+        let reach = half * std::f64::consts::SQRT_2;
+        let col_range = ((tc + k * (tag.y_m - reach)).floor().max(0.0) as i32)..=((tc + k * (tag.y_m + reach)).ceil().min((texels - 1) as f64) as i32);
+        let row_range = ((tc - k * (tag.x_m + reach)).floor().max(0.0) as i32)..=((tc - k * (tag.x_m - reach)).ceil().min((texels - 1) as f64) as i32);
+        for row in row_range.clone() {
+            for col in col_range.clone() {
+                // Pad coordinates of the texel centre, then the tag's image axes.
+                let x = (tc - row as f64) / k - tag.x_m;
+                let y = (col as f64 - tc) / k - tag.y_m;
+                // Inverse of TagPlacement::point_in_pad: (x, y) = R(yaw) (-v, u).
+                let along = c * x + s * y; // = -v
+                let across = -s * x + c * y; // = u
+                let (u, v) = (across, -along);
+                if u.abs() >= half || v.abs() >= half {
+                    continue;
+                }
+                let cx = ((u + half) / cell_m).floor() as usize;
+                let cy = ((v + half) / cell_m).floor() as usize;
+                let (cx, cy) = (cx.min(outer as usize - 1), cy.min(outer as usize - 1));
+                let white = bitmap.white[cy * bitmap.cells + cx];
+                grey[(row * texels + col) as usize] = if white { 235 } else { 20 };
+            }
+        }
+    }
+    let mono = Mat::new_rows_cols_with_data(texels, texels, &grey).map_err(cv)?.try_clone().map_err(cv)?;
+    to_channels(mono, channels, [1.0, 1.0, 1.0])
+}
+
+/// A seeded ground: grass-and-dirt-like grey at several scales.
+fn ground_texture(seed: u64, channels: i32) -> Result<Mat> {
+    let n = GROUND_TEXELS;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6772_6f75_6e64);
+    let mut sum = Mat::new_rows_cols_with_default(n, n, CV_32F, Scalar::all(0.0)).map_err(cv)?;
+    for (sigma, weight) in [(24.0, 0.5), (6.0, 0.3), (1.5, 0.2)] {
+        let noise: Vec<f32> = (0..n * n).map(|_| rng.sample::<f64, _>(StandardNormal) as f32).collect();
+        let layer = Mat::new_rows_cols_with_data(n, n, &noise).map_err(cv)?.try_clone().map_err(cv)?;
+        // Blur a wrapped copy and keep the middle, so the tile stays seamless.
+        let margin = (3.0 * sigma) as i32 + 1;
+        let mut wrapped = Mat::default();
+        core::copy_make_border(&layer, &mut wrapped, margin, margin, margin, margin, core::BORDER_WRAP, Scalar::all(0.0)).map_err(cv)?;
+        let mut wide = Mat::default();
+        opencv::imgproc::gaussian_blur(&wrapped, &mut wide, Size::new(0, 0), sigma, sigma, core::BORDER_REFLECT_101).map_err(cv)?;
+        let blurred = Mat::roi(&wide, core::Rect::new(margin, margin, n, n)).map_err(cv)?.try_clone().map_err(cv)?;
+        let mut std = core::Scalar::default();
+        let mut mean = core::Scalar::default();
+        core::mean_std_dev(&blurred, &mut mean, &mut std, &core::no_array()).map_err(cv)?;
+        let mut acc = Mat::default();
+        core::add_weighted(&sum, 1.0, &blurred, weight / std[0].max(1e-9), 0.0, &mut acc, -1).map_err(cv)?;
+        sum = acc;
+    }
+    let mut grey = Mat::default();
+    // About mid-grey 110 with a spread of 35 levels: darker than the pad.
+    sum.convert_to(&mut grey, CV_8U, 35.0, 110.0).map_err(cv)?;
+    to_channels(grey, channels, [0.75, 1.0, 0.85])
+}
+
+fn to_channels(mono: Mat, channels: i32, bgr_tint: [f64; 3]) -> Result<Mat> {
+    if channels == 1 {
+        return Ok(mono);
+    }
+    let mut planes = core::Vector::<Mat>::new();
+    for t in bgr_tint {
+        let mut p = Mat::default();
+        mono.convert_to(&mut p, CV_8U, t, 0.0).map_err(cv)?;
+        planes.push(p);
+    }
+    let mut out = Mat::default();
+    core::merge(&planes, &mut out).map_err(cv)?;
+    Ok(out)
+}
+
+fn lighting_lut(l: &Lighting) -> Result<Mat> {
+    let table: Vec<u8> = (0..256)
+        .map(|v| {
+            let x = v as f64 / 255.0;
+            let y = ((x - 0.5) * l.contrast + 0.5).clamp(0.0, 1.0).powf(l.gamma) * l.gain;
+            (y * 255.0).round().clamp(0.0, 255.0) as u8
+        })
+        .collect();
+    Mat::new_rows_cols_with_data(1, 256, &table).map_err(cv)?.try_clone().map_err(cv)
+}
+
+/// A normalised kernel that smears along `d` (pixels), centred.
+fn line_kernel(d: Vector2<f64>) -> Result<Mat> {
+    let r = (d.norm() / 2.0).ceil() as i32 + 1;
+    let size = 2 * r + 1;
+    let mut k = vec![0f32; (size * size) as usize];
+    let samples = (d.norm() * 4.0).ceil().max(2.0) as i32;
+    for i in 0..=samples {
+        let t = i as f64 / samples as f64 - 0.5;
+        let (x, y) = (r as f64 + d.x * t, r as f64 + d.y * t);
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = (x - x0, y - y0);
+        for (dx, dy, w) in [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)] {
+            let (xi, yi) = (x0 as i32 + dx, y0 as i32 + dy);
+            if (0..size).contains(&xi) && (0..size).contains(&yi) {
+                k[(yi * size + xi) as usize] += w as f32;
+            }
+        }
+    }
+    let total: f32 = k.iter().sum();
+    k.iter_mut().for_each(|v| *v /= total);
+    Mat::new_rows_cols_with_data(size, size, &k).map_err(cv)?.try_clone().map_err(cv)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vision_contract::camera::{Distortion, Mount};
+    use vision_contract::pad::{Bundle, TagFamily, TagPlacement};
+
+    fn camera() -> CameraModel {
+        CameraModel {
+            name: "t".into(),
+            width: 320,
+            height: 240,
+            fx: 300.0,
+            fy: 300.0,
+            cx: 159.5,
+            cy: 119.5,
+            distortion: Distortion { k1: -0.05, ..Default::default() },
+            fps: 30.0,
+            latency_s: 0.0,
+            exposure_s: 0.0,
+            mount: Mount::default(),
+        }
+    }
+
+    fn layout() -> PadLayout {
+        PadLayout {
+            name: "t".into(),
+            family: TagFamily::Tag36h11,
+            size_m: 0.8,
+            bundles: vec![Bundle {
+                name: "b".into(),
+                visible_from_m: 3.0,
+                visible_to_m: 0.5,
+                tags: vec![TagPlacement { id: 0, size_m: 0.4, x_m: 0.0, y_m: 0.0, yaw_deg: 0.0 }],
+            }],
+        }
+    }
+
+    fn above(height: f64) -> Isometry3<f64> {
+        // Level, heading north: the camera's base orientation in NED.
+        let body = Isometry3::translation(0.0, 0.0, -height);
+        body * camera().body_from_camera()
+    }
+
+    #[test]
+    fn same_seed_same_pixels_and_noise_changes_them() {
+        let pad = PadPose { centre_in_ned: Vector3::zeros(), heading: 0.0 };
+        let settings = RenderSettings { noise_sigma: 3.0, seed: 5, ..Default::default() };
+        let mut a = Renderer::new(&camera(), &layout(), settings).unwrap();
+        let mut b = Renderer::new(&camera(), &layout(), settings).unwrap();
+        let fa = a.render(&above(2.0), &pad, Vector2::zeros()).unwrap().data_bytes().unwrap().to_vec();
+        let fb = b.render(&above(2.0), &pad, Vector2::zeros()).unwrap().data_bytes().unwrap().to_vec();
+        assert_eq!(fa, fb);
+        let mut c = Renderer::new(&camera(), &layout(), RenderSettings { seed: 6, ..settings }).unwrap();
+        let fc = c.render(&above(2.0), &pad, Vector2::zeros()).unwrap().data_bytes().unwrap().to_vec();
+        assert_ne!(fa, fc);
+    }
+
+    #[test]
+    fn the_tag_is_dark_where_its_border_projects() {
+        let pad = PadPose { centre_in_ned: Vector3::zeros(), heading: 0.0 };
+        let mut r = Renderer::new(&camera(), &layout(), RenderSettings::default()).unwrap();
+        let tags = r.tags_in_view(&layout(), &above(2.0), &pad);
+        assert!(tags[0].in_view);
+        let frame = r.render(&above(2.0), &pad, Vector2::zeros()).unwrap().clone();
+        // A point just inside the black border near corner 0, and one outside the quiet zone.
+        let c0 = Vector2::from(tags[0].corners[0]);
+        let c2 = Vector2::from(tags[0].corners[2]);
+        let inside = c0 + (c2 - c0) * 0.03;
+        let outside = c0 - (c2 - c0) * 0.3;
+        let at = |p: Vector2<f64>| *frame.at_2d::<u8>(p.y.round() as i32, p.x.round() as i32).unwrap();
+        assert!(at(inside) < 60, "border reads {}", at(inside));
+        assert!(at(outside) > 80, "outside reads {}", at(outside));
+    }
+
+    #[test]
+    fn bgr_frames_have_three_channels_and_blur_smears() {
+        let pad = PadPose { centre_in_ned: Vector3::zeros(), heading: 0.0 };
+        let mut r = Renderer::new(&camera(), &layout(), RenderSettings { format: PixelFormat::Bgr8, ..Default::default() }).unwrap();
+        let sharp = r.render(&above(2.0), &pad, Vector2::zeros()).unwrap().clone();
+        assert_eq!(sharp.channels(), 3);
+        let blurred = r.render(&above(2.0), &pad, Vector2::new(12.0, 0.0)).unwrap().clone();
+        let diff = |m: &Mat| {
+            let b = m.data_bytes().unwrap();
+            b.chunks(3).collect::<Vec<_>>().windows(2).map(|w| (w[0][1] as i64 - w[1][1] as i64).pow(2) as u64).sum::<u64>()
+        };
+        assert!(diff(&blurred) < diff(&sharp) / 3, "blur should soften edges: {} vs {}", diff(&blurred), diff(&sharp));
+    }
+}

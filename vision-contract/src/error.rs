@@ -1,0 +1,36 @@
+//! The contract crate's one error type.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file did not parse; the message names line, column and field.
+    #[error("{file}: {message}")]
+    Toml { file: PathBuf, message: String },
+    /// A value is out of range or inconsistent.
+    #[error("{file}: field `{field}`: expected {expected}")]
+    Invalid { file: PathBuf, field: String, expected: String },
+    /// The frame stream broke its own rules.
+    #[error("frame stream: {0}")]
+    Protocol(#[from] crate::stream::ProtocolError),
+    /// The frame stream's transport failed.
+    #[error("frame stream transport: {0}")]
+    Transport(#[source] std::io::Error),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+pub(crate) fn invalid(file: &std::path::Path, field: impl Into<String>, expected: impl Into<String>) -> Error {
+    Error::Invalid { file: file.to_path_buf(), field: field.into(), expected: expected.into() }
+}
+
+pub(crate) fn load_toml<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
+    toml::from_str(&text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })
+}
