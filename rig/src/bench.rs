@@ -7,6 +7,12 @@ use crate::link::codec::Encoder;
 use crate::vehicle::telemetry::LinkProfile;
 use crate::vehicle::BuiltinVehicle;
 use crate::Result;
+use crate::camera::render::{LightingPreset, PadPose, RenderSettings, Renderer};
+use nalgebra::{Isometry3, UnitQuaternion, Vector2, Vector3};
+use vision_contract::camera::CameraModel;
+use vision_contract::pad::PadLayout;
+use vision_contract::stream::{Answer, FrameHeader, Message, PixelFormat};
+use vision_contract::stream_io::{FrameClient, FrameServer, Offer};
 
 /// One measured figure.
 #[derive(Debug, Clone)]
@@ -53,4 +59,76 @@ pub fn builtin_vehicle_speed(sim_seconds: f64) -> Result<Figure> {
     }
     let wall = started.elapsed().as_secs_f64();
     Ok(Figure { name: "builtin_vehicle_realtime_factor", value: sim_seconds / wall, unit: "x" })
+}
+
+/// Renders `frames` 640x480 mono8 frames (overcast, noise, blur, the fixture camera's
+/// distortion) on one OpenCV thread; reports milliseconds per frame.
+pub fn render_time(camera: &CameraModel, layout: &PadLayout, frames: u32) -> Result<Figure> {
+    let _ = opencv::core::set_num_threads(1);
+    let settings = RenderSettings { format: PixelFormat::Mono8, lighting: LightingPreset::Overcast.lighting(), noise_sigma: 2.0, seed: 1 };
+    let mut renderer = Renderer::new(camera, layout, settings)?;
+    let pad = PadPose { centre_in_ned: Vector3::new(0.0, 0.0, -0.3), heading: 0.2 };
+    let mut pose = Isometry3::from_parts(
+        Vector3::new(0.1, -0.05, -2.3).into(),
+        UnitQuaternion::from_euler_angles(0.03, -0.05, 0.4) * camera.body_from_camera().rotation,
+    );
+    let started = Instant::now();
+    for i in 0..frames {
+        pose.translation.vector.z = -2.3 + 0.001 * i as f64;
+        renderer.render(&pose, &pad, Vector2::new(3.0, 1.5))?;
+    }
+    let ms = started.elapsed().as_secs_f64() * 1e3 / frames as f64;
+    Ok(Figure { name: "render_640x480_mono8_ms", value: ms, unit: "ms" })
+}
+
+/// Sends `frames` 640x480 mono8 frames through the frame stream over loopback TCP, the
+/// client answering each; waits for every answer. Returns the frames per second.
+pub async fn stream_frames(frames: u64) -> Result<f64> {
+    let server = FrameServer::bind(&"tcp://127.0.0.1:0".parse().map_err(|e: String| crate::Error::Render(e))?).await?;
+    let endpoint = server.endpoint.clone();
+    let client = tokio::spawn(async move {
+        let mut c = FrameClient::connect(&endpoint).await?;
+        loop {
+            match c.next().await? {
+                Message::Frame(f) => {
+                    c.answer(&Answer { sequence: f.header.sequence, last_mavlink_sequence: None, detected: false, processing_us: 0 }).await?;
+                }
+                _ => return Ok::<(), vision_contract::Error>(()),
+            }
+        }
+    });
+    let mut link = server.accept().await?;
+    let pixels = vec![128u8; 640 * 480];
+    let started = Instant::now();
+    let mut sent = 0u64;
+    let mut answered = 0u64;
+    while answered < frames {
+        // Keep the queue full without dropping: offer again when it is.
+        while sent < frames && sent < answered + vision_contract::stream_io::QUEUE_FRAMES as u64 {
+            let header = FrameHeader {
+                sequence: sent,
+                capture_time_us: sent * 33_333,
+                mavlink_barrier: None,
+                pixel_format: PixelFormat::Mono8,
+                width: 640,
+                height: 480,
+                stride: 640,
+                dropped_frames: 0,
+            };
+            if link.offer(&header, &pixels)? == Offer::Queued {
+                sent += 1;
+            } else {
+                break;
+            }
+        }
+        match link.next_answer().await {
+            Some(Ok(_)) => answered += 1,
+            Some(Err(e)) => return Err(e.into()),
+            None => break,
+        }
+    }
+    let fps = answered as f64 / started.elapsed().as_secs_f64();
+    link.end(&vision_contract::stream::End { reason: vision_contract::stream::EndReason::Finished, message: String::new() }).await;
+    let _ = client.await;
+    Ok(fps)
 }

@@ -197,7 +197,21 @@ fn spawn_signal_handler(cancel: CancellationToken) {
 }
 
 fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
-    let figure = rig::bench::builtin_vehicle_speed(args.seconds)?;
-    println!("{figure}");
+    println!("{}", rig::bench::builtin_vehicle_speed(args.seconds)?);
+    let root = fixtures_dir();
+    let camera = vision_contract::camera::CameraModel::load(&root.join("cameras/logitech-640x480.toml"))?;
+    let layout = vision_contract::pad::PadLayout::load(&root.join("pads/paper-pad.toml"))?;
+    println!("{}", rig::bench::render_time(&camera, &layout, 200)?);
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let fps = runtime.block_on(rig::bench::stream_frames(2000))?;
+    println!("{}", rig::bench::Figure { name: "frame_stream_640x480_mono8_fps", value: fps, unit: "frames/s" });
     Ok(ExitCode::SUCCESS)
+}
+
+/// The repository's fixtures: next to the binary's workspace, or RIG_FIXTURES.
+fn fixtures_dir() -> PathBuf {
+    if let Some(dir) = std::env::var_os("RIG_FIXTURES") {
+        return PathBuf::from(dir);
+    }
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures")
 }

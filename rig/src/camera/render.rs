@@ -99,10 +99,16 @@ pub struct Renderer {
     camera: CameraModel,
     /// Undistorted normalised coordinates of every output pixel, row-major.
     rays: Vec<[f32; 2]>,
+    /// The same for the half-resolution grid the ground is rendered on.
+    half_rays: Vec<[f32; 2]>,
     pad_levels: Vec<Mat>,
     pad_texels: i32,
+    pad_size_m: f64,
     ground_levels: Vec<Mat>,
-    maps: [Mat; 4],
+    /// Ground maps (half resolution), pad maps (full resolution).
+    ground_maps: [Mat; 2],
+    pad_maps: [Mat; 2],
+    ground_half: Mat,
     frame: Mat,
     scratch: Mat,
     lut: Mat,
@@ -116,19 +122,27 @@ impl Renderer {
             return Err(Error::Render("a renderer needs a pixel format with pixels".into()));
         }
         let (w, h) = (camera.width as i32, camera.height as i32);
-        let mut rays = Vec::with_capacity((w * h) as usize);
-        for v in 0..h {
-            for u in 0..w {
-                let (x, y) = camera.undistort((u as f64 - camera.cx) / camera.fx, (v as f64 - camera.cy) / camera.fy);
-                rays.push([x as f32, y as f32]);
-            }
+        if w % 2 != 0 || h % 2 != 0 {
+            return Err(Error::Render(format!("{w}x{h}: the renderer needs an even width and height")));
         }
+        let ray = |u: f64, v: f64| {
+            let (x, y) = camera.undistort((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy);
+            [x as f32, y as f32]
+        };
+        let rays = (0..h).flat_map(|v| (0..w).map(move |u| (u, v))).map(|(u, v)| ray(u as f64, v as f64)).collect();
+        // Half-resolution pixel i sits at full-resolution 2i + 0.5 (cv::resize's mapping).
+        let half_rays = (0..h / 2)
+            .flat_map(|v| (0..w / 2).map(move |u| (u, v)))
+            .map(|(u, v)| ray(2.0 * u as f64 + 0.5, 2.0 * v as f64 + 0.5))
+            .collect();
         let channels = settings.format.channels() as i32;
         let pad_texels = ((layout.size_m * PAD_TEXELS_PER_M).round() as i32).max(8);
         let pad = pad_texture(layout, pad_texels, channels)?;
         let ground = ground_texture(settings.seed, channels)?;
-        let make_map = || Mat::new_rows_cols_with_default(h, w, CV_32F, Scalar::all(0.0)).map_err(cv);
-        let maps = [make_map()?, make_map()?, make_map()?, make_map()?];
+        // Fixed-point maps as cv::convertMaps makes them: (x, y) in 16-bit integers and
+        // the 5-bit fractions as an index into remap's interpolation table.
+        let xy = |w, h| Mat::new_rows_cols_with_default(h, w, core::CV_16SC2, Scalar::all(0.0)).map_err(cv);
+        let frac = |w, h| Mat::new_rows_cols_with_default(h, w, core::CV_16UC1, Scalar::all(0.0)).map_err(cv);
         let mut rng = ChaCha8Rng::seed_from_u64(settings.seed ^ 0x6e6f_6973_65);
         let noise_len = (w * h * channels) as usize + NOISE_SLACK;
         let noise = if settings.noise_sigma > 0.0 {
@@ -144,10 +158,24 @@ impl Renderer {
         Ok(Self {
             camera: camera.clone(),
             rays,
+            half_rays,
             pad_levels: pyramid(pad, 8)?,
             pad_texels,
-            ground_levels: pyramid(ground, 6)?,
-            maps,
+            pad_size_m: layout.size_m,
+            ground_levels: pyramid(ground, 6)?
+                .into_iter()
+                .map(|level| {
+                    // Half a tile of wrapped border on every side: a view never needs
+                    // remap's slow BORDER_WRAP path.
+                    let b = level.cols() / 2;
+                    let mut padded = Mat::default();
+                    core::copy_make_border(&level, &mut padded, b, b, b, b, core::BORDER_WRAP, Scalar::all(0.0)).map(|_| padded)
+                })
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(cv)?,
+            ground_maps: [xy(w / 2, h / 2)?, frac(w / 2, h / 2)?],
+            pad_maps: [xy(w, h)?, frac(w, h)?],
+            ground_half: Mat::default(),
             frame: Mat::default(),
             scratch: Mat::default(),
             lut: lighting_lut(&settings.lighting)?,
@@ -163,6 +191,7 @@ impl Renderer {
     /// Renders the view from `ned_from_camera` (the pose in the middle of the exposure).
     /// `blur_px` is the image motion during the exposure (see `motion_blur_px`).
     pub fn render(&mut self, ned_from_camera: &Isometry3<f64>, pad: &PadPose, blur_px: Vector2<f64>) -> Result<&Mat> {
+        let (w, h) = (self.camera.width as i32, self.camera.height as i32);
         let c = ned_from_camera.translation.vector;
         let m = ned_from_camera.rotation.to_rotation_matrix().into_inner();
         let focal = self.camera.fx.max(self.camera.fy);
@@ -182,24 +211,45 @@ impl Renderer {
             0.0, 0.0, scale,
         ) / scale;
         let h_pad = a_pad * plane_homography(&c, &m, pad.centre_in_ned.z);
-        // Ground plane (z = 0), tiled.
-        let ground_depth = (0.0 - c.z).abs().max(1e-3);
-        let ground_level = level_for(ground_depth / focal * GROUND_TEXELS_PER_M, self.ground_levels.len());
-        let gs = (1u32 << ground_level) as f64;
-        let kg = GROUND_TEXELS_PER_M;
-        let a_ground = Matrix3::new(0.0, kg / gs, 0.0, -kg / gs, 0.0, 0.0, 0.0, 0.0, 1.0);
-        let h_ground = a_ground * plane_homography(&c, &m, 0.0);
-        self.fill_maps(&h_ground, &h_pad)?;
+        let pad_roi = self.pad_region(ned_from_camera, pad);
 
-        let [gx, gy, px, py] = &self.maps;
-        opencv::imgproc::remap(&self.ground_levels[ground_level], &mut self.frame, gx, gy, opencv::imgproc::INTER_LINEAR, core::BORDER_WRAP, Scalar::all(0.0))
-            .map_err(cv)?;
-        opencv::imgproc::remap(&self.pad_levels[pad_level], &mut self.frame, px, py, opencv::imgproc::INTER_LINEAR, core::BORDER_TRANSPARENT, Scalar::all(0.0))
-            .map_err(cv)?;
-        if blur_px.norm() > 0.5 {
-            let kernel = line_kernel(blur_px)?;
-            opencv::imgproc::filter_2d(&self.frame, &mut self.scratch, -1, &kernel, core::Point::new(-1, -1), 0.0, core::BORDER_REFLECT)
+        // The ground, unless the pad fills the frame: half resolution is plenty for a
+        // 2 cm texture seen from above, then scaled up.
+        if !self.pad_covers_frame(&h_pad, pad_level) {
+            let ground_depth = (0.0 - c.z).abs().max(1e-3);
+            let ground_level = level_for(ground_depth / focal * GROUND_TEXELS_PER_M * 2.0, self.ground_levels.len());
+            let gs = (1u32 << ground_level) as f64;
+            let kg = GROUND_TEXELS_PER_M;
+            let mut h_ground = Matrix3::new(0.0, kg / gs, 0.0, -kg / gs, 0.0, 0.0, 0.0, 0.0, 1.0) * plane_homography(&c, &m, 0.0);
+            // The texture repeats: move the view's centre into the middle tile of the
+            // padded texture, so its coordinates fit 16 bits and need no wrapping.
+            let padded = self.ground_levels[ground_level].cols() as f64;
+            let size = padded / 2.0;
+            let centre = h_ground * Vector3::new(0.0, 0.0, 1.0);
+            if centre.z.abs() > 1e-12 {
+                let shift_u = (centre.x / centre.z / size).floor() * size - size / 2.0;
+                let shift_v = (centre.y / centre.z / size).floor() * size - size / 2.0;
+                let shift = Matrix3::new(1.0, 0.0, -shift_u, 0.0, 1.0, -shift_v, 0.0, 0.0, 1.0);
+                h_ground = shift * h_ground;
+            }
+            fill_maps(&self.half_rays, (w / 2) as usize, core::Rect::new(0, 0, w / 2, h / 2), &h_ground, &mut self.ground_maps, i16::MIN)?;
+            let [gxy, gf] = &self.ground_maps;
+            opencv::imgproc::remap(&self.ground_levels[ground_level], &mut self.ground_half, gxy, gf, opencv::imgproc::INTER_LINEAR, core::BORDER_REPLICATE, Scalar::all(0.0))
                 .map_err(cv)?;
+            opencv::imgproc::resize(&self.ground_half, &mut self.frame, Size::new(w, h), 0.0, 0.0, opencv::imgproc::INTER_LINEAR).map_err(cv)?;
+        } else if self.frame.rows() != h || self.frame.cols() != w || self.frame.typ() != self.pad_levels[0].typ() {
+            self.frame = Mat::new_rows_cols_with_default(h, w, self.pad_levels[0].typ(), Scalar::all(0.0)).map_err(cv)?;
+        }
+        if let Some(roi) = pad_roi {
+            fill_maps(&self.rays, w as usize, roi, &h_pad, &mut self.pad_maps, i16::MIN)?;
+            let pxy = Mat::roi(&self.pad_maps[0], roi).map_err(cv)?;
+            let pf = Mat::roi(&self.pad_maps[1], roi).map_err(cv)?;
+            let mut dst = Mat::roi_mut(&mut self.frame, roi).map_err(cv)?;
+            opencv::imgproc::remap(&self.pad_levels[pad_level], &mut dst, &pxy, &pf, opencv::imgproc::INTER_LINEAR, core::BORDER_TRANSPARENT, Scalar::all(0.0))
+                .map_err(cv)?;
+        }
+        if blur_px.norm() > 0.5 {
+            motion_blur(&self.frame, &mut self.scratch, blur_px)?;
             std::mem::swap(&mut self.frame, &mut self.scratch);
         }
         core::lut(&self.frame, &self.lut, &mut self.scratch).map_err(cv)?;
@@ -214,31 +264,46 @@ impl Renderer {
         Ok(&self.frame)
     }
 
-    fn fill_maps(&mut self, h_ground: &Matrix3<f64>, h_pad: &Matrix3<f64>) -> Result<()> {
-        let hg: [f32; 9] = std::array::from_fn(|i| h_ground[(i / 3, i % 3)] as f32);
-        let hp: [f32; 9] = std::array::from_fn(|i| h_pad[(i / 3, i % 3)] as f32);
-        let [gx, gy, px, py] = &mut self.maps;
-        let gx = gx.data_typed_mut::<f32>().map_err(cv)?;
-        let gy = gy.data_typed_mut::<f32>().map_err(cv)?;
-        let px = px.data_typed_mut::<f32>().map_err(cv)?;
-        let py = py.data_typed_mut::<f32>().map_err(cv)?;
-        for (i, &[x, y]) in self.rays.iter().enumerate() {
-            let w = hg[6] * x + hg[7] * y + hg[8];
-            let inv = if w > 1e-9 { 1.0 / w } else { 0.0 };
-            gx[i] = (hg[0] * x + hg[1] * y + hg[2]) * inv;
-            gy[i] = (hg[3] * x + hg[4] * y + hg[5]) * inv;
-            let w = hp[6] * x + hp[7] * y + hp[8];
-            if w > 1e-9 {
-                let inv = 1.0 / w;
-                px[i] = (hp[0] * x + hp[1] * y + hp[2]) * inv;
-                py[i] = (hp[3] * x + hp[4] * y + hp[5]) * inv;
-            } else {
-                // Behind the camera: outside the texture, so the ground stays.
-                px[i] = -1e6;
-                py[i] = -1e6;
+    /// The image rectangle that can show the pad, from its outline projected through
+    /// the lens (the edges sampled, since distortion bends them); None when it is out
+    /// of view, the whole frame when part of it is behind the camera.
+    fn pad_region(&self, ned_from_camera: &Isometry3<f64>, pad: &PadPose) -> Option<core::Rect> {
+        let (w, h) = (self.camera.width as f64, self.camera.height as f64);
+        let camera_from_ned = ned_from_camera.inverse();
+        let ned_from_pad = Isometry3::new(pad.centre_in_ned, Vector3::z() * pad.heading);
+        let half = self.pad_size_m / 2.0;
+        let corners = [(-half, -half), (-half, half), (half, half), (half, -half)];
+        let (mut lo, mut hi) = (Vector2::repeat(f64::MAX), Vector2::repeat(f64::MIN));
+        for i in 0..4 {
+            let (a, b) = (corners[i], corners[(i + 1) % 4]);
+            for step in 0..=8 {
+                let t = step as f64 / 8.0;
+                let p_pad = nalgebra::Point3::new(a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t, 0.0);
+                let p = camera_from_ned * (ned_from_pad * p_pad);
+                if p.z <= 1e-3 {
+                    return Some(core::Rect::new(0, 0, w as i32, h as i32));
+                }
+                let px = self.camera.project(&p.coords)?;
+                lo = lo.inf(&px);
+                hi = hi.sup(&px);
             }
         }
-        Ok(())
+        let x0 = (lo.x - 2.0).floor().max(0.0);
+        let y0 = (lo.y - 2.0).floor().max(0.0);
+        let x1 = (hi.x + 3.0).ceil().min(w);
+        let y1 = (hi.y + 3.0).ceil().min(h);
+        (x1 > x0 && y1 > y0).then(|| core::Rect::new(x0 as i32, y0 as i32, (x1 - x0) as i32, (y1 - y0) as i32))
+    }
+
+    /// Whether the four corners of the frame all see the pad.
+    fn pad_covers_frame(&self, h_pad: &Matrix3<f64>, level: usize) -> bool {
+        let n = self.pad_levels[level].cols() as f64;
+        let (w, h) = (self.camera.width as usize, self.camera.height as usize);
+        [0, w - 1, (h - 1) * w, h * w - 1].iter().all(|&i| {
+            let [x, y] = self.rays[i];
+            let p = h_pad * Vector3::new(x as f64, y as f64, 1.0);
+            p.z > 1e-9 && (0.0..n - 1.0).contains(&(p.x / p.z)) && (0.0..n - 1.0).contains(&(p.y / p.z))
+        })
     }
 
     /// Image motion during the exposure of a world point (e.g. the pad centre): where it
@@ -274,6 +339,97 @@ impl Renderer {
         }
         out
     }
+}
+
+/// Fills the fixed-point maps inside `roi` from the rays (row length `width`) through
+/// homography `hm`; a ray that misses the plane gets `outside`.
+fn fill_maps(rays: &[[f32; 2]], width: usize, roi: core::Rect, hm: &Matrix3<f64>, maps: &mut [Mat; 2], outside: i16) -> Result<()> {
+    let hf: [f32; 9] = std::array::from_fn(|i| hm[(i / 3, i % 3)] as f32);
+    let [xy, frac] = maps;
+    let xy = xy.data_typed_mut::<core::Vec2s>().map_err(cv)?;
+    let frac = frac.data_typed_mut::<u16>().map_err(cv)?;
+    for row in roi.y as usize..(roi.y + roi.height) as usize {
+        let span = row * width + roi.x as usize..row * width + (roi.x + roi.width) as usize;
+        for ((&[x, y], m), f) in rays[span.clone()].iter().zip(&mut xy[span.clone()]).zip(&mut frac[span]) {
+            let w = hf[6] * x + hf[7] * y + hf[8];
+            if w > 1e-9 {
+                let inv = 32.0 / w;
+                let u = ((hf[0] * x + hf[1] * y + hf[2]) * inv).clamp(-1.0e6, 1.0e6);
+                let v = ((hf[3] * x + hf[4] * y + hf[5]) * inv).clamp(-1.0e6, 1.0e6);
+                (*m, *f) = fixed_point(u, v);
+            } else {
+                (*m, *f) = (core::Vec2s::from([outside, outside]), 0);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Motion blur: the average of the frame shifted to evenly spaced points along `d`
+/// (one per pixel of travel), as a moving camera integrates over its exposure.
+fn motion_blur(src: &Mat, dst: &mut Mat, d: Vector2<f64>) -> Result<()> {
+    let samples = d.norm().ceil() as i32 + 1;
+    let (w, h, ch) = (src.cols() as usize, src.rows() as usize, src.channels() as usize);
+    let data = src.data_bytes().map_err(cv)?;
+    let mut acc = vec![0u16; w * h * ch];
+    for i in 0..samples {
+        let t = i as f64 / (samples - 1) as f64 - 0.5;
+        let (ox, oy) = ((d.x * t).round() as isize, (d.y * t).round() as isize);
+        for y in 0..h {
+            let sy = (y as isize + oy).clamp(0, h as isize - 1) as usize;
+            let src_row = &data[sy * w * ch..(sy + 1) * w * ch];
+            let acc_row = &mut acc[y * w * ch..(y + 1) * w * ch];
+            // Interior columns in one run; the edges clamp.
+            let lo = (-ox).clamp(0, w as isize) as usize;
+            let hi = (w as isize - ox).clamp(0, w as isize) as usize;
+            for x in 0..lo {
+                for c in 0..ch {
+                    acc_row[x * ch + c] += src_row[c] as u16;
+                }
+            }
+            if hi > lo {
+                let shifted = &src_row[((lo as isize + ox) as usize) * ch..((hi as isize + ox) as usize) * ch];
+                for (a, s) in acc_row[lo * ch..hi * ch].iter_mut().zip(shifted) {
+                    *a += *s as u16;
+                }
+            }
+            for x in hi..w {
+                for c in 0..ch {
+                    acc_row[x * ch + c] += src_row[(w - 1) * ch + c] as u16;
+                }
+            }
+        }
+    }
+    if dst.rows() != src.rows() || dst.cols() != src.cols() || dst.typ() != src.typ() {
+        *dst = Mat::new_rows_cols_with_default(src.rows(), src.cols(), src.typ(), Scalar::all(0.0)).map_err(cv)?;
+    }
+    let out = dst.data_bytes_mut().map_err(cv)?;
+    // Divide by the sample count with a fixed-point reciprocal.
+    let n = samples as u32;
+    let reciprocal = (1u32 << 16).div_ceil(n);
+    for (o, a) in out.iter_mut().zip(&acc) {
+        *o = (((*a as u32 + n / 2) * reciprocal) >> 16).min(255) as u8;
+    }
+    Ok(())
+}
+
+/// One map entry from coordinates already scaled by the 32 steps of remap's table,
+/// rounded as cv::convertMaps rounds them.
+#[inline]
+fn fixed_point(u32x: f32, v32x: f32) -> (core::Vec2s, u16) {
+    let iu = floor_to_i32(u32x + 0.5);
+    let iv = floor_to_i32(v32x + 0.5);
+    let x = (iu >> 5).clamp(i16::MIN as i32, i16::MAX as i32) as i16;
+    let y = (iv >> 5).clamp(i16::MIN as i32, i16::MAX as i32) as i16;
+    (core::Vec2s::from([x, y]), (((iv & 31) << 5) | (iu & 31)) as u16)
+}
+
+/// floor() without libm: the baseline x86-64 target has no rounding instruction, and
+/// this loop runs for every pixel.
+#[inline]
+fn floor_to_i32(x: f32) -> i32 {
+    let t = x as i32;
+    t - ((t as f32) > x) as i32
 }
 
 /// Maps a viewing ray in the camera frame (x, y, 1) to homogeneous world (x, y) on the
@@ -403,29 +559,6 @@ fn lighting_lut(l: &Lighting) -> Result<Mat> {
         })
         .collect();
     Mat::new_rows_cols_with_data(1, 256, &table).map_err(cv)?.try_clone().map_err(cv)
-}
-
-/// A normalised kernel that smears along `d` (pixels), centred.
-fn line_kernel(d: Vector2<f64>) -> Result<Mat> {
-    let r = (d.norm() / 2.0).ceil() as i32 + 1;
-    let size = 2 * r + 1;
-    let mut k = vec![0f32; (size * size) as usize];
-    let samples = (d.norm() * 4.0).ceil().max(2.0) as i32;
-    for i in 0..=samples {
-        let t = i as f64 / samples as f64 - 0.5;
-        let (x, y) = (r as f64 + d.x * t, r as f64 + d.y * t);
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = (x - x0, y - y0);
-        for (dx, dy, w) in [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)] {
-            let (xi, yi) = (x0 as i32 + dx, y0 as i32 + dy);
-            if (0..size).contains(&xi) && (0..size).contains(&yi) {
-                k[(yi * size + xi) as usize] += w as f32;
-            }
-        }
-    }
-    let total: f32 = k.iter().sum();
-    k.iter_mut().for_each(|v| *v /= total);
-    Mat::new_rows_cols_with_data(size, size, &k).map_err(cv)?.try_clone().map_err(cv)
 }
 
 #[cfg(test)]
