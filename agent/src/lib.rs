@@ -1,1 +1,9 @@
+//! The onboard precision-landing agent under test: the method of Salagame, Govindraj and
+//! Omkar (AprilTag bundles, PID velocity control, two-stage descent, climb when the pad
+//! is lost). It depends on nothing of the rig: only the shared contracts.
 
+pub mod detect;
+pub mod error;
+pub mod pose;
+
+pub use error::{Error, Result};
