@@ -18,3 +18,28 @@ fn check(file: &str, generated: serde_json::Value) {
 fn world_schema_is_current() {
     check("world.schema.json", rig::config::world_schema());
 }
+
+#[test]
+fn pad_schema_is_current() {
+    check("pad.schema.json", vision_contract::pad::schema());
+}
+
+#[test]
+fn camera_schema_is_current() {
+    check("camera.schema.json", vision_contract::camera::schema());
+}
+
+/// Every fixture validates, so a fixture can never drift from its schema's rules.
+#[test]
+fn fixtures_load() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures");
+    for entry in std::fs::read_dir(root.join("pads")).unwrap() {
+        vision_contract::pad::PadLayout::load(&entry.unwrap().path()).unwrap();
+    }
+    for entry in std::fs::read_dir(root.join("cameras")).unwrap() {
+        vision_contract::camera::CameraModel::load(&entry.unwrap().path()).unwrap();
+    }
+    for entry in std::fs::read_dir(root.join("worlds")).unwrap() {
+        rig::config::SimConfig::load(&entry.unwrap().path()).unwrap();
+    }
+}
