@@ -125,3 +125,25 @@ def test_bad_pad_and_camera_files_name_file_field_and_reason(tmp_path):
     bad_cam.write_text(CAMERA.read_text().replace("fps = 30.0", "fps = \"fast\""))
     r = subprocess.run([str(RIG), "render", "--pad", str(PAD), "--camera", str(bad_cam), "--out", str(tmp_path / "x.png")], capture_output=True, text=True)
     assert r.returncode == 2 and "cam.toml" in r.stderr and "line" in r.stderr and "fps" in r.stderr, r.stderr
+
+
+def test_a_flights_frames_go_to_a_folder(tmp_path):
+    frames = tmp_path / "frames"
+    r = subprocess.run(
+        [str(RIG), "render", "--pad", str(PAD), "--camera", str(CAMERA), "--world", str(ROOT / "fixtures/worlds/rover-passes-under.toml"),
+         "--height", "3", "--duration", "14", "--frames-dir", str(frames)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    index = [json.loads(line) for line in (frames / "frames.jsonl").read_text().splitlines()]
+    # 30 fps for 14 s, capture times in the middle of each 8 ms exposure.
+    assert len(index) == 420
+    assert index[1]["capture_time_us"] - index[0]["capture_time_us"] == 33333
+    assert index[0]["capture_time_us"] == 4000
+    seen = [e for e in index if e["tags_in_view"]]
+    assert seen, "the rover never came into view"
+    # The independent detector agrees with the index on a frame where the pad is in view.
+    middle = seen[len(seen) // 2]
+    image = np.array(Image.open(frames / middle["file"]))
+    found = {d.tag_id for d in detect(image)}
+    assert set(middle["tags_in_view"]) & {0, 1, 2, 3, 4} <= found

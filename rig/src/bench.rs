@@ -72,6 +72,9 @@ pub fn render_time(camera: &CameraModel, layout: &PadLayout, frames: u32) -> Res
         Vector3::new(0.1, -0.05, -2.3).into(),
         UnitQuaternion::from_euler_angles(0.03, -0.05, 0.4) * camera.body_from_camera().rotation,
     );
+    for _ in 0..20 {
+        renderer.render(&pose, &pad, Vector2::new(3.0, 1.5))?;
+    }
     let started = Instant::now();
     for i in 0..frames {
         pose.translation.vector.z = -2.3 + 0.001 * i as f64;

@@ -201,7 +201,7 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
     let root = fixtures_dir();
     let camera = vision_contract::camera::CameraModel::load(&root.join("cameras/logitech-640x480.toml"))?;
     let layout = vision_contract::pad::PadLayout::load(&root.join("pads/paper-pad.toml"))?;
-    println!("{}", rig::bench::render_time(&camera, &layout, 200)?);
+    println!("{}", rig::bench::render_time(&camera, &layout, 1000)?);
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let fps = runtime.block_on(rig::bench::stream_frames(2000))?;
     println!("{}", rig::bench::Figure { name: "frame_stream_640x480_mono8_fps", value: fps, unit: "frames/s" });

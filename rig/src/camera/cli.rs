@@ -53,8 +53,17 @@ pub struct RenderArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Where to write the frame (PNG).
-    #[arg(long)]
-    pub out: PathBuf,
+    #[arg(long, required_unless_present = "frames_dir")]
+    pub out: Option<PathBuf>,
+    /// Instead of one frame: fly the built-in vehicle in this world (it takes off to
+    /// --height above the ground and holds while the platform drives its path) and write
+    /// every camera frame of --duration seconds into --frames-dir.
+    #[arg(long, requires = "frames_dir")]
+    pub world: Option<PathBuf>,
+    #[arg(long, conflicts_with = "out")]
+    pub frames_dir: Option<PathBuf>,
+    #[arg(long, default_value_t = 10.0)]
+    pub duration: f64,
     /// Print the camera matrix, distortion and true pixel corners of every tag as JSON.
     #[arg(long)]
     pub json: bool,
@@ -68,6 +77,10 @@ fn parse_pair(s: &str) -> Result<(f64, f64), String> {
 }
 
 pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
+    if let Some(dir) = &args.frames_dir {
+        return render_flight(args, dir);
+    }
+    let out = args.out.as_ref().expect("clap requires --out without --frames-dir");
     let layout = PadLayout::load(&args.pad)?;
     let camera = CameraModel::load(&args.camera)?;
     for (name, v) in [("--height", args.height), ("--x", args.x), ("--y", args.y), ("--yaw", args.yaw), ("--noise", args.noise), ("--deck-height", args.deck_height)] {
@@ -75,16 +88,7 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     }
     anyhow::ensure!(args.height > 0.01 && args.height < 200.0, "--height {}: expected 0.01 to 200 m", args.height);
     anyhow::ensure!((0.0..=100.0).contains(&args.noise), "--noise {}: expected 0 to 100 grey levels", args.noise);
-    let settings = RenderSettings {
-        format: match args.format {
-            FormatArg::Mono8 => PixelFormat::Mono8,
-            FormatArg::Bgr8 => PixelFormat::Bgr8,
-        },
-        lighting: args.lighting.lighting(),
-        noise_sigma: args.noise,
-        seed: args.seed,
-    };
-    let mut renderer = Renderer::new(&camera, &layout, settings)?;
+    let mut renderer = Renderer::new(&camera, &layout, settings_of(args))?;
     let pad = PadPose { centre_in_ned: Vector3::new(0.0, 0.0, -args.deck_height), heading: 0.0 };
     // A level camera: the mount's orientation without its offset, at the given point.
     let ned_from_camera = Isometry3::from_parts(
@@ -93,16 +97,14 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     );
     let blur = args.blur.map_or(Vector2::zeros(), |(x, y)| Vector2::new(x, y));
     let frame = renderer.render(&ned_from_camera, &pad, blur)?;
-    let ok = opencv::imgcodecs::imwrite(&args.out, frame, &opencv::core::Vector::new())
-        .with_context(|| format!("writing {}", args.out.display()))?;
-    anyhow::ensure!(ok, "{}: OpenCV could not write this file (use .png)", args.out.display());
+    write_png(out, frame)?;
     if args.json {
         let tags = renderer.tags_in_view(&layout, &ned_from_camera, &pad);
         let k = camera.k();
         let q = ned_from_camera.rotation;
         let quaternion_wxyz = [q.w, q.i, q.j, q.k];
         let out = json!({
-            "image": args.out,
+            "image": out,
             "width": camera.width,
             "height": camera.height,
             "pixel_convention": "opencv: pixel centres at integer coordinates",
@@ -117,5 +119,77 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
+    Ok(())
+}
+
+fn write_png(path: &std::path::Path, frame: &opencv::core::Mat) -> anyhow::Result<()> {
+    let ok = opencv::imgcodecs::imwrite(path, frame, &opencv::core::Vector::new()).with_context(|| format!("writing {}", path.display()))?;
+    anyhow::ensure!(ok, "{}: OpenCV could not write this file (use .png)", path.display());
+    Ok(())
+}
+
+fn settings_of(args: &RenderArgs) -> RenderSettings {
+    RenderSettings {
+        format: match args.format {
+            FormatArg::Mono8 => PixelFormat::Mono8,
+            FormatArg::Bgr8 => PixelFormat::Bgr8,
+        },
+        lighting: args.lighting.lighting(),
+        noise_sigma: args.noise,
+        seed: args.seed,
+    }
+}
+
+/// Flies the built-in vehicle over the world and writes each camera frame, with a
+/// `frames.jsonl` of capture times and the tags in view.
+fn render_flight(args: &RenderArgs, dir: &std::path::Path) -> anyhow::Result<()> {
+    use crate::config::SimConfig;
+    use crate::vehicle::telemetry::LinkProfile;
+    use crate::vehicle::{script, BuiltinVehicle};
+    use std::io::Write;
+
+    anyhow::ensure!(args.duration.is_finite() && args.duration > 0.0 && args.duration <= 600.0, "--duration {}: expected 0 to 600 s", args.duration);
+    anyhow::ensure!(args.height.is_finite() && (0.5..=100.0).contains(&args.height), "--height {}: expected 0.5 to 100 m for a flight", args.height);
+    let layout = PadLayout::load(&args.pad)?;
+    let camera = CameraModel::load(&args.camera)?;
+    let config = match &args.world {
+        Some(path) => SimConfig::load(path)?,
+        None => SimConfig::default(),
+    };
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut vehicle = BuiltinVehicle::new(&config, &[LinkProfile::Onboard])?;
+    let mut renderer = Renderer::new(&camera, &layout, settings_of(args))?;
+    let mut timeline = super::capture::CameraTimeline::new(&camera);
+    let mut index = std::io::BufWriter::new(std::fs::File::create(dir.join("frames.jsonl")).with_context(|| format!("writing in {}", dir.display()))?);
+    let end_us = (args.duration * 1e6) as u64;
+    let mut commanded = false;
+    while vehicle.time_us() < end_us {
+        if !commanded && vehicle.autopilot.is_ready() {
+            script::arm_and_take_off(&mut vehicle.autopilot, args.height as f32);
+            commanded = true;
+        }
+        vehicle.step();
+        vehicle.drain_outbox().for_each(drop);
+        let s = &vehicle.world.vehicle.state;
+        let ned_from_body = Isometry3::from_parts(s.pos_in_ned.into(), s.ned_from_body);
+        let p = &vehicle.world.platform.state;
+        timeline.record(vehicle.time_us(), &ned_from_body, PadPose { centre_in_ned: p.pad_centre_in_ned, heading: p.heading });
+        if let Some(exposure) = timeline.due(vehicle.time_us()) {
+            let reference = super::capture::blur_reference(&exposure);
+            let blur = renderer.motion_blur_px(&exposure.ned_from_camera_start, &exposure.ned_from_camera_end, &reference);
+            let frame = renderer.render(&exposure.ned_from_camera_mid, &exposure.pad_mid, blur)?;
+            let name = format!("frame-{:06}.png", exposure.index);
+            write_png(&dir.join(&name), frame)?;
+            let in_view: Vec<u32> = renderer
+                .tags_in_view(&layout, &exposure.ned_from_camera_mid, &exposure.pad_mid)
+                .into_iter()
+                .filter(|t| t.in_view)
+                .map(|t| t.id)
+                .collect();
+            let line = json!({ "index": exposure.index, "capture_time_us": exposure.mid_us, "file": name, "blur_px": [blur.x, blur.y], "tags_in_view": in_view });
+            writeln!(index, "{line}")?;
+        }
+    }
+    index.flush()?;
     Ok(())
 }

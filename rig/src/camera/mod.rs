@@ -1,5 +1,6 @@
 //! The downward camera: tag bitmaps and the renderer of what the camera sees.
 
+pub mod capture;
 pub mod cli;
 pub mod render;
 pub mod tags;

@@ -342,32 +342,52 @@ impl Renderer {
 }
 
 /// Fills the fixed-point maps inside `roi` from the rays (row length `width`) through
-/// homography `hm`; a ray that misses the plane gets `outside`.
+/// homography `hm`; a ray that misses the plane gets `outside`. Written as two plain
+/// loops per row (projection, then fixed point) so that the compiler vectorises them.
 fn fill_maps(rays: &[[f32; 2]], width: usize, roi: core::Rect, hm: &Matrix3<f64>, maps: &mut [Mat; 2], outside: i16) -> Result<()> {
-    let hf: [f32; 9] = std::array::from_fn(|i| hm[(i / 3, i % 3)] as f32);
+    let h: [f32; 9] = std::array::from_fn(|i| hm[(i / 3, i % 3)] as f32);
     let [xy, frac] = maps;
     let xy = xy.data_typed_mut::<core::Vec2s>().map_err(cv)?;
     let frac = frac.data_typed_mut::<u16>().map_err(cv)?;
+    let n = roi.width as usize;
+    let (mut us, mut vs, mut ok) = (vec![0f32; n], vec![0f32; n], vec![false; n]);
     for row in roi.y as usize..(roi.y + roi.height) as usize {
-        let span = row * width + roi.x as usize..row * width + (roi.x + roi.width) as usize;
-        for ((&[x, y], m), f) in rays[span.clone()].iter().zip(&mut xy[span.clone()]).zip(&mut frac[span]) {
-            let w = hf[6] * x + hf[7] * y + hf[8];
-            if w > 1e-9 {
-                let inv = 32.0 / w;
-                let u = ((hf[0] * x + hf[1] * y + hf[2]) * inv).clamp(-1.0e6, 1.0e6);
-                let v = ((hf[3] * x + hf[4] * y + hf[5]) * inv).clamp(-1.0e6, 1.0e6);
-                (*m, *f) = fixed_point(u, v);
+        let start = row * width + roi.x as usize;
+        let rays_row = &rays[start..start + n];
+        for j in 0..n {
+            let [x, y] = rays_row[j];
+            let w = h[6] * x + h[7] * y + h[8];
+            ok[j] = w > 1e-9;
+            let inv = 32.0 / w.max(1e-9);
+            us[j] = ((h[0] * x + h[1] * y + h[2]) * inv).clamp(-1.0e6, 1.0e6);
+            vs[j] = ((h[3] * x + h[4] * y + h[5]) * inv).clamp(-1.0e6, 1.0e6);
+        }
+        let xy_row = &mut xy[start..start + n];
+        let frac_row = &mut frac[start..start + n];
+        for j in 0..n {
+            let iu = floor_to_i32(us[j] + 0.5);
+            let iv = floor_to_i32(vs[j] + 0.5);
+            let (x, y) = if ok[j] {
+                ((iu >> 5).clamp(-32768, 32767) as i16, (iv >> 5).clamp(-32768, 32767) as i16)
             } else {
-                (*m, *f) = (core::Vec2s::from([outside, outside]), 0);
-            }
+                (outside, outside)
+            };
+            xy_row[j] = core::Vec2s::from([x, y]);
+            frac_row[j] = if ok[j] { (((iv & 31) << 5) | (iu & 31)) as u16 } else { 0 };
         }
     }
     Ok(())
 }
 
+/// Longest smear rendered, pixels: beyond it a frame is only grey, and the cost grows
+/// with the length.
+pub const MAX_BLUR_PX: f64 = 48.0;
+
 /// Motion blur: the average of the frame shifted to evenly spaced points along `d`
 /// (one per pixel of travel), as a moving camera integrates over its exposure.
 fn motion_blur(src: &Mat, dst: &mut Mat, d: Vector2<f64>) -> Result<()> {
+    let d = if d.norm() > MAX_BLUR_PX { d * (MAX_BLUR_PX / d.norm()) } else { d };
+    let d = if d.iter().all(|v| v.is_finite()) { d } else { Vector2::zeros() };
     let samples = d.norm().ceil() as i32 + 1;
     let (w, h, ch) = (src.cols() as usize, src.rows() as usize, src.channels() as usize);
     let data = src.data_bytes().map_err(cv)?;
@@ -411,17 +431,6 @@ fn motion_blur(src: &Mat, dst: &mut Mat, d: Vector2<f64>) -> Result<()> {
         *o = (((*a as u32 + n / 2) * reciprocal) >> 16).min(255) as u8;
     }
     Ok(())
-}
-
-/// One map entry from coordinates already scaled by the 32 steps of remap's table,
-/// rounded as cv::convertMaps rounds them.
-#[inline]
-fn fixed_point(u32x: f32, v32x: f32) -> (core::Vec2s, u16) {
-    let iu = floor_to_i32(u32x + 0.5);
-    let iv = floor_to_i32(v32x + 0.5);
-    let x = (iu >> 5).clamp(i16::MIN as i32, i16::MAX as i32) as i16;
-    let y = (iv >> 5).clamp(i16::MIN as i32, i16::MAX as i32) as i16;
-    (core::Vec2s::from([x, y]), (((iv & 31) << 5) | (iu & 31)) as u16)
 }
 
 /// floor() without libm: the baseline x86-64 target has no rounding instruction, and
