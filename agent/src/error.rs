@@ -10,6 +10,9 @@ pub enum Error {
     BadImage { width: usize, height: usize, stride: usize, len: usize },
     #[error(transparent)]
     Contract(#[from] vision_contract::Error),
+    /// A configuration file or command-line value is bad; the message names it.
+    #[error("{0}")]
+    Config(String),
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -2,8 +2,12 @@
 //! Omkar (AprilTag bundles, PID velocity control, two-stage descent, climb when the pad
 //! is lost). It depends on nothing of the rig: only the shared contracts.
 
+pub mod config;
 pub mod detect;
 pub mod error;
+pub mod estimate;
+pub mod mission;
+pub mod pid;
 pub mod pose;
 
 pub use error::{Error, Result};

@@ -1,0 +1,221 @@
+//! The agent's configuration file (TOML): the paper's numbers as defaults.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct AgentConfig {
+    pub mission: MissionConfig,
+    pub pid: PidConfig,
+    pub detector: DetectorConfig,
+    pub estimator: EstimatorConfig,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum MissionKind {
+    /// The paper's flowchart: follow, descend in two stages, land, disarm.
+    Land,
+    /// The paper's tracking test: follow the platform at a set height, never land.
+    Follow,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct MissionConfig {
+    pub kind: MissionKind,
+    /// Height above the pad while searching and following (the paper: 4 m).
+    pub search_height_m: f64,
+    /// The second stage (the paper: 2 m).
+    pub approach_height_m: f64,
+    /// Follow-only missions track at this height (the paper's test: 1 m).
+    pub follow_height_m: f64,
+    /// Continuous detection needed before each stage down (the paper: 2 s).
+    pub detect_hold_s: f64,
+    /// How close to a stage's height counts as there.
+    pub height_tolerance_m: f64,
+    pub descend_speed_mps: f64,
+    /// Below this height above the pad a loss no longer climbs: it lands on.
+    pub commit_height_m: f64,
+    /// Climb speed while the pad is lost, and the height it climbs to at most.
+    pub lost_climb_speed_mps: f64,
+    pub max_height_m: f64,
+    /// The pad lost this long ends the mission safely (LAND).
+    pub lost_timeout_s: f64,
+    /// Never seen at all within this long after reaching the search height: safe end.
+    pub search_timeout_s: f64,
+    /// No heartbeat from the vehicle this long: safe end.
+    pub vehicle_timeout_s: f64,
+    /// Wall-clock seconds without any frame before the camera counts as gone.
+    pub camera_timeout_s: f64,
+    /// Setpoints streamed before arming and switching to OFFBOARD (PX4's rule).
+    pub prestream_s: f64,
+    /// Gain of the height controller, 1/s, and its speed limits.
+    pub height_gain: f64,
+    pub max_climb_mps: f64,
+    pub max_sink_mps: f64,
+}
+
+impl Default for MissionConfig {
+    fn default() -> Self {
+        Self {
+            kind: MissionKind::Land,
+            search_height_m: 4.0,
+            approach_height_m: 2.0,
+            follow_height_m: 1.0,
+            detect_hold_s: 2.0,
+            height_tolerance_m: 0.3,
+            descend_speed_mps: 0.5,
+            commit_height_m: 0.35,
+            lost_climb_speed_mps: 0.5,
+            max_height_m: 8.0,
+            lost_timeout_s: 15.0,
+            search_timeout_s: 60.0,
+            vehicle_timeout_s: 3.0,
+            camera_timeout_s: 5.0,
+            prestream_s: 1.0,
+            height_gain: 1.0,
+            max_climb_mps: 1.5,
+            max_sink_mps: 1.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct PidConfig {
+    /// The paper's first row: kp 0.50, ki 0.0015, kd 0.05.
+    pub kp: f64,
+    pub ki: f64,
+    pub kd: f64,
+    /// Limit of the integral term's contribution, m/s.
+    pub integral_limit_mps: f64,
+    /// Cut-off of the derivative's low-pass filter.
+    pub derivative_cutoff_hz: f64,
+    /// Limit of the horizontal velocity setpoint.
+    pub max_speed_mps: f64,
+    /// Beyond the paper (its future work): feed the platform's estimated velocity
+    /// forward. Off, the agent is the paper's pure PID.
+    pub platform_velocity_feedforward: bool,
+}
+
+impl Default for PidConfig {
+    fn default() -> Self {
+        Self {
+            kp: 0.5,
+            ki: 0.0015,
+            kd: 0.05,
+            integral_limit_mps: 1.0,
+            derivative_cutoff_hz: 5.0,
+            max_speed_mps: 5.0,
+            platform_velocity_feedforward: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct DetectorConfig {
+    pub decimation: f32,
+    pub threads: u8,
+    pub max_hamming: usize,
+    pub min_decision_margin: f32,
+}
+
+impl Default for DetectorConfig {
+    fn default() -> Self {
+        Self { decimation: 1.0, threads: 1, max_hamming: 1, min_decision_margin: 20.0 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorConfig {
+    /// Process noise of the platform's constant-velocity model (acceleration, m/s^2).
+    pub platform_accel_noise: f64,
+    /// Measurement noise of the pad's position, metres.
+    pub position_noise_m: f64,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        Self { platform_accel_noise: 0.5, position_noise_m: 0.05 }
+    }
+}
+
+impl AgentConfig {
+    pub fn load(path: &Path) -> crate::Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| crate::Error::Config(format!("{}: {e}", path.display())))?;
+        let config: AgentConfig = toml::from_str(&text).map_err(|e| crate::Error::Config(format!("{}: {e}", path.display())))?;
+        config.validate(path)?;
+        Ok(config)
+    }
+
+    pub fn validate(&self, file: &Path) -> crate::Result<()> {
+        let bad = |field: &str, expected: &str| Err(crate::Error::Config(format!("{}: field `{field}`: expected {expected}", file.display())));
+        let m = &self.mission;
+        let positive = [
+            ("mission.search_height_m", m.search_height_m),
+            ("mission.approach_height_m", m.approach_height_m),
+            ("mission.follow_height_m", m.follow_height_m),
+            ("mission.height_tolerance_m", m.height_tolerance_m),
+            ("mission.descend_speed_mps", m.descend_speed_mps),
+            ("mission.lost_climb_speed_mps", m.lost_climb_speed_mps),
+            ("mission.max_height_m", m.max_height_m),
+            ("mission.lost_timeout_s", m.lost_timeout_s),
+            ("mission.search_timeout_s", m.search_timeout_s),
+            ("mission.vehicle_timeout_s", m.vehicle_timeout_s),
+            ("mission.camera_timeout_s", m.camera_timeout_s),
+            ("mission.height_gain", m.height_gain),
+            ("mission.max_climb_mps", m.max_climb_mps),
+            ("mission.max_sink_mps", m.max_sink_mps),
+            ("pid.derivative_cutoff_hz", self.pid.derivative_cutoff_hz),
+            ("pid.max_speed_mps", self.pid.max_speed_mps),
+            ("estimator.platform_accel_noise", self.estimator.platform_accel_noise),
+            ("estimator.position_noise_m", self.estimator.position_noise_m),
+        ];
+        for (field, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(field, "a number above 0");
+            }
+        }
+        for (field, v) in [
+            ("mission.detect_hold_s", m.detect_hold_s),
+            ("mission.commit_height_m", m.commit_height_m),
+            ("mission.prestream_s", m.prestream_s),
+            ("pid.kp", self.pid.kp),
+            ("pid.ki", self.pid.ki),
+            ("pid.kd", self.pid.kd),
+            ("pid.integral_limit_mps", self.pid.integral_limit_mps),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, "a number of 0 or more");
+            }
+        }
+        if m.approach_height_m > m.search_height_m {
+            return bad("mission.approach_height_m", "a height no higher than mission.search_height_m");
+        }
+        if m.search_height_m > m.max_height_m || m.follow_height_m > m.max_height_m {
+            return bad("mission.max_height_m", "a ceiling above the search and follow heights");
+        }
+        if !(self.detector.decimation.is_finite() && (1.0..=8.0).contains(&self.detector.decimation)) {
+            return bad("detector.decimation", "1 to 8");
+        }
+        if self.detector.threads == 0 {
+            return bad("detector.threads", "at least 1");
+        }
+        Ok(())
+    }
+}
+
+pub fn schema() -> serde_json::Value {
+    serde_json::to_value(schemars::schema_for!(AgentConfig)).unwrap_or_default()
+}
+
+impl Default for AgentConfig {
+    fn default() -> Self {
+        Self { mission: MissionConfig::default(), pid: PidConfig::default(), detector: DetectorConfig::default(), estimator: EstimatorConfig::default() }
+    }
+}

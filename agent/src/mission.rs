@@ -1,0 +1,630 @@
+//! The paper's flowchart as a state machine fed one frame at a time, with simulated
+//! time from the frames' capture times and no I/O: stream setpoints, arm, OFFBOARD,
+//! climb, search, follow at 4 m, after 2 s of continuous detection go to 2 m, after
+//! 2 s more descend and land, disarm on touchdown; when the pad is lost keep the last
+//! horizontal velocity and climb, and resume when it is found again. Timeouts end the
+//! mission safely.
+
+use nalgebra::{UnitQuaternion, Vector2, Vector3};
+
+use crate::config::{AgentConfig, MissionKind};
+use crate::estimate::{PadFilter, PadRelative, VehicleSample};
+use crate::pid::{Pid, PidGains};
+
+/// A missed detection shorter than this is not a loss: one noisy frame does not reset
+/// the paper's 2-second counters.
+const LOSS_GRACE_US: u64 = 250_000;
+/// Commands are repeated this often until the vehicle reports them done.
+const COMMAND_RETRY_US: u64 = 1_000_000;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    WaitVehicle,
+    Prestream,
+    Arming,
+    EnterOffboard,
+    Climb,
+    Search,
+    /// Land mission: following at the search height. Follow mission: tracking.
+    Follow,
+    Approach,
+    Descend,
+    /// Below the commit height: land on whatever the camera sees.
+    Commit,
+    Lost,
+    Touchdown,
+    Landed,
+    SafeEnd,
+}
+
+impl Stage {
+    pub fn code(self) -> f64 {
+        self as u8 as f64
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::WaitVehicle => "WAIT_VEHICLE",
+            Stage::Prestream => "PRESTREAM",
+            Stage::Arming => "ARMING",
+            Stage::EnterOffboard => "OFFBOARD",
+            Stage::Climb => "CLIMB",
+            Stage::Search => "SEARCH",
+            Stage::Follow => "FOLLOW",
+            Stage::Approach => "APPROACH",
+            Stage::Descend => "DESCEND",
+            Stage::Commit => "COMMIT",
+            Stage::Lost => "LOST",
+            Stage::Touchdown => "TOUCHDOWN",
+            Stage::Landed => "LANDED",
+            Stage::SafeEnd => "SAFE_END",
+        }
+    }
+}
+
+/// Why a mission ended safely instead of landing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SafeEndReason {
+    PadLost,
+    PadNeverFound,
+    VehicleLost,
+    CameraLost,
+}
+
+impl SafeEndReason {
+    /// The agent's exit status for it.
+    pub fn exit_code(self) -> u8 {
+        match self {
+            SafeEndReason::PadLost | SafeEndReason::PadNeverFound => 3,
+            SafeEndReason::VehicleLost => 4,
+            SafeEndReason::CameraLost => 5,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    Landed,
+    SafeEnd(SafeEndReason),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Severity {
+    Info,
+    Warning,
+    Critical,
+}
+
+/// What the mission wants sent.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    /// SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_BODY_NED: velocities forward, right,
+    /// down (m/s), yaw rate 0.
+    VelocityBody { forward: f64, right: f64, down: f64 },
+    Arm,
+    Disarm,
+    SetOffboard,
+    Land,
+    /// LANDING_TARGET in MAV_FRAME_LOCAL_NED (the vehicle's local frame).
+    LandingTarget { pos_in_ned: Vector3<f64>, angle_x: f64, angle_y: f64, distance: f64 },
+    Value(&'static str, f64),
+    Status(Severity, String),
+}
+
+/// The vehicle as the mission needs it, from its telemetry.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct VehicleStatus {
+    pub last_heartbeat_us: Option<u64>,
+    pub armed: bool,
+    pub offboard: bool,
+    pub on_ground: bool,
+}
+
+/// One frame's worth of input.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameInput {
+    pub time_us: u64,
+    pub status: VehicleStatus,
+    /// The vehicle at the capture time, when its telemetry has arrived.
+    pub vehicle: Option<VehicleSample>,
+    /// The pad relative to the vehicle, when a bundle was seen in this frame.
+    pub pad: Option<PadRelative>,
+}
+
+pub struct Mission {
+    config: AgentConfig,
+    stage: Stage,
+    stage_since_us: u64,
+    /// The stage a loss interrupted, to resume.
+    resume: Stage,
+    last_seen_us: Option<u64>,
+    /// Start of the current run of continuous detection.
+    seen_since_us: Option<u64>,
+    last_command_us: Option<u64>,
+    last_time_us: Option<u64>,
+    last_horizontal: Vector2<f64>,
+    pid: [Pid; 2],
+    filter: PadFilter,
+    outcome: Option<Outcome>,
+}
+
+impl Mission {
+    pub fn new(config: &AgentConfig) -> Self {
+        Self {
+            config: config.clone(),
+            stage: Stage::WaitVehicle,
+            stage_since_us: 0,
+            resume: Stage::Follow,
+            last_seen_us: None,
+            seen_since_us: None,
+            last_command_us: None,
+            last_time_us: None,
+            last_horizontal: Vector2::zeros(),
+            pid: [Pid::default(), Pid::default()],
+            filter: PadFilter::new(config.estimator.platform_accel_noise, config.estimator.position_noise_m),
+            outcome: None,
+        }
+    }
+
+    pub fn stage(&self) -> Stage {
+        self.stage
+    }
+
+    pub fn outcome(&self) -> Option<Outcome> {
+        self.outcome
+    }
+
+    /// The platform's estimated position and velocity (local NED) at `time_us`.
+    pub fn platform_estimate(&self, time_us: u64) -> Option<(Vector2<f64>, Vector2<f64>)> {
+        self.filter.estimate(time_us)
+    }
+
+    fn enter(&mut self, stage: Stage, now: u64, out: &mut Vec<Action>) {
+        if stage != self.stage {
+            out.push(Action::Status(Severity::Info, format!("agent: {} -> {}", self.stage.name(), stage.name())));
+            self.stage = stage;
+            self.stage_since_us = now;
+            self.last_command_us = None;
+        }
+    }
+
+    fn safe_end(&mut self, reason: SafeEndReason, now: u64, out: &mut Vec<Action>) {
+        out.push(Action::Status(Severity::Critical, format!("agent: safe end: {reason:?}")));
+        if reason != SafeEndReason::VehicleLost {
+            out.push(Action::Land);
+        }
+        self.enter(Stage::SafeEnd, now, out);
+        self.outcome = Some(Outcome::SafeEnd(reason));
+    }
+
+    /// The camera is gone (the runtime's watchdog): end safely.
+    pub fn camera_lost(&mut self, now: u64) -> Vec<Action> {
+        let mut out = Vec::new();
+        if self.outcome.is_none() {
+            self.safe_end(SafeEndReason::CameraLost, now, &mut out);
+        }
+        out
+    }
+
+    fn command_due(&mut self, now: u64) -> bool {
+        let due = self.last_command_us.is_none_or(|t| now >= t + COMMAND_RETRY_US);
+        if due {
+            self.last_command_us = Some(now);
+        }
+        due
+    }
+
+    /// Height of the camera above the pad: measured when seen, else from the filter's
+    /// pad height and the vehicle's altitude, else the altitude above home.
+    fn height(&self, input: &FrameInput) -> Option<f64> {
+        if let Some(p) = input.pad {
+            return Some(p.camera_height_m);
+        }
+        let v = input.vehicle?;
+        Some(match self.filter.z_in_ned {
+            Some(pad_z) => pad_z - v.pos_in_ned.z,
+            None => -v.pos_in_ned.z,
+        })
+    }
+
+    fn vertical(&self, height: Option<f64>, target: f64) -> f64 {
+        let m = &self.config.mission;
+        match height {
+            Some(h) => (m.height_gain * (h - target)).clamp(-m.max_climb_mps, m.max_sink_mps),
+            None => 0.0,
+        }
+    }
+
+    /// The paper's PID on the horizontal error, plus (beyond the paper) the platform's
+    /// estimated velocity, both in the heading frame.
+    fn track(&mut self, input: &FrameInput, dt: f64) -> Vector2<f64> {
+        let p = &self.config.pid;
+        let gains = PidGains {
+            kp: p.kp,
+            ki: p.ki,
+            kd: p.kd,
+            integral_limit: p.integral_limit_mps,
+            derivative_cutoff_hz: p.derivative_cutoff_hz,
+            output_limit: p.max_speed_mps,
+        };
+        let Some(pad) = input.pad else { return self.last_horizontal };
+        let e = pad.pos_in_heading;
+        let mut v = Vector2::new(self.pid[0].update(&gains, e.x, dt), self.pid[1].update(&gains, e.y, dt));
+        if p.platform_velocity_feedforward {
+            if let (Some((_, vel_ned)), Some(vehicle)) = (self.filter.estimate(input.time_us), input.vehicle) {
+                let yaw = vehicle.ned_from_body.euler_angles().2;
+                let ff = UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw) * Vector3::new(vel_ned.x, vel_ned.y, 0.0);
+                v += ff.xy();
+            }
+        }
+        let n = v.norm();
+        if n > p.max_speed_mps {
+            v *= p.max_speed_mps / n;
+        }
+        v
+    }
+
+    /// Runs the flowchart for one frame.
+    pub fn update(&mut self, input: &FrameInput) -> Vec<Action> {
+        let mut out = Vec::new();
+        let now = input.time_us;
+        let dt = self.last_time_us.map_or(1.0 / 30.0, |t| now.saturating_sub(t) as f64 * 1e-6);
+        self.last_time_us = Some(now);
+        if self.outcome.is_some() {
+            if self.stage == Stage::Landed && input.status.armed && self.command_due(now) {
+                out.push(Action::Disarm);
+            }
+            return out;
+        }
+        let m = self.config.mission.clone();
+
+        // The vehicle's heartbeat keeps the mission alive.
+        let vehicle_gone = match input.status.last_heartbeat_us {
+            Some(t) => now.saturating_sub(t) as f64 * 1e-6 > m.vehicle_timeout_s,
+            None => self.stage != Stage::WaitVehicle,
+        };
+        if vehicle_gone && self.stage != Stage::WaitVehicle {
+            self.safe_end(SafeEndReason::VehicleLost, now, &mut out);
+            return out;
+        }
+
+        // Detection bookkeeping, with the grace for single missed frames.
+        if let (Some(pad), Some(vehicle)) = (input.pad, input.vehicle) {
+            self.filter.update(now, &(vehicle.pos_in_ned + pad.pos_in_ned));
+            if self.last_seen_us.is_none_or(|t| now.saturating_sub(t) > LOSS_GRACE_US) {
+                self.seen_since_us = Some(now);
+            }
+            self.last_seen_us = Some(now);
+            let (pos, _) = self.filter.estimate(now).unwrap_or((vehicle.pos_in_ned.xy(), Vector2::zeros()));
+            let distance = pad.pos_in_ned.norm();
+            out.push(Action::LandingTarget {
+                pos_in_ned: Vector3::new(pos.x, pos.y, self.filter.z_in_ned.unwrap_or(vehicle.pos_in_ned.z + pad.pos_in_ned.z)),
+                angle_x: pad.pos_in_heading.y.atan2(pad.pos_in_heading.z),
+                angle_y: pad.pos_in_heading.x.atan2(pad.pos_in_heading.z),
+                distance,
+            });
+        }
+        let seen_recently = self.last_seen_us.is_some_and(|t| now.saturating_sub(t) <= LOSS_GRACE_US);
+        let continuous_s = match (seen_recently, self.seen_since_us) {
+            (true, Some(t)) => now.saturating_sub(t) as f64 * 1e-6,
+            _ => 0.0,
+        };
+        let since_stage_s = now.saturating_sub(self.stage_since_us) as f64 * 1e-6;
+        let height = self.height(input);
+        let follow_mission = m.kind == MissionKind::Follow;
+        let cruise_height = if follow_mission { m.follow_height_m } else { m.search_height_m };
+
+        let mut horizontal = Vector2::zeros();
+        let mut down = 0.0;
+        let mut stream = true;
+        match self.stage {
+            Stage::WaitVehicle => {
+                stream = false;
+                if input.status.last_heartbeat_us.is_some() && input.vehicle.is_some() {
+                    self.enter(Stage::Prestream, now, &mut out);
+                    stream = true;
+                }
+            }
+            Stage::Prestream => {
+                if since_stage_s >= m.prestream_s {
+                    self.enter(Stage::Arming, now, &mut out);
+                }
+            }
+            Stage::Arming => {
+                if input.status.armed {
+                    self.enter(Stage::EnterOffboard, now, &mut out);
+                } else if self.command_due(now) {
+                    out.push(Action::Arm);
+                }
+            }
+            Stage::EnterOffboard => {
+                if input.status.offboard {
+                    self.enter(Stage::Climb, now, &mut out);
+                } else if self.command_due(now) {
+                    out.push(Action::SetOffboard);
+                }
+            }
+            Stage::Climb => {
+                down = self.vertical(height, cruise_height);
+                if height.is_some_and(|h| (h - cruise_height).abs() < m.height_tolerance_m) {
+                    let next = if seen_recently { Stage::Follow } else { Stage::Search };
+                    self.enter(next, now, &mut out);
+                }
+            }
+            Stage::Search => {
+                down = self.vertical(height, cruise_height);
+                if seen_recently {
+                    self.enter(Stage::Follow, now, &mut out);
+                } else if since_stage_s > m.search_timeout_s {
+                    self.safe_end(SafeEndReason::PadNeverFound, now, &mut out);
+                }
+            }
+            Stage::Follow | Stage::Approach | Stage::Descend | Stage::Commit => {
+                let committed = self.stage == Stage::Commit;
+                if !seen_recently && !committed {
+                    if self.stage == Stage::Descend && height.is_some_and(|h| h < m.commit_height_m) {
+                        self.enter(Stage::Commit, now, &mut out);
+                    } else {
+                        self.resume = if self.stage == Stage::Descend { Stage::Approach } else { self.stage };
+                        out.push(Action::Status(Severity::Warning, "agent: pad lost, climbing".into()));
+                        self.enter(Stage::Lost, now, &mut out);
+                    }
+                }
+                horizontal = if committed { self.last_horizontal } else { self.track(input, dt) };
+                match self.stage {
+                    Stage::Follow => {
+                        down = self.vertical(height, cruise_height);
+                        if !follow_mission && continuous_s >= m.detect_hold_s && since_stage_s >= m.detect_hold_s {
+                            self.enter(Stage::Approach, now, &mut out);
+                        }
+                    }
+                    Stage::Approach => {
+                        down = self.vertical(height, m.approach_height_m);
+                        let there = height.is_some_and(|h| (h - m.approach_height_m).abs() < m.height_tolerance_m);
+                        if continuous_s >= m.detect_hold_s && since_stage_s >= m.detect_hold_s && there {
+                            self.enter(Stage::Descend, now, &mut out);
+                        }
+                    }
+                    Stage::Descend => {
+                        down = m.descend_speed_mps;
+                        if height.is_some_and(|h| h < m.commit_height_m) {
+                            self.enter(Stage::Commit, now, &mut out);
+                        }
+                    }
+                    Stage::Commit => {
+                        down = m.descend_speed_mps;
+                        if input.status.on_ground {
+                            self.enter(Stage::Touchdown, now, &mut out);
+                            out.push(Action::Disarm);
+                        }
+                    }
+                    _ => {
+                        // Just lost: climb with the last horizontal velocity.
+                        horizontal = self.last_horizontal;
+                        down = -m.lost_climb_speed_mps;
+                    }
+                }
+            }
+            Stage::Lost => {
+                horizontal = self.last_horizontal;
+                down = if height.is_some_and(|h| h < m.max_height_m) { -m.lost_climb_speed_mps } else { 0.0 };
+                if seen_recently {
+                    out.push(Action::Status(Severity::Info, "agent: pad found again".into()));
+                    for pid in &mut self.pid {
+                        pid.reset();
+                    }
+                    let resume = self.resume;
+                    self.enter(resume, now, &mut out);
+                } else if since_stage_s > m.lost_timeout_s {
+                    self.safe_end(SafeEndReason::PadLost, now, &mut out);
+                    return out;
+                }
+            }
+            Stage::Touchdown => {
+                horizontal = self.last_horizontal;
+                down = m.descend_speed_mps;
+                if !input.status.armed {
+                    self.enter(Stage::Landed, now, &mut out);
+                    self.outcome = Some(Outcome::Landed);
+                    stream = false;
+                } else if self.command_due(now) {
+                    out.push(Action::Disarm);
+                }
+            }
+            Stage::Landed | Stage::SafeEnd => stream = false,
+        }
+        if stream {
+            self.last_horizontal = horizontal;
+            out.push(Action::VelocityBody { forward: horizontal.x, right: horizontal.y, down });
+            out.push(Action::Value("cmd_vx", horizontal.x));
+            out.push(Action::Value("cmd_vy", horizontal.y));
+            out.push(Action::Value("cmd_vz", down));
+        }
+        out.push(Action::Value("stage", self.stage.code()));
+        out.push(Action::Value("detected", input.pad.is_some() as u8 as f64));
+        if let Some(h) = height {
+            out.push(Action::Value("height", h));
+        }
+        if let Some(p) = input.pad {
+            out.push(Action::Value("err_x", p.pos_in_heading.x));
+            out.push(Action::Value("err_y", p.pos_in_heading.y));
+        }
+        if let Some((_, v)) = self.filter.estimate(now) {
+            out.push(Action::Value("pad_vn", v.x));
+            out.push(Action::Value("pad_ve", v.y));
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const FRAME_US: u64 = 33_333;
+
+    /// A scripted world: the vehicle does what it is told (its height follows the
+    /// vertical command) and the pad is seen when the script says.
+    struct Sim {
+        mission: Mission,
+        t: u64,
+        height: f64,
+        status: VehicleStatus,
+        log: Vec<Action>,
+    }
+
+    impl Sim {
+        fn new(config: AgentConfig) -> Self {
+            Self { mission: Mission::new(&config), t: 0, height: 0.0, status: VehicleStatus::default(), log: Vec::new() }
+        }
+
+        fn frame(&mut self, seen: bool) -> Vec<Action> {
+            self.t += FRAME_US;
+            self.status.last_heartbeat_us = Some(self.t);
+            let vehicle = VehicleSample {
+                time_us: self.t,
+                ned_from_body: UnitQuaternion::identity(),
+                pos_in_ned: Vector3::new(0.0, 0.0, -self.height),
+                vel_in_ned: Vector3::zeros(),
+            };
+            let pad = seen.then(|| PadRelative {
+                pos_in_heading: Vector3::new(0.2, -0.1, self.height),
+                pos_in_ned: Vector3::new(0.2, -0.1, self.height),
+                camera_height_m: self.height,
+            });
+            let out = self.mission.update(&FrameInput { time_us: self.t, status: self.status, vehicle: Some(vehicle), pad });
+            for a in &out {
+                match a {
+                    Action::Arm => self.status.armed = true,
+                    Action::SetOffboard => self.status.offboard = true,
+                    Action::Disarm => self.status.armed = false,
+                    Action::VelocityBody { down, .. } => self.height = (self.height - down * FRAME_US as f64 * 1e-6).max(0.0),
+                    _ => {}
+                }
+            }
+            self.status.on_ground = self.height <= 0.0 && self.status.armed;
+            self.log.extend(out.clone());
+            out
+        }
+
+        fn run_until(&mut self, stage: Stage, seen: bool, max_s: f64) -> f64 {
+            let start = self.t;
+            while self.mission.stage() != stage {
+                assert!(((self.t - start) as f64) * 1e-6 < max_s, "never reached {stage:?}; in {:?}", self.mission.stage());
+                self.frame(seen);
+            }
+            (self.t - start) as f64 * 1e-6
+        }
+    }
+
+    #[test]
+    fn streams_before_arming_then_arms_then_offboard() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Arming, false, 5.0);
+        let first_arm = sim.log.iter().position(|a| *a == Action::Arm);
+        let setpoints_before = sim.log.iter().take(first_arm.unwrap_or(sim.log.len())).filter(|a| matches!(a, Action::VelocityBody { .. })).count();
+        assert!(setpoints_before >= 25, "{setpoints_before} setpoints before arming");
+        sim.run_until(Stage::Climb, false, 5.0);
+        assert!(sim.status.armed && sim.status.offboard);
+    }
+
+    #[test]
+    fn the_two_two_second_rules_then_landing_and_disarm() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Search, false, 20.0);
+        assert!((sim.height - 4.0).abs() < 0.35, "searching at {}", sim.height);
+        sim.run_until(Stage::Follow, true, 1.0);
+        let follow = sim.run_until(Stage::Approach, true, 5.0);
+        assert!((follow - 2.0).abs() < 0.1, "followed {follow} s before going to 2 m");
+        let approach = sim.run_until(Stage::Descend, true, 10.0);
+        assert!(approach >= 2.0, "approached {approach} s");
+        assert!((sim.height - 2.0).abs() < 0.35);
+        sim.run_until(Stage::Landed, true, 20.0);
+        assert_eq!(sim.mission.outcome(), Some(Outcome::Landed));
+        assert!(sim.log.contains(&Action::Disarm));
+        assert!(!sim.status.armed);
+    }
+
+    #[test]
+    fn a_short_gap_does_not_reset_the_count_but_a_loss_climbs_and_resumes() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        for _ in 0..20 {
+            sim.frame(true);
+        }
+        // One missed frame: still following, counter kept.
+        sim.frame(false);
+        assert_eq!(sim.mission.stage(), Stage::Follow);
+        let rest = sim.run_until(Stage::Approach, true, 3.0);
+        assert!(rest < 1.5, "{rest}");
+        // A real loss: keep the last horizontal velocity and climb.
+        let before = sim.mission.last_horizontal;
+        let grace = sim.run_until(Stage::Lost, false, 1.0);
+        assert!(grace >= 0.25 && grace < 0.35, "lost after {grace} s");
+        let h0 = sim.height;
+        for _ in 0..30 {
+            sim.frame(false);
+        }
+        assert_eq!(sim.mission.stage(), Stage::Lost);
+        assert!(sim.height > h0 + 0.45, "climbed from {h0} to {}", sim.height);
+        assert_eq!(sim.mission.last_horizontal, before);
+        sim.frame(true);
+        assert_eq!(sim.mission.stage(), Stage::Approach);
+    }
+
+    #[test]
+    fn losing_the_pad_for_good_ends_safely_with_land() {
+        let mut config = AgentConfig::default();
+        config.mission.lost_timeout_s = 3.0;
+        let mut sim = Sim::new(config);
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        sim.run_until(Stage::SafeEnd, false, 5.0);
+        assert_eq!(sim.mission.outcome(), Some(Outcome::SafeEnd(SafeEndReason::PadLost)));
+        assert!(sim.log.contains(&Action::Land));
+    }
+
+    #[test]
+    fn a_pad_never_seen_and_a_vehicle_gone_end_safely() {
+        let mut config = AgentConfig::default();
+        config.mission.search_timeout_s = 2.0;
+        let mut sim = Sim::new(config);
+        sim.run_until(Stage::SafeEnd, false, 30.0);
+        assert_eq!(sim.mission.outcome(), Some(Outcome::SafeEnd(SafeEndReason::PadNeverFound)));
+
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Climb, false, 5.0);
+        // Heartbeats stop.
+        let last = sim.t;
+        let mut out = Vec::new();
+        for i in 1..200 {
+            let t = last + i * FRAME_US;
+            let status = VehicleStatus { last_heartbeat_us: Some(last), ..sim.status };
+            out = sim.mission.update(&FrameInput { time_us: t, status, vehicle: None, pad: None });
+            if sim.mission.outcome().is_some() {
+                break;
+            }
+        }
+        assert_eq!(sim.mission.outcome(), Some(Outcome::SafeEnd(SafeEndReason::VehicleLost)));
+        assert!(!out.contains(&Action::Land));
+    }
+
+    #[test]
+    fn follow_mission_tracks_at_its_height_and_never_lands() {
+        let mut config = AgentConfig::default();
+        config.mission.kind = MissionKind::Follow;
+        let mut sim = Sim::new(config);
+        sim.run_until(Stage::Search, false, 20.0);
+        assert!((sim.height - 1.0).abs() < 0.35);
+        sim.run_until(Stage::Follow, true, 1.0);
+        for _ in 0..600 {
+            sim.frame(true);
+        }
+        assert_eq!(sim.mission.stage(), Stage::Follow);
+        assert!((sim.height - 1.0).abs() < 0.1);
+        // The PID pushes towards the pad (ahead and left).
+        let Some(Action::VelocityBody { forward, right, .. }) = sim.log.iter().rev().find(|a| matches!(a, Action::VelocityBody { .. })).cloned() else { panic!() };
+        assert!(forward > 0.0 && right < 0.0);
+    }
+}
