@@ -9,5 +9,6 @@ pub mod estimate;
 pub mod mission;
 pub mod pid;
 pub mod pose;
+pub mod runtime;
 
 pub use error::{Error, Result};

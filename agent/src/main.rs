@@ -1,23 +1,51 @@
 //! `agent`: the onboard precision-landing agent.
 //!
-//! Exit status: 0 success, 1 failure, 2 bad input or usage.
+//!     agent --mavlink ADDR --camera URI --pad FILE --camera-model FILE [--config FILE]
+//!
+//! ADDR is a rust-mavlink address (`udpin:0.0.0.0:14540` as on the drone, or
+//! `udpout:HOST:PORT`); URI is the rig's frame stream (`tcp://HOST:PORT`,
+//! `unix:///PATH`), a V4L2 device (`v4l2:///dev/video0`), a GStreamer pipeline
+//! (`gst:...`) or a video file. Exit status: see `agent::runtime`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use agent::config::AgentConfig;
 use agent::detect::{DetectorSettings, TagDetector};
 use agent::pose::BundleEstimator;
 use anyhow::Context;
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use opencv::prelude::*;
+use tokio_util::sync::CancellationToken;
 use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
 
 #[derive(Parser)]
-#[command(name = "agent", version, about = "The precision-landing agent under test")]
+#[command(name = "agent", version, about = "The precision-landing agent under test", args_conflicts_with_subcommands = true)]
 struct Cli {
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// MAVLink address of the vehicle.
+    #[arg(long)]
+    mavlink: Option<String>,
+    /// Camera URI.
+    #[arg(long)]
+    camera: Option<String>,
+    /// Pad layout (TOML).
+    #[arg(long)]
+    pad: Option<PathBuf>,
+    /// Camera model (TOML).
+    #[arg(long)]
+    camera_model: Option<PathBuf>,
+    /// Agent configuration (TOML); the paper's defaults without one.
+    #[arg(long)]
+    config: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -33,9 +61,15 @@ enum Command {
         decimate: f32,
         images: Vec<PathBuf>,
     },
+    /// Print the JSON Schema of the agent's configuration file.
+    Schema,
 }
 
 fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {
@@ -43,14 +77,54 @@ fn main() -> ExitCode {
             return if e.use_stderr() { ExitCode::from(2) } else { ExitCode::SUCCESS };
         }
     };
-    match cli.command {
-        Command::Detect { pad, camera_model, decimate, images } => match detect(&pad, &camera_model, decimate, &images) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("agent: error: {e:#}");
-                ExitCode::from(2)
+    let result = match cli.command {
+        Some(Command::Detect { pad, camera_model, decimate, images }) => detect(&pad, &camera_model, decimate, &images).map(|()| 0),
+        Some(Command::Schema) => {
+            println!("{}", serde_json::to_string_pretty(&agent::config::schema()).unwrap_or_default());
+            Ok(0)
+        }
+        None => fly(cli.run),
+    };
+    match result {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            eprintln!("agent: error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn fly(args: RunArgs) -> anyhow::Result<u8> {
+    let missing = |flag: &str| anyhow::anyhow!("{flag} is required (see agent --help)");
+    let mavlink = args.mavlink.ok_or_else(|| missing("--mavlink"))?;
+    let camera = args.camera.ok_or_else(|| missing("--camera"))?;
+    let layout = PadLayout::load(&args.pad.ok_or_else(|| missing("--pad"))?)?;
+    let camera_model = CameraModel::load(&args.camera_model.ok_or_else(|| missing("--camera-model"))?)?;
+    let config = match &args.config {
+        Some(path) => AgentConfig::load(path)?,
+        None => AgentConfig::default(),
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let code = runtime.block_on(async move {
+        let cancel = CancellationToken::new();
+        let signal = cancel.clone();
+        tokio::spawn(async move {
+            let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
             }
-        },
+            signal.cancel();
+        });
+        agent::runtime::run(agent::runtime::Options { mavlink, camera, layout, camera_model, config }, cancel).await
+    });
+    match code {
+        Ok(code) => Ok(code),
+        Err(agent::Error::Config(message)) => Err(anyhow::anyhow!(message)),
+        Err(e) => {
+            eprintln!("agent: error: {e}");
+            Ok(1)
+        }
     }
 }
 
@@ -63,8 +137,7 @@ fn detect(pad: &PathBuf, camera_model: &PathBuf, decimate: f32, images: &[PathBu
     let estimator = BundleEstimator::new(&layout, &camera)?;
     let mut results = Vec::new();
     for path in images {
-        let image = opencv::imgcodecs::imread(path, opencv::imgcodecs::IMREAD_GRAYSCALE)
-            .with_context(|| format!("{}: cannot read", path.display()))?;
+        let image = opencv::imgcodecs::imread(path, opencv::imgcodecs::IMREAD_GRAYSCALE).with_context(|| format!("{}: cannot read", path.display()))?;
         anyhow::ensure!(!image.empty(), "{}: not an image OpenCV can read", path.display());
         anyhow::ensure!(
             image.cols() as u32 == camera.width && image.rows() as u32 == camera.height,

@@ -5,6 +5,7 @@ pub mod camera;
 pub mod config;
 pub mod error;
 pub mod link;
+pub mod run;
 pub mod vehicle;
 pub mod world;
 

@@ -32,6 +32,9 @@ enum Command {
     /// Render the downward camera's view of the pad: one frame from a level camera above
     /// it, or a flight's frames into a folder.
     Render(RenderArgs),
+    /// Fly the agent against the built-in vehicle in lockstep, with rendered frames, and
+    /// print what happened as JSON (the scenario runner's engine, without a scenario).
+    Fly(FlyArgs),
     /// Print the JSON Schema of a file format (the copies in schemas/ are checked current).
     Schema {
         /// Which format.
@@ -80,6 +83,33 @@ struct VehicleArgs {
 use rig::camera::cli::RenderArgs;
 
 #[derive(Args)]
+struct FlyArgs {
+    /// World file (TOML): seed, [vehicle], [wind], [platform].
+    #[arg(long)]
+    world: Option<PathBuf>,
+    #[arg(long)]
+    pad: PathBuf,
+    #[arg(long)]
+    camera: PathBuf,
+    /// The agent's executable.
+    #[arg(long)]
+    agent: PathBuf,
+    /// The agent's configuration file.
+    #[arg(long)]
+    agent_config: Option<PathBuf>,
+    /// Simulated seconds at most.
+    #[arg(long, default_value_t = 60.0)]
+    duration: f64,
+    #[arg(long, value_enum, default_value_t = rig::camera::render::LightingPreset::Sunny)]
+    lighting: rig::camera::render::LightingPreset,
+    #[arg(long, default_value_t = 0.0)]
+    noise: f64,
+    /// Folder for the agent's log.
+    #[arg(long, default_value = "logs/fly")]
+    out_dir: PathBuf,
+}
+
+#[derive(Args)]
 struct BenchArgs {
     /// Simulated seconds of flight per figure.
     #[arg(long, default_value_t = 60.0)]
@@ -104,6 +134,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Vehicle(args) => run_vehicle(args),
         Command::Bench(args) => run_bench(args).map_err(BadInput),
+        Command::Fly(args) => run_fly(args),
         Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(BadInput),
         Command::Schema { name } => {
             let schema = match name.as_str() {
@@ -182,6 +213,52 @@ fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, BadInput> {
         );
         Ok(ExitCode::SUCCESS)
     })
+}
+
+fn run_fly(args: FlyArgs) -> Result<ExitCode, BadInput> {
+    let bad = |e: anyhow::Error| BadInput(e);
+    let sim = match &args.world {
+        Some(path) => SimConfig::load(path).map_err(|e| bad(e.into()))?,
+        None => SimConfig::default(),
+    };
+    let layout = vision_contract::pad::PadLayout::load(&args.pad).map_err(|e| bad(e.into()))?;
+    let camera = vision_contract::camera::CameraModel::load(&args.camera).map_err(|e| bad(e.into()))?;
+    if !(args.duration.is_finite() && args.duration > 0.0 && args.duration <= 3600.0) {
+        return Err(bad(anyhow::anyhow!("--duration {}: expected 0 to 3600 s", args.duration)));
+    }
+    let setup = rig::run::lockstep::FlightSetup {
+        render: rig::camera::render::RenderSettings {
+            format: vision_contract::stream::PixelFormat::Mono8,
+            lighting: args.lighting.lighting(),
+            noise_sigma: args.noise,
+            seed: sim.seed,
+        },
+        sim,
+        layout,
+        layout_path: args.pad.clone(),
+        camera,
+        camera_path: args.camera.clone(),
+        agent_program: args.agent.clone(),
+        agent_config: args.agent_config.clone(),
+        duration_s: args.duration,
+        work_dir: args.out_dir.clone(),
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| bad(e.into()))?;
+    let report = runtime.block_on(async {
+        let cancel = CancellationToken::new();
+        spawn_signal_handler(cancel.clone());
+        rig::run::lockstep::fly(&setup, cancel).await
+    });
+    match report {
+        Ok(report) => {
+            println!("{}", serde_json::to_string_pretty(&report).unwrap_or_default());
+            Ok(if report.agent_exit_code == Some(0) { ExitCode::SUCCESS } else { ExitCode::from(1) })
+        }
+        Err(e) => {
+            eprintln!("rig: error: {e}");
+            Ok(ExitCode::from(1))
+        }
+    }
 }
 
 /// Ctrl-C and SIGTERM both cancel the one token every task watches.

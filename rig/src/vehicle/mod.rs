@@ -64,20 +64,27 @@ impl BuiltinVehicle {
         self.world.step(&motors);
     }
 
-    /// Feeds MAVLink bytes that arrived on `link` to the flight stack.
-    pub fn receive_bytes(&mut self, link: LinkId, bytes: &[u8]) {
+    /// Feeds MAVLink bytes that arrived on `link` to the flight stack; returns the
+    /// header of the last frame among them (lockstep watches the sender's sequence).
+    pub fn receive_bytes(&mut self, link: LinkId, bytes: &[u8]) -> Option<mavlink::MavHeader> {
+        let mut last = None;
         self.decoded.clear();
         let stats = codec::decode(bytes, &mut self.decoded);
         self.decode_stats.frames += stats.frames;
         self.decode_stats.unparsed += stats.unparsed;
         for item in self.decoded.drain(..) {
             match item {
-                Decoded::Message(header, message) => self.autopilot.handle_message(link, &header, &message),
+                Decoded::Message(header, message) => {
+                    self.autopilot.handle_message(link, &header, &message);
+                    last = Some(header);
+                }
                 Decoded::UnknownCommand { header, command_id, target_system, target_component } => {
-                    self.autopilot.handle_unknown_command(link, &header, command_id, target_system, target_component)
+                    self.autopilot.handle_unknown_command(link, &header, command_id, target_system, target_component);
+                    last = Some(header);
                 }
             }
         }
+        last
     }
 
     pub fn drain_outbox(&mut self) -> std::vec::Drain<'_, Outgoing> {

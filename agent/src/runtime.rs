@@ -1,0 +1,502 @@
+//! The agent's I/O: a camera source and a MAVLink link around the I/O-free mission.
+//! Its clock is the frames' capture times; the wall clock only watches for a camera
+//! that has gone silent.
+//!
+//! Exit status: 0 landed (or a follow mission that ran to the end of the stream),
+//! 1 an internal failure, 2 bad input, 3 the pad lost or never found, 4 the vehicle
+//! gone, 5 the camera gone or broken, 6 the stream ended before landing.
+
+#![allow(deprecated)] // MAV_FRAME_BODY_NED is PX4's frame for the paper's setpoints.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use mavlink::dialects::common::*;
+use mavlink::{AsyncMavConnection, MavHeader};
+use nalgebra::Vector3;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+use vision_contract::camera::CameraModel;
+use vision_contract::pad::PadLayout;
+use vision_contract::stream::{Answer, EndReason, Message, PixelFormat};
+use vision_contract::stream_io::{Endpoint, FrameClient};
+
+use crate::config::{AgentConfig, MissionKind};
+use crate::detect::{DetectorSettings, TagDetector};
+use crate::estimate::{pad_relative, VehicleTrack};
+use crate::mission::{Action, FrameInput, Mission, Outcome, Severity, VehicleStatus};
+use crate::pose::BundleEstimator;
+use crate::{Error, Result};
+
+pub const SYSTEM_ID: u8 = 1;
+/// MAV_COMP_ID_ONBOARD_COMPUTER.
+pub const COMPONENT_ID: u8 = 191;
+const VEHICLE_SYSTEM: u32 = 1;
+const VEHICLE_COMPONENT: u8 = 1;
+/// How long a frame waits for the MAVLink message its barrier names.
+const BARRIER_TIMEOUT: Duration = Duration::from_secs(2);
+/// Consecutive unusable frames before the camera counts as broken.
+const MAX_BAD_FRAMES: u32 = 30;
+
+pub struct Options {
+    pub mavlink: String,
+    pub camera: String,
+    pub layout: PadLayout,
+    pub camera_model: CameraModel,
+    pub config: AgentConfig,
+}
+
+/// One image, whatever the source.
+struct Image {
+    sequence: u64,
+    capture_time_us: u64,
+    barrier: Option<u8>,
+    mono: Option<(Vec<u8>, usize, usize)>,
+    answer: bool,
+}
+
+enum Source {
+    Stream(FrameClient),
+    Capture(mpsc::Receiver<std::result::Result<Image, String>>),
+}
+
+enum Next {
+    Frame(Image),
+    End { finished: bool, message: String },
+    Broken(String),
+}
+
+impl Source {
+    async fn open(uri: &str, cancel: &CancellationToken) -> Result<Self> {
+        if uri.starts_with("tcp://") || uri.starts_with("unix://") {
+            let endpoint: Endpoint = uri.parse().map_err(Error::Config)?;
+            return Ok(Source::Stream(FrameClient::connect(&endpoint).await?));
+        }
+        let (tx, rx) = mpsc::channel(2);
+        let uri = uri.to_string();
+        let cancel = cancel.clone();
+        std::thread::spawn(move || capture_thread(&uri, tx, cancel));
+        Ok(Source::Capture(rx))
+    }
+
+    async fn next(&mut self) -> Next {
+        match self {
+            Source::Stream(client) => match client.next().await {
+                Ok(Message::Frame(f)) => {
+                    let h = &f.header;
+                    let mono = match h.pixel_format {
+                        PixelFormat::None => None,
+                        PixelFormat::Mono8 => Some((pack(&f.pixels, h.width as usize, h.height as usize, h.stride as usize, 1), h.width as usize, h.height as usize)),
+                        PixelFormat::Bgr8 => Some((bgr_to_mono(&f.pixels, h.width as usize, h.height as usize, h.stride as usize), h.width as usize, h.height as usize)),
+                    };
+                    Next::Frame(Image { sequence: h.sequence, capture_time_us: h.capture_time_us, barrier: h.mavlink_barrier, mono, answer: true })
+                }
+                Ok(Message::End(e)) => Next::End { finished: e.reason == EndReason::Finished, message: e.message },
+                Ok(Message::Answer(_)) => Next::Broken("the rig sent an answer".into()),
+                Err(e) => Next::Broken(e.to_string()),
+            },
+            Source::Capture(rx) => match rx.recv().await {
+                Some(Ok(image)) => Next::Frame(image),
+                Some(Err(e)) => Next::Broken(e),
+                None => Next::End { finished: true, message: "end of video".into() },
+            },
+        }
+    }
+
+    async fn answer(&mut self, answer: &Answer) -> Result<()> {
+        match self {
+            Source::Stream(client) => client.answer(answer).await.map_err(Error::from),
+            Source::Capture(_) => Ok(()),
+        }
+    }
+}
+
+fn pack(pixels: &[u8], width: usize, height: usize, stride: usize, channels: usize) -> Vec<u8> {
+    let row = width * channels;
+    let mut out = Vec::with_capacity(row * height);
+    for y in 0..height {
+        out.extend_from_slice(&pixels[y * stride..y * stride + row]);
+    }
+    out
+}
+
+fn bgr_to_mono(pixels: &[u8], width: usize, height: usize, stride: usize) -> Vec<u8> {
+    let mut out = Vec::with_capacity(width * height);
+    for y in 0..height {
+        for px in pixels[y * stride..y * stride + width * 3].chunks_exact(3) {
+            // ITU-R BT.601 luma, as OpenCV's BGR2GRAY.
+            out.push(((px[0] as u32 * 1868 + px[1] as u32 * 9617 + px[2] as u32 * 4899 + 8192) >> 14) as u8);
+        }
+    }
+    out
+}
+
+/// OpenCV capture of a V4L2 device (`v4l2:///dev/videoN`), a GStreamer pipeline
+/// (`gst:PIPELINE`) or a video file (a path), on its own thread.
+fn capture_thread(uri: &str, tx: mpsc::Sender<std::result::Result<Image, String>>, cancel: CancellationToken) {
+    use opencv::prelude::*;
+    use opencv::videoio;
+    let opened = if let Some(dev) = uri.strip_prefix("v4l2://") {
+        let index = dev.trim_start_matches("/dev/video").parse::<i32>().unwrap_or(0);
+        videoio::VideoCapture::new(index, videoio::CAP_V4L2)
+    } else if let Some(pipeline) = uri.strip_prefix("gst:") {
+        videoio::VideoCapture::from_file(pipeline, videoio::CAP_GSTREAMER)
+    } else {
+        videoio::VideoCapture::from_file(uri, videoio::CAP_ANY)
+    };
+    let mut cap = match opened {
+        Ok(c) if c.is_opened().unwrap_or(false) => c,
+        Ok(_) => {
+            let _ = tx.blocking_send(Err(format!("{uri}: OpenCV could not open this camera")));
+            return;
+        }
+        Err(e) => {
+            let _ = tx.blocking_send(Err(format!("{uri}: {e}")));
+            return;
+        }
+    };
+    let started = std::time::Instant::now();
+    let mut frame = opencv::core::Mat::default();
+    let mut grey = opencv::core::Mat::default();
+    let mut sequence = 0;
+    while !cancel.is_cancelled() {
+        match cap.read(&mut frame) {
+            Ok(true) if !frame.empty() => {}
+            _ => return,
+        }
+        // A file says where it is; a live camera's time is when the frame came.
+        let pos_ms = cap.get(videoio::CAP_PROP_POS_MSEC).unwrap_or(0.0);
+        let capture_time_us = if pos_ms > 0.0 { (pos_ms * 1000.0) as u64 } else { started.elapsed().as_micros() as u64 };
+        let converted = if frame.channels() == 3 {
+            opencv::imgproc::cvt_color(&frame, &mut grey, opencv::imgproc::COLOR_BGR2GRAY, 0).map(|_| &grey)
+        } else {
+            Ok(&frame)
+        };
+        let image = match converted.and_then(|m| m.data_bytes().map(|b| (b.to_vec(), m.cols() as usize, m.rows() as usize))) {
+            Ok(mono) => Image { sequence, capture_time_us, barrier: None, mono: Some(mono), answer: false },
+            Err(e) => {
+                let _ = tx.blocking_send(Err(e.to_string()));
+                return;
+            }
+        };
+        sequence += 1;
+        if tx.blocking_send(Ok(image)).is_err() {
+            return;
+        }
+    }
+}
+
+/// The MAVLink side: the connection, the sequence numbers it uses, what came in.
+struct Link {
+    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
+    sent: u64,
+    incoming: mpsc::Receiver<(MavHeader, MavMessage)>,
+    /// Sequence of the last message from the vehicle's autopilot.
+    last_vehicle_sequence: Option<u8>,
+}
+
+impl Link {
+    async fn send(&mut self, message: &MavMessage) -> Result<()> {
+        let header = MavHeader { system_id: SYSTEM_ID as u32, component_id: COMPONENT_ID, sequence: 0 };
+        self.conn.send(&header, message).await.map_err(|e| Error::Config(format!("MAVLink send: {e}")))?;
+        self.sent += 1;
+        Ok(())
+    }
+
+    /// The sequence number of the last message sent (the connection numbers them
+    /// from 0 in order).
+    fn last_sequence(&self) -> Option<u8> {
+        (self.sent > 0).then(|| ((self.sent - 1) % 256) as u8)
+    }
+}
+
+/// Whether `seen` has reached `barrier` (8-bit sequence numbers, compared in a window).
+fn reached(seen: Option<u8>, barrier: u8) -> bool {
+    seen.is_some_and(|s| (s.wrapping_sub(barrier) as i8) >= 0)
+}
+
+struct VehicleState {
+    track: VehicleTrack,
+    status: VehicleStatus,
+}
+
+impl VehicleState {
+    fn absorb(&mut self, header: &MavHeader, message: &MavMessage, now_us: u64) {
+        if header.system_id != VEHICLE_SYSTEM || header.component_id != VEHICLE_COMPONENT {
+            return;
+        }
+        match message {
+            MavMessage::HEARTBEAT(h) => {
+                self.status.last_heartbeat_us = Some(now_us);
+                self.status.armed = h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                self.status.offboard = (h.custom_mode >> 16) & 0xFF == 6;
+            }
+            MavMessage::ATTITUDE(a) => self.track.push_attitude(a.time_boot_ms as u64 * 1000, a.roll as f64, a.pitch as f64, a.yaw as f64),
+            MavMessage::LOCAL_POSITION_NED(p) => self.track.push_position(
+                p.time_boot_ms as u64 * 1000,
+                Vector3::new(p.x as f64, p.y as f64, p.z as f64),
+                Vector3::new(p.vx as f64, p.vy as f64, p.vz as f64),
+            ),
+            MavMessage::EXTENDED_SYS_STATE(s) => self.status.on_ground = s.landed_state == MavLandedState::MAV_LANDED_STATE_ON_GROUND,
+            MavMessage::COMMAND_ACK(a) => tracing::debug!("COMMAND_ACK {:?}: {:?}", a.command, a.result),
+            MavMessage::STATUSTEXT(t) => tracing::info!(target: "vehicle", "{}", t.text.to_str().unwrap_or("").trim_end_matches('\0')),
+            _ => {}
+        }
+    }
+}
+
+fn command(command: MavCmd, p: [f32; 7]) -> MavMessage {
+    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+        param1: p[0],
+        param2: p[1],
+        param3: p[2],
+        param4: p[3],
+        param5: p[4],
+        param6: p[5],
+        param7: p[6],
+        command,
+        target_system: 1,
+        target_component: 1,
+        confirmation: 0,
+    })
+}
+
+fn to_mavlink(action: &Action, time_us: u64) -> Option<MavMessage> {
+    let time_boot_ms = (time_us / 1000) as u32;
+    Some(match action {
+        Action::VelocityBody { forward, right, down } => {
+            let mut sp = SET_POSITION_TARGET_LOCAL_NED_DATA::DEFAULT;
+            sp.time_boot_ms = time_boot_ms;
+            sp.coordinate_frame = MavFrame::MAV_FRAME_BODY_NED;
+            // Velocity and yaw rate; position, acceleration and yaw ignored.
+            sp.type_mask = PositionTargetTypemask::from_bits_truncate(0x05C7);
+            sp.vx = *forward as f32;
+            sp.vy = *right as f32;
+            sp.vz = *down as f32;
+            sp.yaw_rate = 0.0;
+            sp.target_system = 1;
+            sp.target_component = 1;
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp)
+        }
+        Action::Arm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        Action::Disarm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0; 7]),
+        Action::SetOffboard => command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        Action::Land => command(MavCmd::MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN]),
+        Action::LandingTarget { pos_in_ned, angle_x, angle_y, distance } => {
+            let mut t = LANDING_TARGET_DATA::DEFAULT;
+            t.time_usec = time_us;
+            t.target_num = 0;
+            t.frame = MavFrame::MAV_FRAME_LOCAL_NED;
+            t.angle_x = *angle_x as f32;
+            t.angle_y = *angle_y as f32;
+            t.distance = *distance as f32;
+            t.x = pos_in_ned.x as f32;
+            t.y = pos_in_ned.y as f32;
+            t.z = pos_in_ned.z as f32;
+            t.q = [1.0, 0.0, 0.0, 0.0];
+            t.mavtype = LandingTargetType::LANDING_TARGET_TYPE_VISION_FIDUCIAL;
+            t.position_valid = MavBool::MAV_BOOL_TRUE;
+            MavMessage::LANDING_TARGET(t)
+        }
+        Action::Value(name, value) => MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA { time_boot_ms, value: *value as f32, name: (*name).into() }),
+        Action::Status(severity, text) => {
+            let mut s = STATUSTEXT_DATA::DEFAULT;
+            s.severity = match severity {
+                Severity::Info => MavSeverity::MAV_SEVERITY_INFO,
+                Severity::Warning => MavSeverity::MAV_SEVERITY_WARNING,
+                Severity::Critical => MavSeverity::MAV_SEVERITY_CRITICAL,
+            };
+            let text: String = text.chars().take(50).collect();
+            s.text = text.as_str().into();
+            MavMessage::STATUSTEXT(s)
+        }
+    })
+}
+
+fn heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: MavModeFlag::empty(),
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
+}
+
+/// Runs the agent until its mission ends; returns its exit status.
+pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
+    let conn = mavlink::connect_async::<MavMessage>(&options.mavlink)
+        .await
+        .map_err(|e| Error::Config(format!("--mavlink {}: {e}", options.mavlink)))?;
+    let conn = Arc::new(conn);
+    let (tx, incoming) = mpsc::channel(4096);
+    let reader = conn.clone();
+    let reader_cancel = cancel.clone();
+    tokio::spawn(async move {
+        loop {
+            tokio::select! {
+                _ = reader_cancel.cancelled() => return,
+                r = reader.recv() => match r {
+                    Ok(m) => if tx.send(m).await.is_err() { return },
+                    Err(mavlink::error::MessageReadError::Io(e)) if e.kind() != std::io::ErrorKind::WouldBlock => {
+                        tracing::warn!("MAVLink link: {e}");
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                    }
+                    Err(_) => {}
+                },
+            }
+        }
+    });
+    let mut link = Link { conn, sent: 0, incoming, last_vehicle_sequence: None };
+    let mut source = Source::open(&options.camera, &cancel).await?;
+    let c = &options.config;
+    let mut detector = TagDetector::new(DetectorSettings {
+        decimation: c.detector.decimation,
+        threads: c.detector.threads,
+        max_hamming: c.detector.max_hamming,
+        min_decision_margin: c.detector.min_decision_margin,
+    })?;
+    let estimator = BundleEstimator::new(&options.layout, &options.camera_model)?;
+    let body_from_camera = options.camera_model.body_from_camera();
+    let mut mission = Mission::new(c);
+    let mut vehicle = VehicleState { track: VehicleTrack::default(), status: VehicleStatus::default() };
+    let mut last_heartbeat_sent: Option<u64> = None;
+    let mut bad_frames = 0u32;
+    let mut now_us = 0u64;
+    let camera_timeout = Duration::from_secs_f64(c.mission.camera_timeout_s);
+    tracing::info!("agent: mission {:?}, camera {}, MAVLink {}", c.mission.kind, options.camera, options.mavlink);
+    loop {
+        let next = tokio::select! {
+            _ = cancel.cancelled() => return Ok(1),
+            r = tokio::time::timeout(camera_timeout, source.next()) => r,
+        };
+        let image = match next {
+            Ok(Next::Frame(image)) => image,
+            Ok(Next::End { finished, message }) => {
+                tracing::info!("agent: the frame stream ended ({message})");
+                return Ok(match (finished, c.mission.kind, mission.outcome()) {
+                    (_, _, Some(Outcome::Landed)) => 0,
+                    (_, _, Some(Outcome::SafeEnd(r))) => r.exit_code(),
+                    (true, MissionKind::Follow, None) => 0,
+                    (true, MissionKind::Land, None) => 6,
+                    (false, _, None) => 5,
+                });
+            }
+            Ok(Next::Broken(why)) => {
+                tracing::error!("agent: camera broken: {why}");
+                return finish_camera_lost(&mut mission, &mut link, now_us).await;
+            }
+            Err(_) => {
+                tracing::error!("agent: no frame for {:.1} s: the camera is gone", camera_timeout.as_secs_f64());
+                return finish_camera_lost(&mut mission, &mut link, now_us).await;
+            }
+        };
+        now_us = image.capture_time_us;
+        // Lockstep: first everything the rig forwarded before this frame.
+        if let Some(barrier) = image.barrier {
+            let deadline = tokio::time::Instant::now() + BARRIER_TIMEOUT;
+            while !reached(link.last_vehicle_sequence, barrier) {
+                match tokio::time::timeout_at(deadline, link.incoming.recv()).await {
+                    Ok(Some((h, m))) => {
+                        if h.system_id == VEHICLE_SYSTEM && h.component_id == VEHICLE_COMPONENT {
+                            link.last_vehicle_sequence = Some(h.sequence);
+                        }
+                        vehicle.absorb(&h, &m, now_us);
+                    }
+                    Ok(None) => break,
+                    Err(_) => {
+                        tracing::warn!("agent: frame {}: MAVLink message {barrier} never came; going on", image.sequence);
+                        break;
+                    }
+                }
+            }
+        }
+        while let Ok((h, m)) = link.incoming.try_recv() {
+            if h.system_id == VEHICLE_SYSTEM && h.component_id == VEHICLE_COMPONENT {
+                link.last_vehicle_sequence = Some(h.sequence);
+            }
+            vehicle.absorb(&h, &m, now_us);
+        }
+
+        let sample = vehicle.track.at(now_us);
+        let mut pad = None;
+        let mut detected = false;
+        if let Some((mono, width, height)) = &image.mono {
+            if *width as u32 != options.camera_model.width || *height as u32 != options.camera_model.height {
+                bad_frames += 1;
+                tracing::error!(
+                    "agent: frame {}: {width}x{height} pixels, but the camera model is {}x{}",
+                    image.sequence, options.camera_model.width, options.camera_model.height
+                );
+            } else {
+                bad_frames = 0;
+                let detections = detector.detect(mono, *width, *height, *width)?;
+                let bundles = estimator.estimate(&detections)?;
+                if let (Some(best), Some(s)) = (BundleEstimator::best(&bundles), sample) {
+                    pad = Some(pad_relative(&best.camera_from_pad, &body_from_camera, &s.ned_from_body));
+                    detected = true;
+                }
+            }
+            if bad_frames >= MAX_BAD_FRAMES {
+                tracing::error!("agent: {bad_frames} unusable frames in a row: the camera is broken");
+                return finish_camera_lost(&mut mission, &mut link, now_us).await;
+            }
+        }
+        let actions = mission.update(&FrameInput { time_us: now_us, status: vehicle.status, vehicle: sample, pad });
+        if last_heartbeat_sent.is_none_or(|t| now_us >= t + 1_000_000) {
+            link.send(&heartbeat()).await?;
+            last_heartbeat_sent = Some(now_us);
+        }
+        for action in &actions {
+            if let Action::Status(_, text) = action {
+                tracing::info!("{text}");
+            }
+            if let Some(m) = to_mavlink(action, now_us) {
+                link.send(&m).await?;
+            }
+        }
+        if image.answer {
+            let answer = Answer { sequence: image.sequence, last_mavlink_sequence: link.last_sequence(), detected, processing_us: 0 };
+            if let Err(e) = source.answer(&answer).await {
+                tracing::error!("agent: answering frame {}: {e}", image.sequence);
+                return finish_camera_lost(&mut mission, &mut link, now_us).await;
+            }
+        }
+        match mission.outcome() {
+            Some(Outcome::Landed) if !vehicle.status.armed => {
+                tracing::info!("agent: landed and disarmed");
+                return Ok(0);
+            }
+            Some(Outcome::SafeEnd(reason)) => {
+                tracing::error!("agent: mission ended safely: {reason:?}");
+                return Ok(reason.exit_code());
+            }
+            _ => {}
+        }
+    }
+}
+
+async fn finish_camera_lost(mission: &mut Mission, link: &mut Link, now_us: u64) -> Result<u8> {
+    for action in mission.camera_lost(now_us) {
+        if let Some(m) = to_mavlink(&action, now_us) {
+            let _ = link.send(&m).await;
+        }
+    }
+    Ok(crate::mission::SafeEndReason::CameraLost.exit_code())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sequence_window() {
+        assert!(reached(Some(5), 5));
+        assert!(reached(Some(6), 5));
+        assert!(!reached(Some(4), 5));
+        assert!(reached(Some(2), 250));
+        assert!(!reached(Some(250), 2));
+        assert!(!reached(None, 0));
+    }
+}

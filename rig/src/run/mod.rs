@@ -1,0 +1,3 @@
+//! Flights of the agent against the rig's world: the lockstep engine.
+
+pub mod lockstep;
