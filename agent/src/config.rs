@@ -118,15 +118,21 @@ impl Default for PidConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct DetectorConfig {
+    /// Quad decimation (AprilTag's quad_decimate). 2 halves the quad search's
+    /// resolution; corners are still refined on the full image.
     pub decimation: f32,
     pub threads: u8,
     pub max_hamming: usize,
     pub min_decision_margin: f32,
+    /// Smallest grey-level step the quad search segments on. AprilTag's default of 5
+    /// makes sensor noise cost ten times the detection itself; printed tags under dusk
+    /// light still differ by 40 levels.
+    pub min_white_black_diff: u8,
 }
 
 impl Default for DetectorConfig {
     fn default() -> Self {
-        Self { decimation: 1.0, threads: 1, max_hamming: 1, min_decision_margin: 20.0 }
+        Self { decimation: 2.0, threads: 1, max_hamming: 1, min_decision_margin: 20.0, min_white_black_diff: 20 }
     }
 }
 

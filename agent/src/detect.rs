@@ -15,11 +15,14 @@ pub struct DetectorSettings {
     pub max_hamming: usize,
     /// Detections with a lower decision margin are rejected.
     pub min_decision_margin: f32,
+    /// Smallest grey-level step the quad search segments on (AprilTag's default is 5;
+    /// a noisy sensor makes that slow, and tags have far more contrast).
+    pub min_white_black_diff: u8,
 }
 
 impl Default for DetectorSettings {
     fn default() -> Self {
-        Self { decimation: 1.0, threads: 1, max_hamming: 1, min_decision_margin: 20.0 }
+        Self { decimation: 2.0, threads: 1, max_hamming: 1, min_decision_margin: 20.0, min_white_black_diff: 20 }
     }
 }
 
@@ -50,6 +53,13 @@ impl TagDetector {
         detector.set_decimation(settings.decimation);
         detector.set_thread_number(settings.threads.max(1));
         detector.set_refine_edges(true);
+        let raw = detector.into_raw();
+        // SAFETY: the pointer came from `into_raw` just now and goes back to a Detector
+        // that owns it; only a plain field of the C struct is written.
+        let detector = unsafe {
+            (*raw.as_ptr()).qtp.min_white_black_diff = settings.min_white_black_diff as i32;
+            apriltag::Detector::from_raw(raw.as_ptr())
+        };
         Ok(Self { detector, settings, image: None })
     }
 

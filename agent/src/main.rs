@@ -63,6 +63,13 @@ enum Command {
     },
     /// Print the JSON Schema of the agent's configuration file.
     Schema,
+    /// Print the agent's performance figures, `name: value unit` per line: frame in to
+    /// setpoint out over the rendered frames in fixtures/frames.
+    Bench {
+        /// Passes over the frames.
+        #[arg(long, default_value_t = 100)]
+        rounds: usize,
+    },
 }
 
 fn main() -> ExitCode {
@@ -83,6 +90,7 @@ fn main() -> ExitCode {
             println!("{}", serde_json::to_string_pretty(&agent::config::schema()).unwrap_or_default());
             Ok(0)
         }
+        Some(Command::Bench { rounds }) => bench(rounds).map(|()| 0),
         None => fly(cli.run),
     };
     match result {
@@ -150,5 +158,19 @@ fn detect(pad: &PathBuf, camera_model: &PathBuf, decimate: f32, images: &[PathBu
         results.push(serde_json::json!({ "image": path, "detections": detections, "bundles": bundles, "best": best }));
     }
     println!("{}", serde_json::to_string_pretty(&results)?);
+    Ok(())
+}
+
+fn bench(rounds: usize) -> anyhow::Result<()> {
+    let root = std::env::var_os("RIG_FIXTURES").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures"));
+    let layout = PadLayout::load(&root.join("pads/paper-pad.toml"))?;
+    let camera = CameraModel::load(&root.join("cameras/logitech-640x480.toml"))?;
+    let paths: Vec<PathBuf> = ["4m", "2m", "1m", "0.5m"].iter().map(|h| root.join(format!("frames/paper-pad-{h}.png"))).collect();
+    let refs: Vec<&std::path::Path> = paths.iter().map(|p| p.as_path()).collect();
+    let frames = agent::bench::load_frames(&refs)?;
+    let _ = opencv::core::set_num_threads(1);
+    let (median, p99) = agent::bench::frame_to_setpoint(&layout, &camera, &frames, rounds.max(1))?;
+    println!("frame_to_setpoint_median_ms: {median:.2} ms");
+    println!("frame_to_setpoint_p99_ms: {p99:.2} ms");
     Ok(())
 }

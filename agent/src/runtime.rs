@@ -22,10 +22,9 @@ use vision_contract::stream::{Answer, EndReason, Message, PixelFormat};
 use vision_contract::stream_io::{Endpoint, FrameClient};
 
 use crate::config::{AgentConfig, MissionKind};
-use crate::detect::{DetectorSettings, TagDetector};
-use crate::estimate::{pad_relative, VehicleTrack};
+use crate::estimate::VehicleTrack;
 use crate::mission::{Action, FrameInput, Mission, Outcome, Severity, VehicleStatus};
-use crate::pose::BundleEstimator;
+use crate::pipeline::FramePipeline;
 use crate::{Error, Result};
 
 pub const SYSTEM_ID: u8 = 1;
@@ -351,14 +350,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
     let mut link = Link { conn, sent: 0, incoming, last_vehicle_sequence: None };
     let mut source = Source::open(&options.camera, &cancel).await?;
     let c = &options.config;
-    let mut detector = TagDetector::new(DetectorSettings {
-        decimation: c.detector.decimation,
-        threads: c.detector.threads,
-        max_hamming: c.detector.max_hamming,
-        min_decision_margin: c.detector.min_decision_margin,
-    })?;
-    let estimator = BundleEstimator::new(&options.layout, &options.camera_model)?;
-    let body_from_camera = options.camera_model.body_from_camera();
+    let mut pipeline = FramePipeline::new(&options.layout, &options.camera_model, &c.detector)?;
     let mut mission = Mission::new(c);
     let mut vehicle = VehicleState { track: VehicleTrack::default(), status: VehicleStatus::default() };
     let mut last_heartbeat_sent: Option<u64> = None;
@@ -431,12 +423,8 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                 );
             } else {
                 bad_frames = 0;
-                let detections = detector.detect(mono, *width, *height, *width)?;
-                let bundles = estimator.estimate(&detections)?;
-                if let (Some(best), Some(s)) = (BundleEstimator::best(&bundles), sample) {
-                    pad = Some(pad_relative(&best.camera_from_pad, &body_from_camera, &s.ned_from_body));
-                    detected = true;
-                }
+                pad = pipeline.process(mono, *width, *height, sample.as_ref())?;
+                detected = pad.is_some();
             }
             if bad_frames >= MAX_BAD_FRAMES {
                 tracing::error!("agent: {bad_frames} unusable frames in a row: the camera is broken");

@@ -1,0 +1,40 @@
+//! Frame in to setpoint out: detection, bundle pose, estimation and the mission, on
+//! the rendered frames in fixtures/frames, one core.
+
+use std::path::{Path, PathBuf};
+
+use agent::config::AgentConfig;
+use agent::estimate::VehicleSample;
+use agent::mission::{FrameInput, Mission, VehicleStatus};
+use agent::pipeline::FramePipeline;
+use criterion::{criterion_group, criterion_main, Criterion};
+use nalgebra::{UnitQuaternion, Vector3};
+use vision_contract::camera::CameraModel;
+use vision_contract::pad::PadLayout;
+
+fn bench(c: &mut Criterion) {
+    let _ = opencv::core::set_num_threads(1);
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures");
+    let layout = PadLayout::load(&root.join("pads/paper-pad.toml")).unwrap();
+    let camera = CameraModel::load(&root.join("cameras/logitech-640x480.toml")).unwrap();
+    let config = AgentConfig::default();
+    for h in ["4m", "2m", "1m", "0.5m"] {
+        let path: PathBuf = root.join(format!("frames/paper-pad-{h}.png"));
+        let frame = agent::bench::load_frames(&[path.as_path()]).unwrap().remove(0);
+        let mut pipeline = FramePipeline::new(&layout, &camera, &config.detector).unwrap();
+        let mut mission = Mission::new(&config);
+        let mut t = 0u64;
+        c.bench_function(&format!("frame_to_setpoint_{h}"), |b| {
+            b.iter(|| {
+                t += 33_333;
+                let vehicle = VehicleSample { time_us: t, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::new(0.0, 0.0, -2.0), vel_in_ned: Vector3::zeros() };
+                let status = VehicleStatus { last_heartbeat_us: Some(t), armed: true, offboard: true, on_ground: false };
+                let pad = pipeline.process(&frame, 640, 480, Some(&vehicle)).unwrap();
+                mission.update(&FrameInput { time_us: t, status, vehicle: Some(vehicle), pad })
+            })
+        });
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,46 @@
+//! One frame in, the pad relative to the vehicle out: detection, the best bundle's
+//! pose, and the vehicle's attitude at the capture time. The runtime and the
+//! benchmark share it.
+
+use nalgebra::Isometry3;
+use vision_contract::camera::CameraModel;
+use vision_contract::pad::PadLayout;
+
+use crate::config::DetectorConfig;
+use crate::detect::{DetectorSettings, TagDetector};
+use crate::estimate::{pad_relative, PadRelative, VehicleSample};
+use crate::pose::BundleEstimator;
+use crate::Result;
+
+pub struct FramePipeline {
+    detector: TagDetector,
+    estimator: BundleEstimator,
+    body_from_camera: Isometry3<f64>,
+}
+
+impl FramePipeline {
+    pub fn new(layout: &PadLayout, camera: &CameraModel, detector: &DetectorConfig) -> Result<Self> {
+        Ok(Self {
+            detector: TagDetector::new(DetectorSettings {
+                decimation: detector.decimation,
+                threads: detector.threads,
+                max_hamming: detector.max_hamming,
+                min_decision_margin: detector.min_decision_margin,
+                min_white_black_diff: detector.min_white_black_diff,
+            })?,
+            estimator: BundleEstimator::new(layout, camera)?,
+            body_from_camera: camera.body_from_camera(),
+        })
+    }
+
+    /// The pad relative to the vehicle in a mono8 frame, if a bundle was seen and the
+    /// vehicle's attitude at the capture time is known.
+    pub fn process(&mut self, mono: &[u8], width: usize, height: usize, vehicle: Option<&VehicleSample>) -> Result<Option<PadRelative>> {
+        let detections = self.detector.detect(mono, width, height, width)?;
+        let bundles = self.estimator.estimate(&detections)?;
+        Ok(match (BundleEstimator::best(&bundles), vehicle) {
+            (Some(best), Some(v)) => Some(pad_relative(&best.camera_from_pad, &self.body_from_camera, &v.ned_from_body)),
+            _ => None,
+        })
+    }
+}
