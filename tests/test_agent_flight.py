@@ -78,6 +78,7 @@ class FakeVehicle:
         self.conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, source_component=1)
         self.port = self.conn.port.getsockname()[1]
         self.alive = True
+        self.received = []
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self.loop, daemon=True)
         self.thread.start()
@@ -85,7 +86,9 @@ class FakeVehicle:
     def loop(self):
         t0 = time.monotonic()
         while not self.stop.is_set():
-            self.conn.recv_match(blocking=True, timeout=0.02)  # learns the agent's address
+            m = self.conn.recv_match(blocking=True, timeout=0.02)  # learns the agent's address
+            if m is not None:
+                self.received.append(m)
             if self.alive:
                 ms = int((time.monotonic() - t0) * 1000)
                 try:
@@ -193,3 +196,54 @@ def test_bad_agent_config_names_the_field(tmp_path):
     config.write_text("[mission]\nsearch_height = 4\n")
     r = subprocess.run([str(AGENT), "--mavlink", "udpout:127.0.0.1:9", "--camera", "tcp://127.0.0.1:9", "--pad", str(PAD), "--camera-model", str(CAMERA), "--config", str(config)], capture_output=True, text=True)
     assert r.returncode == 2 and "search_height" in r.stderr and "line" in r.stderr, r.stderr
+
+
+def test_a_video_file_camera_and_the_agents_outputs(tmp_path):
+    """The same binary reads an OpenCV camera (here a video file) instead of the rig's
+    stream, and says what it thinks in standard MAVLink: LANDING_TARGET for each
+    detection, NAMED_VALUE_FLOAT and STATUSTEXT for its state."""
+    import cv2
+    import numpy as np
+    from PIL import Image
+
+    frames = tmp_path / "frames"
+    r = subprocess.run(
+        [str(RIG), "render", "--pad", str(PAD), "--camera", str(CAMERA), "--world", str(ROOT / "fixtures/worlds/rover-passes-under.toml"),
+         "--height", "3", "--duration", "12", "--frames-dir", str(frames)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    video = tmp_path / "flight.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30, (640, 480), isColor=False)
+    index = [json.loads(line) for line in (frames / "frames.jsonl").read_text().splitlines()]
+    for entry in index:
+        writer.write(np.array(Image.open(frames / entry["file"])))
+    writer.release()
+    assert video.stat().st_size > 0
+
+    vehicle = FakeVehicle()
+    seen = {"LANDING_TARGET": [], "NAMED_VALUE_FLOAT": [], "STATUSTEXT": [], "HEARTBEAT": []}
+
+    p = agent(tmp_path, f"udpout:127.0.0.1:{vehicle.port}", str(video), prestream_s=60.0)
+    try:
+        deadline = time.monotonic() + 60
+        while p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        out, err = p.communicate(timeout=10)
+    finally:
+        p.kill()
+        vehicle.stop.set()
+        vehicle.thread.join(timeout=2)
+    for m in vehicle.received:
+        if m.get_type() in seen and m.get_srcComponent() == 191:
+            seen[m.get_type()].append(m)
+    # The video ends before any landing: exit 6, with the reason in the log.
+    assert p.returncode == 6, err[-2000:]
+    assert "the frame stream ended" in err
+    assert seen["HEARTBEAT"], "no heartbeat from the agent"
+    targets = [m for m in seen["LANDING_TARGET"] if m.position_valid == 1]
+    assert targets, f"no LANDING_TARGET; values: {[(m.name, m.value) for m in seen['NAMED_VALUE_FLOAT'][:20]]}"
+    assert all(m.frame == mavutil.mavlink.MAV_FRAME_LOCAL_NED for m in targets)
+    detected = [m.value for m in seen["NAMED_VALUE_FLOAT"] if m.name == "detected"]
+    assert 1.0 in detected and 0.0 in detected
+    assert any("PRESTREAM" in m.text for m in seen["STATUSTEXT"])
