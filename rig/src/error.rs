@@ -31,6 +31,9 @@ pub enum Error {
         line: u64,
         message: String,
     },
+    /// The run's MCAP file could not be written or read.
+    #[error("{path}: MCAP: {message}")]
+    Record { path: PathBuf, message: String },
     /// The renderer (OpenCV) failed.
     #[error("render: {0}")]
     Render(String),

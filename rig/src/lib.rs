@@ -4,8 +4,11 @@ pub mod bench;
 pub mod camera;
 pub mod config;
 pub mod error;
+pub mod eval;
 pub mod link;
+pub mod record;
 pub mod run;
+pub mod scenario;
 pub mod vehicle;
 pub mod world;
 

@@ -32,13 +32,14 @@ enum Command {
     /// Render the downward camera's view of the pad: one frame from a level camera above
     /// it, or a flight's frames into a folder.
     Render(RenderArgs),
-    /// Fly the agent against the built-in vehicle in lockstep, with rendered frames, and
-    /// print what happened as JSON (the scenario runner's engine, without a scenario).
-    Fly(FlyArgs),
+    /// Run scenarios (files or folders): fly, record one MCAP each, judge, report.
+    Run(RunArgs),
+    /// Metrics and verdicts from run files alone.
+    Eval(EvalArgs),
     /// Print the JSON Schema of a file format (the copies in schemas/ are checked current).
     Schema {
         /// Which format.
-        #[arg(value_parser = ["world", "pad", "camera"])]
+        #[arg(value_parser = ["world", "pad", "camera", "scenario"])]
         name: String,
     },
 }
@@ -83,30 +84,47 @@ struct VehicleArgs {
 use rig::camera::cli::RenderArgs;
 
 #[derive(Args)]
-struct FlyArgs {
-    /// World file (TOML): seed, [vehicle], [wind], [platform].
+struct RunArgs {
+    /// Scenario files or folders of them.
+    #[arg(required = true)]
+    scenarios: Vec<PathBuf>,
+    /// Where the run files go.
+    #[arg(long, default_value = "logs")]
+    logs: PathBuf,
+    /// Runs at once.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Only scenarios whose name or a tag contains this.
     #[arg(long)]
-    world: Option<PathBuf>,
+    filter: Option<String>,
+    /// Write a JUnit XML report here.
     #[arg(long)]
-    pad: PathBuf,
+    junit: Option<PathBuf>,
+    /// Print the evaluations as JSON instead of a table.
     #[arg(long)]
-    camera: PathBuf,
-    /// The agent's executable.
+    json: bool,
+    /// Pace the world by the wall clock (still in lockstep).
     #[arg(long)]
-    agent: PathBuf,
-    /// The agent's configuration file.
+    realtime: bool,
+    /// Serve the vehicle's GCS link to this address too (e.g. QGroundControl at 127.0.0.1:14550).
     #[arg(long)]
-    agent_config: Option<PathBuf>,
-    /// Simulated seconds at most.
-    #[arg(long, default_value_t = 60.0)]
-    duration: f64,
-    #[arg(long, value_enum, default_value_t = rig::camera::render::LightingPreset::Sunny)]
-    lighting: rig::camera::render::LightingPreset,
-    #[arg(long, default_value_t = 0.0)]
-    noise: f64,
-    /// Folder for the agent's log.
-    #[arg(long, default_value = "logs/fly")]
-    out_dir: PathBuf,
+    gcs: Option<SocketAddr>,
+    /// The agent to fly when a scenario names none (default: `agent` beside `rig`).
+    #[arg(long)]
+    agent: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    /// Judge by this scenario instead of the one each file carries.
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    #[arg(long)]
+    junit: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -120,10 +138,6 @@ struct BenchArgs {
 struct BadInput(anyhow::Error);
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {
@@ -131,15 +145,24 @@ fn main() -> ExitCode {
             return if e.use_stderr() { ExitCode::from(2) } else { ExitCode::SUCCESS };
         }
     };
+    // The vehicle's own account is the point of `rig vehicle`; elsewhere the record
+    // holds it, and the terminal gets warnings only (RUST_LOG overrides).
+    let default_level = if matches!(cli.command, Command::Vehicle(_)) { "info" } else { "warn" };
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default_level.into()))
+        .with_writer(std::io::stderr)
+        .init();
     let result = match cli.command {
         Command::Vehicle(args) => run_vehicle(args),
         Command::Bench(args) => run_bench(args).map_err(BadInput),
-        Command::Fly(args) => run_fly(args),
+        Command::Run(args) => run_scenarios(args),
+        Command::Eval(args) => run_eval(args),
         Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(BadInput),
         Command::Schema { name } => {
             let schema = match name.as_str() {
                 "pad" => vision_contract::pad::schema(),
                 "camera" => vision_contract::camera::schema(),
+                "scenario" => rig::scenario::schema(),
                 _ => rig::config::world_schema(),
             };
             println!("{}", serde_json::to_string_pretty(&schema).unwrap_or_default());
@@ -215,50 +238,94 @@ fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, BadInput> {
     })
 }
 
-fn run_fly(args: FlyArgs) -> Result<ExitCode, BadInput> {
-    let bad = |e: anyhow::Error| BadInput(e);
-    let sim = match &args.world {
-        Some(path) => SimConfig::load(path).map_err(|e| bad(e.into()))?,
-        None => SimConfig::default(),
-    };
-    let layout = vision_contract::pad::PadLayout::load(&args.pad).map_err(|e| bad(e.into()))?;
-    let camera = vision_contract::camera::CameraModel::load(&args.camera).map_err(|e| bad(e.into()))?;
-    if !(args.duration.is_finite() && args.duration > 0.0 && args.duration <= 3600.0) {
-        return Err(bad(anyhow::anyhow!("--duration {}: expected 0 to 3600 s", args.duration)));
+fn default_agent() -> PathBuf {
+    std::env::current_exe().ok().and_then(|p| p.parent().map(|d| d.join("agent"))).unwrap_or_else(|| PathBuf::from("agent"))
+}
+
+fn report_evaluations(evaluations: &[rig::eval::Evaluation], json: bool, junit: Option<&PathBuf>) -> Result<ExitCode, BadInput> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(evaluations).unwrap_or_default());
+    } else {
+        print!("{}", rig::eval::table(evaluations));
+        let passed = evaluations.iter().filter(|e| e.verdict.passed).count();
+        println!("{passed} passed, {} failed", evaluations.len() - passed);
     }
-    let setup = rig::run::lockstep::FlightSetup {
-        render: rig::camera::render::RenderSettings {
-            format: vision_contract::stream::PixelFormat::Mono8,
-            lighting: args.lighting.lighting(),
-            noise_sigma: args.noise,
-            seed: sim.seed,
-        },
-        sim,
-        layout,
-        layout_path: args.pad.clone(),
-        camera,
-        camera_path: args.camera.clone(),
-        agent_program: args.agent.clone(),
-        agent_config: args.agent_config.clone(),
-        duration_s: args.duration,
-        work_dir: args.out_dir.clone(),
-    };
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| bad(e.into()))?;
-    let report = runtime.block_on(async {
+    if let Some(path) = junit {
+        std::fs::write(path, rig::eval::junit(evaluations)).map_err(|e| BadInput(anyhow::anyhow!("{}: {e}", path.display())))?;
+    }
+    Ok(if evaluations.iter().all(|e| e.verdict.passed) { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}
+
+fn run_scenarios(args: RunArgs) -> Result<ExitCode, BadInput> {
+    let paths = rig::run::collect(&args.scenarios).map_err(|e| BadInput(e.into()))?;
+    // Every file is read and checked before anything starts.
+    let mut files = Vec::new();
+    for p in &paths {
+        files.push(rig::run::ScenarioFile::load(p).map_err(|e| BadInput(e.into()))?);
+    }
+    if let Some(f) = &args.filter {
+        files.retain(|s| s.scenario.name.contains(f.as_str()) || s.scenario.tags.iter().any(|t| t.contains(f.as_str())));
+    }
+    if files.is_empty() {
+        return Err(BadInput(anyhow::anyhow!("no scenario to run{}", args.filter.as_ref().map_or(String::new(), |f| format!(" matches --filter {f}")))));
+    }
+    if args.jobs == 0 {
+        return Err(BadInput(anyhow::anyhow!("--jobs 0: expected at least 1")));
+    }
+    let options = rig::run::RunOptions { logs_dir: args.logs.clone(), realtime: args.realtime, gcs: args.gcs, default_agent: args.agent.clone().unwrap_or_else(default_agent) };
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| BadInput(e.into()))?;
+    let evaluations = runtime.block_on(async {
         let cancel = CancellationToken::new();
         spawn_signal_handler(cancel.clone());
-        rig::run::lockstep::fly(&setup, cancel).await
+        let progress = indicatif::ProgressBar::new(files.len() as u64);
+        progress.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+        let semaphore = std::sync::Arc::new(tokio::sync::Semaphore::new(args.jobs));
+        let mut tasks = tokio::task::JoinSet::new();
+        for (index, file) in files.iter().cloned().enumerate() {
+            let (options, cancel, semaphore, progress) = (options.clone(), cancel.clone(), semaphore.clone(), progress.clone());
+            tasks.spawn(async move {
+                let _permit = semaphore.acquire_owned().await;
+                progress.set_message(file.scenario.name.clone());
+                let result = rig::run::run_scenario(&file, &options, cancel).await;
+                progress.inc(1);
+                (index, file, result)
+            });
+        }
+        let mut results = Vec::new();
+        while let Some(joined) = tasks.join_next().await {
+            if let Ok(r) = joined {
+                results.push(r);
+            }
+        }
+        progress.finish_and_clear();
+        results.sort_by_key(|(i, _, _)| *i);
+        results
+            .into_iter()
+            .map(|(_, file, result)| match result {
+                Ok(e) => e,
+                // A run the rig could not even record still shows up, failed.
+                Err(e) => rig::eval::Evaluation {
+                    file: file.path.clone(),
+                    scenario: file.scenario.name.clone(),
+                    metrics: rig::eval::Metrics::default(),
+                    verdict: rig::eval::Verdict { passed: false, failures: vec![format!("rig error: {e}")] },
+                },
+            })
+            .collect::<Vec<_>>()
     });
-    match report {
-        Ok(report) => {
-            println!("{}", serde_json::to_string_pretty(&report).unwrap_or_default());
-            Ok(if report.agent_exit_code == Some(0) { ExitCode::SUCCESS } else { ExitCode::from(1) })
-        }
-        Err(e) => {
-            eprintln!("rig: error: {e}");
-            Ok(ExitCode::from(1))
-        }
+    report_evaluations(&evaluations, args.json, args.junit.as_ref())
+}
+
+fn run_eval(args: EvalArgs) -> Result<ExitCode, BadInput> {
+    let scenario = match &args.scenario {
+        Some(p) => Some(rig::scenario::Scenario::load(p).map_err(|e| BadInput(e.into()))?),
+        None => None,
+    };
+    let mut evaluations = Vec::new();
+    for f in &args.files {
+        evaluations.push(rig::eval::evaluate(f, scenario.as_ref()).map_err(|e| BadInput(e.into()))?);
     }
+    report_evaluations(&evaluations, args.json, args.junit.as_ref())
 }
 
 /// Ctrl-C and SIGTERM both cancel the one token every task watches.

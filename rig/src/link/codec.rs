@@ -51,6 +51,11 @@ fn raw_frame_len(raw: &mavlink::MAVLinkMessageRaw) -> usize {
 /// frame is checked on its own, so a stray start byte cannot swallow the frames after
 /// it.
 pub fn decode(bytes: &[u8], out: &mut Vec<Decoded>) -> DecodeStats {
+    decode_with_ranges(bytes, out, &mut Vec::new())
+}
+
+/// As `decode`, also giving each decoded message's byte range in `bytes`.
+pub fn decode_with_ranges(bytes: &[u8], out: &mut Vec<Decoded>, ranges: &mut Vec<std::ops::Range<usize>>) -> DecodeStats {
     let mut stats = DecodeStats::default();
     let mut i = 0;
     while i < bytes.len() {
@@ -72,12 +77,16 @@ pub fn decode(bytes: &[u8], out: &mut Vec<Decoded>) -> DecodeStats {
                 continue;
             }
         };
+        let range = i..i + len;
         i += len;
         stats.frames += 1;
         let header = MavHeader { system_id: raw.system_id(), component_id: raw.component_id(), sequence: raw.sequence() };
         let id = raw.message_id();
         match MavMessage::parse(raw.version(), id, raw.payload()) {
-            Ok(message) => out.push(Decoded::Message(header, message)),
+            Ok(message) => {
+                out.push(Decoded::Message(header, message));
+                ranges.push(range);
+            }
             Err(_) if id == 76 || id == 75 => {
                 // COMMAND_LONG / COMMAND_INT: command at byte 28, targets at 30 and 31
                 // (MAVLink 2 trims trailing zeros, so pad).
@@ -90,6 +99,7 @@ pub fn decode(bytes: &[u8], out: &mut Vec<Decoded>) -> DecodeStats {
                     target_system: payload[30],
                     target_component: payload[31],
                 });
+                ranges.push(range);
             }
             Err(_) => stats.unparsed += 1,
         }

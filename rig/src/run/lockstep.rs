@@ -1,19 +1,26 @@
 //! One flight of the agent process against the built-in vehicle, in lockstep: the
 //! world advances only once the agent has answered the current frame and the MAVLink
 //! messages its answer names have arrived, so a flight is deterministic for a seed and
-//! as fast as the machine allows.
+//! as fast as the machine allows (or paced by the wall clock with `realtime`).
 //!
 //! Wires: MAVLink over UDP on 127.0.0.1 (the agent connects with `udpout:`, as a
-//! companion computer to PX4's API port), frames over the frame stream (TCP).
+//! companion computer to PX4's API port; an optional GCS gets the vehicle's GCS link),
+//! frames over the frame stream (TCP). Everything that crosses a wire, the true state
+//! and the agent's output go to the recorder.
 
 use std::collections::VecDeque;
+use std::ffi::OsString;
 use std::net::SocketAddr;
-use std::path::PathBuf;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use nalgebra::Isometry3;
+use base64::Engine as _;
+use mavlink::Message as _;
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use serde::Serialize;
+use serde_json::json;
+use tokio::io::AsyncBufReadExt;
 use tokio::net::UdpSocket;
+use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
@@ -24,8 +31,9 @@ use crate::camera::capture::{blur_reference, CameraTimeline, Exposure};
 use crate::camera::render::{PadPose, RenderSettings, Renderer};
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
-use crate::link::codec::Encoder;
-use crate::vehicle::autopilot::{COMPONENT_ID, SYSTEM_ID};
+use crate::link::codec::{Decoded, Encoder};
+use crate::record::{stamp, Recorder, Topic};
+use crate::vehicle::autopilot::{Outgoing, COMPONENT_ID, SYSTEM_ID};
 use crate::vehicle::telemetry::LinkProfile;
 use crate::vehicle::BuiltinVehicle;
 use crate::world::contact::{Surface, Touchdown};
@@ -33,26 +41,64 @@ use crate::world::contact::{Surface, Touchdown};
 /// The agent's MAVLink identity (MAV_COMP_ID_ONBOARD_COMPUTER of system 1).
 const AGENT_SYSTEM: u32 = 1;
 const AGENT_COMPONENT: u8 = 191;
-/// How long the world waits for an answer, or for the messages it names.
-const ANSWER_TIMEOUT: Duration = Duration::from_secs(5);
+/// How long the world waits for an answer, or for the messages it names, before the
+/// agent counts as hung.
+pub const ANSWER_TIMEOUT: Duration = Duration::from_secs(5);
+const TRUTH_EVERY_STEPS: u64 = 20;
+const WIND_EVERY_STEPS: u64 = 100;
+const API_LINK: usize = 0;
+const GCS_LINK: usize = 1;
 
 pub struct FlightSetup {
     pub sim: SimConfig,
     pub layout: PadLayout,
-    pub layout_path: PathBuf,
+    pub layout_path: std::path::PathBuf,
     pub camera: CameraModel,
-    pub camera_path: PathBuf,
+    pub camera_path: std::path::PathBuf,
     pub render: RenderSettings,
-    pub agent_program: PathBuf,
-    pub agent_config: Option<PathBuf>,
+    /// The agent's program and the arguments before the rig's own.
+    pub agent_command: Vec<OsString>,
+    pub agent_config: Option<std::path::PathBuf>,
     pub duration_s: f64,
-    /// Where the agent's output goes.
-    pub work_dir: PathBuf,
+    /// Every Nth camera frame goes into the record as an image (0: none).
+    pub image_every: u32,
+    /// A ground station to serve the vehicle's GCS link to.
+    pub gcs: Option<SocketAddr>,
+    /// Pace the world by the wall clock (still in lockstep).
+    pub realtime: bool,
+}
+
+/// How a flight ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndCause {
+    /// The scenario's duration was reached.
+    DurationReached,
+    /// The agent exited with status 0 (its mission is done).
+    AgentFinished,
+    /// The agent exited with another status.
+    AgentFailed,
+    /// The agent was killed by a signal, or never connected.
+    AgentCrashed,
+    /// The agent stopped answering frames.
+    AgentHung,
+    /// The vehicle never armed.
+    NeverArmed,
+    /// Ctrl-C or SIGTERM.
+    Interrupted,
+}
+
+impl EndCause {
+    pub fn is_failure(self) -> bool {
+        !matches!(self, EndCause::DurationReached | EndCause::AgentFinished)
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct FlightReport {
     pub sim_time_s: f64,
+    pub cause: EndCause,
+    pub detail: String,
     pub agent_exit_code: Option<i32>,
     pub frames_sent: u64,
     pub frames_dropped: u64,
@@ -60,44 +106,227 @@ pub struct FlightReport {
     pub lockstep_timeouts: u64,
     pub touchdowns: Vec<Touchdown>,
     pub landed_on_pad: bool,
-    /// Distance of the vehicle's centre from the pad's centre at the first touchdown
-    /// on the pad.
     pub touchdown_error_m: Option<f64>,
     pub crash: Option<String>,
     pub final_armed: bool,
-    pub agent_log: PathBuf,
 }
 
-struct Agent {
-    child: tokio::process::Child,
+fn addr_err(e: std::io::Error) -> Error {
+    Error::Address { address: "127.0.0.1:0".into(), message: e.to_string() }
 }
 
-impl Agent {
-    fn exited(&mut self) -> Option<i32> {
-        match self.child.try_wait() {
-            Ok(Some(status)) => Some(status.code().unwrap_or(-1)),
-            _ => None,
-        }
+/// The recorder's side of the flight: every write goes through here.
+struct Log<'a> {
+    rec: &'a mut Recorder,
+}
+
+#[derive(Serialize)]
+struct MavRecord<'a> {
+    source: &'a str,
+    destination: &'a str,
+    system_id: u32,
+    component_id: u8,
+    sequence: u8,
+    message_id: u32,
+    name: &'a str,
+    fields: serde_json::Value,
+    raw: String,
+}
+
+impl Log<'_> {
+    fn event(&mut self, t_ns: u64, level: u8, message: &str) -> Result<()> {
+        tracing::info!(target: "run", "{message}");
+        self.rec.write(Topic::Events, t_ns, &json!({ "timestamp": stamp(t_ns), "level": level, "message": message, "name": "rig", "file": "", "line": 0 }))
+    }
+
+    fn mavlink(&mut self, t_ns: u64, source: &str, destination: &str, decoded: &Decoded, raw: &[u8]) -> Result<()> {
+        let (header, id, name, fields) = match decoded {
+            Decoded::Message(h, m) => (*h, m.message_id(), m.message_name(), serde_json::to_value(m).unwrap_or_default()),
+            Decoded::UnknownCommand { header, command_id, .. } => (*header, 76, "COMMAND_LONG", json!({ "command": command_id, "unknown_command": true })),
+        };
+        let record = MavRecord {
+            source,
+            destination,
+            system_id: header.system_id,
+            component_id: header.component_id,
+            sequence: header.sequence,
+            message_id: id,
+            name,
+            fields,
+            raw: base64::engine::general_purpose::STANDARD.encode(raw),
+        };
+        self.rec.write(Topic::Mavlink, t_ns, &record)
+    }
+
+    fn outgoing(&mut self, t_ns: u64, destination: &str, out: &Outgoing, raw: &[u8], sequence: u8) -> Result<()> {
+        let header = mavlink::MavHeader { system_id: SYSTEM_ID as u32, component_id: COMPONENT_ID, sequence };
+        self.mavlink(t_ns, "vehicle", destination, &Decoded::Message(header, out.message.clone()), raw)
+    }
+
+    fn truth(&mut self, t_ns: u64, vehicle: &BuiltinVehicle, camera: &CameraModel) -> Result<()> {
+        let s = &vehicle.world.vehicle.state;
+        let p = &vehicle.world.platform.state;
+        let q = s.ned_from_body;
+        let pad_q = UnitQuaternion::from_euler_angles(0.0, 0.0, p.heading);
+        let pose = |pos: &Vector3<f64>, q: &UnitQuaternion<f64>| {
+            json!({ "position": { "x": pos.x, "y": pos.y, "z": pos.z }, "orientation": { "x": q.i, "y": q.j, "z": q.k, "w": q.w } })
+        };
+        self.rec.write(Topic::TruthDrone, t_ns, &json!({ "timestamp": stamp(t_ns), "frame_id": "ned", "pose": pose(&s.pos_in_ned, &q) }))?;
+        self.rec.write(Topic::TruthPlatform, t_ns, &json!({ "timestamp": stamp(t_ns), "frame_id": "ned", "pose": pose(&p.pad_centre_in_ned, &pad_q) }))?;
+        let cam = camera.body_from_camera();
+        let tf = |parent: &str, child: &str, pos: &Vector3<f64>, q: &UnitQuaternion<f64>| {
+            json!({ "timestamp": stamp(t_ns), "parent_frame_id": parent, "child_frame_id": child,
+                    "translation": { "x": pos.x, "y": pos.y, "z": pos.z }, "rotation": { "x": q.i, "y": q.j, "z": q.k, "w": q.w } })
+        };
+        // ENU map -> NED: swap x and y, flip z (a half turn about the NE diagonal).
+        let enu_from_ned = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(0.0, std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2, 0.0));
+        self.rec.write(
+            Topic::Tf,
+            t_ns,
+            &json!({ "transforms": [
+                tf("map", "ned", &Vector3::zeros(), &enu_from_ned),
+                tf("ned", "drone", &s.pos_in_ned, &q),
+                tf("drone", "camera", &cam.translation.vector, &cam.rotation),
+                tf("ned", "platform", &p.pad_centre_in_ned, &pad_q),
+            ] }),
+        )?;
+        let c = &vehicle.world.last_contact;
+        self.rec.write(
+            Topic::TruthState,
+            t_ns,
+            &json!({
+                "time_s": t_ns as f64 * 1e-9,
+                "drone_pos_ned": [s.pos_in_ned.x, s.pos_in_ned.y, s.pos_in_ned.z],
+                "drone_vel_ned": [s.vel_in_ned.x, s.vel_in_ned.y, s.vel_in_ned.z],
+                "drone_quat_wxyz": [q.w, q.i, q.j, q.k],
+                "platform_pos_ned": [p.pad_centre_in_ned.x, p.pad_centre_in_ned.y, p.pad_centre_in_ned.z],
+                "platform_vel_ned": [p.vel_in_ned.x, p.vel_in_ned.y, p.vel_in_ned.z],
+                "platform_heading": p.heading,
+                "feet_in_contact": c.feet_in_contact,
+                "feet_on_pad": c.on_pad_feet,
+                "armed": vehicle.autopilot.armed,
+                "mode": vehicle.autopilot.mode.name(),
+            }),
+        )
+    }
+
+    fn calibration(&mut self, t_ns: u64, camera: &CameraModel) -> Result<()> {
+        let k = camera.k();
+        self.rec.write(
+            Topic::CameraCalibration,
+            t_ns,
+            &json!({
+                "timestamp": stamp(t_ns), "frame_id": "camera", "width": camera.width, "height": camera.height,
+                "distortion_model": "plumb_bob", "D": camera.distortion_coefficients(),
+                "K": [k[(0, 0)], 0.0, k[(0, 2)], 0.0, k[(1, 1)], k[(1, 2)], 0.0, 0.0, 1.0],
+                "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                "P": [k[(0, 0)], 0.0, k[(0, 2)], 0.0, 0.0, k[(1, 1)], k[(1, 2)], 0.0, 0.0, 0.0, 1.0, 0.0],
+            }),
+        )
     }
 }
 
-fn io(path: &std::path::Path) -> impl Fn(std::io::Error) -> Error + '_ {
-    move |e| Error::io(path, e)
+/// Drops terminal colour codes from a log line.
+fn strip_ansi(line: &str) -> String {
+    let mut out = String::with_capacity(line.len());
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }
 
-/// Flies the agent until it exits or the duration is over.
-pub async fn fly(setup: &FlightSetup, cancel: CancellationToken) -> Result<FlightReport> {
-    let mut vehicle = BuiltinVehicle::new(&setup.sim, &[LinkProfile::Onboard])?;
-    let socket = UdpSocket::bind("127.0.0.1:0").await.map_err(|e| Error::Address { address: "127.0.0.1:0".into(), message: e.to_string() })?;
-    let mavlink_port = socket.local_addr().map_err(|e| Error::Address { address: "udp".into(), message: e.to_string() })?.port();
+fn log_level(line: &str) -> u8 {
+    if line.contains("ERROR") || line.contains("panicked") {
+        4
+    } else if line.contains("WARN") {
+        3
+    } else if line.contains("DEBUG") || line.contains("TRACE") {
+        1
+    } else {
+        2
+    }
+}
+
+fn seq_reached(seen: Option<u8>, wanted: u8) -> bool {
+    seen.is_some_and(|s| (s.wrapping_sub(wanted) as i8) >= 0)
+}
+
+fn jpeg(frame: &opencv::core::Mat) -> Result<Vec<u8>> {
+    let mut buf = opencv::core::Vector::<u8>::new();
+    let params = opencv::core::Vector::<i32>::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, 85]);
+    opencv::imgcodecs::imencode(".jpg", frame, &mut buf, &params).map_err(|e| Error::Render(e.to_string()))?;
+    use opencv::core::VectorToVec;
+    Ok(buf.to_vec())
+}
+
+struct Wires {
+    api: UdpSocket,
+    gcs: Option<(UdpSocket, SocketAddr)>,
+    agent_peer: Option<SocketAddr>,
+    last_from_agent: Option<u8>,
+    buf: Vec<u8>,
+}
+
+impl Wires {
+    /// Feeds a datagram from the agent (API socket) or the GCS to the vehicle.
+    fn deliver(&mut self, vehicle: &mut BuiltinVehicle, log: &mut Log, n: usize, from_gcs: bool) -> Result<()> {
+        let t_ns = vehicle.time_us() * 1000;
+        let (source, link) = if from_gcs { ("gcs", GCS_LINK) } else { ("agent", API_LINK) };
+        let mut records = Vec::new();
+        let last = vehicle.receive_bytes_seen(link, &self.buf[..n], |d, raw| records.push((d.clone(), raw.to_vec())));
+        for (d, raw) in &records {
+            log.mavlink(t_ns, source, "vehicle", d, raw)?;
+        }
+        if !from_gcs {
+            if let Some(h) = last {
+                if h.system_id == AGENT_SYSTEM && h.component_id == AGENT_COMPONENT {
+                    self.last_from_agent = Some(h.sequence);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn poll(&mut self, vehicle: &mut BuiltinVehicle, log: &mut Log) -> Result<()> {
+        while let Ok((n, from)) = self.api.try_recv_from(&mut self.buf) {
+            self.agent_peer = Some(from);
+            self.deliver(vehicle, log, n, false)?;
+        }
+        while let Some(Ok((n, _))) = self.gcs.as_ref().map(|(s, _)| s.try_recv_from(&mut self.buf)) {
+            self.deliver(vehicle, log, n, true)?;
+        }
+        Ok(())
+    }
+}
+
+/// Flies the agent until it exits, hangs, the duration is over or `cancel` fires,
+/// recording everything; the MCAP is finished by the caller.
+pub async fn fly(setup: &FlightSetup, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+    let mut log = Log { rec };
+    let links: &[LinkProfile] = if setup.gcs.is_some() { &[LinkProfile::Onboard, LinkProfile::Normal] } else { &[LinkProfile::Onboard] };
+    let mut vehicle = BuiltinVehicle::new(&setup.sim, links)?;
+    let api = UdpSocket::bind("127.0.0.1:0").await.map_err(addr_err)?;
+    let mavlink_port = api.local_addr().map_err(addr_err)?.port();
+    let gcs = match setup.gcs {
+        Some(addr) => Some((UdpSocket::bind("127.0.0.1:0").await.map_err(addr_err)?, addr)),
+        None => None,
+    };
+    let mut wires = Wires { api, gcs, agent_peer: None, last_from_agent: None, buf: vec![0u8; 65_536] };
     let server = FrameServer::bind(&"tcp://127.0.0.1:0".parse().map_err(Error::Render)?).await?;
 
-    std::fs::create_dir_all(&setup.work_dir).map_err(io(&setup.work_dir))?;
-    let agent_log = setup.work_dir.join("agent.log");
-    let log = std::fs::File::create(&agent_log).map_err(io(&agent_log))?;
-    let log2 = log.try_clone().map_err(io(&agent_log))?;
-    let mut command = tokio::process::Command::new(&setup.agent_program);
+    let (program, args) = setup.agent_command.split_first().ok_or_else(|| Error::Render("no agent command".into()))?;
+    let mut command = tokio::process::Command::new(program);
     command
+        .args(args)
         .arg("--mavlink")
         .arg(format!("udpout:127.0.0.1:{mavlink_port}"))
         .arg("--camera")
@@ -106,71 +335,175 @@ pub async fn fly(setup: &FlightSetup, cancel: CancellationToken) -> Result<Fligh
         .arg(&setup.layout_path)
         .arg("--camera-model")
         .arg(&setup.camera_path)
+        .env("NO_COLOR", "1")
         .stdin(std::process::Stdio::null())
-        .stdout(log)
-        .stderr(log2)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
         .kill_on_drop(true);
     if let Some(config) = &setup.agent_config {
         command.arg("--config").arg(config);
     }
-    let child = command.spawn().map_err(io(&setup.agent_program))?;
-    let mut agent = Agent { child };
-    let mut frames = tokio::select! {
-        r = tokio::time::timeout(Duration::from_secs(10), server.accept()) => match r {
-            Ok(link) => link?,
-            Err(_) => return Err(Error::Render("the agent never connected to the frame stream".into())),
-        },
-        status = agent.child.wait() => {
-            let code = status.ok().and_then(|s| s.code());
-            return Ok(report(&vehicle, code, 0, 0, 0, 0, agent_log));
+    log.event(0, 2, &format!("starting the agent: {}", setup.agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" ")))?;
+    let mut child = match command.spawn() {
+        Ok(c) => c,
+        Err(e) => {
+            let detail = format!("the agent could not start: {}: {e}", program.to_string_lossy());
+            log.event(0, 4, &detail)?;
+            return Ok(report(&vehicle, EndCause::AgentCrashed, detail, None, 0, 0, 0, 0));
         }
     };
+    let (lines_tx, mut lines) = mpsc::unbounded_channel::<String>();
+    for stream in [child.stdout.take().map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Send + Unpin>), child.stderr.take().map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Send + Unpin>)].into_iter().flatten() {
+        let tx = lines_tx.clone();
+        tokio::spawn(async move {
+            let mut reader = tokio::io::BufReader::new(stream).lines();
+            while let Ok(Some(line)) = reader.next_line().await {
+                if tx.send(line).is_err() {
+                    return;
+                }
+            }
+        });
+    }
+    drop(lines_tx);
+    let record_lines = |log: &mut Log, lines: &mut mpsc::UnboundedReceiver<String>, t_ns: u64| -> Result<()> {
+        while let Ok(line) = lines.try_recv() {
+            let line = strip_ansi(&line);
+            log.rec.write(Topic::AgentLog, t_ns, &json!({ "timestamp": stamp(t_ns), "level": log_level(&line), "message": line, "name": "agent", "file": "", "line": 0 }))?;
+        }
+        Ok(())
+    };
+
+    let mut frames = tokio::select! {
+        r = tokio::time::timeout(Duration::from_secs(10), server.accept()) => match r {
+            Ok(Ok(link)) => link,
+            Ok(Err(e)) => return Err(e.into()),
+            Err(_) => {
+                let _ = child.kill().await;
+                record_lines(&mut log, &mut lines, 0)?;
+                let detail = "the agent never connected to the frame stream within 10 s".to_string();
+                log.event(0, 4, &detail)?;
+                return Ok(report(&vehicle, EndCause::AgentHung, detail, None, 0, 0, 0, 0));
+            }
+        },
+        status = child.wait() => {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            record_lines(&mut log, &mut lines, 0)?;
+            let code = status.ok().and_then(|s| s.code());
+            let detail = format!("the agent exited before connecting (status {code:?})");
+            log.event(0, 4, &detail)?;
+            let cause = if code.is_some() { EndCause::AgentFailed } else { EndCause::AgentCrashed };
+            return Ok(report(&vehicle, cause, detail, code, 0, 0, 0, 0));
+        }
+    };
+    log.event(0, 2, "the agent connected to the frame stream")?;
+    log.calibration(0, &setup.camera)?;
 
     let mut renderer = Renderer::new(&setup.camera, &setup.layout, setup.render)?;
     let mut timeline = CameraTimeline::new(&setup.camera);
     let latency_us = (setup.camera.latency_s * 1e6).round() as u64;
     let mut deliveries: VecDeque<(u64, Exposure)> = VecDeque::new();
-    let mut encoder = Encoder::new(SYSTEM_ID, COMPONENT_ID);
+    let mut encoders = [Encoder::new(SYSTEM_ID, COMPONENT_ID), Encoder::new(SYSTEM_ID, COMPONENT_ID)];
     let mut last_sent: Option<u8> = None;
-    let mut last_from_agent: Option<u8> = None;
-    let mut agent_peer: Option<SocketAddr> = None;
-    let mut datagram = Vec::with_capacity(2048);
-    let mut buf = vec![0u8; 65_536];
-    let (mut sent, mut detected, mut timeouts) = (0u64, 0u64, 0u64);
+    let mut datagrams = [Vec::with_capacity(2048), Vec::with_capacity(2048)];
+    let mut frame_bytes = Vec::with_capacity(300);
+    let (mut sent, mut detected_count, mut timeouts) = (0u64, 0u64, 0u64);
     let mut sequence = 0u64;
     let end_us = (setup.duration_s * 1e6) as u64;
-    let mut exit_code = None;
+    let mut ended: Option<(EndCause, String, Option<i32>)> = None;
+    let mut armed_ever = false;
+    let mut touchdowns_logged = 0;
+    let mut crash_logged = false;
+    let started = Instant::now();
+    let mut step: u64 = 0;
+    let mut gone_at_end = false;
 
-    'flight: while vehicle.time_us() < end_us && !cancel.is_cancelled() {
-        // Whatever the agent sent since the last step.
-        loop {
-            match socket.try_recv_from(&mut buf) {
-                Ok((n, from)) => {
-                    agent_peer = Some(from);
-                    if let Some(h) = vehicle.receive_bytes(0, &buf[..n]) {
-                        if h.system_id == AGENT_SYSTEM && h.component_id == AGENT_COMPONENT {
-                            last_from_agent = Some(h.sequence);
-                        }
+    'flight: while vehicle.time_us() < end_us {
+        if cancel.is_cancelled() {
+            ended = Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None));
+            break;
+        }
+        wires.poll(&mut vehicle, &mut log)?;
+        vehicle.step();
+        step += 1;
+        let t_ns = vehicle.time_us() * 1000;
+        armed_ever |= vehicle.autopilot.armed;
+        for d in &mut datagrams {
+            d.clear();
+        }
+        let outbox: Vec<Outgoing> = vehicle.drain_outbox().collect();
+        for out in &outbox {
+            let targets: &[usize] = match out.link {
+                Some(API_LINK) => &[API_LINK],
+                Some(_) => &[GCS_LINK],
+                None if wires.gcs.is_some() => &[API_LINK, GCS_LINK],
+                None => &[API_LINK],
+            };
+            for &link in targets {
+                frame_bytes.clear();
+                let seq = encoders[link].encode(out, &mut frame_bytes);
+                if link == API_LINK {
+                    last_sent = Some(seq);
+                }
+                let destination = if link == API_LINK { "agent" } else { "gcs" };
+                log.outgoing(t_ns, destination, out, &frame_bytes, seq)?;
+                let (socket, peer) = match link {
+                    API_LINK => (&wires.api, wires.agent_peer),
+                    _ => match &wires.gcs {
+                        Some((s, addr)) => (s, Some(*addr)),
+                        None => continue,
+                    },
+                };
+                if datagrams[link].len() + frame_bytes.len() > 1400 {
+                    if let Some(peer) = peer {
+                        let _ = socket.try_send_to(&datagrams[link], peer);
+                    }
+                    datagrams[link].clear();
+                }
+                datagrams[link].extend_from_slice(&frame_bytes);
+            }
+        }
+        for (link, d) in datagrams.iter().enumerate() {
+            if d.is_empty() {
+                continue;
+            }
+            match link {
+                API_LINK => {
+                    if let Some(peer) = wires.agent_peer {
+                        let _ = wires.api.try_send_to(d, peer);
                     }
                 }
-                Err(_) => break,
-            }
-        }
-        vehicle.step();
-        datagram.clear();
-        for out in vehicle.drain_outbox() {
-            let before = datagram.len();
-            last_sent = Some(encoder.encode(&out, &mut datagram));
-            if datagram.len() > 1400 {
-                if let Some(peer) = agent_peer {
-                    let _ = socket.try_send_to(&datagram[..before], peer);
+                _ => {
+                    if let Some((s, addr)) = &wires.gcs {
+                        let _ = s.try_send_to(d, *addr);
+                    }
                 }
-                datagram.drain(..before);
             }
         }
-        if let (Some(peer), false) = (agent_peer, datagram.is_empty()) {
-            let _ = socket.try_send_to(&datagram, peer);
+        if step % TRUTH_EVERY_STEPS == 0 {
+            log.truth(t_ns, &vehicle, &setup.camera)?;
+            record_lines(&mut log, &mut lines, t_ns)?;
         }
+        if step % WIND_EVERY_STEPS == 0 {
+            let w = vehicle.world.air_vel_in_ned;
+            log.rec.write(Topic::Wind, t_ns, &json!({ "time_s": t_ns as f64 * 1e-9, "air_vel_ned": [w.x, w.y, w.z] }))?;
+        }
+        if step % 1000 == 0 {
+            log.calibration(t_ns, &setup.camera)?;
+        }
+        let contact = &vehicle.world.contact;
+        while touchdowns_logged < contact.touchdowns.len() {
+            let td = contact.touchdowns[touchdowns_logged];
+            touchdowns_logged += 1;
+            log.rec.write(Topic::TruthContact, t_ns, &json!({ "kind": "touchdown", "time_s": td.time_s, "surface": td.surface, "pos_ned": td.pos_in_ned,
+                "offset_in_pad_m": td.offset_in_pad_m, "impact_speed_mps": td.impact_speed_mps, "slip_speed_mps": td.slip_speed_mps }))?;
+            log.event(t_ns, 2, &format!("touchdown on the {:?} at {:.2} s, {:.2} m/s", td.surface, td.time_s, td.impact_speed_mps))?;
+        }
+        if let (Some((t, cause)), false) = (contact.crash, crash_logged) {
+            crash_logged = true;
+            log.rec.write(Topic::TruthContact, t_ns, &json!({ "kind": "crash", "time_s": t, "cause": format!("{cause:?}") }))?;
+            log.event(t_ns, 4, &format!("crash: {cause:?} at {t:.2} s"))?;
+        }
+
         let s = &vehicle.world.vehicle.state;
         let p = &vehicle.world.platform.state;
         timeline.record(vehicle.time_us(), &Isometry3::from_parts(s.pos_in_ned.into(), s.ned_from_body), PadPose { centre_in_ned: p.pad_centre_in_ned, heading: p.heading });
@@ -181,25 +514,37 @@ pub async fn fly(setup: &FlightSetup, cancel: CancellationToken) -> Result<Fligh
             let (_, exposure) = deliveries.pop_front().expect("checked");
             let reference = blur_reference(&exposure);
             let blur = renderer.motion_blur_px(&exposure.ned_from_camera_start, &exposure.ned_from_camera_end, &reference);
+            let in_view: Vec<u32> = renderer.tags_in_view(&setup.layout, &exposure.ned_from_camera_mid, &exposure.pad_mid).into_iter().filter(|t| t.in_view).map(|t| t.id).collect();
             let frame = renderer.render(&exposure.ned_from_camera_mid, &exposure.pad_mid, blur)?;
-            let pixels = frame_bytes(frame)?;
             let header = FrameHeader {
                 sequence,
                 capture_time_us: exposure.mid_us,
-                mavlink_barrier: if agent_peer.is_some() { last_sent } else { None },
+                mavlink_barrier: if wires.agent_peer.is_some() { last_sent } else { None },
                 pixel_format: setup.render.format,
                 width: setup.camera.width,
                 height: setup.camera.height,
                 stride: setup.camera.width * setup.render.format.channels(),
                 dropped_frames: 0,
             };
+            if setup.image_every > 0 && sequence % setup.image_every as u64 == 0 {
+                let data = base64::engine::general_purpose::STANDARD.encode(jpeg(frame)?);
+                log.rec.write(Topic::CameraImage, t_ns, &json!({ "timestamp": stamp(exposure.mid_us * 1000), "frame_id": "camera", "data": data, "format": "jpeg" }))?;
+            }
+            let pixels = {
+                use opencv::prelude::*;
+                frame.data_bytes().map_err(|e| Error::Render(e.to_string()))?
+            };
             sequence += 1;
-            if frames.offer(&header, pixels)? != Offer::Queued {
+            let offered = frames.offer(&header, pixels)?;
+            let mut record = json!({ "sequence": header.sequence, "capture_time_s": exposure.mid_us as f64 * 1e-6, "delivered_time_s": t_ns as f64 * 1e-9,
+                "tags_in_view": in_view, "answered": false, "detected": false, "dropped": offered != Offer::Queued, "blur_px": [blur.x, blur.y] });
+            if offered != Offer::Queued {
                 if frames.is_gone() {
-                    // The agent has closed its side: the flight is over.
+                    // The agent has closed its side: this frame never existed for it.
+                    gone_at_end = true;
                     break 'flight;
                 }
-                tracing::warn!("lockstep: frame {} dropped (the agent's queue is full)", header.sequence);
+                log.rec.write(Topic::CameraFrames, t_ns, &record)?;
                 continue;
             }
             sent += 1;
@@ -208,83 +553,112 @@ pub async fn fly(setup: &FlightSetup, cancel: CancellationToken) -> Result<Fligh
             let mut wanted: Option<Option<u8>> = None;
             loop {
                 if let Some(w) = wanted {
-                    if w.is_none() || seq_reached(last_from_agent, w.expect("some")) {
+                    if w.is_none_or(|w| seq_reached(wires.last_from_agent, w)) {
                         break;
                     }
                 }
                 tokio::select! {
                     answer = frames.next_answer(), if wanted.is_none() => match answer {
                         Some(Ok(a)) if a.sequence == header.sequence => {
+                            record["answered"] = json!(true);
+                            record["detected"] = json!(a.detected);
                             if a.detected {
-                                detected += 1;
+                                detected_count += 1;
                             }
                             wanted = Some(a.last_mavlink_sequence);
                         }
                         Some(Ok(_)) => {}
                         Some(Err(e)) => {
-                            tracing::warn!("frame stream: {e}");
-                            break 'flight;
+                            log.event(t_ns, 4, &format!("frame stream: {e}"))?;
+                            break;
                         }
-                        None => break 'flight,
+                        None => break,
                     },
-                    r = socket.recv_from(&mut buf) => if let Ok((n, from)) = r {
-                        agent_peer = Some(from);
-                        if let Some(h) = vehicle.receive_bytes(0, &buf[..n]) {
-                            if h.system_id == AGENT_SYSTEM && h.component_id == AGENT_COMPONENT {
-                                last_from_agent = Some(h.sequence);
-                            }
-                        }
+                    r = wires.api.recv_from(&mut wires.buf) => if let Ok((n, from)) = r {
+                        wires.agent_peer = Some(from);
+                        wires.deliver(&mut vehicle, &mut log, n, false)?;
                     },
-                    status = agent.child.wait() => {
-                        exit_code = status.ok().and_then(|s| s.code());
-                        break 'flight;
-                    }
                     _ = tokio::time::sleep_until(deadline) => {
                         timeouts += 1;
-                        tracing::warn!("lockstep: frame {} not answered within {:?}", header.sequence, ANSWER_TIMEOUT);
-                        break;
+                        let detail = format!("the agent did not answer frame {} within {:?}", header.sequence, ANSWER_TIMEOUT);
+                        log.event(t_ns, 4, &detail)?;
+                        log.rec.write(Topic::CameraFrames, t_ns, &record)?;
+                        let _ = child.kill().await;
+                        ended = Some((EndCause::AgentHung, detail, None));
+                        break 'flight;
                     }
-                    _ = cancel.cancelled() => break 'flight,
+                    _ = cancel.cancelled() => {
+                        ended = Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None));
+                        log.rec.write(Topic::CameraFrames, t_ns, &record)?;
+                        break 'flight;
+                    }
+                }
+            }
+            log.rec.write(Topic::CameraFrames, t_ns, &record)?;
+            if frames.is_gone() && record["answered"] == json!(false) {
+                break 'flight;
+            }
+        }
+        if let Ok(Some(status)) = child.try_wait() {
+            let code = status.code();
+            ended = Some(agent_exit(code));
+            break;
+        }
+        if setup.realtime {
+            let ahead = Duration::from_micros(vehicle.time_us()).saturating_sub(started.elapsed());
+            if ahead > Duration::from_millis(2) {
+                tokio::time::sleep(ahead).await;
+            }
+        }
+    }
+    wires.poll(&mut vehicle, &mut log)?;
+    let t_ns = vehicle.time_us() * 1000;
+    let dropped = frames.dropped() - gone_at_end as u64;
+    frames.end(&End { reason: EndReason::Finished, message: "the run is over".into() }).await;
+    let (cause, detail, code) = match ended {
+        Some(e) => e,
+        None => {
+            // The duration is over (or the agent closed its stream): let it exit.
+            match tokio::time::timeout(Duration::from_secs(5), child.wait()).await {
+                Ok(Ok(status)) if vehicle.time_us() < end_us => agent_exit(status.code()),
+                Ok(Ok(status)) => (EndCause::DurationReached, format!("the duration of {} s was reached", setup.duration_s), status.code()),
+                _ => {
+                    let _ = child.kill().await;
+                    (EndCause::DurationReached, format!("the duration of {} s was reached; the agent was stopped", setup.duration_s), None)
                 }
             }
         }
-        if let Some(code) = agent.exited() {
-            exit_code = Some(code);
-            break;
-        }
-    }
-    // A last look at incoming messages, then the end of the stream.
-    while let Ok((n, _)) = socket.try_recv_from(&mut buf) {
-        vehicle.receive_bytes(0, &buf[..n]);
-    }
-    let dropped = frames.dropped();
-    frames.end(&End { reason: EndReason::Finished, message: "the flight is over".into() }).await;
-    if exit_code.is_none() {
-        exit_code = match tokio::time::timeout(Duration::from_secs(5), agent.child.wait()).await {
-            Ok(Ok(status)) => status.code(),
-            _ => {
-                let _ = agent.child.kill().await;
-                None
-            }
-        };
-    }
-    Ok(report(&vehicle, exit_code, sent, dropped, detected, timeouts, agent_log))
+    };
+    let (cause, detail) = if !armed_ever && cause != EndCause::Interrupted && !matches!(cause, EndCause::AgentCrashed | EndCause::AgentHung) {
+        (EndCause::NeverArmed, format!("the vehicle never armed ({detail})"))
+    } else {
+        (cause, detail)
+    };
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    record_lines(&mut log, &mut lines, t_ns)?;
+    log.event(t_ns, if cause.is_failure() { 4 } else { 2 }, &format!("the run ended: {detail}"))?;
+    let report = report(&vehicle, cause, detail, code, sent, dropped, detected_count, timeouts);
+    log.rec.write(Topic::RunEnd, t_ns, &json!({ "time_s": report.sim_time_s, "cause": report.cause, "detail": report.detail, "agent_exit_code": report.agent_exit_code,
+        "frames_sent": report.frames_sent, "frames_dropped": report.frames_dropped, "lockstep_timeouts": report.lockstep_timeouts }))?;
+    Ok(report)
 }
 
-fn seq_reached(seen: Option<u8>, wanted: u8) -> bool {
-    seen.is_some_and(|s| (s.wrapping_sub(wanted) as i8) >= 0)
+fn agent_exit(code: Option<i32>) -> (EndCause, String, Option<i32>) {
+    match code {
+        Some(0) => (EndCause::AgentFinished, "the agent finished (exit status 0)".into(), Some(0)),
+        Some(c) => (EndCause::AgentFailed, format!("the agent exited with status {c}"), Some(c)),
+        None => (EndCause::AgentCrashed, "the agent was killed by a signal".into(), None),
+    }
 }
 
-fn frame_bytes(frame: &opencv::core::Mat) -> Result<&[u8]> {
-    use opencv::prelude::*;
-    frame.data_bytes().map_err(|e| Error::Render(e.to_string()))
-}
-
-fn report(vehicle: &BuiltinVehicle, agent_exit_code: Option<i32>, sent: u64, dropped: u64, detected: u64, timeouts: u64, agent_log: PathBuf) -> FlightReport {
+#[allow(clippy::too_many_arguments)]
+fn report(vehicle: &BuiltinVehicle, cause: EndCause, detail: String, agent_exit_code: Option<i32>, sent: u64, dropped: u64, detected: u64, timeouts: u64) -> FlightReport {
     let touchdowns = vehicle.world.contact.touchdowns.clone();
     let on_pad = touchdowns.iter().find(|t| t.surface == Surface::Pad);
     FlightReport {
         sim_time_s: vehicle.time_us() as f64 * 1e-6,
+        cause,
+        detail,
         agent_exit_code,
         frames_sent: sent,
         frames_dropped: dropped,
@@ -295,6 +669,5 @@ fn report(vehicle: &BuiltinVehicle, agent_exit_code: Option<i32>, sent: u64, dro
         crash: vehicle.world.contact.crash.map(|(t, c)| format!("{c:?} at {t:.2} s")),
         final_armed: vehicle.autopilot.armed,
         touchdowns,
-        agent_log,
     }
 }

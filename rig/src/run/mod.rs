@@ -1,3 +1,138 @@
-//! Flights of the agent against the rig's world: the lockstep engine.
+//! Scenario runs: one scenario flown, recorded to one MCAP file and judged from it;
+//! suites of them, several at once.
 
 pub mod lockstep;
+
+use std::collections::BTreeMap;
+use std::ffi::OsString;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use serde_json::json;
+use tokio_util::sync::CancellationToken;
+use vision_contract::camera::CameraModel;
+use vision_contract::pad::PadLayout;
+use vision_contract::stream::PixelFormat;
+
+use crate::camera::render::RenderSettings;
+use crate::error::{Error, Result};
+use crate::eval::{evaluate, Evaluation};
+use crate::record::{stamp, Recorder, Topic};
+use crate::scenario::Scenario;
+
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub logs_dir: PathBuf,
+    pub realtime: bool,
+    pub gcs: Option<SocketAddr>,
+    /// Used when a scenario names no agent command.
+    pub default_agent: PathBuf,
+}
+
+/// A scenario file, read and checked.
+#[derive(Debug, Clone)]
+pub struct ScenarioFile {
+    pub path: PathBuf,
+    pub text: String,
+    pub scenario: Scenario,
+}
+
+impl ScenarioFile {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let scenario = Scenario::parse(&text, path)?;
+        Ok(Self { path: path.to_path_buf(), text, scenario })
+    }
+}
+
+/// The scenario files named: files as they are, folders for every `.toml` in them
+/// (sorted, recursively).
+pub fn collect(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut found = Vec::new();
+            walk(p, &mut found)?;
+            found.sort();
+            out.extend(found);
+        } else {
+            out.push(p.clone());
+        }
+    }
+    Ok(out)
+}
+
+fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let path = entry.map_err(|e| Error::io(dir, e))?.path();
+        if path.is_dir() {
+            walk(&path, out)?;
+        } else if path.extension().is_some_and(|e| e == "toml") {
+            out.push(path);
+        }
+    }
+    Ok(())
+}
+
+fn slug(name: &str) -> String {
+    name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '-' }).collect()
+}
+
+/// The MCAP path of a run: scenario, start time (UTC) and seed.
+pub fn run_file(logs_dir: &Path, scenario: &Scenario, started: std::time::SystemTime) -> PathBuf {
+    let time = humantime::format_rfc3339_seconds(started).to_string().replace(':', "");
+    logs_dir.join(format!("{}-{}-seed{}.mcap", slug(&scenario.name), time, scenario.seed))
+}
+
+/// Flies one scenario, records it and evaluates the record.
+pub async fn run_scenario(file: &ScenarioFile, options: &RunOptions, cancel: CancellationToken) -> Result<Evaluation> {
+    let s = &file.scenario;
+    let layout = PadLayout::load(&s.camera.pad)?;
+    let camera = CameraModel::load(&s.camera.model)?;
+    let agent_command: Vec<OsString> = if s.agent.command.is_empty() {
+        vec![options.default_agent.clone().into_os_string()]
+    } else {
+        s.agent.command.iter().map(OsString::from).collect()
+    };
+    let started = std::time::SystemTime::now();
+    let path = run_file(&options.logs_dir, s, started);
+    let mut metadata = BTreeMap::new();
+    metadata.insert("scenario".to_string(), s.name.clone());
+    metadata.insert("scenario_file".to_string(), file.path.display().to_string());
+    metadata.insert("seed".to_string(), s.seed.to_string());
+    metadata.insert("backend".to_string(), "builtin".to_string());
+    metadata.insert("start_time_utc".to_string(), humantime::format_rfc3339_seconds(started).to_string());
+    metadata.insert("rig_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
+    metadata.insert("agent_command".to_string(), agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" "));
+    metadata.insert("lockstep".to_string(), (!options.realtime).to_string());
+    let mut rec = Recorder::create(&path, metadata)?;
+    rec.attach("scenario.toml", "application/toml", file.text.as_bytes())?;
+    for (name, p) in [("pad.toml", Some(&s.camera.pad)), ("camera.toml", Some(&s.camera.model)), ("agent.toml", s.agent.config.as_ref())] {
+        if let Some(p) = p {
+            let data = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+            rec.attach(name, "application/toml", &data)?;
+        }
+    }
+    let setup = lockstep::FlightSetup {
+        sim: s.sim(),
+        layout,
+        layout_path: s.camera.pad.clone(),
+        camera,
+        camera_path: s.camera.model.clone(),
+        render: RenderSettings { format: PixelFormat::Mono8, lighting: s.lighting(), noise_sigma: s.camera.noise, seed: s.seed },
+        agent_command,
+        agent_config: s.agent.config.clone(),
+        duration_s: s.duration_s,
+        image_every: s.record.image_every,
+        gcs: options.gcs,
+        realtime: options.realtime,
+    };
+    if let Err(e) = lockstep::fly(&setup, &mut rec, cancel).await {
+        // The rig failed, not the agent: say so in the record and keep it readable.
+        let message = e.to_string();
+        let _ = rec.write(Topic::Events, 0, &json!({ "timestamp": stamp(0), "level": 5, "message": format!("rig error: {message}"), "name": "rig", "file": "", "line": 0 }));
+        let _ = rec.write(Topic::RunEnd, 0, &json!({ "time_s": 0.0, "cause": "rig_error", "detail": message, "agent_exit_code": null, "frames_sent": 0, "frames_dropped": 0, "lockstep_timeouts": 0 }));
+    }
+    let path = rec.finish()?;
+    evaluate(&path, Some(s))
+}

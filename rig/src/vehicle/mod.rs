@@ -22,6 +22,7 @@ pub struct BuiltinVehicle {
     pub world: World,
     pub autopilot: Autopilot,
     decoded: Vec<Decoded>,
+    ranges: Vec<std::ops::Range<usize>>,
     pub decode_stats: DecodeStats,
 }
 
@@ -39,7 +40,7 @@ impl BuiltinVehicle {
         let params = config.vehicle.param_store()?;
         let mut autopilot = Autopilot::new(&airframe, params, config.vehicle.home, links);
         autopilot.set_origin(world.vehicle.state.pos_in_ned);
-        Ok(Self { world, autopilot, decoded: Vec::new(), decode_stats: DecodeStats::default() })
+        Ok(Self { world, autopilot, decoded: Vec::new(), ranges: Vec::new(), decode_stats: DecodeStats::default() })
     }
 
     pub fn time_us(&self) -> u64 {
@@ -67,9 +68,19 @@ impl BuiltinVehicle {
     /// Feeds MAVLink bytes that arrived on `link` to the flight stack; returns the
     /// header of the last frame among them (lockstep watches the sender's sequence).
     pub fn receive_bytes(&mut self, link: LinkId, bytes: &[u8]) -> Option<mavlink::MavHeader> {
+        self.receive_bytes_seen(link, bytes, |_, _| {})
+    }
+
+    /// As `receive_bytes`, showing each decoded message and its raw frame to `seen`
+    /// (the recorder) before the flight stack handles it.
+    pub fn receive_bytes_seen(&mut self, link: LinkId, bytes: &[u8], mut seen: impl FnMut(&Decoded, &[u8])) -> Option<mavlink::MavHeader> {
         let mut last = None;
         self.decoded.clear();
-        let stats = codec::decode(bytes, &mut self.decoded);
+        self.ranges.clear();
+        let stats = codec::decode_with_ranges(bytes, &mut self.decoded, &mut self.ranges);
+        for (item, range) in self.decoded.iter().zip(&self.ranges) {
+            seen(item, &bytes[range.clone()]);
+        }
         self.decode_stats.frames += stats.frames;
         self.decode_stats.unparsed += stats.unparsed;
         for item in self.decoded.drain(..) {

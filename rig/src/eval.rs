@@ -1,0 +1,287 @@
+//! Metrics and verdicts from a run's MCAP file alone (`rig eval`): the paper's
+//! tracking efficiency, landing on the pad, touchdown error and speed, time to land,
+//! tracking error and settling, crashes; a scenario's criteria turn them into a
+//! verdict. A file cut short (a killed rig) is read up to its last complete chunk.
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::error::{Error, Result};
+use crate::scenario::{parse_comparison, Criterion, Scenario};
+
+/// A horizontal error below this counts as settled over the pad.
+const SETTLED_M: f64 = 0.25;
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Metrics {
+    pub scenario: Option<String>,
+    /// The run ended as the rig meant it to (its /run/end record is there).
+    pub completed: bool,
+    pub cause: Option<String>,
+    pub detail: Option<String>,
+    pub agent_exit_code: Option<i64>,
+    pub armed: bool,
+    pub landed_on_pad: bool,
+    pub crashed: bool,
+    pub tracking_efficiency: Option<f64>,
+    pub touchdown_error_m: Option<f64>,
+    pub touchdown_speed_mps: Option<f64>,
+    pub time_to_land_s: Option<f64>,
+    pub tracking_rmse_m: Option<f64>,
+    pub settling_time_s: Option<f64>,
+    pub frames: u64,
+    pub frames_dropped: u64,
+    pub duration_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Verdict {
+    pub passed: bool,
+    pub failures: Vec<String>,
+}
+
+/// What an MCAP holds for evaluation: the messages of interest, the scenario text.
+struct Record {
+    scenario_text: Option<String>,
+    frames: Vec<Value>,
+    truth: Vec<Value>,
+    contacts: Vec<Value>,
+    run_end: Option<Value>,
+    last_time_ns: u64,
+}
+
+fn read(path: &Path) -> Result<Record> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
+    if bytes.len() < 8 || &bytes[..8] != mcap::MAGIC {
+        return Err(bad("not an MCAP file (no magic at its start)".into()));
+    }
+    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: 0 };
+    let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
+    let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| bad(e.to_string()))?;
+    for message in stream {
+        // A file cut short ends in an incomplete record: stop there.
+        let Ok(message) = message else { break };
+        record.last_time_ns = record.last_time_ns.max(message.log_time);
+        let list = match message.channel.topic.as_str() {
+            "/camera/frames" => &mut record.frames,
+            "/truth/state" => &mut record.truth,
+            "/truth/contact" => &mut record.contacts,
+            "/run/end" => {
+                record.run_end = serde_json::from_slice(&message.data).ok();
+                continue;
+            }
+            _ => continue,
+        };
+        if let Ok(v) = serde_json::from_slice::<Value>(&message.data) {
+            list.push(v);
+        }
+    }
+    // Attachments come after the data; a linear pass over the records finds them.
+    if let Ok(reader) = mcap::read::LinearReader::new_with_options(&bytes, options) {
+        for r in reader {
+            match r {
+                Ok(mcap::records::Record::Attachment { header, data, .. }) if header.name == "scenario.toml" => {
+                    record.scenario_text = Some(String::from_utf8_lossy(&data).into_owned());
+                }
+                Ok(_) => {}
+                Err(_) => break,
+            }
+        }
+    }
+    Ok(record)
+}
+
+fn f(v: &Value, key: &str) -> Option<f64> {
+    v.get(key).and_then(Value::as_f64)
+}
+
+fn vec3(v: &Value, key: &str) -> Option<[f64; 3]> {
+    let a = v.get(key)?.as_array()?;
+    Some([a.first()?.as_f64()?, a.get(1)?.as_f64()?, a.get(2)?.as_f64()?])
+}
+
+/// Reads a run's MCAP and computes its metrics.
+pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
+    let r = read(path)?;
+    let mut m = Metrics { duration_s: r.last_time_ns as f64 * 1e-9, ..Default::default() };
+    m.frames = r.frames.len() as u64;
+    m.frames_dropped = r.frames.iter().filter(|f| f.get("dropped") == Some(&Value::Bool(true))).count() as u64;
+    if let Some(end) = &r.run_end {
+        m.completed = true;
+        m.cause = end.get("cause").and_then(Value::as_str).map(str::to_string);
+        m.detail = end.get("detail").and_then(Value::as_str).map(str::to_string);
+        m.agent_exit_code = end.get("agent_exit_code").and_then(Value::as_i64);
+    }
+    m.armed = r.truth.iter().any(|t| t.get("armed") == Some(&Value::Bool(true)));
+    m.crashed = r.contacts.iter().any(|c| c.get("kind").and_then(Value::as_str) == Some("crash"));
+
+    // The paper's tracking efficiency: from the first detection to the end, the share
+    // of frames in which the marker was detected.
+    let detected = |f: &Value| f.get("detected") == Some(&Value::Bool(true));
+    let first = r.frames.iter().position(detected);
+    if let Some(i) = first {
+        let window = &r.frames[i..];
+        m.tracking_efficiency = Some(window.iter().filter(|f| detected(f)).count() as f64 / window.len() as f64);
+    }
+    let first_detection_s = first.and_then(|i| f(&r.frames[i], "capture_time_s"));
+
+    let touchdown = r.contacts.iter().find(|c| c.get("kind").and_then(Value::as_str) == Some("touchdown") && c.get("surface").and_then(Value::as_str) == Some("pad"));
+    if let Some(t) = touchdown {
+        m.time_to_land_s = f(t, "time_s");
+        m.touchdown_speed_mps = f(t, "impact_speed_mps");
+        m.touchdown_error_m = t.get("offset_in_pad_m").and_then(Value::as_array).and_then(|a| Some((a.first()?.as_f64()?.powi(2) + a.get(1)?.as_f64()?.powi(2)).sqrt()));
+        let resting = r.truth.last().and_then(|s| s.get("feet_on_pad")).and_then(Value::as_u64).unwrap_or(0) > 0;
+        m.landed_on_pad = resting && !m.crashed;
+    }
+
+    // Horizontal tracking error from the first detection to the touchdown (or the end).
+    if let Some(start) = first_detection_s {
+        let stop = m.time_to_land_s.unwrap_or(f64::INFINITY);
+        let errors: Vec<(f64, f64)> = r
+            .truth
+            .iter()
+            .filter_map(|s| {
+                let t = f(s, "time_s")?;
+                let d = vec3(s, "drone_pos_ned")?;
+                let p = vec3(s, "platform_pos_ned")?;
+                (t >= start && t <= stop).then(|| (t, ((d[0] - p[0]).powi(2) + (d[1] - p[1]).powi(2)).sqrt()))
+            })
+            .collect();
+        if !errors.is_empty() {
+            m.tracking_rmse_m = Some((errors.iter().map(|(_, e)| e * e).sum::<f64>() / errors.len() as f64).sqrt());
+            let last_unsettled = errors.iter().rposition(|(_, e)| *e >= SETTLED_M);
+            m.settling_time_s = match last_unsettled {
+                None => Some(0.0),
+                Some(i) if i + 1 < errors.len() => Some(errors[i + 1].0 - start),
+                Some(_) => None,
+            };
+        }
+    }
+    m.scenario = r.scenario_text.as_deref().and_then(|t| toml::from_str::<toml::Value>(t).ok()).and_then(|v| v.get("name").and_then(|n| n.as_str()).map(str::to_string));
+    Ok((m, r.scenario_text))
+}
+
+fn flag(m: &Metrics, name: &str) -> Option<bool> {
+    Some(match name {
+        "landed_on_pad" => m.landed_on_pad,
+        "crashed" => m.crashed,
+        "armed" => m.armed,
+        "completed" => m.completed,
+        _ => return None,
+    })
+}
+
+fn number(m: &Metrics, name: &str) -> Option<f64> {
+    match name {
+        "tracking_efficiency" => m.tracking_efficiency,
+        "touchdown_error_m" => m.touchdown_error_m,
+        "touchdown_speed_mps" => m.touchdown_speed_mps,
+        "time_to_land_s" => m.time_to_land_s,
+        "tracking_rmse_m" => m.tracking_rmse_m,
+        "settling_time_s" => m.settling_time_s,
+        "frames_dropped" => Some(m.frames_dropped as f64),
+        _ => None,
+    }
+}
+
+/// The verdict: every criterion, a run that ended as meant, and a record that is whole.
+pub fn verdict(m: &Metrics, scenario: &Scenario) -> Verdict {
+    let mut failures = Vec::new();
+    if !m.completed {
+        failures.push("the run was cut short: its record has no /run/end".into());
+    }
+    if let Some(cause) = &m.cause {
+        if !matches!(cause.as_str(), "duration_reached" | "agent_finished") {
+            failures.push(format!("run ended: {cause}: {}", m.detail.as_deref().unwrap_or("")));
+        }
+    }
+    for (name, criterion) in &scenario.criteria {
+        match criterion {
+            Criterion::Flag(want) => match flag(m, name) {
+                Some(got) if got == *want => {}
+                Some(got) => failures.push(format!("{name} = {got}, expected {want}")),
+                None => failures.push(format!("{name}: not a flag metric")),
+            },
+            Criterion::Compare(text) => match (parse_comparison(text), number(m, name)) {
+                (Some((op, limit)), Some(v)) if op.holds(v, limit) => {}
+                (Some(_), Some(v)) => failures.push(format!("{name} = {v:.4}, expected {text}")),
+                (Some(_), None) => failures.push(format!("{name}: not measured in this run, expected {text}")),
+                (None, _) => failures.push(format!("{name}: bad criterion {text:?}")),
+            },
+        }
+    }
+    Verdict { passed: failures.is_empty(), failures }
+}
+
+/// One evaluated run.
+#[derive(Debug, Clone, Serialize)]
+pub struct Evaluation {
+    pub file: PathBuf,
+    pub scenario: String,
+    pub metrics: Metrics,
+    pub verdict: Verdict,
+}
+
+/// Evaluates a run's file with the scenario it carries (or the one given).
+pub fn evaluate(path: &Path, scenario: Option<&Scenario>) -> Result<Evaluation> {
+    let (metrics, text) = metrics(path)?;
+    let attached;
+    let scenario = match scenario {
+        Some(s) => s,
+        None => {
+            let text = text.ok_or_else(|| Error::Record { path: path.to_path_buf(), message: "no scenario.toml attachment (cut short before it was written?)".into() })?;
+            let scenario_path = path.with_extension("scenario.toml");
+            attached = Scenario::parse_unresolved(&text, &scenario_path)?;
+            &attached
+        }
+    };
+    let verdict = verdict(&metrics, scenario);
+    Ok(Evaluation { file: path.to_path_buf(), scenario: scenario.name.clone(), metrics, verdict })
+}
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+/// A JUnit XML report of evaluated runs: one test case per run.
+pub fn junit(evaluations: &[Evaluation]) -> String {
+    let failures = evaluations.iter().filter(|e| !e.verdict.passed).count();
+    let mut out = format!("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<testsuites tests=\"{}\" failures=\"{failures}\">\n<testsuite name=\"landing-rig\" tests=\"{}\" failures=\"{failures}\">\n", evaluations.len(), evaluations.len());
+    for e in evaluations {
+        out += &format!("  <testcase classname=\"rig.scenario\" name=\"{}\" time=\"{:.3}\">\n", xml_escape(&e.scenario), e.metrics.duration_s);
+        if !e.verdict.passed {
+            let message = e.verdict.failures.join("; ");
+            out += &format!("    <failure message=\"{}\">{}</failure>\n", xml_escape(&message), xml_escape(&e.verdict.failures.join("\n")));
+        }
+        out += &format!("    <system-out>{}</system-out>\n  </testcase>\n", xml_escape(&format!("{}\n{}", e.file.display(), serde_json::to_string(&e.metrics).unwrap_or_default())));
+    }
+    out += "</testsuite>\n</testsuites>\n";
+    out
+}
+
+/// The human table of evaluated runs.
+pub fn table(evaluations: &[Evaluation]) -> String {
+    let num = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.3}{unit}"));
+    let mut out = format!("{:<28} {:<6} {:>8} {:>10} {:>10} {:>9} {:>9}  {}\n", "scenario", "result", "landed", "error", "track_eff", "t_land", "rmse", "cause");
+    for e in evaluations {
+        let m = &e.metrics;
+        out += &format!(
+            "{:<28} {:<6} {:>8} {:>10} {:>10} {:>9} {:>9}  {}\n",
+            e.scenario,
+            if e.verdict.passed { "PASS" } else { "FAIL" },
+            m.landed_on_pad,
+            num(m.touchdown_error_m, " m"),
+            num(m.tracking_efficiency, ""),
+            num(m.time_to_land_s, " s"),
+            num(m.tracking_rmse_m, " m"),
+            m.cause.as_deref().unwrap_or("cut short"),
+        );
+        for f in &e.verdict.failures {
+            out += &format!("    - {f}\n");
+        }
+    }
+    out
+}

@@ -1,0 +1,104 @@
+//! The recorder: one MCAP file per run, with the topics `schemas/topics.md` lists.
+//! Chunks are zstd and closed every simulated second, so a killed run stays readable
+//! up to its last chunk.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+
+pub mod topics;
+
+pub use topics::Topic;
+
+pub struct Recorder {
+    writer: mcap::Writer<BufWriter<File>>,
+    channels: HashMap<Topic, u16>,
+    sequence: u32,
+    path: PathBuf,
+    buf: Vec<u8>,
+    last_flush_ns: u64,
+    /// Recording off: nothing is written (for the cost-of-recording benchmark).
+    enabled: bool,
+}
+
+fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> Error + '_ {
+    move |e| Error::Record { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// Nanoseconds of simulated time as Foxglove's `{sec, nsec}`.
+pub fn stamp(time_ns: u64) -> serde_json::Value {
+    serde_json::json!({ "sec": time_ns / 1_000_000_000, "nsec": time_ns % 1_000_000_000 })
+}
+
+impl Recorder {
+    pub fn create(path: &Path, metadata: BTreeMap<String, String>) -> Result<Self> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        }
+        let file = File::create(path).map_err(|e| Error::io(path, e))?;
+        let options = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(4 << 20))
+            .profile("")
+            .library(format!("landing-rig {}", env!("CARGO_PKG_VERSION")));
+        let mut writer = options.create(BufWriter::new(file)).map_err(mcap_err(path))?;
+        writer.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata }).map_err(mcap_err(path))?;
+        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, enabled: true })
+    }
+
+    /// A recorder that writes nothing (the file still holds a valid, empty MCAP).
+    pub fn disable(&mut self) {
+        self.enabled = false;
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn attach(&mut self, name: &str, media_type: &str, data: &[u8]) -> Result<()> {
+        let attachment = mcap::Attachment { log_time: 0, create_time: 0, name: name.into(), media_type: media_type.into(), data: data.into() };
+        self.writer.attach(&attachment).map_err(mcap_err(&self.path))
+    }
+
+    fn channel(&mut self, topic: Topic) -> Result<u16> {
+        if let Some(&id) = self.channels.get(&topic) {
+            return Ok(id);
+        }
+        let path = self.path.clone();
+        let schema = self.writer.add_schema(topic.schema_name(), "jsonschema", topic.schema_json().as_bytes()).map_err(mcap_err(&path))?;
+        let id = self.writer.add_channel(schema, topic.name(), "json", &BTreeMap::new()).map_err(mcap_err(&path))?;
+        self.channels.insert(topic, id);
+        Ok(id)
+    }
+
+    /// Writes one message at `time_ns` of simulated time.
+    pub fn write(&mut self, topic: Topic, time_ns: u64, message: &impl Serialize) -> Result<()> {
+        if !self.enabled {
+            return Ok(());
+        }
+        let channel_id = self.channel(topic)?;
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, message).map_err(|e| Error::Record { path: self.path.clone(), message: e.to_string() })?;
+        self.sequence += 1;
+        let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: time_ns, publish_time: time_ns };
+        let path = self.path.clone();
+        self.writer.write_to_known_channel(&header, &self.buf).map_err(mcap_err(&path))?;
+        if time_ns >= self.last_flush_ns + 1_000_000_000 {
+            self.last_flush_ns = time_ns;
+            self.writer.flush().map_err(mcap_err(&path))?;
+        }
+        Ok(())
+    }
+
+    /// Writes the summary and indexes and closes the file.
+    pub fn finish(mut self) -> Result<PathBuf> {
+        let path = self.path.clone();
+        self.writer.finish().map_err(mcap_err(&path))?;
+        Ok(path)
+    }
+}

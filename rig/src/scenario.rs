@@ -1,0 +1,297 @@
+//! Scenario files: what to fly, against what, and what counts as a pass. Errors name
+//! the file, the line and the field.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::render::{Lighting, LightingPreset};
+use crate::config::{SimConfig, VehicleConfig};
+use crate::error::{Error, Result};
+use crate::world::platform::PlatformConfig;
+use crate::world::wind::WindConfig;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    #[serde(default)]
+    pub tags: Vec<String>,
+    #[serde(default)]
+    pub description: String,
+    /// Simulated seconds at most.
+    pub duration_s: f64,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub backend: Backend,
+    #[serde(default)]
+    pub vehicle: VehicleConfig,
+    #[serde(default)]
+    pub wind: WindConfig,
+    #[serde(default)]
+    pub platform: PlatformConfig,
+    pub camera: CameraSection,
+    #[serde(default)]
+    pub agent: AgentSection,
+    #[serde(default)]
+    pub record: RecordSection,
+    /// Criteria by metric name: `true`/`false`, or a comparison such as "< 0.15".
+    #[serde(default)]
+    pub criteria: BTreeMap<String, Criterion>,
+}
+
+/// Which flight controller the agent flies.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum Backend {
+    /// The rig's own PX4-compatible vehicle.
+    #[default]
+    Builtin,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(untagged)]
+pub enum LightingChoice {
+    Preset(LightingPreset),
+    Custom(Lighting),
+}
+
+impl Default for LightingChoice {
+    fn default() -> Self {
+        LightingChoice::Preset(LightingPreset::Sunny)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSection {
+    /// Camera model file, relative to the scenario.
+    pub model: PathBuf,
+    /// Pad layout file, relative to the scenario.
+    pub pad: PathBuf,
+    #[serde(default)]
+    pub lighting: LightingChoice,
+    /// Sensor noise, grey levels.
+    #[serde(default)]
+    pub noise: f64,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AgentSection {
+    /// The agent's program and leading arguments; default: the `agent` beside `rig`.
+    #[serde(default)]
+    pub command: Vec<String>,
+    /// The agent's configuration file, relative to the scenario.
+    pub config: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RecordSection {
+    /// Every Nth camera frame is recorded as a JPEG (0: none).
+    #[serde(default = "default_image_every")]
+    pub image_every: u32,
+}
+
+fn default_image_every() -> u32 {
+    10
+}
+
+impl Default for RecordSection {
+    fn default() -> Self {
+        Self { image_every: default_image_every() }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(untagged)]
+pub enum Criterion {
+    Flag(bool),
+    /// "< 0.15", ">= 0.9", "== 0" ...
+    Compare(String),
+}
+
+/// The metrics a criterion may name, and whether each is a flag.
+pub const METRICS: &[(&str, bool)] = &[
+    ("landed_on_pad", true),
+    ("crashed", true),
+    ("armed", true),
+    ("completed", true),
+    ("tracking_efficiency", false),
+    ("touchdown_error_m", false),
+    ("touchdown_speed_mps", false),
+    ("time_to_land_s", false),
+    ("tracking_rmse_m", false),
+    ("settling_time_s", false),
+    ("frames_dropped", false),
+];
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Op {
+    Lt,
+    Le,
+    Gt,
+    Ge,
+    Eq,
+    Ne,
+}
+
+impl Op {
+    pub fn holds(self, a: f64, b: f64) -> bool {
+        match self {
+            Op::Lt => a < b,
+            Op::Le => a <= b,
+            Op::Gt => a > b,
+            Op::Ge => a >= b,
+            Op::Eq => a == b,
+            Op::Ne => a != b,
+        }
+    }
+}
+
+/// Parses "< 0.15" into an operator and a number.
+pub fn parse_comparison(text: &str) -> Option<(Op, f64)> {
+    let t = text.trim();
+    let (op, rest) = [("<=", Op::Le), (">=", Op::Ge), ("==", Op::Eq), ("!=", Op::Ne), ("<", Op::Lt), (">", Op::Gt)]
+        .iter()
+        .find_map(|(s, op)| t.strip_prefix(s).map(|r| (*op, r)))?;
+    let v: f64 = rest.trim().parse().ok()?;
+    v.is_finite().then_some((op, v))
+}
+
+/// Where a field of a TOML document starts: the line of `key` inside `[table]`.
+fn line_of(text: &str, table: &str, key: &str) -> Option<usize> {
+    let mut in_table = table.is_empty();
+    for (i, line) in text.lines().enumerate() {
+        let l = line.trim();
+        if l.starts_with('[') {
+            in_table = l.trim_matches(|c| c == '[' || c == ']').trim() == table;
+            continue;
+        }
+        if in_table && (l.starts_with(&format!("{key} ")) || l.starts_with(&format!("{key}="))) {
+            return Some(i + 1);
+        }
+    }
+    None
+}
+
+impl Scenario {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::parse(&text, path)
+    }
+
+    /// A scenario as a run's record carries it: its paths are not looked up again.
+    pub fn parse_unresolved(text: &str, path: &Path) -> Result<Self> {
+        toml::from_str(text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })
+    }
+
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        let mut s: Scenario = toml::from_str(text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        let resolve = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        resolve(&mut s.camera.model);
+        resolve(&mut s.camera.pad);
+        if let Some(c) = &mut s.agent.config {
+            resolve(c);
+        }
+        if let Some(c) = &mut s.wind.csv {
+            resolve(c);
+        }
+        s.validate(text, path)?;
+        Ok(s)
+    }
+
+    fn validate(&self, text: &str, file: &Path) -> Result<()> {
+        let at = |table: &str, key: &str| {
+            let field = if table.is_empty() { key.to_string() } else { format!("{table}.{key}") };
+            match line_of(text, table, key) {
+                Some(line) => format!("{field} (line {line})"),
+                None => field,
+            }
+        };
+        let bad = |table: &str, key: &str, expected: &str| Err(Error::invalid(file, at(table, key), expected));
+        if self.name.trim().is_empty() {
+            return bad("", "name", "a name");
+        }
+        if !(self.duration_s.is_finite() && self.duration_s > 0.0 && self.duration_s <= 3600.0) {
+            return bad("", "duration_s", "a duration from 0 to 3600 s");
+        }
+        if !(self.camera.noise.is_finite() && (0.0..=100.0).contains(&self.camera.noise)) {
+            return bad("camera", "noise", "0 to 100 grey levels");
+        }
+        if let LightingChoice::Custom(l) = &self.camera.lighting {
+            if ![l.gain, l.contrast, l.gamma].iter().all(|v| v.is_finite() && *v > 0.0 && *v < 10.0) {
+                return bad("camera", "lighting", "a preset (sunny, overcast, dusk) or gain, contrast and gamma above 0");
+            }
+        }
+        for (name, criterion) in &self.criteria {
+            let Some(&(_, is_flag)) = METRICS.iter().find(|(m, _)| m == name) else {
+                let known: Vec<&str> = METRICS.iter().map(|(m, _)| *m).collect();
+                return bad("criteria", name, &format!("one of the metrics {}", known.join(", ")));
+            };
+            match (criterion, is_flag) {
+                (Criterion::Flag(_), true) => {}
+                (Criterion::Flag(_), false) => return bad("criteria", name, "a comparison such as \"< 0.15\" (this metric is a number)"),
+                (Criterion::Compare(_), true) => return bad("criteria", name, "true or false (this metric is a flag)"),
+                (Criterion::Compare(c), false) => {
+                    if parse_comparison(c).is_none() {
+                        return bad("criteria", name, "a comparison: <, <=, >, >=, == or != and a number, such as \"< 0.15\"");
+                    }
+                }
+            }
+        }
+        // The world's own rules, with this file's name.
+        self.sim().validate(file)?;
+        Ok(())
+    }
+
+    pub fn sim(&self) -> SimConfig {
+        SimConfig { seed: self.seed, vehicle: self.vehicle.clone(), wind: self.wind.clone(), platform: self.platform.clone() }
+    }
+
+    pub fn lighting(&self) -> Lighting {
+        match &self.camera.lighting {
+            LightingChoice::Preset(p) => p.lighting(),
+            LightingChoice::Custom(l) => *l,
+        }
+    }
+}
+
+pub fn schema() -> serde_json::Value {
+    serde_json::to_value(schemars::schema_for!(Scenario)).unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = "name = \"t\"\nduration_s = 10\n\n[camera]\nmodel = \"c.toml\"\npad = \"p.toml\"\n\n[criteria]\nlanded_on_pad = true\ntouchdown_error_m = \"< 0.15\"\n";
+
+    #[test]
+    fn parses_and_resolves_paths() {
+        let s = Scenario::parse(GOOD, Path::new("/x/s.toml")).unwrap();
+        assert_eq!(s.camera.model, PathBuf::from("/x/c.toml"));
+        assert_eq!(parse_comparison(">= 0.9"), Some((Op::Ge, 0.9)));
+    }
+
+    #[test]
+    fn errors_name_file_line_and_field() {
+        let f = Path::new("scen.toml");
+        let err = Scenario::parse(&GOOD.replace("\"< 0.15\"", "\"about 0.15\""), f).unwrap_err().to_string();
+        assert!(err.contains("scen.toml") && err.contains("criteria.touchdown_error_m (line 10)"), "{err}");
+        let err = Scenario::parse(&GOOD.replace("landed_on_pad", "landed"), f).unwrap_err().to_string();
+        assert!(err.contains("criteria.landed (line 9)") && err.contains("one of the metrics"), "{err}");
+        let err = Scenario::parse(&GOOD.replace("duration_s = 10", "duration_s = -1"), f).unwrap_err().to_string();
+        assert!(err.contains("duration_s (line 2)"), "{err}");
+        let err = Scenario::parse(&GOOD.replace("pad = ", "pads = "), f).unwrap_err().to_string();
+        assert!(err.contains("scen.toml") && err.contains("line 6") && err.contains("pads"), "{err}");
+    }
+}
