@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The rig's main job. Until scenario runs land (`rig run`), that is the built-in vehicle
-# served as PX4 SITL serves itself: fly it with QGroundControl (UDP 14550), MAVSDK or
-# pymavlink (UDP 14540). Extra arguments go to `rig vehicle`.
+# The rig's main job: the default scenario (a landing on a pad moving at 0.5 m/s)
+# with the built-in vehicle and the agent, recorded to logs/*.mcap, judged, with the
+# verdict printed and in the exit status. Extra arguments go to `rig run`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
-exec target/release/rig vehicle "$@"
+exec target/release/rig run fixtures/scenarios/default.toml "$@"

@@ -20,24 +20,30 @@ PAD = ROOT / "fixtures/pads/paper-pad.toml"
 CAMERA = ROOT / "fixtures/cameras/logitech-640x480.toml"
 
 
-def fly(tmp_path, world, duration=60, *extra):
+def run(tmp_path, scenario, *extra):
+    logs = tmp_path / "logs"
     r = subprocess.run(
-        [str(RIG), "fly", "--world", str(ROOT / "fixtures/worlds" / world), "--pad", str(PAD), "--camera", str(CAMERA),
-         "--agent", str(AGENT), "--duration", str(duration), "--out-dir", str(tmp_path / "fly"), *extra],
+        [str(RIG), "run", str(ROOT / "fixtures/scenarios" / scenario), "--logs", str(logs), "--json", *extra],
         capture_output=True, text=True, timeout=600,
     )
-    log = (tmp_path / "fly" / "agent.log").read_text() if (tmp_path / "fly" / "agent.log").exists() else ""
-    assert r.stdout.strip(), f"rig fly printed nothing\n{r.stderr[-3000:]}\n{log[-3000:]}"
-    return r, json.loads(r.stdout), log
+    assert r.stdout.strip(), f"rig run printed nothing\n{r.stderr[-3000:]}"
+    evaluation = json.loads(r.stdout)[0]
+    return r, evaluation, evaluation["metrics"], agent_log(evaluation["file"])
+
+
+def agent_log(mcap_file):
+    from mcap.reader import make_reader
+
+    with open(mcap_file, "rb") as f:
+        return "\n".join(json.loads(m.data)["message"] for _, _, m in make_reader(f).iter_messages(topics=["/agent/log"]))
 
 
 def test_lands_on_a_still_pad_within_10_cm(tmp_path):
-    r, report, log = fly(tmp_path, "still-pad.toml")
-    assert r.returncode == 0 and report["agent_exit_code"] == 0, log[-3000:]
-    assert report["landed_on_pad"], report
-    assert report["touchdown_error_m"] < 0.10, report
-    assert report["crash"] is None and not report["final_armed"]
-    assert report["lockstep_timeouts"] == 0
+    r, evaluation, m, log = run(tmp_path, "still-pad.toml")
+    assert r.returncode == 0 and evaluation["verdict"]["passed"], (evaluation, log[-3000:])
+    assert m["cause"] == "agent_finished" and m["agent_exit_code"] == 0
+    assert m["landed_on_pad"] and m["touchdown_error_m"] < 0.10
+    assert not m["crashed"]
     # The paper's flowchart, in order.
     stages = [line.split("agent: ")[1] for line in log.splitlines() if " -> " in line and "agent: " in line]
     order = ["CLIMB -> ", "-> APPROACH", "APPROACH -> DESCEND", "-> TOUCHDOWN", "TOUCHDOWN -> LANDED"]
@@ -46,19 +52,15 @@ def test_lands_on_a_still_pad_within_10_cm(tmp_path):
 
 
 def test_lands_on_a_pad_moving_at_half_a_metre_per_second(tmp_path):
-    r, report, log = fly(tmp_path, "pad-moving-0.5.toml", 90)
-    assert report["agent_exit_code"] == 0, log[-3000:]
-    assert report["landed_on_pad"], report
-    assert report["touchdown_error_m"] < 0.2, report
-    touchdown = report["touchdowns"][0]
-    assert touchdown["surface"] == "pad" and touchdown["pos_in_ned"][0] > 1.0, "landed before the pad had moved"
+    r, evaluation, m, log = run(tmp_path, "default.toml")
+    assert evaluation["verdict"]["passed"], (evaluation, log[-3000:])
+    assert m["landed_on_pad"] and m["touchdown_error_m"] < 0.15
 
 
 def test_same_seed_same_flight(tmp_path):
-    a = fly(tmp_path / "a", "still-pad.toml")[1]
-    b = fly(tmp_path / "b", "still-pad.toml")[1]
-    for key in ("sim_time_s", "frames_sent", "frames_detected", "touchdowns", "touchdown_error_m"):
-        assert a[key] == b[key], key
+    a = run(tmp_path / "a", "still-pad.toml")[2]
+    b = run(tmp_path / "b", "still-pad.toml")[2]
+    assert a == b
 
 
 def agent(tmp_path, mavlink, camera, **mission):

@@ -309,8 +309,18 @@ impl Wires {
 }
 
 /// Flies the agent until it exits, hangs, the duration is over or `cancel` fires,
-/// recording everything; the MCAP is finished by the caller.
+/// recording everything, the run's end last; the MCAP is finished by the caller.
 pub async fn fly(setup: &FlightSetup, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+    let report = fly_recorded(setup, rec, cancel).await?;
+    let t_ns = (report.sim_time_s * 1e9) as u64;
+    let mut log = Log { rec };
+    log.event(t_ns, if report.cause.is_failure() { 4 } else { 2 }, &format!("the run ended: {}", report.detail))?;
+    log.rec.write(Topic::RunEnd, t_ns, &json!({ "time_s": report.sim_time_s, "cause": report.cause, "detail": report.detail, "agent_exit_code": report.agent_exit_code,
+        "frames_sent": report.frames_sent, "frames_dropped": report.frames_dropped, "lockstep_timeouts": report.lockstep_timeouts }))?;
+    Ok(report)
+}
+
+async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
     let mut log = Log { rec };
     let links: &[LinkProfile] = if setup.gcs.is_some() { &[LinkProfile::Onboard, LinkProfile::Normal] } else { &[LinkProfile::Onboard] };
     let mut vehicle = BuiltinVehicle::new(&setup.sim, links)?;
@@ -636,11 +646,7 @@ pub async fn fly(setup: &FlightSetup, rec: &mut Recorder, cancel: CancellationTo
     };
     tokio::time::sleep(Duration::from_millis(20)).await;
     record_lines(&mut log, &mut lines, t_ns)?;
-    log.event(t_ns, if cause.is_failure() { 4 } else { 2 }, &format!("the run ended: {detail}"))?;
-    let report = report(&vehicle, cause, detail, code, sent, dropped, detected_count, timeouts);
-    log.rec.write(Topic::RunEnd, t_ns, &json!({ "time_s": report.sim_time_s, "cause": report.cause, "detail": report.detail, "agent_exit_code": report.agent_exit_code,
-        "frames_sent": report.frames_sent, "frames_dropped": report.frames_dropped, "lockstep_timeouts": report.lockstep_timeouts }))?;
-    Ok(report)
+    Ok(report(&vehicle, cause, detail, code, sent, dropped, detected_count, timeouts))
 }
 
 fn agent_exit(code: Option<i32>) -> (EndCause, String, Option<i32>) {
