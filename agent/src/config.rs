@@ -99,6 +99,18 @@ pub struct PidConfig {
     /// Beyond the paper (its future work): feed the platform's estimated velocity
     /// forward. Off, the agent is the paper's pure PID.
     pub platform_velocity_feedforward: bool,
+    /// What the PID's output is: `increment`, the paper's reading ("the position error
+    /// and the velocity effort are linearly correlated ... when right above the marker
+    /// the drone moves at the speed of the target": the setpoint is the current
+    /// velocity plus the effort), or `absolute` (the effort is the setpoint).
+    pub output: PidOutput,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum PidOutput {
+    Increment,
+    Absolute,
 }
 
 impl Default for PidConfig {
@@ -111,6 +123,7 @@ impl Default for PidConfig {
             derivative_cutoff_hz: 5.0,
             max_speed_mps: 5.0,
             platform_velocity_feedforward: true,
+            output: PidOutput::Absolute,
         }
     }
 }

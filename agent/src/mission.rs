@@ -14,6 +14,9 @@ use crate::pid::{Pid, PidGains};
 /// A missed detection shorter than this is not a loss: one noisy frame does not reset
 /// the paper's 2-second counters.
 const LOSS_GRACE_US: u64 = 250_000;
+/// Touchdown, as the agent feels it: still descending by command, no longer sinking.
+const TOUCHDOWN_SINK_MPS: f64 = 0.15;
+const TOUCHDOWN_HOLD_US: u64 = 300_000;
 /// Commands are repeated this often until the vehicle reports them done.
 const COMMAND_RETRY_US: u64 = 1_000_000;
 
@@ -103,6 +106,9 @@ pub enum Action {
     VelocityBody { forward: f64, right: f64, down: f64 },
     Arm,
     Disarm,
+    /// Disarm even though the autopilot does not think it has landed (PX4's forced
+    /// disarm): the agent felt the touchdown itself.
+    ForceDisarm,
     SetOffboard,
     Land,
     /// LANDING_TARGET in MAV_FRAME_LOCAL_NED (the vehicle's local frame).
@@ -143,6 +149,10 @@ pub struct Mission {
     last_command_us: Option<u64>,
     last_time_us: Option<u64>,
     last_horizontal: Vector2<f64>,
+    /// Where the vehicle holds while it climbs and searches (local NED).
+    hold_xy: Option<Vector2<f64>>,
+    /// Since when the vehicle has stopped sinking in the final descent.
+    stalled_since_us: Option<u64>,
     pid: [Pid; 2],
     filter: PadFilter,
     outcome: Option<Outcome>,
@@ -160,6 +170,8 @@ impl Mission {
             last_command_us: None,
             last_time_us: None,
             last_horizontal: Vector2::zeros(),
+            hold_xy: None,
+            stalled_since_us: None,
             pid: [Pid::default(), Pid::default()],
             filter: PadFilter::new(config.estimator.platform_accel_noise, config.estimator.position_noise_m),
             outcome: None,
@@ -235,6 +247,18 @@ impl Mission {
         }
     }
 
+    /// Velocity back to the hold point (wind would push a zero-velocity hover away),
+    /// in the heading frame.
+    fn hold(&mut self, input: &FrameInput) -> Vector2<f64> {
+        let Some(v) = input.vehicle else { return Vector2::zeros() };
+        let hold = *self.hold_xy.get_or_insert(v.pos_in_ned.xy());
+        let to_hold = (hold - v.pos_in_ned.xy()) * 0.5;
+        let yaw = v.ned_from_body.euler_angles().2;
+        let h = (UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw) * Vector3::new(to_hold.x, to_hold.y, 0.0)).xy();
+        let limit = 2.0;
+        if h.norm() > limit { h * (limit / h.norm()) } else { h }
+    }
+
     /// The paper's PID on the horizontal error, plus (beyond the paper) the platform's
     /// estimated velocity, both in the heading frame.
     fn track(&mut self, input: &FrameInput, dt: f64) -> Vector2<f64> {
@@ -250,6 +274,13 @@ impl Mission {
         let Some(pad) = input.pad else { return self.last_horizontal };
         let e = pad.pos_in_heading;
         let mut v = Vector2::new(self.pid[0].update(&gains, e.x, dt), self.pid[1].update(&gains, e.y, dt));
+        if p.output == crate::config::PidOutput::Increment {
+            // The paper: the effort changes the velocity the vehicle has now.
+            if let Some(vehicle) = input.vehicle {
+                let yaw = vehicle.ned_from_body.euler_angles().2;
+                v += (UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw) * vehicle.vel_in_ned).xy();
+            }
+        }
         if p.platform_velocity_feedforward {
             if let (Some((_, vel_ned)), Some(vehicle)) = (self.filter.estimate(input.time_us), input.vehicle) {
                 let yaw = vehicle.ned_from_body.euler_angles().2;
@@ -345,6 +376,7 @@ impl Mission {
                 }
             }
             Stage::Climb => {
+                horizontal = self.hold(input);
                 down = self.vertical(height, cruise_height);
                 if height.is_some_and(|h| (h - cruise_height).abs() < m.height_tolerance_m) {
                     let next = if seen_recently { Stage::Follow } else { Stage::Search };
@@ -352,6 +384,7 @@ impl Mission {
                 }
             }
             Stage::Search => {
+                horizontal = self.hold(input);
                 down = self.vertical(height, cruise_height);
                 if seen_recently {
                     self.enter(Stage::Follow, now, &mut out);
@@ -393,9 +426,20 @@ impl Mission {
                     }
                     Stage::Commit => {
                         down = m.descend_speed_mps;
+                        // The autopilot's land detector, or the agent's own sense: on a
+                        // platform faster than PX4's LNDMC_XY_VEL_MAX the detector never
+                        // fires, and every second on the deck is a second to slide off.
+                        let sinking = input.vehicle.map_or(true, |v| v.vel_in_ned.z > TOUCHDOWN_SINK_MPS);
+                        if sinking {
+                            self.stalled_since_us = None;
+                        }
+                        let stalled = !sinking && now.saturating_sub(*self.stalled_since_us.get_or_insert(now)) >= TOUCHDOWN_HOLD_US;
                         if input.status.on_ground {
                             self.enter(Stage::Touchdown, now, &mut out);
                             out.push(Action::Disarm);
+                        } else if stalled {
+                            self.enter(Stage::Touchdown, now, &mut out);
+                            out.push(Action::ForceDisarm);
                         }
                     }
                     _ => {
@@ -428,7 +472,7 @@ impl Mission {
                     self.outcome = Some(Outcome::Landed);
                     stream = false;
                 } else if self.command_due(now) {
-                    out.push(Action::Disarm);
+                    out.push(Action::ForceDisarm);
                 }
             }
             Stage::Landed | Stage::SafeEnd => stream = false,
@@ -497,7 +541,7 @@ mod tests {
                 match a {
                     Action::Arm => self.status.armed = true,
                     Action::SetOffboard => self.status.offboard = true,
-                    Action::Disarm => self.status.armed = false,
+                    Action::Disarm | Action::ForceDisarm => self.status.armed = false,
                     Action::VelocityBody { down, .. } => self.height = (self.height - down * FRAME_US as f64 * 1e-6).max(0.0),
                     _ => {}
                 }
@@ -541,7 +585,7 @@ mod tests {
         assert!((sim.height - 2.0).abs() < 0.35);
         sim.run_until(Stage::Landed, true, 20.0);
         assert_eq!(sim.mission.outcome(), Some(Outcome::Landed));
-        assert!(sim.log.contains(&Action::Disarm));
+        assert!(sim.log.contains(&Action::Disarm) || sim.log.contains(&Action::ForceDisarm));
         assert!(!sim.status.armed);
     }
 

@@ -279,6 +279,8 @@ fn to_mavlink(action: &Action, time_us: u64) -> Option<MavMessage> {
         }
         Action::Arm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
         Action::Disarm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0; 7]),
+        // 21196: PX4's magic number that forces it.
+        Action::ForceDisarm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0, 21196.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
         Action::SetOffboard => command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
         Action::Land => command(MavCmd::MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN]),
         Action::LandingTarget { pos_in_ned, angle_x, angle_y, distance } => {

@@ -43,3 +43,14 @@ fn fixtures_load() {
         rig::config::SimConfig::load(&entry.unwrap().path()).unwrap();
     }
 }
+
+#[test]
+fn scenario_schema_is_current_and_every_scenario_fixture_loads() {
+    check("scenario.schema.json", rig::scenario::schema());
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures/scenarios");
+    let files = rig::run::collect(&[root]).unwrap();
+    assert!(files.len() >= 6, "{files:?}");
+    for f in files {
+        rig::run::ScenarioFile::load(&f).unwrap_or_else(|e| panic!("{e}"));
+    }
+}
