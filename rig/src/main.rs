@@ -349,6 +349,16 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let fps = runtime.block_on(rig::bench::stream_frames(2000))?;
     println!("{}", rig::bench::Figure { name: "frame_stream_640x480_mono8_fps", value: fps, unit: "frames/s" });
+    let logs = std::env::temp_dir().join(format!("rig-bench-{}", std::process::id()));
+    let scenario = root.join("scenarios/default.toml");
+    let agent = default_agent();
+    let (recorded, whole) = runtime.block_on(rig::bench::scenario_speed(&scenario, &agent, &logs, true))?;
+    let (bare, _) = runtime.block_on(rig::bench::scenario_speed(&scenario, &agent, &logs, false))?;
+    let _ = std::fs::remove_dir_all(&logs);
+    println!("{}", rig::bench::Figure { name: "default_scenario_flight_realtime_factor", value: recorded, unit: "x" });
+    println!("{}", rig::bench::Figure { name: "default_scenario_run_realtime_factor", value: whole, unit: "x" });
+    println!("{}", rig::bench::Figure { name: "default_scenario_flight_realtime_factor_unrecorded", value: bare, unit: "x" });
+    println!("{}", rig::bench::Figure { name: "recording_cost", value: (1.0 - recorded / bare) * 100.0, unit: "%" });
     Ok(ExitCode::SUCCESS)
 }
 

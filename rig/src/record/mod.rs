@@ -78,7 +78,8 @@ impl Recorder {
 
     /// Writes one message at `time_ns` of simulated time.
     pub fn write(&mut self, topic: Topic, time_ns: u64, message: &impl Serialize) -> Result<()> {
-        if !self.enabled {
+        // Disabled, only the run's end is kept (so that the run can still be judged).
+        if !self.enabled && topic != Topic::RunEnd {
             return Ok(());
         }
         let channel_id = self.channel(topic)?;

@@ -109,6 +109,9 @@ pub struct FlightReport {
     pub touchdown_error_m: Option<f64>,
     pub crash: Option<String>,
     pub final_armed: bool,
+    /// Wall-clock seconds of the flight proper, from the agent's connection to the end
+    /// (for the speed figure; not part of any metric).
+    pub flight_wall_s: f64,
 }
 
 fn addr_err(e: std::io::Error) -> Error {
@@ -316,7 +319,8 @@ pub async fn fly(setup: &FlightSetup, rec: &mut Recorder, cancel: CancellationTo
     let mut log = Log { rec };
     log.event(t_ns, if report.cause.is_failure() { 4 } else { 2 }, &format!("the run ended: {}", report.detail))?;
     log.rec.write(Topic::RunEnd, t_ns, &json!({ "time_s": report.sim_time_s, "cause": report.cause, "detail": report.detail, "agent_exit_code": report.agent_exit_code,
-        "frames_sent": report.frames_sent, "frames_dropped": report.frames_dropped, "lockstep_timeouts": report.lockstep_timeouts }))?;
+        "frames_sent": report.frames_sent, "frames_dropped": report.frames_dropped, "lockstep_timeouts": report.lockstep_timeouts,
+        "flight_wall_s": report.flight_wall_s }))?;
     Ok(report)
 }
 
@@ -644,9 +648,12 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
     } else {
         (cause, detail)
     };
+    let flight_wall_s = started.elapsed().as_secs_f64();
     tokio::time::sleep(Duration::from_millis(20)).await;
     record_lines(&mut log, &mut lines, t_ns)?;
-    Ok(report(&vehicle, cause, detail, code, sent, dropped, detected_count, timeouts))
+    let mut report = report(&vehicle, cause, detail, code, sent, dropped, detected_count, timeouts);
+    report.flight_wall_s = flight_wall_s;
+    Ok(report)
 }
 
 fn agent_exit(code: Option<i32>) -> (EndCause, String, Option<i32>) {
@@ -675,5 +682,6 @@ fn report(vehicle: &BuiltinVehicle, cause: EndCause, detail: String, agent_exit_
         crash: vehicle.world.contact.crash.map(|(t, c)| format!("{c:?} at {t:.2} s")),
         final_armed: vehicle.autopilot.armed,
         touchdowns,
+        flight_wall_s: 0.0,
     }
 }

@@ -86,6 +86,12 @@ pub fn run_file(logs_dir: &Path, scenario: &Scenario, started: std::time::System
 
 /// Flies one scenario, records it and evaluates the record.
 pub async fn run_scenario(file: &ScenarioFile, options: &RunOptions, cancel: CancellationToken) -> Result<Evaluation> {
+    run_scenario_with(file, options, cancel, true).await
+}
+
+/// As `run_scenario`; with `record` false only the end of the run is written (the
+/// benchmark of what recording costs).
+pub async fn run_scenario_with(file: &ScenarioFile, options: &RunOptions, cancel: CancellationToken, record: bool) -> Result<Evaluation> {
     let s = &file.scenario;
     let layout = PadLayout::load(&s.camera.pad)?;
     let camera = CameraModel::load(&s.camera.model)?;
@@ -113,6 +119,9 @@ pub async fn run_scenario(file: &ScenarioFile, options: &RunOptions, cancel: Can
             rec.attach(name, "application/toml", &data)?;
         }
     }
+    if !record {
+        rec.disable();
+    }
     let setup = lockstep::FlightSetup {
         sim: s.sim(),
         layout,
@@ -127,7 +136,11 @@ pub async fn run_scenario(file: &ScenarioFile, options: &RunOptions, cancel: Can
         gcs: options.gcs,
         realtime: options.realtime,
     };
-    if let Err(e) = lockstep::fly(&setup, &mut rec, cancel).await {
+    let flown = lockstep::fly(&setup, &mut rec, cancel).await;
+    if let Ok(report) = &flown {
+        tracing::info!("{}: {:.1} s simulated in {:.2} s of flight", s.name, report.sim_time_s, report.flight_wall_s);
+    }
+    if let Err(e) = flown {
         // The rig failed, not the agent: say so in the record and keep it readable.
         let message = e.to_string();
         let _ = rec.write(Topic::Events, 0, &json!({ "timestamp": stamp(0), "level": 5, "message": format!("rig error: {message}"), "name": "rig", "file": "", "line": 0 }));
@@ -135,4 +148,19 @@ pub async fn run_scenario(file: &ScenarioFile, options: &RunOptions, cancel: Can
     }
     let path = rec.finish()?;
     evaluate(&path, Some(s))
+}
+
+/// Flies a scenario and returns its simulated and flight wall-clock seconds, recorded
+/// or not (the benchmark).
+pub async fn flight_speed(file: &ScenarioFile, options: &RunOptions, record: bool) -> Result<(f64, f64)> {
+    let evaluation = run_scenario_with(file, options, CancellationToken::new(), record).await?;
+    let bytes = std::fs::read(&evaluation.file).map_err(|e| Error::io(&evaluation.file, e))?;
+    let wall = mcap::MessageStream::new(&bytes)
+        .map_err(|e| Error::Record { path: evaluation.file.clone(), message: e.to_string() })?
+        .filter_map(|m| m.ok())
+        .filter(|m| m.channel.topic == Topic::RunEnd.name())
+        .filter_map(|m| serde_json::from_slice::<serde_json::Value>(&m.data).ok())
+        .find_map(|v| v.get("flight_wall_s").and_then(serde_json::Value::as_f64))
+        .unwrap_or(f64::NAN);
+    Ok((evaluation.metrics.duration_s, wall))
 }
