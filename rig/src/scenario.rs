@@ -86,6 +86,19 @@ pub struct AgentSection {
     pub command: Vec<String>,
     /// The agent's configuration file, relative to the scenario.
     pub config: Option<PathBuf>,
+    /// When the agent's reaction to a frame takes effect: `next_frame` (a processing
+    /// latency of one frame period, and the rig renders while the agent works) or
+    /// `immediate` (at the frame's own delivery time).
+    #[serde(default)]
+    pub reaction: Reaction,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Reaction {
+    #[default]
+    NextFrame,
+    Immediate,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]

@@ -66,6 +66,10 @@ pub struct FlightSetup {
     pub gcs: Option<SocketAddr>,
     /// Pace the world by the wall clock (still in lockstep).
     pub realtime: bool,
+    /// The agent's reaction to a frame lands when the next frame goes out (a
+    /// processing latency of one frame period), so the rig renders the next frame
+    /// while the agent works; off, the world waits for every answer at once.
+    pub pipelined: bool,
 }
 
 /// How a flight ended.
@@ -430,6 +434,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
     let started = Instant::now();
     let mut step: u64 = 0;
     let mut gone_at_end = false;
+    let mut pending: Option<(FrameHeader, serde_json::Value)> = None;
 
     'flight: while vehicle.time_us() < end_us {
         if cancel.is_cancelled() {
@@ -549,67 +554,43 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
                 frame.data_bytes().map_err(|e| Error::Render(e.to_string()))?
             };
             sequence += 1;
-            let offered = frames.offer(&header, pixels)?;
             let mut record = json!({ "sequence": header.sequence, "capture_time_s": exposure.mid_us as f64 * 1e-6, "delivered_time_s": t_ns as f64 * 1e-9,
-                "tags_in_view": in_view, "answered": false, "detected": false, "dropped": offered != Offer::Queued, "blur_px": [blur.x, blur.y] });
+                "tags_in_view": in_view, "answered": false, "detected": false, "dropped": false, "blur_px": [blur.x, blur.y] });
+            // Pipelined: the previous frame's reaction lands now, before this frame goes.
+            let pixels = pixels.to_vec();
+            if let Some((previous, previous_record)) = pending.take() {
+                let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, vehicle: &mut vehicle, log: &mut log, child: &mut child, cancel: &cancel };
+                let outcome = waiter.answer(&previous, previous_record, t_ns, &mut detected_count).await?;
+                if let Some(end) = outcome {
+                    if end.0 == EndCause::AgentHung {
+                        timeouts += 1;
+                    }
+                    ended = end.1;
+                    break 'flight;
+                }
+            }
+            let offered = frames.offer(&header, &pixels)?;
             if offered != Offer::Queued {
                 if frames.is_gone() {
                     // The agent has closed its side: this frame never existed for it.
                     gone_at_end = true;
                     break 'flight;
                 }
+                record["dropped"] = json!(true);
                 log.rec.write(Topic::CameraFrames, t_ns, &record)?;
                 continue;
             }
             sent += 1;
-            // Lockstep: the answer, then every message it names.
-            let deadline = tokio::time::Instant::now() + ANSWER_TIMEOUT;
-            let mut wanted: Option<Option<u8>> = None;
-            loop {
-                if let Some(w) = wanted {
-                    if w.is_none_or(|w| seq_reached(wires.last_from_agent, w)) {
-                        break;
-                    }
-                }
-                tokio::select! {
-                    answer = frames.next_answer(), if wanted.is_none() => match answer {
-                        Some(Ok(a)) if a.sequence == header.sequence => {
-                            record["answered"] = json!(true);
-                            record["detected"] = json!(a.detected);
-                            if a.detected {
-                                detected_count += 1;
-                            }
-                            wanted = Some(a.last_mavlink_sequence);
-                        }
-                        Some(Ok(_)) => {}
-                        Some(Err(e)) => {
-                            log.event(t_ns, 4, &format!("frame stream: {e}"))?;
-                            break;
-                        }
-                        None => break,
-                    },
-                    r = wires.api.recv_from(&mut wires.buf) => if let Ok((n, from)) = r {
-                        wires.agent_peer = Some(from);
-                        wires.deliver(&mut vehicle, &mut log, n, false)?;
-                    },
-                    _ = tokio::time::sleep_until(deadline) => {
-                        timeouts += 1;
-                        let detail = format!("the agent did not answer frame {} within {:?}", header.sequence, ANSWER_TIMEOUT);
-                        log.event(t_ns, 4, &detail)?;
-                        log.rec.write(Topic::CameraFrames, t_ns, &record)?;
-                        let _ = child.kill().await;
-                        ended = Some((EndCause::AgentHung, detail, None));
-                        break 'flight;
-                    }
-                    _ = cancel.cancelled() => {
-                        ended = Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None));
-                        log.rec.write(Topic::CameraFrames, t_ns, &record)?;
-                        break 'flight;
-                    }
-                }
+            if setup.pipelined {
+                pending = Some((header, record));
+                continue;
             }
-            log.rec.write(Topic::CameraFrames, t_ns, &record)?;
-            if frames.is_gone() && record["answered"] == json!(false) {
+            let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, vehicle: &mut vehicle, log: &mut log, child: &mut child, cancel: &cancel };
+            if let Some(end) = waiter.answer(&header, record, t_ns, &mut detected_count).await? {
+                if end.0 == EndCause::AgentHung {
+                    timeouts += 1;
+                }
+                ended = end.1;
                 break 'flight;
             }
         }
@@ -622,6 +603,19 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             let ahead = Duration::from_micros(vehicle.time_us()).saturating_sub(started.elapsed());
             if ahead > Duration::from_millis(2) {
                 tokio::time::sleep(ahead).await;
+            }
+        }
+    }
+    // The last frame's answer, when the flight ended with one outstanding.
+    if let (Some((previous, record)), None) = (pending.take(), &ended) {
+        let t_ns = vehicle.time_us() * 1000;
+        if !frames.is_gone() {
+            let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, vehicle: &mut vehicle, log: &mut log, child: &mut child, cancel: &cancel };
+            if let Some(end) = waiter.answer(&previous, record, t_ns, &mut detected_count).await? {
+                if end.0 == EndCause::AgentHung {
+                    timeouts += 1;
+                }
+                ended = end.1;
             }
         }
     }
@@ -654,6 +648,68 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
     let mut report = report(&vehicle, cause, detail, code, sent, dropped, detected_count, timeouts);
     report.flight_wall_s = flight_wall_s;
     Ok(report)
+}
+
+/// Waits, in lockstep, for a frame's answer and every MAVLink message it names, while
+/// delivering what the agent sends; records the frame.
+struct Waiter<'a, 'b> {
+    frames: &'a mut vision_contract::stream_io::FrameLink,
+    wires: &'a mut Wires,
+    vehicle: &'a mut BuiltinVehicle,
+    log: &'a mut Log<'b>,
+    child: &'a mut tokio::process::Child,
+    cancel: &'a CancellationToken,
+}
+
+type Ending = (EndCause, Option<(EndCause, String, Option<i32>)>);
+
+impl Waiter<'_, '_> {
+    /// None when the answer came; otherwise how the flight ends (the inner None: the
+    /// agent closed its stream, the ordinary end of a finished agent).
+    async fn answer(&mut self, header: &FrameHeader, mut record: serde_json::Value, t_ns: u64, detected: &mut u64) -> Result<Option<Ending>> {
+        let deadline = tokio::time::Instant::now() + ANSWER_TIMEOUT;
+        let mut wanted: Option<Option<u8>> = None;
+        let outcome = loop {
+            if let Some(w) = wanted {
+                if w.is_none_or(|w| seq_reached(self.wires.last_from_agent, w)) {
+                    break None;
+                }
+            }
+            tokio::select! {
+                answer = self.frames.next_answer(), if wanted.is_none() => match answer {
+                    Some(Ok(a)) if a.sequence == header.sequence => {
+                        record["answered"] = json!(true);
+                        record["detected"] = json!(a.detected);
+                        if a.detected {
+                            *detected += 1;
+                        }
+                        wanted = Some(a.last_mavlink_sequence);
+                    }
+                    Some(Ok(_)) => {}
+                    Some(Err(e)) => {
+                        self.log.event(t_ns, 4, &format!("frame stream: {e}"))?;
+                        break Some((EndCause::AgentFinished, None));
+                    }
+                    None => break Some((EndCause::AgentFinished, None)),
+                },
+                r = self.wires.api.recv_from(&mut self.wires.buf) => if let Ok((n, from)) = r {
+                    self.wires.agent_peer = Some(from);
+                    self.wires.deliver(self.vehicle, self.log, n, false)?;
+                },
+                _ = tokio::time::sleep_until(deadline) => {
+                    let detail = format!("the agent did not answer frame {} within {:?}", header.sequence, ANSWER_TIMEOUT);
+                    self.log.event(t_ns, 4, &detail)?;
+                    let _ = self.child.kill().await;
+                    break Some((EndCause::AgentHung, Some((EndCause::AgentHung, detail, None))));
+                }
+                _ = self.cancel.cancelled() => {
+                    break Some((EndCause::Interrupted, Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None))));
+                }
+            }
+        };
+        self.log.rec.write(Topic::CameraFrames, t_ns, &record)?;
+        Ok(outcome)
+    }
 }
 
 fn agent_exit(code: Option<i32>) -> (EndCause, String, Option<i32>) {

@@ -135,6 +135,7 @@ pub async fn run_scenario_with(file: &ScenarioFile, options: &RunOptions, cancel
         image_every: s.record.image_every,
         gcs: options.gcs,
         realtime: options.realtime,
+        pipelined: s.agent.reaction == crate::scenario::Reaction::NextFrame,
     };
     let flown = lockstep::fly(&setup, &mut rec, cancel).await;
     if let Ok(report) = &flown {
