@@ -186,3 +186,43 @@ def test_agents_that_crash_hang_or_never_arm_fail_their_runs_only(tmp_path):
 def test_filter_by_name_or_tag(tmp_path):
     r = rig_run(SCENARIOS, "--filter", "no-such-scenario", "--logs", tmp_path)
     assert r.returncode == 2 and "no scenario" in r.stderr
+
+
+def test_sigterm_ends_the_run_cleanly_with_its_record_finished(tmp_path):
+    logs = tmp_path / "logs"
+    p = subprocess.Popen([str(RIG), "run", str(SCENARIOS / "paper/follow-0.50.toml"), "--logs", str(logs), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (logs.exists() and any(f.stat().st_size > 1_000_000 for f in logs.glob("*.mcap"))):
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 1, err[-2000:]
+    [evaluation] = json.loads(out)
+    assert evaluation["metrics"]["cause"] == "interrupted" and evaluation["metrics"]["completed"]
+    with open(evaluation["file"], "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > 0
+
+
+def test_a_ground_station_can_watch(tmp_path):
+    import socket
+
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    gcs.settimeout(30)
+    port = gcs.getsockname()[1]
+    p = subprocess.Popen([str(RIG), "run", str(SCENARIOS / "still-pad.toml"), "--logs", str(tmp_path), "--gcs", f"127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        from pymavlink.dialects.v20 import common
+
+        parser = common.MAVLink(None)
+        heartbeats = 0
+        while heartbeats < 2:
+            data, _ = gcs.recvfrom(65536)
+            for m in parser.parse_buffer(data) or []:
+                if m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1 and m.autopilot == 12:
+                    heartbeats += 1
+        assert heartbeats >= 2
+    finally:
+        p.wait(timeout=120)
+        gcs.close()
