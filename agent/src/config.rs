@@ -128,7 +128,8 @@ impl Default for PidConfig {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+/// The AprilTag detector's settings and the paper's outlier rules.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct DetectorConfig {
     /// Quad decimation (AprilTag's quad_decimate). 2 halves the quad search's

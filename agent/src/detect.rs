@@ -6,25 +6,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct DetectorSettings {
-    /// Quad decimation: 2 halves the resolution of the quad search (faster, shorter range).
-    pub decimation: f32,
-    pub threads: u8,
-    /// Detections with more corrected bits are rejected.
-    pub max_hamming: usize,
-    /// Detections with a lower decision margin are rejected.
-    pub min_decision_margin: f32,
-    /// Smallest grey-level step the quad search segments on (AprilTag's default is 5;
-    /// a noisy sensor makes that slow, and tags have far more contrast).
-    pub min_white_black_diff: u8,
-}
-
-impl Default for DetectorSettings {
-    fn default() -> Self {
-        Self { decimation: 2.0, threads: 1, max_hamming: 1, min_decision_margin: 20.0, min_white_black_diff: 20 }
-    }
-}
+pub use crate::config::DetectorConfig as DetectorSettings;
 
 /// One detected tag. Corners in OpenCV's pixel convention (centres at integers), in
 /// AprilTag's order (see `vision_contract::pad::TagPlacement::corners_in_pad`).

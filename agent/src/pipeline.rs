@@ -7,7 +7,7 @@ use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
 
 use crate::config::DetectorConfig;
-use crate::detect::{DetectorSettings, TagDetector};
+use crate::detect::TagDetector;
 use crate::estimate::{pad_relative, PadRelative, VehicleSample};
 use crate::pose::BundleEstimator;
 use crate::Result;
@@ -21,13 +21,7 @@ pub struct FramePipeline {
 impl FramePipeline {
     pub fn new(layout: &PadLayout, camera: &CameraModel, detector: &DetectorConfig) -> Result<Self> {
         Ok(Self {
-            detector: TagDetector::new(DetectorSettings {
-                decimation: detector.decimation,
-                threads: detector.threads,
-                max_hamming: detector.max_hamming,
-                min_decision_margin: detector.min_decision_margin,
-                min_white_black_diff: detector.min_white_black_diff,
-            })?,
+            detector: TagDetector::new(*detector)?,
             estimator: BundleEstimator::new(layout, camera)?,
             body_from_camera: camera.body_from_camera(),
         })
