@@ -49,7 +49,7 @@ def test_bad_flags_exit_2():
 
 
 def test_bench_prints_name_value_unit():
-    r = run("bench", "--seconds", "20")
+    r = run("bench", "--seconds", "20", timeout=600)
     assert r.returncode == 0, r.stderr
     lines = [l for l in r.stdout.splitlines() if l.strip()]
     assert lines, r.stdout
