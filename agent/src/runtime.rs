@@ -406,11 +406,15 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                 }
             }
         }
-        while let Ok((h, m)) = link.incoming.try_recv() {
-            if h.system_id == VEHICLE_SYSTEM && h.component_id == VEHICLE_COMPONENT {
-                link.last_vehicle_sequence = Some(h.sequence);
+        // Without a barrier (a real camera), everything that has come counts; with one,
+        // what came after it belongs to the next frame.
+        if image.barrier.is_none() {
+            while let Ok((h, m)) = link.incoming.try_recv() {
+                if h.system_id == VEHICLE_SYSTEM && h.component_id == VEHICLE_COMPONENT {
+                    link.last_vehicle_sequence = Some(h.sequence);
+                }
+                vehicle.absorb(&h, &m, now_us);
             }
-            vehicle.absorb(&h, &m, now_us);
         }
 
         let sample = vehicle.track.at(now_us);
@@ -446,8 +450,14 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                 link.send(&m).await?;
             }
         }
+        // Whether this frame's answer is the last: the mission is over.
+        let last = match mission.outcome() {
+            Some(Outcome::Landed) => !vehicle.status.armed,
+            Some(Outcome::SafeEnd(_)) => true,
+            None => false,
+        };
         if image.answer {
-            let answer = Answer { sequence: image.sequence, last_mavlink_sequence: link.last_sequence(), detected, processing_us: 0 };
+            let answer = Answer { sequence: image.sequence, last_mavlink_sequence: link.last_sequence(), detected, last, processing_us: 0 };
             if let Err(e) = source.answer(&answer).await {
                 tracing::error!("agent: answering frame {}: {e}", image.sequence);
                 return finish_camera_lost(&mut mission, &mut link, now_us).await;

@@ -94,7 +94,7 @@ pub async fn stream_frames(frames: u64) -> Result<f64> {
         loop {
             match c.next().await? {
                 Message::Frame(f) => {
-                    c.answer(&Answer { sequence: f.header.sequence, last_mavlink_sequence: None, detected: false, processing_us: 0 }).await?;
+                    c.answer(&Answer { sequence: f.header.sequence, last_mavlink_sequence: None, detected: false, last: false, processing_us: 0 }).await?;
                 }
                 _ => return Ok::<(), vision_contract::Error>(()),
             }

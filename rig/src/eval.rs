@@ -128,7 +128,9 @@ pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
     }
     let first_detection_s = first.and_then(|i| f(&r.frames[i], "capture_time_s"));
 
-    let touchdown = r.contacts.iter().find(|c| c.get("kind").and_then(Value::as_str) == Some("touchdown") && c.get("surface").and_then(Value::as_str) == Some("pad"));
+    // The landing is the last touchdown on the pad (an earlier one may be a bounce, or
+    // the deck passing under a vehicle that had not yet climbed).
+    let touchdown = r.contacts.iter().rfind(|c| c.get("kind").and_then(Value::as_str) == Some("touchdown") && c.get("surface").and_then(Value::as_str) == Some("pad"));
     if let Some(t) = touchdown {
         m.time_to_land_s = f(t, "time_s");
         m.touchdown_speed_mps = f(t, "impact_speed_mps");

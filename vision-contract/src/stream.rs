@@ -82,6 +82,9 @@ pub struct Answer {
     /// The sequence number of the last MAVLink message the agent sent while reacting.
     pub last_mavlink_sequence: Option<u8>,
     pub detected: bool,
+    /// The agent's last answer: its mission is over and it is about to exit. The rig
+    /// ends the run right after it, so that the end is the same in every run.
+    pub last: bool,
     pub processing_us: u32,
 }
 
@@ -186,7 +189,7 @@ pub fn encode_answer(answer: &Answer, out: &mut Vec<u8>) {
     envelope(KIND_ANSWER, ANSWER_LEN, out);
     out.extend_from_slice(&answer.sequence.to_le_bytes());
     out.extend_from_slice(&seq_to_wire(answer.last_mavlink_sequence).to_le_bytes());
-    out.extend_from_slice(&(answer.detected as u16).to_le_bytes());
+    out.extend_from_slice(&(answer.detected as u16 | (answer.last as u16) << 1).to_le_bytes());
     out.extend_from_slice(&answer.processing_us.to_le_bytes());
 }
 
@@ -305,6 +308,7 @@ impl Decoder {
                 sequence: u64_at(body, 0),
                 last_mavlink_sequence: seq_from_wire(u16_at(body, 8)),
                 detected: u16_at(body, 10) & 1 != 0,
+                last: u16_at(body, 10) & 2 != 0,
                 processing_us: u32_at(body, 12),
             }),
             _ => Message::End(End {
@@ -372,7 +376,7 @@ mod tests {
         for f in [frame(PixelFormat::Mono8, 64, 48, 0), frame(PixelFormat::Bgr8, 33, 7, 5), frame(PixelFormat::None, 0, 0, 0)] {
             let mut bytes = Vec::new();
             encode_frame(&f.header, &f.pixels, &mut bytes).unwrap();
-            encode_answer(&Answer { sequence: 42, last_mavlink_sequence: None, detected: true, processing_us: 9 }, &mut bytes);
+            encode_answer(&Answer { sequence: 42, last_mavlink_sequence: None, detected: true, last: false, processing_us: 9 }, &mut bytes);
             let mut d = Decoder::new();
             let mut got = Vec::new();
             for chunk in bytes.chunks(13) {

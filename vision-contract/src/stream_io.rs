@@ -321,7 +321,7 @@ mod tests {
             loop {
                 match tokio::time::timeout(Duration::from_secs(5), c.next()).await.unwrap().unwrap() {
                     Message::Frame(f) => {
-                        c.answer(&Answer { sequence: f.header.sequence, last_mavlink_sequence: Some(9), detected: false, processing_us: 1 }).await.unwrap();
+                        c.answer(&Answer { sequence: f.header.sequence, last_mavlink_sequence: Some(9), detected: false, last: false, processing_us: 1 }).await.unwrap();
                         seen.push(f);
                     }
                     Message::End(e) => return (seen, e),

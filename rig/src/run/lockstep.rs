@@ -303,15 +303,23 @@ impl Wires {
         Ok(())
     }
 
-    fn poll(&mut self, vehicle: &mut BuiltinVehicle, log: &mut Log) -> Result<()> {
-        while let Ok((n, from)) = self.api.try_recv_from(&mut self.buf) {
-            self.agent_peer = Some(from);
-            self.deliver(vehicle, log, n, false)?;
-        }
+    /// What a ground station sent since the last step. The agent's messages are taken
+    /// only at frame barriers (`Waiter`), so that they land at the same simulated time
+    /// in every run.
+    fn poll_gcs(&mut self, vehicle: &mut BuiltinVehicle, log: &mut Log) -> Result<()> {
         while let Some(Ok((n, _))) = self.gcs.as_ref().map(|(s, _)| s.try_recv_from(&mut self.buf)) {
             self.deliver(vehicle, log, n, true)?;
         }
         Ok(())
+    }
+
+    /// Everything left at the end of the flight.
+    fn drain(&mut self, vehicle: &mut BuiltinVehicle, log: &mut Log) -> Result<()> {
+        while let Ok((n, from)) = self.api.try_recv_from(&mut self.buf) {
+            self.agent_peer = Some(from);
+            self.deliver(vehicle, log, n, false)?;
+        }
+        self.poll_gcs(vehicle, log)
     }
 }
 
@@ -441,7 +449,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             ended = Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None));
             break;
         }
-        wires.poll(&mut vehicle, &mut log)?;
+        wires.poll_gcs(&mut vehicle, &mut log)?;
         vehicle.step();
         step += 1;
         let t_ns = vehicle.time_us() * 1000;
@@ -594,11 +602,6 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
                 break 'flight;
             }
         }
-        if let Ok(Some(status)) = child.try_wait() {
-            let code = status.code();
-            ended = Some(agent_exit(code));
-            break;
-        }
         if setup.realtime {
             let ahead = Duration::from_micros(vehicle.time_us()).saturating_sub(started.elapsed());
             if ahead > Duration::from_millis(2) {
@@ -619,7 +622,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             }
         }
     }
-    wires.poll(&mut vehicle, &mut log)?;
+    wires.drain(&mut vehicle, &mut log)?;
     let t_ns = vehicle.time_us() * 1000;
     let dropped = frames.dropped() - gone_at_end as u64;
     frames.end(&End { reason: EndReason::Finished, message: "the run is over".into() }).await;
@@ -669,10 +672,12 @@ impl Waiter<'_, '_> {
     async fn answer(&mut self, header: &FrameHeader, mut record: serde_json::Value, t_ns: u64, detected: &mut u64) -> Result<Option<Ending>> {
         let deadline = tokio::time::Instant::now() + ANSWER_TIMEOUT;
         let mut wanted: Option<Option<u8>> = None;
+        let mut last = false;
         let outcome = loop {
             if let Some(w) = wanted {
                 if w.is_none_or(|w| seq_reached(self.wires.last_from_agent, w)) {
-                    break None;
+                    // The agent's last answer ends the flight here, the same in every run.
+                    break last.then_some((EndCause::AgentFinished, None));
                 }
             }
             tokio::select! {
@@ -683,14 +688,17 @@ impl Waiter<'_, '_> {
                         if a.detected {
                             *detected += 1;
                         }
+                        last = a.last;
                         wanted = Some(a.last_mavlink_sequence);
                     }
                     Some(Ok(_)) => {}
                     Some(Err(e)) => {
                         self.log.event(t_ns, 4, &format!("frame stream: {e}"))?;
-                        break Some((EndCause::AgentFinished, None));
+                        return Ok(Some((EndCause::AgentFinished, None)));
                     }
-                    None => break Some((EndCause::AgentFinished, None)),
+                    // The agent closed its stream without a last answer: this frame
+                    // never reached it.
+                    None => return Ok(Some((EndCause::AgentFinished, None))),
                 },
                 r = self.wires.api.recv_from(&mut self.wires.buf) => if let Ok((n, from)) = r {
                     self.wires.agent_peer = Some(from);
@@ -723,7 +731,7 @@ fn agent_exit(code: Option<i32>) -> (EndCause, String, Option<i32>) {
 #[allow(clippy::too_many_arguments)]
 fn report(vehicle: &BuiltinVehicle, cause: EndCause, detail: String, agent_exit_code: Option<i32>, sent: u64, dropped: u64, detected: u64, timeouts: u64) -> FlightReport {
     let touchdowns = vehicle.world.contact.touchdowns.clone();
-    let on_pad = touchdowns.iter().find(|t| t.surface == Surface::Pad);
+    let on_pad = touchdowns.iter().rfind(|t| t.surface == Surface::Pad);
     FlightReport {
         sim_time_s: vehicle.time_us() as f64 * 1e-6,
         cause,
