@@ -147,3 +147,15 @@ def test_a_flights_frames_go_to_a_folder(tmp_path):
     image = np.array(Image.open(frames / middle["file"]))
     found = {d.tag_id for d in detect(image)}
     assert set(middle["tags_in_view"]) & {0, 1, 2, 3, 4} <= found
+
+
+def test_a_scenarios_frames_go_to_a_folder(tmp_path):
+    frames = tmp_path / "frames"
+    r = subprocess.run(
+        [str(RIG), "render", "--scenario", str(ROOT / "fixtures/scenarios/default.toml"), "--height", "4", "--duration", "8", "--frames-dir", str(frames)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    index = [json.loads(line) for line in (frames / "frames.jsonl").read_text().splitlines()]
+    assert len(index) == 240 and all((frames / e["file"]).exists() for e in index[::40])
+    assert any(e["tags_in_view"] for e in index), "the scenario's pad never came into view"

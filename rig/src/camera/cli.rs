@@ -21,11 +21,15 @@ pub enum FormatArg {
 #[derive(Args, Debug)]
 pub struct RenderArgs {
     /// Pad layout (TOML).
-    #[arg(long)]
-    pub pad: PathBuf,
+    #[arg(long, required_unless_present = "scenario")]
+    pub pad: Option<PathBuf>,
     /// Camera model (TOML).
-    #[arg(long)]
-    pub camera: PathBuf,
+    #[arg(long, required_unless_present = "scenario")]
+    pub camera: Option<PathBuf>,
+    /// Instead of --world, --pad and --camera: a scenario's world, pad, camera,
+    /// lighting, noise and seed (the frames of its flight go to --frames-dir).
+    #[arg(long, requires = "frames_dir", conflicts_with_all = ["world", "pad", "camera"])]
+    pub scenario: Option<PathBuf>,
     /// Height of the camera above the pad's surface, metres.
     #[arg(long, default_value_t = 2.0)]
     pub height: f64,
@@ -81,8 +85,8 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
         return render_flight(args, dir);
     }
     let out = args.out.as_ref().expect("clap requires --out without --frames-dir");
-    let layout = PadLayout::load(&args.pad)?;
-    let camera = CameraModel::load(&args.camera)?;
+    let layout = PadLayout::load(args.pad.as_ref().expect("clap requires --pad here"))?;
+    let camera = CameraModel::load(args.camera.as_ref().expect("clap requires --camera here"))?;
     for (name, v) in [("--height", args.height), ("--x", args.x), ("--y", args.y), ("--yaw", args.yaw), ("--noise", args.noise), ("--deck-height", args.deck_height)] {
         anyhow::ensure!(v.is_finite(), "{name} {v}: expected a finite number");
     }
@@ -150,15 +154,25 @@ fn render_flight(args: &RenderArgs, dir: &std::path::Path) -> anyhow::Result<()>
 
     anyhow::ensure!(args.duration.is_finite() && args.duration > 0.0 && args.duration <= 600.0, "--duration {}: expected 0 to 600 s", args.duration);
     anyhow::ensure!(args.height.is_finite() && (0.5..=100.0).contains(&args.height), "--height {}: expected 0.5 to 100 m for a flight", args.height);
-    let layout = PadLayout::load(&args.pad)?;
-    let camera = CameraModel::load(&args.camera)?;
-    let config = match &args.world {
-        Some(path) => SimConfig::load(path)?,
-        None => SimConfig::default(),
+    let (layout, camera, config, settings) = match &args.scenario {
+        Some(path) => {
+            let s = crate::scenario::Scenario::load(path)?;
+            let settings = RenderSettings { format: settings_of(args).format, lighting: s.lighting(), noise_sigma: s.camera.noise, seed: s.seed };
+            (PadLayout::load(&s.camera.pad)?, CameraModel::load(&s.camera.model)?, s.sim(), settings)
+        }
+        None => {
+            let config = match &args.world {
+                Some(path) => SimConfig::load(path)?,
+                None => SimConfig::default(),
+            };
+            let pad = args.pad.as_ref().expect("clap requires --pad without --scenario");
+            let camera = args.camera.as_ref().expect("clap requires --camera without --scenario");
+            (PadLayout::load(pad)?, CameraModel::load(camera)?, config, settings_of(args))
+        }
     };
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut vehicle = BuiltinVehicle::new(&config, &[LinkProfile::Onboard])?;
-    let mut renderer = Renderer::new(&camera, &layout, settings_of(args))?;
+    let mut renderer = Renderer::new(&camera, &layout, settings)?;
     let mut timeline = super::capture::CameraTimeline::new(&camera);
     let mut index = std::io::BufWriter::new(std::fs::File::create(dir.join("frames.jsonl")).with_context(|| format!("writing in {}", dir.display()))?);
     let end_us = (args.duration * 1e6) as u64;
