@@ -54,6 +54,6 @@ def test_bench_prints_name_value_unit():
     lines = [l for l in r.stdout.splitlines() if l.strip()]
     assert lines, r.stdout
     for line in lines:
-        assert re.fullmatch(r"[a-z0-9_]+: [0-9.]+ \S+", line), line
+        assert re.fullmatch(r"[a-z0-9_]+: -?[0-9.]+ \S+", line), line
     factor = float(next(l for l in lines if l.startswith("builtin_vehicle_realtime_factor")).split()[1])
     assert factor > 0.0
