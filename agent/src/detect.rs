@@ -6,7 +6,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 
-pub use crate::config::DetectorConfig as DetectorSettings;
+use crate::config::DetectorConfig;
 
 /// One detected tag. Corners in OpenCV's pixel convention (centres at integers), in
 /// AprilTag's order (see `vision_contract::pad::TagPlacement::corners_in_pad`).
@@ -21,12 +21,12 @@ pub struct TagDetection {
 
 pub struct TagDetector {
     detector: apriltag::Detector,
-    settings: DetectorSettings,
+    settings: DetectorConfig,
     image: Option<Image>,
 }
 
 impl TagDetector {
-    pub fn new(settings: DetectorSettings) -> Result<Self> {
+    pub fn new(settings: DetectorConfig) -> Result<Self> {
         let family: Family = "tag36h11".parse().map_err(|e| Error::Detector(format!("{e:?}")))?;
         let mut detector = DetectorBuilder::new()
             .add_family_bits(family, settings.max_hamming.min(2))

@@ -11,7 +11,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use agent::config::AgentConfig;
-use agent::detect::{DetectorSettings, TagDetector};
+use agent::config::DetectorConfig;
+use agent::detect::TagDetector;
 use agent::pose::BundleEstimator;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
@@ -141,7 +142,7 @@ fn detect(pad: &PathBuf, camera_model: &PathBuf, decimate: f32, images: &[PathBu
     anyhow::ensure!(decimate.is_finite() && (1.0..=8.0).contains(&decimate), "--decimate {decimate}: expected 1 to 8");
     let layout = PadLayout::load(pad)?;
     let camera = CameraModel::load(camera_model)?;
-    let mut detector = TagDetector::new(DetectorSettings { decimation: decimate, ..Default::default() })?;
+    let mut detector = TagDetector::new(DetectorConfig { decimation: decimate, ..Default::default() })?;
     let estimator = BundleEstimator::new(&layout, &camera)?;
     let mut results = Vec::new();
     for path in images {

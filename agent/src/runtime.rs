@@ -202,6 +202,15 @@ impl Link {
         Ok(())
     }
 
+    /// One incoming message: the vehicle's sequence number noted (the barrier), the
+    /// vehicle's state updated.
+    fn take(&mut self, vehicle: &mut VehicleState, header: &MavHeader, message: &MavMessage, now_us: u64) {
+        if header.system_id == VEHICLE_SYSTEM && header.component_id == VEHICLE_COMPONENT {
+            self.last_vehicle_sequence = Some(header.sequence);
+        }
+        vehicle.absorb(header, message, now_us);
+    }
+
     /// The sequence number of the last message sent (the connection numbers them
     /// from 0 in order).
     fn last_sequence(&self) -> Option<u8> {
@@ -392,12 +401,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
             let deadline = tokio::time::Instant::now() + BARRIER_TIMEOUT;
             while !reached(link.last_vehicle_sequence, barrier) {
                 match tokio::time::timeout_at(deadline, link.incoming.recv()).await {
-                    Ok(Some((h, m))) => {
-                        if h.system_id == VEHICLE_SYSTEM && h.component_id == VEHICLE_COMPONENT {
-                            link.last_vehicle_sequence = Some(h.sequence);
-                        }
-                        vehicle.absorb(&h, &m, now_us);
-                    }
+                    Ok(Some((h, m))) => link.take(&mut vehicle, &h, &m, now_us),
                     Ok(None) => break,
                     Err(_) => {
                         tracing::warn!("agent: frame {}: MAVLink message {barrier} never came; going on", image.sequence);
@@ -410,10 +414,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
         // what came after it belongs to the next frame.
         if image.barrier.is_none() {
             while let Ok((h, m)) = link.incoming.try_recv() {
-                if h.system_id == VEHICLE_SYSTEM && h.component_id == VEHICLE_COMPONENT {
-                    link.last_vehicle_sequence = Some(h.sequence);
-                }
-                vehicle.absorb(&h, &m, now_us);
+                link.take(&mut vehicle, &h, &m, now_us);
             }
         }
 

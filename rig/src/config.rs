@@ -2,7 +2,7 @@
 //! wind and platform. Scenario files embed the same sections.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -197,15 +197,12 @@ impl SimConfig {
         }
         Ok(())
     }
-
-    pub fn wind_csv(&self) -> Option<&PathBuf> {
-        self.wind.csv.as_ref()
-    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::PathBuf;
 
     #[test]
     fn errors_name_the_file_and_the_field() {
