@@ -13,6 +13,10 @@ use crate::scenario::{parse_comparison, Criterion, Scenario};
 
 /// A horizontal error below this counts as settled over the pad.
 const SETTLED_M: f64 = 0.25;
+/// A detection gap longer than this is a loss (the agent's own grace is 0.25 s).
+const LOSS_GAP_S: f64 = 0.25;
+/// Not seen over a run's last seconds, and not landed: the target was lost for good.
+const LOST_FOR_GOOD_S: f64 = 3.0;
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct Metrics {
@@ -31,6 +35,11 @@ pub struct Metrics {
     pub time_to_land_s: Option<f64>,
     pub tracking_rmse_m: Option<f64>,
     pub settling_time_s: Option<f64>,
+    /// Detection gaps longer than 0.25 s after the first detection (one that lasts to
+    /// the end counts too).
+    pub pad_losses: u64,
+    /// Seen, then not seen over the run's last 3 s, and not landed on the pad.
+    pub lost_for_good: bool,
     pub frames: u64,
     pub frames_dropped: u64,
     pub duration_s: f64,
@@ -127,6 +136,13 @@ pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
         m.tracking_efficiency = Some(window.iter().filter(|f| detected(f)).count() as f64 / window.len() as f64);
     }
     let first_detection_s = first.and_then(|i| f(&r.frames[i], "capture_time_s"));
+    let seen_at: Vec<f64> = r.frames.iter().filter(|fr| detected(fr)).filter_map(|fr| f(fr, "capture_time_s")).collect();
+    let last_frame_s = r.frames.iter().rev().find_map(|fr| f(fr, "capture_time_s"));
+    if let (Some(&last_seen), Some(end)) = (seen_at.last(), last_frame_s) {
+        let trailing = end - last_seen;
+        m.pad_losses = seen_at.windows(2).filter(|w| w[1] - w[0] > LOSS_GAP_S).count() as u64 + u64::from(trailing > LOSS_GAP_S);
+        m.lost_for_good = trailing > LOST_FOR_GOOD_S;
+    }
 
     // The landing is the last touchdown on the pad (an earlier one may be a bounce, or
     // the deck passing under a vehicle that had not yet climbed).
@@ -138,6 +154,7 @@ pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
         let resting = r.truth.last().and_then(|s| s.get("feet_on_pad")).and_then(Value::as_u64).unwrap_or(0) > 0;
         m.landed_on_pad = resting && !m.crashed;
     }
+    m.lost_for_good &= !m.landed_on_pad;
 
     // Horizontal tracking error from the first detection to the touchdown (or the end).
     if let Some(start) = first_detection_s {
@@ -166,10 +183,18 @@ pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
     Ok((m, r.scenario_text))
 }
 
+impl Metrics {
+    /// A metric by its criteria name: numbers as they are, flags as 0 or 1.
+    pub fn value(&self, name: &str) -> Option<f64> {
+        flag(self, name).map(|b| f64::from(u8::from(b))).or_else(|| number(self, name))
+    }
+}
+
 fn flag(m: &Metrics, name: &str) -> Option<bool> {
     Some(match name {
         "landed_on_pad" => m.landed_on_pad,
         "crashed" => m.crashed,
+        "lost_for_good" => m.lost_for_good,
         "armed" => m.armed,
         "completed" => m.completed,
         _ => return None,
@@ -185,6 +210,7 @@ fn number(m: &Metrics, name: &str) -> Option<f64> {
         "tracking_rmse_m" => m.tracking_rmse_m,
         "settling_time_s" => m.settling_time_s,
         "frames_dropped" => Some(m.frames_dropped as f64),
+        "pad_losses" => Some(m.pad_losses as f64),
         _ => None,
     }
 }
@@ -196,7 +222,7 @@ pub fn verdict(m: &Metrics, scenario: &Scenario) -> Verdict {
         failures.push("the run was cut short: its record has no /run/end".into());
     }
     if let Some(cause) = &m.cause {
-        if !matches!(cause.as_str(), "duration_reached" | "agent_finished") {
+        if !matches!(cause.as_str(), "duration_reached" | "platform_stopped" | "agent_finished") {
             failures.push(format!("run ended: {cause}: {}", m.detail.as_deref().unwrap_or("")));
         }
     }

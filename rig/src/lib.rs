@@ -9,6 +9,7 @@ pub mod link;
 pub mod record;
 pub mod run;
 pub mod scenario;
+pub mod sweep;
 pub mod vehicle;
 pub mod world;
 

@@ -36,10 +36,13 @@ enum Command {
     Run(RunArgs),
     /// Metrics and verdicts from run files alone.
     Eval(EvalArgs),
+    /// Run a grid of scenario variants (a sweep file), several seeds a cell, and
+    /// tabulate each metric's mean and spread; or merge shards' results.
+    Sweep(SweepArgs),
     /// Print the JSON Schema of a file format (the copies in schemas/ are checked current).
     Schema {
         /// Which format.
-        #[arg(value_parser = ["world", "pad", "camera", "scenario"])]
+        #[arg(value_parser = ["world", "pad", "camera", "scenario", "sweep"])]
         name: String,
     },
 }
@@ -128,6 +131,32 @@ struct EvalArgs {
 }
 
 #[derive(Args)]
+struct SweepArgs {
+    /// The sweep file (TOML, `rig schema sweep`).
+    #[arg(required_unless_present = "merge", conflicts_with = "merge")]
+    file: Option<PathBuf>,
+    /// Runs at once.
+    #[arg(long, default_value_t = 2)]
+    jobs: usize,
+    /// Run only part K of N of the grid (every Nth run), e.g. 1/2 and 2/2 on two machines.
+    #[arg(long)]
+    shard: Option<String>,
+    /// Where the runs, the cells' files, sweep.json and the tables go (default:
+    /// logs/sweeps/<name>-<UTC time>[-shard-K-of-N]).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Join the results (sweep.json) of these folders, the shards of one sweep.
+    #[arg(long, num_args = 1..)]
+    merge: Vec<PathBuf>,
+    /// Print the table as JSON instead of Markdown.
+    #[arg(long)]
+    json: bool,
+    /// The agent to fly when the base scenario names none (default: `agent` beside `rig`).
+    #[arg(long)]
+    agent: Option<PathBuf>,
+}
+
+#[derive(Args)]
 struct BenchArgs {
     /// Simulated seconds of flight per figure.
     #[arg(long, default_value_t = 60.0)]
@@ -157,12 +186,14 @@ fn main() -> ExitCode {
         Command::Bench(args) => run_bench(args).map_err(BadInput),
         Command::Run(args) => run_scenarios(args),
         Command::Eval(args) => run_eval(args),
+        Command::Sweep(args) => run_sweep(args),
         Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(BadInput),
         Command::Schema { name } => {
             let schema = match name.as_str() {
                 "pad" => vision_contract::pad::schema(),
                 "camera" => vision_contract::camera::schema(),
                 "scenario" => rig::scenario::schema(),
+                "sweep" => rig::sweep::schema(),
                 _ => rig::config::world_schema(),
             };
             println!("{}", serde_json::to_string_pretty(&schema).unwrap_or_default());
@@ -277,43 +308,115 @@ fn run_scenarios(args: RunArgs) -> Result<ExitCode, BadInput> {
     let evaluations = runtime.block_on(async {
         let cancel = CancellationToken::new();
         spawn_signal_handler(cancel.clone());
-        let progress = indicatif::ProgressBar::new(files.len() as u64);
-        progress.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
-        let semaphore = std::sync::Arc::new(tokio::sync::Semaphore::new(args.jobs));
-        let mut tasks = tokio::task::JoinSet::new();
-        for (index, file) in files.iter().cloned().enumerate() {
-            let (options, cancel, semaphore, progress) = (options.clone(), cancel.clone(), semaphore.clone(), progress.clone());
-            tasks.spawn(async move {
-                let _permit = semaphore.acquire_owned().await;
-                progress.set_message(file.scenario.name.clone());
-                let result = rig::run::run_scenario(&file, &options, cancel).await;
-                progress.inc(1);
-                (index, file, result)
-            });
-        }
-        let mut results = Vec::new();
-        while let Some(joined) = tasks.join_next().await {
-            if let Ok(r) = joined {
-                results.push(r);
-            }
-        }
-        progress.finish_and_clear();
-        results.sort_by_key(|(i, _, _)| *i);
-        results
-            .into_iter()
-            .map(|(_, file, result)| match result {
-                Ok(e) => e,
-                // A run the rig could not even record still shows up, failed.
-                Err(e) => rig::eval::Evaluation {
-                    file: file.path.clone(),
-                    scenario: file.scenario.name.clone(),
-                    metrics: rig::eval::Metrics::default(),
-                    verdict: rig::eval::Verdict { passed: false, failures: vec![format!("rig error: {e}")] },
-                },
-            })
-            .collect::<Vec<_>>()
+        rig::run::run_many(files.into_iter().map(|f| (f, None)).collect(), &options, args.jobs, cancel).await
     });
     report_evaluations(&evaluations, args.json, args.junit.as_ref())
+}
+
+fn write_tables(dir: &std::path::Path, results: &rig::sweep::table::Results) -> Result<rig::sweep::table::Table, BadInput> {
+    let table = rig::sweep::table::table(results);
+    let write = |name: &str, text: String| {
+        let path = dir.join(name);
+        std::fs::write(&path, text).map_err(|e| BadInput(anyhow::anyhow!("{}: {e}", path.display())))
+    };
+    std::fs::create_dir_all(dir).map_err(|e| BadInput(anyhow::anyhow!("{}: {e}", dir.display())))?;
+    write("sweep.json", serde_json::to_string_pretty(results).unwrap_or_default())?;
+    write("table.md", table.markdown())?;
+    write("table.csv", table.csv())?;
+    write("table.json", table.json())?;
+    Ok(table)
+}
+
+fn run_sweep(args: SweepArgs) -> Result<ExitCode, BadInput> {
+    use rig::sweep::table::{merge, Results, RunResult};
+    if !args.merge.is_empty() {
+        let mut parts = Vec::new();
+        for dir in &args.merge {
+            let path = dir.join("sweep.json");
+            let text = std::fs::read_to_string(&path).map_err(|e| BadInput(anyhow::anyhow!("{}: {e} (expected the folder of a `rig sweep` run)", path.display())))?;
+            let results: Results = serde_json::from_str(&text).map_err(|e| BadInput(anyhow::anyhow!("{}: not a sweep's results: {e}", path.display())))?;
+            parts.push((dir.clone(), results));
+        }
+        let merged = merge(parts).map_err(|e| BadInput(anyhow::anyhow!(e)))?;
+        let table = match &args.out {
+            // The merged runs' paths are their parts' folders joined to their own.
+            Some(out) => write_tables(out, &merged)?,
+            None => rig::sweep::table::table(&merged),
+        };
+        print!("{}", if args.json { table.json() + "\n" } else { table.markdown() });
+        let complete = merged.missing() == 0 && merged.runs.iter().all(|r| r.complete);
+        if merged.missing() > 0 {
+            eprintln!("rig: {} runs of the grid are missing from the parts given", merged.missing());
+        }
+        return Ok(if complete { ExitCode::SUCCESS } else { ExitCode::from(1) });
+    }
+    let Some(file) = &args.file else { return Err(BadInput(anyhow::anyhow!("a sweep file, or --merge DIR..."))) };
+    let sweep = rig::sweep::Sweep::load(file).map_err(|e| BadInput(e.into()))?;
+    let shard = match &args.shard {
+        Some(text) => Some(rig::sweep::parse_shard(text).ok_or_else(|| BadInput(anyhow::anyhow!("--shard {text}: expected K/N with 1 <= K <= N, e.g. 1/2")))?),
+        None => None,
+    };
+    if args.jobs == 0 {
+        return Err(BadInput(anyhow::anyhow!("--jobs 0: expected at least 1")));
+    }
+    let out = args.out.clone().unwrap_or_else(|| {
+        let time = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string().replace(':', "");
+        let shard = shard.map_or(String::new(), |(k, n)| format!("-shard-{k}-of-{n}"));
+        PathBuf::from("logs/sweeps").join(format!("{}-{time}{shard}", sweep.spec.name))
+    });
+    // Every cell is made and checked before anything runs.
+    let mut cell_files = Vec::new();
+    for cell in 0..sweep.cells.len() {
+        cell_files.push(sweep.materialize(cell, &out).map_err(|e| BadInput(e.into()))?);
+    }
+    let ids = match shard {
+        Some((k, n)) => sweep.shard(k, n),
+        None => sweep.runs(),
+    };
+    let runs: Vec<_> = ids
+        .iter()
+        .map(|id| {
+            let index = sweep.seeds.iter().position(|s| *s == id.seed).unwrap_or(0);
+            let mcap = out.join("runs").join(format!("{}-seed{}.mcap", sweep.cell_name(id.cell), id.seed));
+            (cell_files[id.cell][index].clone(), Some(mcap))
+        })
+        .collect();
+    eprintln!("rig: sweep {}: {} cells x {} seeds; {} runs here, {} at once; into {}", sweep.spec.name, sweep.cells.len(), sweep.seeds.len(), runs.len(), args.jobs, out.display());
+    let options = rig::run::RunOptions { logs_dir: out.join("runs"), realtime: false, gcs: None, default_agent: args.agent.clone().unwrap_or_else(default_agent) };
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| BadInput(e.into()))?;
+    let started = std::time::Instant::now();
+    let evaluations = runtime.block_on(async {
+        let cancel = CancellationToken::new();
+        spawn_signal_handler(cancel.clone());
+        rig::run::run_many(runs, &options, args.jobs, cancel).await
+    });
+    let results = Results {
+        sweep: sweep.spec.name.clone(),
+        digest: sweep.digest.clone(),
+        shard,
+        labels: sweep.settings.iter().map(|s| s.label.clone()).collect(),
+        paths: sweep.settings.iter().map(|s| s.path.clone()).collect(),
+        cells: sweep.cells.clone(),
+        seeds: sweep.seeds.clone(),
+        metrics: sweep.spec.metrics.clone(),
+        reference: sweep.reference_column(),
+        runs: ids
+            .iter()
+            .zip(&evaluations)
+            .map(|(id, e)| {
+                let file = e.file.strip_prefix(&out).unwrap_or(&e.file).display().to_string();
+                RunResult::new(id.cell, id.seed, file, &e.metrics, e.verdict.passed, e.verdict.failures.clone())
+            })
+            .collect(),
+    };
+    let table = write_tables(&out, &results)?;
+    print!("{}", if args.json { table.json() + "\n" } else { table.markdown() });
+    eprintln!("rig: {} runs in {:.1} s; tables in {}", results.runs.len(), started.elapsed().as_secs_f64(), out.display());
+    let incomplete: Vec<&RunResult> = results.runs.iter().filter(|r| !r.complete).collect();
+    for r in &incomplete {
+        eprintln!("rig: {}: {}", r.file, r.failures.join("; "));
+    }
+    Ok(if incomplete.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
 fn run_eval(args: EvalArgs) -> Result<ExitCode, BadInput> {

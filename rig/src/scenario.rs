@@ -22,6 +22,10 @@ pub struct Scenario {
     pub description: String,
     /// Simulated seconds at most.
     pub duration_s: f64,
+    /// End the run when the platform has driven its whole path (the paper's follow
+    /// test: "the end of the experiment"); `duration_s` stays the upper bound.
+    #[serde(default)]
+    pub stop_with_platform: bool,
     #[serde(default)]
     pub seed: u64,
     #[serde(default)]
@@ -131,6 +135,7 @@ pub enum Criterion {
 pub const METRICS: &[(&str, bool)] = &[
     ("landed_on_pad", true),
     ("crashed", true),
+    ("lost_for_good", true),
     ("armed", true),
     ("completed", true),
     ("tracking_efficiency", false),
@@ -139,6 +144,7 @@ pub const METRICS: &[(&str, bool)] = &[
     ("time_to_land_s", false),
     ("tracking_rmse_m", false),
     ("settling_time_s", false),
+    ("pad_losses", false),
     ("frames_dropped", false),
 ];
 
@@ -236,6 +242,9 @@ impl Scenario {
         }
         if !(self.duration_s.is_finite() && self.duration_s > 0.0 && self.duration_s <= 3600.0) {
             return bad("", "duration_s", "a duration from 0 to 3600 s");
+        }
+        if self.stop_with_platform && self.platform.path.is_empty() {
+            return bad("", "stop_with_platform", "a platform with a path to drive ([platform] path), or false");
         }
         if !(self.camera.noise.is_finite() && (0.0..=100.0).contains(&self.camera.noise)) {
             return bad("camera", "noise", "0 to 100 grey levels");

@@ -54,3 +54,23 @@ fn scenario_schema_is_current_and_every_scenario_fixture_loads() {
         rig::run::ScenarioFile::load(&f).unwrap_or_else(|e| panic!("{e}"));
     }
 }
+
+/// The sweep format is current, and the paper's Table 1 plans its 18 cells with the
+/// paper's figure beside every one (a reference row that matches no cell would leave
+/// a gap).
+#[test]
+fn sweep_schema_is_current_and_the_paper_table_plans_whole() {
+    check("sweep.schema.json", rig::sweep::schema());
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures/sweeps");
+    let sweep = rig::sweep::Sweep::load(&root.join("paper-table-1.toml")).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!((sweep.cells.len(), sweep.seeds.len(), sweep.runs().len()), (18, 5, 90));
+    let reference = sweep.reference_column().unwrap();
+    assert!(reference.values.iter().all(Option::is_some), "{reference:?}");
+    let lost = reference.values.iter().filter(|v| **v == Some(rig::sweep::table::Figure::Lost)).count();
+    assert_eq!(lost, 5);
+    let halves: Vec<_> = [sweep.shard(1, 2), sweep.shard(2, 2)].concat();
+    assert_eq!(halves.len(), 90);
+    for entry in std::fs::read_dir(&root).unwrap() {
+        rig::sweep::Sweep::load(&entry.unwrap().path()).unwrap_or_else(|e| panic!("{e}"));
+    }
+}

@@ -60,6 +60,9 @@ pub struct FlightSetup {
     pub agent_command: Vec<OsString>,
     pub agent_config: Option<std::path::PathBuf>,
     pub duration_s: f64,
+    /// End the run when the platform has driven its whole path (the paper's follow
+    /// test); `duration_s` stays the upper bound.
+    pub stop_with_platform: bool,
     /// Every Nth camera frame goes into the record as an image (0: none).
     pub image_every: u32,
     /// A ground station to serve the vehicle's GCS link to.
@@ -78,6 +81,8 @@ pub struct FlightSetup {
 pub enum EndCause {
     /// The scenario's duration was reached.
     DurationReached,
+    /// The platform drove its whole path (scenarios with `stop_with_platform`).
+    PlatformStopped,
     /// The agent exited with status 0 (its mission is done).
     AgentFinished,
     /// The agent exited with another status.
@@ -94,7 +99,7 @@ pub enum EndCause {
 
 impl EndCause {
     pub fn is_failure(self) -> bool {
-        !matches!(self, EndCause::DurationReached | EndCause::AgentFinished)
+        !matches!(self, EndCause::DurationReached | EndCause::PlatformStopped | EndCause::AgentFinished)
     }
 }
 
@@ -444,7 +449,12 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
     let mut gone_at_end = false;
     let mut pending: Option<(FrameHeader, serde_json::Value)> = None;
 
+    let mut platform_stopped = false;
     'flight: while vehicle.time_us() < end_us {
+        if setup.stop_with_platform && vehicle.world.platform.arrived() {
+            platform_stopped = true;
+            break;
+        }
         if cancel.is_cancelled() {
             ended = Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None));
             break;
@@ -631,8 +641,13 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
         None => {
             // The duration is over (or the agent closed its stream): let it exit.
             match tokio::time::timeout(Duration::from_secs(5), child.wait()).await {
+                Ok(Ok(status)) if platform_stopped => (EndCause::PlatformStopped, "the platform drove its whole path".into(), status.code()),
                 Ok(Ok(status)) if vehicle.time_us() < end_us => agent_exit(status.code()),
                 Ok(Ok(status)) => (EndCause::DurationReached, format!("the duration of {} s was reached", setup.duration_s), status.code()),
+                _ if platform_stopped => {
+                    let _ = child.kill().await;
+                    (EndCause::PlatformStopped, "the platform drove its whole path; the agent was stopped".into(), None)
+                }
                 _ => {
                     let _ = child.kill().await;
                     (EndCause::DurationReached, format!("the duration of {} s was reached; the agent was stopped", setup.duration_s), None)

@@ -92,6 +92,12 @@ pub async fn run_scenario(file: &ScenarioFile, options: &RunOptions, cancel: Can
 /// As `run_scenario`; with `record` false only the end of the run is written (the
 /// benchmark of what recording costs).
 pub async fn run_scenario_with(file: &ScenarioFile, options: &RunOptions, cancel: CancellationToken, record: bool) -> Result<Evaluation> {
+    let path = run_file(&options.logs_dir, &file.scenario, std::time::SystemTime::now());
+    run_scenario_to(file, options, &path, cancel, record).await
+}
+
+/// As `run_scenario_with`, into the MCAP file given.
+pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &Path, cancel: CancellationToken, record: bool) -> Result<Evaluation> {
     let s = &file.scenario;
     let layout = PadLayout::load(&s.camera.pad)?;
     let camera = CameraModel::load(&s.camera.model)?;
@@ -101,7 +107,9 @@ pub async fn run_scenario_with(file: &ScenarioFile, options: &RunOptions, cancel
         s.agent.command.iter().map(OsString::from).collect()
     };
     let started = std::time::SystemTime::now();
-    let path = run_file(&options.logs_dir, s, started);
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
     let mut metadata = BTreeMap::new();
     metadata.insert("scenario".to_string(), s.name.clone());
     metadata.insert("scenario_file".to_string(), file.path.display().to_string());
@@ -111,7 +119,7 @@ pub async fn run_scenario_with(file: &ScenarioFile, options: &RunOptions, cancel
     metadata.insert("rig_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
     metadata.insert("agent_command".to_string(), agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" "));
     metadata.insert("lockstep".to_string(), (!options.realtime).to_string());
-    let mut rec = Recorder::create(&path, metadata)?;
+    let mut rec = Recorder::create(path, metadata)?;
     rec.attach("scenario.toml", "application/toml", file.text.as_bytes())?;
     for (name, p) in [("pad.toml", Some(&s.camera.pad)), ("camera.toml", Some(&s.camera.model)), ("agent.toml", s.agent.config.as_ref())] {
         if let Some(p) = p {
@@ -132,6 +140,7 @@ pub async fn run_scenario_with(file: &ScenarioFile, options: &RunOptions, cancel
         agent_command,
         agent_config: s.agent.config.clone(),
         duration_s: s.duration_s,
+        stop_with_platform: s.stop_with_platform,
         image_every: s.record.image_every,
         gcs: options.gcs,
         realtime: options.realtime,
@@ -164,4 +173,40 @@ pub async fn flight_speed(file: &ScenarioFile, options: &RunOptions, record: boo
         .find_map(|v| v.get("flight_wall_s").and_then(serde_json::Value::as_f64))
         .unwrap_or(f64::NAN);
     Ok((evaluation.metrics.duration_s, wall))
+}
+
+/// Runs scenarios, up to `jobs` at once, with a progress bar; each into the MCAP
+/// file given or one named by `run_file`. A run the rig could not even record still
+/// comes back, failed. The evaluations are in the order of `runs`.
+pub async fn run_many(runs: Vec<(ScenarioFile, Option<PathBuf>)>, options: &RunOptions, jobs: usize, cancel: CancellationToken) -> Vec<Evaluation> {
+    let progress = indicatif::ProgressBar::new(runs.len() as u64);
+    progress.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed_precise} eta {eta} {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let semaphore = std::sync::Arc::new(tokio::sync::Semaphore::new(jobs.max(1)));
+    let mut tasks = tokio::task::JoinSet::new();
+    for (index, (file, path)) in runs.into_iter().enumerate() {
+        let (options, cancel, semaphore, progress) = (options.clone(), cancel.clone(), semaphore.clone(), progress.clone());
+        tasks.spawn(async move {
+            let _permit = semaphore.acquire_owned().await;
+            progress.set_message(file.scenario.name.clone());
+            let path = path.unwrap_or_else(|| run_file(&options.logs_dir, &file.scenario, std::time::SystemTime::now()));
+            let result = run_scenario_to(&file, &options, &path, cancel, true).await;
+            progress.inc(1);
+            let evaluation = result.unwrap_or_else(|e| Evaluation {
+                file: path,
+                scenario: file.scenario.name.clone(),
+                metrics: crate::eval::Metrics::default(),
+                verdict: crate::eval::Verdict { passed: false, failures: vec![format!("rig error: {e}")] },
+            });
+            (index, evaluation)
+        });
+    }
+    let mut results = Vec::new();
+    while let Some(joined) = tasks.join_next().await {
+        if let Ok(r) = joined {
+            results.push(r);
+        }
+    }
+    progress.finish_and_clear();
+    results.sort_by_key(|(i, _)| *i);
+    results.into_iter().map(|(_, e)| e).collect()
 }

@@ -190,6 +190,11 @@ impl Platform {
         self.total_length
     }
 
+    /// The rover has driven its whole path and stands still at its end.
+    pub fn arrived(&self) -> bool {
+        !self.pieces.is_empty() && self.distance_m >= self.total_length - 1e-9 && self.speed_mps == 0.0
+    }
+
     /// The speed the rover may have now so that it can still slow down for every slower
     /// piece ahead and stop at the end of the path.
     fn allowed_speed(&self) -> f64 {
