@@ -22,6 +22,10 @@ base = "{FOLLOW}"
 seeds = [1, 2]
 metrics = ["tracking_efficiency", "tracking_rmse_m", "lost_for_good"]
 
+[set]
+"camera.model.fx" = 300.0
+"camera.model.fy" = 300.0
+
 [[vary]]
 path = "agent.config.pid.kp"
 values = [0.5, 0.65]
@@ -68,6 +72,7 @@ def test_a_small_sweep_tabulates_what_its_records_hold(tmp_path):
                 attachments = {a.name: a.data for a in make_reader(fh).iter_attachments()}
             assert f"kp = {row['values'][0]}" in attachments["agent.toml"].decode()
             assert "length_m = 6.0" in attachments["scenario.toml"].decode()
+            assert "fx = 300.0" in attachments["camera.toml"].decode()
     csv = (out / "table.csv").read_text().splitlines()
     assert csv[0].startswith("kp,drive_m,tracking_efficiency_mean,") and len(csv) == 3
     assert (out / "table.md").read_text() == r.stdout
@@ -99,7 +104,7 @@ def test_a_bad_parameter_path_is_refused_before_anything_runs(tmp_path):
     out = tmp_path / "out"
     r = sweep(bad, "--out", out)
     assert r.returncode == 2, r.stderr
-    assert "bad.toml" in r.stderr and "vary[0].path (line 7)" in r.stderr, r.stderr
+    assert "bad.toml" in r.stderr and "vary[0].path (line 11)" in r.stderr, r.stderr
     assert "`kpp` is not a setting of `pid`" in r.stderr and "kp" in r.stderr, r.stderr
     assert not out.exists(), "nothing may run or be written"
 

@@ -35,6 +35,9 @@ pub struct SweepSpec {
     /// The settings to vary; every combination of their values is a cell.
     #[serde(default)]
     pub vary: Vec<Parameter>,
+    /// Settings changed the same way in every cell, by path (as in `vary`).
+    #[serde(default)]
+    pub set: std::collections::BTreeMap<String, Json>,
     /// Published figures to print beside the rig's (e.g. the paper's table).
     pub reference: Option<Reference>,
 }
@@ -59,6 +62,9 @@ pub struct Parameter {
     pub range: Option<Range>,
     /// The column's name in the table (default: the path's last name).
     pub label: Option<String>,
+    /// More settings that take the same value (e.g. `camera.model.fy` with `fx`).
+    #[serde(default)]
+    pub also: Vec<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -124,9 +130,8 @@ impl Target {
 pub struct Setting {
     pub path: String,
     pub label: String,
-    pub target: Target,
-    /// The path inside the target file.
-    pub steps: Vec<Step>,
+    /// Where the value goes: the file, and the path inside it (the path, then `also`).
+    pub places: Vec<(Target, Vec<Step>)>,
     pub values: Vec<Json>,
 }
 
@@ -137,6 +142,8 @@ pub struct Sweep {
     pub spec: SweepSpec,
     pub base: ScenarioFile,
     pub settings: Vec<Setting>,
+    /// The `set` table: the same in every cell.
+    pub fixed: Vec<Setting>,
     pub seeds: Vec<u64>,
     /// Every combination of the settings' values (the last setting varies fastest).
     pub cells: Vec<Vec<Json>>,
@@ -234,41 +241,28 @@ impl Sweep {
         }
         let mut settings = Vec::new();
         for (i, p) in spec.vary.iter().enumerate() {
-            let field = format!("vary[{i}].path");
             let needle = format!("\"{}\"", p.path);
-            let steps = settings::parse(&p.path).map_err(|e| bad(field.clone(), &needle, format!("a setting's path: {e}")))?;
             let values = match (&p.range, p.values.is_empty()) {
                 (Some(r), true) => range_values(r).ok_or_else(|| bad(format!("vary[{i}].range"), &needle, "from <= to and a step above 0, at most 10,000 values".into()))?,
                 (None, false) => p.values.clone(),
                 _ => return Err(bad(format!("vary[{i}]"), &needle, "either values = [...] or range = { from, to, step }".into())),
             };
-            let (target, inner) = Self::target(&steps);
-            let schema = target.schema();
-            for v in &values {
-                if json_to_toml(v).is_none() {
-                    return Err(bad(field.clone(), &needle, format!("values TOML can hold, not {v}")));
-                }
-                settings::check(&schema, &inner, v).map_err(|e| {
-                    let file = match target.reference() {
-                        Some((key, _)) => format!("the file `{}` names", key.join(".")),
-                        None => "the scenario".into(),
-                    };
-                    bad(field.clone(), &needle, format!("a setting of {file}: {e}"))
-                })?;
+            let mut places = Vec::new();
+            let all = std::iter::once((format!("vary[{i}].path"), &p.path)).chain(p.also.iter().enumerate().map(|(j, a)| (format!("vary[{i}].also[{j}]"), a)));
+            for (field, path_text) in all {
+                places.push(Self::place(path, &text, &base, &field, path_text, &values)?);
             }
-            // The path must fit the base's own lists too (how many segments a path has).
-            let mut doc = Self::base_document(&base, target)?;
-            if let Some(v) = values.first().and_then(json_to_toml) {
-                settings::set(&mut doc, &inner, v).map_err(|e| bad(field.clone(), &needle, format!("a setting the base can take: {e}")))?;
-            }
-            if steps == [Step::Key("seed".into())] {
-                return Err(bad(field.clone(), &needle, "a setting other than `seed` (seeds are the sweep's `seeds`)".into()));
-            }
+            let steps = settings::parse(&p.path).unwrap_or_default();
             let label = p.label.clone().unwrap_or_else(|| match steps.iter().rev().find_map(|s| if let Step::Key(k) = s { Some(k.clone()) } else { None }) {
                 Some(k) => k,
                 None => p.path.clone(),
             });
-            settings.push(Setting { path: p.path.clone(), label, target, steps: inner, values });
+            settings.push(Setting { path: p.path.clone(), label, places, values });
+        }
+        let mut fixed = Vec::new();
+        for (key, value) in &spec.set {
+            let place = Self::place(path, &text, &base, &format!("set.\"{key}\""), key, std::slice::from_ref(value))?;
+            fixed.push(Setting { path: key.clone(), label: key.clone(), places: vec![place], values: vec![value.clone()] });
         }
         let mut cells: Vec<Vec<Json>> = vec![Vec::new()];
         for s in &settings {
@@ -295,7 +289,44 @@ impl Sweep {
             }
         }
         let digest = fnv1a(&parts.iter().map(Vec::as_slice).collect::<Vec<_>>());
-        Ok(Self { path: path.to_path_buf(), spec, base, settings, seeds, cells, digest })
+        Ok(Self { path: path.to_path_buf(), spec, base, settings, fixed, seeds, cells, digest })
+    }
+
+    /// Checks one setting's path against its file's schema and the base's lists, for
+    /// every value it will take; returns the file and the path inside it.
+    fn place(file: &Path, text: &str, base: &ScenarioFile, field: &str, path_text: &str, values: &[Json]) -> Result<(Target, Vec<Step>)> {
+        let needle = format!("\"{path_text}\"");
+        let bad = |expected: String| {
+            let field = match line_with(text, &needle) {
+                Some(line) => format!("{field} (line {line})"),
+                None => field.to_string(),
+            };
+            Error::invalid(file, field, expected)
+        };
+        let steps = settings::parse(path_text).map_err(|e| bad(format!("a setting's path: {e}")))?;
+        if steps == [Step::Key("seed".into())] {
+            return Err(bad("a setting other than `seed` (seeds are the sweep's `seeds`)".into()));
+        }
+        let (target, inner) = Self::target(&steps);
+        let schema = target.schema();
+        for v in values {
+            if json_to_toml(v).is_none() {
+                return Err(bad(format!("values TOML can hold, not {v}")));
+            }
+            settings::check(&schema, &inner, v).map_err(|e| {
+                let file = match target.reference() {
+                    Some((key, _)) => format!("the file `{}` names", key.join(".")),
+                    None => "the scenario".into(),
+                };
+                bad(format!("a setting of {file}: {e}"))
+            })?;
+        }
+        // The path must fit the base's own lists too (how many segments a path has).
+        let mut doc = Self::base_document(base, target)?;
+        if let Some(v) = values.first().and_then(json_to_toml) {
+            settings::set(&mut doc, &inner, v).map_err(|e| bad(format!("a setting the base can take: {e}")))?;
+        }
+        Ok((target, inner))
     }
 
     /// Which file a path reaches into, and the path inside it.
@@ -373,19 +404,23 @@ impl Sweep {
             settings::set(&mut doc, &steps, v).map_err(bad)?;
         }
         for target in [Target::Scenario, Target::Agent, Target::Camera, Target::Pad] {
-            let mine: Vec<(&Setting, &Json)> = self.settings.iter().zip(&self.cells[cell]).filter(|(st, _)| st.target == target).collect();
+            let fixed = self.fixed.iter().map(|st| (st, &st.values[0]));
+            let mine: Vec<(&Vec<Step>, &Json)> = fixed
+                .chain(self.settings.iter().zip(&self.cells[cell]))
+                .flat_map(|(st, v)| st.places.iter().filter(|(t, _)| *t == target).map(move |(_, steps)| (steps, v)))
+                .collect();
             if mine.is_empty() {
                 continue;
             }
             let Some((key, file_name)) = target.reference() else {
-                for (st, v) in mine {
-                    settings::set(&mut doc, &st.steps, json_to_toml(v).unwrap_or(toml::Value::Boolean(false))).map_err(bad)?;
+                for (steps, v) in mine {
+                    settings::set(&mut doc, steps, json_to_toml(v).unwrap_or(toml::Value::Boolean(false))).map_err(bad)?;
                 }
                 continue;
             };
             let mut file_doc = Self::base_document(&self.base, target)?;
-            for (st, v) in mine {
-                settings::set(&mut file_doc, &st.steps, json_to_toml(v).unwrap_or(toml::Value::Boolean(false))).map_err(bad)?;
+            for (steps, v) in mine {
+                settings::set(&mut file_doc, steps, json_to_toml(v).unwrap_or(toml::Value::Boolean(false))).map_err(bad)?;
             }
             let derived = cell_dir.join(file_name);
             let text = format!("# Made by rig sweep ({}, cell {}: {}).\n{}", self.spec.name, self.cell_name(cell), self.cell_label(cell), toml::to_string(&file_doc).unwrap_or_default());
