@@ -5,7 +5,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-DEBIAN_PACKAGES=(build-essential pkg-config clang libclang-dev libopencv-dev)
+# fonts-dejavu-core: the review plots' labels; chromium and chromium-driver: the
+# dashboard's browser tests.
+DEBIAN_PACKAGES=(build-essential pkg-config clang libclang-dev libopencv-dev fonts-dejavu-core chromium chromium-driver)
 PYTHON_REQUIREMENTS=tests/requirements.txt
 VENV=.venv
 

@@ -45,23 +45,9 @@ impl Stage {
         self as u8 as f64
     }
 
+    /// The name the rig's reviews show (the code indexes the contract's list).
     pub fn name(self) -> &'static str {
-        match self {
-            Stage::WaitVehicle => "WAIT_VEHICLE",
-            Stage::Prestream => "PRESTREAM",
-            Stage::Arming => "ARMING",
-            Stage::EnterOffboard => "OFFBOARD",
-            Stage::Climb => "CLIMB",
-            Stage::Search => "SEARCH",
-            Stage::Follow => "FOLLOW",
-            Stage::Approach => "APPROACH",
-            Stage::Descend => "DESCEND",
-            Stage::Commit => "COMMIT",
-            Stage::Lost => "LOST",
-            Stage::Touchdown => "TOUCHDOWN",
-            Stage::Landed => "LANDED",
-            Stage::SafeEnd => "SAFE_END",
-        }
+        vision_contract::telemetry::STAGES[self as usize]
     }
 }
 
@@ -484,7 +470,7 @@ impl Mission {
             out.push(Action::Value("cmd_vy", horizontal.y));
             out.push(Action::Value("cmd_vz", down));
         }
-        out.push(Action::Value("stage", self.stage.code()));
+        out.push(Action::Value(vision_contract::telemetry::STAGE_VALUE, self.stage.code()));
         out.push(Action::Value("detected", input.pad.is_some() as u8 as f64));
         if let Some(h) = height {
             out.push(Action::Value("height", h));
@@ -506,6 +492,15 @@ mod tests {
     use super::*;
 
     const FRAME_US: u64 = 33_333;
+
+    /// The codes the rig's review turns back into names (the contract's list).
+    #[test]
+    fn stage_codes_name_the_stages() {
+        assert_eq!(Stage::WaitVehicle.name(), "WAIT_VEHICLE");
+        assert_eq!(Stage::Lost.name(), "LOST");
+        assert_eq!(Stage::SafeEnd.name(), "SAFE_END");
+        assert_eq!(vision_contract::telemetry::stage_name(Stage::Descend.code()), "DESCEND");
+    }
 
     /// A scripted world: the vehicle does what it is told (its height follows the
     /// vertical command) and the pad is seen when the script says.

@@ -141,7 +141,7 @@ pub async fn stream_frames(frames: u64) -> Result<f64> {
 /// (the agent's start-up and the evaluation included).
 pub async fn scenario_speed(scenario: &std::path::Path, agent: &std::path::Path, logs: &std::path::Path, record: bool) -> Result<(f64, f64)> {
     let file = crate::run::ScenarioFile::load(scenario)?;
-    let options = crate::run::RunOptions { logs_dir: logs.to_path_buf(), realtime: false, gcs: None, default_agent: agent.to_path_buf() };
+    let options = crate::run::RunOptions { logs_dir: logs.to_path_buf(), realtime: false, gcs: None, default_agent: agent.to_path_buf(), tap: None };
     let started = Instant::now();
     let (sim, flight_wall) = crate::run::flight_speed(&file, &options, record).await?;
     Ok((sim / flight_wall, sim / started.elapsed().as_secs_f64()))

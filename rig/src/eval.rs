@@ -270,8 +270,9 @@ pub fn evaluate(path: &Path, scenario: Option<&Scenario>) -> Result<Evaluation> 
     Ok(Evaluation { file: path.to_path_buf(), scenario: scenario.name.clone(), metrics, verdict })
 }
 
-fn xml_escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+/// Text made safe inside XML and HTML (elements and quoted attributes).
+pub fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;").replace('\'', "&#39;")
 }
 
 /// A JUnit XML report of evaluated runs: one test case per run.

@@ -7,6 +7,7 @@ pub mod error;
 pub mod eval;
 pub mod link;
 pub mod record;
+pub mod review;
 pub mod run;
 pub mod scenario;
 pub mod sweep;

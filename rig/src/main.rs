@@ -36,6 +36,9 @@ enum Command {
     Run(RunArgs),
     /// Metrics and verdicts from run files alone.
     Eval(EvalArgs),
+    /// Write a report folder for a run: index.html, plots (PNG and SVG), metrics,
+    /// verdict and camera frames, from its MCAP alone.
+    Review(ReviewArgs),
     /// Run a grid of scenario variants (a sweep file), several seeds a cell, and
     /// tabulate each metric's mean and spread; or merge shards' results.
     Sweep(SweepArgs),
@@ -131,6 +134,15 @@ struct EvalArgs {
 }
 
 #[derive(Args)]
+struct ReviewArgs {
+    /// The run's MCAP file.
+    file: PathBuf,
+    /// The report folder (default: beside the file, NAME-review/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Args)]
 struct SweepArgs {
     /// The sweep file (TOML, `rig schema sweep`).
     #[arg(required_unless_present = "merge", conflicts_with = "merge")]
@@ -187,6 +199,7 @@ fn main() -> ExitCode {
         Command::Run(args) => run_scenarios(args),
         Command::Eval(args) => run_eval(args),
         Command::Sweep(args) => run_sweep(args),
+        Command::Review(args) => run_review(args),
         Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(BadInput),
         Command::Schema { name } => {
             let schema = match name.as_str() {
@@ -303,7 +316,7 @@ fn run_scenarios(args: RunArgs) -> Result<ExitCode, BadInput> {
     if args.jobs == 0 {
         return Err(BadInput(anyhow::anyhow!("--jobs 0: expected at least 1")));
     }
-    let options = rig::run::RunOptions { logs_dir: args.logs.clone(), realtime: args.realtime, gcs: args.gcs, default_agent: args.agent.clone().unwrap_or_else(default_agent) };
+    let options = rig::run::RunOptions { logs_dir: args.logs.clone(), realtime: args.realtime, gcs: args.gcs, default_agent: args.agent.clone().unwrap_or_else(default_agent), tap: None };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| BadInput(e.into()))?;
     let evaluations = runtime.block_on(async {
         let cancel = CancellationToken::new();
@@ -382,7 +395,7 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, BadInput> {
         })
         .collect();
     eprintln!("rig: sweep {}: {} cells x {} seeds; {} runs here, {} at once; into {}", sweep.spec.name, sweep.cells.len(), sweep.seeds.len(), runs.len(), args.jobs, out.display());
-    let options = rig::run::RunOptions { logs_dir: out.join("runs"), realtime: false, gcs: None, default_agent: args.agent.clone().unwrap_or_else(default_agent) };
+    let options = rig::run::RunOptions { logs_dir: out.join("runs"), realtime: false, gcs: None, default_agent: args.agent.clone().unwrap_or_else(default_agent), tap: None };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| BadInput(e.into()))?;
     let started = std::time::Instant::now();
     let evaluations = runtime.block_on(async {
@@ -417,6 +430,14 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, BadInput> {
         eprintln!("rig: {}: {}", r.file, r.failures.join("; "));
     }
     Ok(if incomplete.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}
+
+fn run_review(args: ReviewArgs) -> Result<ExitCode, BadInput> {
+    let report = rig::review::review(&args.file, args.out.as_deref()).map_err(|e| BadInput(e.into()))?;
+    let e = &report.evaluation;
+    let verdict = if report.cut_short { "CUT SHORT" } else if e.verdict.passed { "PASS" } else { "FAIL" };
+    println!("{} {verdict}: {}", e.scenario, report.index.display());
+    Ok(ExitCode::SUCCESS)
 }
 
 fn run_eval(args: EvalArgs) -> Result<ExitCode, BadInput> {

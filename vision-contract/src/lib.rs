@@ -7,5 +7,6 @@ pub mod error;
 pub mod pad;
 pub mod stream;
 pub mod stream_io;
+pub mod telemetry;
 
 pub use error::{Error, Result};

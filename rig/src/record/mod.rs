@@ -24,7 +24,19 @@ pub struct Recorder {
     last_flush_ns: u64,
     /// Recording off: nothing is written (for the cost-of-recording benchmark).
     enabled: bool,
+    /// Where a live view listens (`rig serve`): every message written, as written.
+    tap: Option<Tap>,
 }
+
+/// One recorded message, for live views.
+#[derive(Debug, Clone)]
+pub struct Tapped {
+    pub topic: Topic,
+    pub time_ns: u64,
+    pub json: std::sync::Arc<[u8]>,
+}
+
+pub type Tap = tokio::sync::broadcast::Sender<Tapped>;
 
 fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> Error + '_ {
     move |e| Error::Record { path: path.to_path_buf(), message: e.to_string() }
@@ -48,7 +60,13 @@ impl Recorder {
             .library(format!("landing-rig {}", env!("CARGO_PKG_VERSION")));
         let mut writer = options.create(BufWriter::new(file)).map_err(mcap_err(path))?;
         writer.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata }).map_err(mcap_err(path))?;
-        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, enabled: true })
+        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, enabled: true, tap: None })
+    }
+
+    /// Sends every message written to `tap` too (slow listeners miss messages; the
+    /// record never waits for them).
+    pub fn set_tap(&mut self, tap: Tap) {
+        self.tap = Some(tap);
     }
 
     /// A recorder that writes nothing (the file still holds a valid, empty MCAP).
@@ -85,6 +103,11 @@ impl Recorder {
         let channel_id = self.channel(topic)?;
         self.buf.clear();
         serde_json::to_writer(&mut self.buf, message).map_err(|e| Error::Record { path: self.path.clone(), message: e.to_string() })?;
+        if let Some(tap) = &self.tap {
+            if tap.receiver_count() > 0 && topic != Topic::Mavlink {
+                let _ = tap.send(Tapped { topic, time_ns, json: self.buf.as_slice().into() });
+            }
+        }
         self.sequence += 1;
         let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: time_ns, publish_time: time_ns };
         let path = self.path.clone();

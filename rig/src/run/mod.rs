@@ -27,6 +27,8 @@ pub struct RunOptions {
     pub gcs: Option<SocketAddr>,
     /// Used when a scenario names no agent command.
     pub default_agent: PathBuf,
+    /// A live view of the runs (`rig serve`).
+    pub tap: Option<crate::record::Tap>,
 }
 
 /// A scenario file, read and checked.
@@ -120,6 +122,9 @@ pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &P
     metadata.insert("agent_command".to_string(), agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" "));
     metadata.insert("lockstep".to_string(), (!options.realtime).to_string());
     let mut rec = Recorder::create(path, metadata)?;
+    if let Some(tap) = &options.tap {
+        rec.set_tap(tap.clone());
+    }
     rec.attach("scenario.toml", "application/toml", file.text.as_bytes())?;
     for (name, p) in [("pad.toml", Some(&s.camera.pad)), ("camera.toml", Some(&s.camera.model)), ("agent.toml", s.agent.config.as_ref())] {
         if let Some(p) = p {
