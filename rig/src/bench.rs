@@ -24,7 +24,9 @@ pub struct Figure {
 
 impl std::fmt::Display for Figure {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}: {:.1} {}", self.name, self.value, self.unit)
+        // Three decimals for small figures (seconds), one for the rest.
+        let decimals = if self.value.abs() < 10.0 { 3 } else { 1 };
+        write!(f, "{}: {:.*} {}", self.name, decimals, self.value, self.unit)
     }
 }
 
@@ -145,4 +147,67 @@ pub async fn scenario_speed(scenario: &std::path::Path, agent: &std::path::Path,
     let started = Instant::now();
     let (sim, flight_wall) = crate::run::flight_speed(&file, &options, record).await?;
     Ok((sim / flight_wall, sim / started.elapsed().as_secs_f64()))
+}
+
+/// Reviews a run's record (`rig review`) `times` times; the median seconds.
+pub fn review_time(mcap: &std::path::Path, out: &std::path::Path, times: usize) -> Result<f64> {
+    let mut seconds = Vec::new();
+    for _ in 0..times.max(1) {
+        let started = Instant::now();
+        crate::review::review(mcap, Some(out), None)?;
+        seconds.push(started.elapsed().as_secs_f64());
+    }
+    seconds.sort_by(f64::total_cmp);
+    Ok(seconds[seconds.len() / 2])
+}
+
+/// The dashboard's list of `n` runs over real HTTP, the index up to date: `n` hard
+/// links of one record in folders of 100 (same size and time, so the index holds each
+/// from one evaluation), then the median of 10 `GET /api/runs`, in milliseconds; and
+/// the seconds one record's evaluation costs when the index first meets it.
+pub async fn dashboard_list(mcap: &std::path::Path, dir: &std::path::Path, n: usize) -> Result<(f64, f64)> {
+    use crate::serve::index::{entry_of, Entry, INDEX_FILE};
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let logs = dir.join("logs");
+    let _ = std::fs::remove_dir_all(&logs);
+    let mut paths = Vec::new();
+    for i in 0..n {
+        let folder = logs.join(format!("night-{:02}", i / 100));
+        std::fs::create_dir_all(&folder).map_err(|e| crate::Error::io(&folder, e))?;
+        let link = folder.join(format!("run-{i:04}.mcap"));
+        std::fs::hard_link(mcap, &link).or_else(|_| std::fs::copy(mcap, &link).map(|_| ())).map_err(|e| crate::Error::io(&link, e))?;
+        paths.push(format!("night-{:02}/run-{i:04}.mcap", i / 100));
+    }
+    let meta = std::fs::metadata(logs.join(&paths[0])).map_err(|e| crate::Error::io(&logs, e))?;
+    let modified = meta.modified().ok().and_then(|m| m.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_nanos() as u64);
+    let started = Instant::now();
+    let one = entry_of(&logs, &paths[0], meta.len(), modified);
+    let evaluation_s = started.elapsed().as_secs_f64();
+    let entries: Vec<Entry> = paths.iter().map(|p| Entry { path: p.clone(), ..one.clone() }).collect();
+    let index = logs.join(INDEX_FILE);
+    std::fs::write(&index, serde_json::to_vec(&entries).unwrap_or_default()).map_err(|e| crate::Error::io(&index, e))?;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.map_err(|e| crate::Error::io(&logs, e))?;
+    let addr = listener.local_addr().map_err(|e| crate::Error::io(&logs, e))?;
+    let config = crate::serve::ServeConfig { logs: logs.clone(), addr, token: "bench-token".into(), scenarios: logs.clone(), agent: "agent".into() };
+    let cancel = tokio_util::sync::CancellationToken::new();
+    let server = tokio::spawn(crate::serve::serve_on(listener, config, cancel.clone()));
+    let mut times = Vec::new();
+    for _ in 0..11 {
+        let started = Instant::now();
+        let mut stream = tokio::net::TcpStream::connect(addr).await.map_err(|e| crate::Error::io(&logs, e))?;
+        stream.write_all(b"GET /api/runs HTTP/1.1\r\nHost: bench\r\nConnection: close\r\n\r\n").await.map_err(|e| crate::Error::io(&logs, e))?;
+        let mut body = Vec::new();
+        stream.read_to_end(&mut body).await.map_err(|e| crate::Error::io(&logs, e))?;
+        let listed = body.windows(9).filter(|w| w == b"\"verdict\"").count();
+        if listed != n {
+            return Err(crate::Error::Render(format!("the dashboard listed {listed} runs of {n}")));
+        }
+        times.push(started.elapsed().as_secs_f64() * 1e3);
+    }
+    cancel.cancel();
+    let _ = server.await;
+    let _ = std::fs::remove_dir_all(&logs);
+    times.remove(0);
+    times.sort_by(f64::total_cmp);
+    Ok((times[times.len() / 2], evaluation_s))
 }

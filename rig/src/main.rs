@@ -39,6 +39,8 @@ enum Command {
     /// Write a report folder for a run: index.html, plots (PNG and SVG), metrics,
     /// verdict and camera frames, from its MCAP alone.
     Review(ReviewArgs),
+    /// Serve the dashboard of the runs under a logs folder (and start runs from it).
+    Serve(ServeArgs),
     /// Run a grid of scenario variants (a sweep file), several seeds a cell, and
     /// tabulate each metric's mean and spread; or merge shards' results.
     Sweep(SweepArgs),
@@ -134,6 +136,26 @@ struct EvalArgs {
 }
 
 #[derive(Args)]
+struct ServeArgs {
+    /// The logs folder whose runs are listed (and where started runs go).
+    #[arg(long, default_value = "logs")]
+    logs: PathBuf,
+    /// Where to listen; 127.0.0.1 keeps it on this machine.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    addr: SocketAddr,
+    /// The token that starting or stopping a run needs (default: RIG_SERVE_TOKEN, or
+    /// a random one, printed at start-up).
+    #[arg(long)]
+    token: Option<String>,
+    /// The scenarios a browser may start.
+    #[arg(long, default_value = "fixtures/scenarios")]
+    scenarios: PathBuf,
+    /// The agent to fly when a scenario names none (default: `agent` beside `rig`).
+    #[arg(long)]
+    agent: Option<PathBuf>,
+}
+
+#[derive(Args)]
 struct ReviewArgs {
     /// The run's MCAP file.
     file: PathBuf,
@@ -200,6 +222,7 @@ fn main() -> ExitCode {
         Command::Eval(args) => run_eval(args),
         Command::Sweep(args) => run_sweep(args),
         Command::Review(args) => run_review(args),
+        Command::Serve(args) => run_serve(args),
         Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(BadInput),
         Command::Schema { name } => {
             let schema = match name.as_str() {
@@ -432,8 +455,31 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, BadInput> {
     Ok(if incomplete.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
+fn run_serve(args: ServeArgs) -> Result<ExitCode, BadInput> {
+    use rand::Rng;
+    let token = args.token.clone().or_else(|| std::env::var("RIG_SERVE_TOKEN").ok()).unwrap_or_else(|| {
+        let mut rng = rand::rng();
+        (0..32).map(|_| format!("{:x}", rng.random_range(0..16u8))).collect()
+    });
+    if token.len() < 8 {
+        return Err(BadInput(anyhow::anyhow!("--token: expected at least 8 characters")));
+    }
+    if !args.scenarios.is_dir() {
+        return Err(BadInput(anyhow::anyhow!("--scenarios {}: expected a folder of scenario files", args.scenarios.display())));
+    }
+    let config = rig::serve::ServeConfig { logs: args.logs, addr: args.addr, token: token.clone(), scenarios: args.scenarios, agent: args.agent.unwrap_or_else(default_agent) };
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| BadInput(e.into()))?;
+    runtime.block_on(async {
+        let cancel = CancellationToken::new();
+        spawn_signal_handler(cancel.clone());
+        println!("token {token}");
+        rig::serve::serve(config, cancel).await.map_err(|e| BadInput(e.into()))
+    })?;
+    Ok(ExitCode::SUCCESS)
+}
+
 fn run_review(args: ReviewArgs) -> Result<ExitCode, BadInput> {
-    let report = rig::review::review(&args.file, args.out.as_deref()).map_err(|e| BadInput(e.into()))?;
+    let report = rig::review::review(&args.file, args.out.as_deref(), None).map_err(|e| BadInput(e.into()))?;
     let e = &report.evaluation;
     let verdict = if report.cut_short { "CUT SHORT" } else if e.verdict.passed { "PASS" } else { "FAIL" };
     println!("{} {verdict}: {}", e.scenario, report.index.display());
@@ -478,7 +524,18 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
     let agent = default_agent();
     let (recorded, whole) = runtime.block_on(rig::bench::scenario_speed(&scenario, &agent, &logs, true))?;
     let (bare, _) = runtime.block_on(rig::bench::scenario_speed(&scenario, &agent, &logs, false))?;
+    // A 60 s run (the follow test held to 60 s), reviewed; then the dashboard over 1,000 of it.
+    let mut long = rig::run::ScenarioFile::load(&root.join("scenarios/paper/follow-0.50.toml"))?;
+    long.scenario.duration_s = 60.0;
+    long.scenario.stop_with_platform = false;
+    let options = rig::run::RunOptions { logs_dir: logs.clone(), realtime: false, gcs: None, default_agent: agent.clone(), tap: None };
+    let evaluation = runtime.block_on(rig::run::run_scenario(&long, &options, CancellationToken::new()))?;
+    let review_s = rig::bench::review_time(&evaluation.file, &logs.join("review"), 3)?;
+    let (list_ms, evaluation_s) = runtime.block_on(rig::bench::dashboard_list(&evaluation.file, &logs, 1000))?;
     let _ = std::fs::remove_dir_all(&logs);
+    println!("{}", rig::bench::Figure { name: "review_60s_run_s", value: review_s, unit: "s" });
+    println!("{}", rig::bench::Figure { name: "dashboard_list_1000_runs_ms", value: list_ms, unit: "ms" });
+    println!("{}", rig::bench::Figure { name: "dashboard_index_one_60s_run_s", value: evaluation_s, unit: "s" });
     println!("{}", rig::bench::Figure { name: "default_scenario_flight_realtime_factor", value: recorded, unit: "x" });
     println!("{}", rig::bench::Figure { name: "default_scenario_run_realtime_factor", value: whole, unit: "x" });
     println!("{}", rig::bench::Figure { name: "default_scenario_flight_realtime_factor_unrecorded", value: bare, unit: "x" });

@@ -59,6 +59,21 @@ fn stage_of(data: &[u8]) -> Option<f64> {
     (name == vision_contract::telemetry::STAGE_VALUE).then(|| num(fields, "value")).flatten()
 }
 
+/// The record's `run` metadata (scenario, seed, start time ...), written before any
+/// message; empty when there is none.
+pub fn metadata(bytes: &[u8]) -> BTreeMap<String, String> {
+    let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
+    let Ok(reader) = mcap::read::LinearReader::new_with_options(bytes, options) else { return BTreeMap::new() };
+    for r in reader {
+        match r {
+            Ok(mcap::records::Record::Metadata(m)) if m.name == "run" => return m.metadata,
+            Ok(_) => {}
+            Err(_) => break,
+        }
+    }
+    BTreeMap::new()
+}
+
 pub fn read(path: &Path) -> Result<RunData> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
@@ -66,21 +81,8 @@ pub fn read(path: &Path) -> Result<RunData> {
         return Err(bad("not an MCAP file (no magic at its start)".into()));
     }
     let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-    let mut data = RunData::default();
+    let mut data = RunData { metadata: metadata(&bytes), ..Default::default() };
     let mut last_ns = 0u64;
-    if let Ok(reader) = mcap::read::LinearReader::new_with_options(&bytes, options) {
-        for r in reader {
-            match r {
-                Ok(mcap::records::Record::Metadata(m)) if m.name == "run" => {
-                    // Written first, before any message.
-                    data.metadata = m.metadata;
-                    break;
-                }
-                Ok(_) => {}
-                Err(_) => break,
-            }
-        }
-    }
     let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| bad(e.to_string()))?;
     for message in stream {
         // A file cut short ends in an incomplete record: stop there.

@@ -183,8 +183,9 @@ fn page(d: &RunData, e: &Evaluation, moments: &[(data::Moment, Option<String>)],
     html
 }
 
-/// Writes the report of `mcap` into `out` (default: beside it, `NAME-review/`).
-pub fn review(mcap: &Path, out: Option<&Path>) -> Result<Report> {
+/// Writes the report of `mcap` into `out` (default: beside it, `NAME-review/`); the
+/// page links the record at `record_link` (default: where it is on disk).
+pub fn review(mcap: &Path, out: Option<&Path>, record_link: Option<&str>) -> Result<Report> {
     let d = data::read(mcap)?;
     let evaluation = evaluate(mcap, None).or_else(|_| {
         // Cut short before its scenario attachment: judge what there is, by nothing.
@@ -216,9 +217,10 @@ pub fn review(mcap: &Path, out: Option<&Path>) -> Result<Report> {
         moments.push((m, file));
     }
     // The record itself, linked from the page: relative when the report sits beside it.
-    let mcap_link = match (std::path::absolute(mcap), std::path::absolute(&dir)) {
-        (Ok(m), Ok(d)) if m.parent() == d.parent() => format!("../{}", m.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()),
-        (Ok(m), _) => m.display().to_string(),
+    let mcap_link = match (record_link, std::path::absolute(mcap), std::path::absolute(&dir)) {
+        (Some(link), _, _) => link.to_string(),
+        (None, Ok(m), Ok(d)) if m.parent() == d.parent() => format!("../{}", m.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()),
+        (None, Ok(m), _) => m.display().to_string(),
         _ => mcap.display().to_string(),
     };
     let index = dir.join("index.html");
