@@ -10,6 +10,7 @@ pub mod record;
 pub mod review;
 pub mod run;
 pub mod scenario;
+pub mod sensors;
 pub mod serve;
 pub mod sweep;
 pub mod vehicle;
