@@ -57,5 +57,5 @@ def test_bench_prints_name_value_unit():
         assert re.fullmatch(r"[a-z0-9_]+: -?[0-9.]+ \S+", line), line
     factor = float(next(l for l in lines if l.startswith("builtin_vehicle_realtime_factor")).split()[1])
     assert factor > 0.0
-    for name in ["review_60s_run_s", "dashboard_list_1000_runs_ms", "dashboard_index_one_60s_run_s"]:
+    for name in ["review_60s_run_s", "dashboard_list_1000_runs_ms", "dashboard_index_one_60s_run_s", "hil_loop_250hz_realtime_factor"]:
         assert float(next(l for l in lines if l.startswith(name + ":")).split()[1]) > 0.0, name

@@ -211,3 +211,61 @@ pub async fn dashboard_list(mcap: &std::path::Path, dir: &std::path::Path, n: us
     times.sort_by(f64::total_cmp);
     Ok((times[times.len() / 2], evaluation_s))
 }
+
+/// The simulator API's loop against a stand-in that answers every HIL_SENSOR at once
+/// over loopback TCP (250 Hz sensors, lockstep, recording on): simulated seconds per
+/// wall-clock second.
+pub async fn hil_loop_speed(sim_seconds: f64, dir: &std::path::Path) -> Result<f64> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.map_err(|e| crate::Error::io(dir, e))?;
+    let addr = listener.local_addr().map_err(|e| crate::Error::io(dir, e))?;
+    // The stand-in: hello, then one HIL_ACTUATOR_CONTROLS per HIL_SENSOR, stamped with it.
+    let standin = tokio::spawn(async move {
+        let Ok(mut s) = tokio::net::TcpStream::connect(addr).await else { return };
+        let _ = s.set_nodelay(true);
+        let mut enc = crate::link::codec::Encoder::new(1, 1);
+        let mut out = Vec::new();
+        let hello = crate::vehicle::autopilot::Outgoing { link: None, message: mavlink::dialects::common::MavMessage::HEARTBEAT(Default::default()), command_id_override: None };
+        enc.encode(&hello, &mut out);
+        if s.write_all(&out).await.is_err() {
+            return;
+        }
+        let (mut buf, mut chunk, mut decoded) = (Vec::new(), vec![0u8; 8192], Vec::new());
+        loop {
+            let Ok(n) = s.read(&mut chunk).await else { return };
+            if n == 0 {
+                return;
+            }
+            buf.extend_from_slice(&chunk[..n]);
+            decoded.clear();
+            let mut ranges = Vec::new();
+            crate::link::codec::decode_with_ranges(&buf, &mut decoded, &mut ranges);
+            buf.drain(..ranges.last().map_or(0, |r| r.end));
+            out.clear();
+            for d in &decoded {
+                if let crate::link::codec::Decoded::Message(_, mavlink::dialects::common::MavMessage::HIL_SENSOR(h)) = d {
+                    let reply = crate::vehicle::autopilot::Outgoing { link: None, message: crate::hil::actuator_controls(h.time_usec, [0.5; 4], true), command_id_override: None };
+                    enc.encode(&reply, &mut out);
+                }
+            }
+            if !out.is_empty() && s.write_all(&out).await.is_err() {
+                return;
+            }
+        }
+    });
+    let (stream, _) = listener.accept().await.map_err(|e| crate::Error::io(dir, e))?;
+    let _ = stream.set_nodelay(true);
+    let mut sim = crate::hil::HilSimulator::new(&SimConfig::default(), &crate::sensors::SensorConfig::default())?;
+    let path = dir.join("hil-bench.mcap");
+    let mut rec = crate::record::Recorder::create(&path, Default::default())?;
+    let options = crate::hil::stream::HilOptions { duration_s: sim_seconds, paced: false, reply_timeout: std::time::Duration::from_secs(5), link_bits_per_s: 0, require_hitl: false };
+    let report = crate::hil::stream::run(&mut sim, stream, &options, &mut rec, tokio_util::sync::CancellationToken::new()).await?;
+    rec.finish()?;
+    standin.abort();
+    let _ = std::fs::remove_file(&path);
+    if report.end != crate::hil::stream::HilEnd::DurationReached {
+        return Err(crate::Error::Render(format!("the HIL loop ended early: {}", report.detail)));
+    }
+    // Includes the free run before the first reply (one sensor period in real time).
+    Ok(report.sim_time_s / report.wall_s)
+}

@@ -5,6 +5,7 @@ pub mod camera;
 pub mod config;
 pub mod error;
 pub mod eval;
+pub mod hil;
 pub mod link;
 pub mod record;
 pub mod review;

@@ -41,6 +41,10 @@ enum Command {
     Review(ReviewArgs),
     /// Serve the dashboard of the runs under a logs folder (and start runs from it).
     Serve(ServeArgs),
+    /// Be PX4's simulator: serve the HIL stream (HIL_SENSOR, HIL_GPS,
+    /// HIL_STATE_QUATERNION) over TCP for PX4 SITL or a serial port for a Pixhawk in
+    /// HITL, fly the world on its actuator controls, record everything.
+    Hil(HilArgs),
     /// Run a grid of scenario variants (a sweep file), several seeds a cell, and
     /// tabulate each metric's mean and spread; or merge shards' results.
     Sweep(SweepArgs),
@@ -136,6 +140,39 @@ struct EvalArgs {
 }
 
 #[derive(Args)]
+struct HilArgs {
+    /// World file (TOML): seed, [vehicle] (home), [wind], [platform].
+    #[arg(long)]
+    world: Option<PathBuf>,
+    /// Where PX4 SITL connects (4560 + instance); port 0 picks a free one.
+    #[arg(long, default_value = "127.0.0.1:4560", conflicts_with = "serial")]
+    listen: SocketAddr,
+    /// A serial port to a Pixhawk in HITL mode instead (paced by the wall clock).
+    #[arg(long)]
+    serial: Option<PathBuf>,
+    #[arg(long, default_value_t = 921_600)]
+    baud: u32,
+    /// Simulated seconds to fly.
+    #[arg(long, default_value_t = 30.0)]
+    duration: f64,
+    /// The run's record (default: logs/hil-<UTC time>.mcap).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Seconds to wait for PX4 to connect.
+    #[arg(long, default_value_t = 30.0)]
+    connect_timeout: f64,
+    /// Seconds of PX4's silence that end the run.
+    #[arg(long, default_value_t = 5.0)]
+    reply_timeout: f64,
+    /// Pace a TCP run by the wall clock too (serial runs always are).
+    #[arg(long)]
+    realtime: bool,
+    /// Fly a serial board that does not say it is in HITL mode (for stand-ins).
+    #[arg(long)]
+    no_hitl_check: bool,
+}
+
+#[derive(Args)]
 struct ServeArgs {
     /// The logs folder whose runs are listed (and where started runs go).
     #[arg(long, default_value = "logs")]
@@ -223,6 +260,7 @@ fn main() -> ExitCode {
         Command::Sweep(args) => run_sweep(args),
         Command::Review(args) => run_review(args),
         Command::Serve(args) => run_serve(args),
+        Command::Hil(args) => run_hil(args),
         Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(BadInput),
         Command::Schema { name } => {
             let schema = match name.as_str() {
@@ -478,6 +516,92 @@ fn run_serve(args: ServeArgs) -> Result<ExitCode, BadInput> {
     Ok(ExitCode::SUCCESS)
 }
 
+fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
+    use rig::hil::stream::{HilEnd, HilOptions, HilReport};
+    let config = match &args.world {
+        Some(path) => SimConfig::load(path).map_err(|e| BadInput(e.into()))?,
+        None => SimConfig::default(),
+    };
+    for (flag, v) in [("duration", args.duration), ("connect-timeout", args.connect_timeout), ("reply-timeout", args.reply_timeout)] {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(BadInput(anyhow::anyhow!("--{flag} {v}: expected a positive number of seconds")));
+        }
+    }
+    let mut sim = rig::hil::HilSimulator::new(&config, &rig::sensors::SensorConfig::default()).map_err(|e| BadInput(e.into()))?;
+    let out = args.out.clone().unwrap_or_else(|| {
+        let time = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string().replace(':', "");
+        PathBuf::from("logs").join(format!("hil-{time}.mcap"))
+    });
+    let mut metadata = std::collections::BTreeMap::new();
+    metadata.insert("scenario".to_string(), "hil".to_string());
+    metadata.insert("backend".to_string(), if args.serial.is_some() { "pixhawk" } else { "px4-sitl" }.to_string());
+    metadata.insert("seed".to_string(), config.seed.to_string());
+    metadata.insert("start_time_utc".to_string(), humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string());
+    metadata.insert("rig_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
+    let mut rec = rig::record::Recorder::create(&out, metadata).map_err(|e| BadInput(e.into()))?;
+    let paced = args.serial.is_some() || args.realtime;
+    let options = HilOptions {
+        duration_s: args.duration,
+        paced,
+        reply_timeout: std::time::Duration::from_secs_f64(args.reply_timeout),
+        link_bits_per_s: if args.serial.is_some() { u64::from(args.baud) } else { 0 },
+        require_hitl: args.serial.is_some() && !args.no_hitl_check,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| BadInput(e.into()))?;
+    let report: anyhow::Result<HilReport> = runtime.block_on(async {
+        let cancel = CancellationToken::new();
+        spawn_signal_handler(cancel.clone());
+        let never = |detail: String| HilReport { end: HilEnd::Px4NeverConnected, detail, sim_time_s: 0.0, wall_s: args.connect_timeout, stats: Default::default(), bytes_out: 0, bytes_in: 0, overruns: 0, max_overrun_us: 0, link_load: None };
+        if let Some(path) = &args.serial {
+            use tokio_serial::SerialPortBuilderExt;
+            let port = tokio_serial::new(path.to_string_lossy(), args.baud).open_native_async().map_err(|e| BadInput(anyhow::anyhow!("{}: cannot open the serial port: {e}", path.display())));
+            let port = match port {
+                Ok(p) => p,
+                Err(BadInput(e)) => return Err(e),
+            };
+            println!("serial {} {}", path.display(), args.baud);
+            return Ok(rig::hil::stream::run(&mut sim, port, &options, &mut rec, cancel).await?);
+        }
+        let listener = tokio::net::TcpListener::bind(args.listen).await.with_context(|| format!("--listen {}", args.listen))?;
+        println!("listening {}", listener.local_addr()?);
+        let accepted = tokio::select! {
+            a = listener.accept() => Some(a?),
+            _ = tokio::time::sleep(std::time::Duration::from_secs_f64(args.connect_timeout)) => None,
+            _ = cancel.cancelled() => None,
+        };
+        let Some((stream, peer)) = accepted else { return Ok(never(format!("PX4 did not connect to {} within {} s", args.listen, args.connect_timeout))) };
+        stream.set_nodelay(true)?;
+        tracing::info!("PX4 connected from {peer}");
+        Ok(rig::hil::stream::run(&mut sim, stream, &options, &mut rec, cancel).await?)
+    });
+    let report = match report {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = rec.finish();
+            return Err(BadInput(e));
+        }
+    };
+    rig::hil::stream::record_end(&mut rec, &report).map_err(|e| BadInput(e.into()))?;
+    let path = rec.finish().map_err(|e| BadInput(e.into()))?;
+    let s = &report.stats;
+    println!(
+        "ended {}: {} ({:.2} s simulated in {:.2} s; {} HIL_SENSOR, {} HIL_GPS, {} HIL_STATE_QUATERNION sent; {} HIL_ACTUATOR_CONTROLS received, {} out of step; {} overruns{}) {}",
+        serde_json::to_value(report.end).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default(),
+        report.detail,
+        report.sim_time_s,
+        report.wall_s,
+        s.sensors_sent,
+        s.gps_sent,
+        s.states_sent,
+        s.actuators_received,
+        s.actuators_out_of_step,
+        report.overruns,
+        report.link_load.map_or(String::new(), |l| format!(", serial link load {:.1}%", l * 100.0)),
+        path.display()
+    );
+    Ok(if report.end == HilEnd::DurationReached { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}
+
 fn run_review(args: ReviewArgs) -> Result<ExitCode, BadInput> {
     let report = rig::review::review(&args.file, args.out.as_deref(), None).map_err(|e| BadInput(e.into()))?;
     let e = &report.evaluation;
@@ -532,7 +656,9 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
     let evaluation = runtime.block_on(rig::run::run_scenario(&long, &options, CancellationToken::new()))?;
     let review_s = rig::bench::review_time(&evaluation.file, &logs.join("review"), 3)?;
     let (list_ms, evaluation_s) = runtime.block_on(rig::bench::dashboard_list(&evaluation.file, &logs, 1000))?;
+    let hil = runtime.block_on(rig::bench::hil_loop_speed(args.seconds, &logs))?;
     let _ = std::fs::remove_dir_all(&logs);
+    println!("{}", rig::bench::Figure { name: "hil_loop_250hz_realtime_factor", value: hil, unit: "x" });
     println!("{}", rig::bench::Figure { name: "review_60s_run_s", value: review_s, unit: "s" });
     println!("{}", rig::bench::Figure { name: "dashboard_list_1000_runs_ms", value: list_ms, unit: "ms" });
     println!("{}", rig::bench::Figure { name: "dashboard_index_one_60s_run_s", value: evaluation_s, unit: "s" });

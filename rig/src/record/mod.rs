@@ -126,3 +126,59 @@ impl Recorder {
         Ok(path)
     }
 }
+
+#[derive(Serialize)]
+struct MavRecord<'a> {
+    source: &'a str,
+    destination: &'a str,
+    system_id: u32,
+    component_id: u8,
+    sequence: u8,
+    message_id: u32,
+    name: &'a str,
+    fields: serde_json::Value,
+    raw: String,
+}
+
+/// One MAVLink message on `/mavlink`: who sent it to whom, its fields and raw frame.
+pub fn record_mavlink(rec: &mut Recorder, t_ns: u64, source: &str, destination: &str, decoded: &crate::link::codec::Decoded, raw: &[u8]) -> Result<()> {
+    use base64::Engine;
+    use mavlink::Message;
+    let (header, id, name, fields) = match decoded {
+        crate::link::codec::Decoded::Message(h, m) => (*h, m.message_id(), m.message_name(), serde_json::to_value(m).unwrap_or_default()),
+        crate::link::codec::Decoded::UnknownCommand { header, command_id, .. } => (*header, 76, "COMMAND_LONG", serde_json::json!({ "command": command_id, "unknown_command": true })),
+    };
+    let record = MavRecord {
+        source,
+        destination,
+        system_id: header.system_id,
+        component_id: header.component_id,
+        sequence: header.sequence,
+        message_id: id,
+        name,
+        fields,
+        raw: base64::engine::general_purpose::STANDARD.encode(raw),
+    };
+    rec.write(Topic::Mavlink, t_ns, &record)
+}
+
+/// The `/truth/state` message of the world now (`rig.TruthState`).
+pub fn truth_state(world: &crate::world::World, t_ns: u64, armed: bool, mode: &str) -> serde_json::Value {
+    let s = &world.vehicle.state;
+    let p = &world.platform.state;
+    let q = s.ned_from_body;
+    let c = &world.last_contact;
+    serde_json::json!({
+        "time_s": t_ns as f64 * 1e-9,
+        "drone_pos_ned": [s.pos_in_ned.x, s.pos_in_ned.y, s.pos_in_ned.z],
+        "drone_vel_ned": [s.vel_in_ned.x, s.vel_in_ned.y, s.vel_in_ned.z],
+        "drone_quat_wxyz": [q.w, q.i, q.j, q.k],
+        "platform_pos_ned": [p.pad_centre_in_ned.x, p.pad_centre_in_ned.y, p.pad_centre_in_ned.z],
+        "platform_vel_ned": [p.vel_in_ned.x, p.vel_in_ned.y, p.vel_in_ned.z],
+        "platform_heading": p.heading,
+        "feet_in_contact": c.feet_in_contact,
+        "feet_on_pad": c.on_pad_feet,
+        "armed": armed,
+        "mode": mode,
+    })
+}

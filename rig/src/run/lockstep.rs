@@ -14,7 +14,6 @@ use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use base64::Engine as _;
-use mavlink::Message as _;
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use serde::Serialize;
 use serde_json::json;
@@ -132,19 +131,6 @@ struct Log<'a> {
     rec: &'a mut Recorder,
 }
 
-#[derive(Serialize)]
-struct MavRecord<'a> {
-    source: &'a str,
-    destination: &'a str,
-    system_id: u32,
-    component_id: u8,
-    sequence: u8,
-    message_id: u32,
-    name: &'a str,
-    fields: serde_json::Value,
-    raw: String,
-}
-
 impl Log<'_> {
     fn event(&mut self, t_ns: u64, level: u8, message: &str) -> Result<()> {
         tracing::info!(target: "run", "{message}");
@@ -152,22 +138,7 @@ impl Log<'_> {
     }
 
     fn mavlink(&mut self, t_ns: u64, source: &str, destination: &str, decoded: &Decoded, raw: &[u8]) -> Result<()> {
-        let (header, id, name, fields) = match decoded {
-            Decoded::Message(h, m) => (*h, m.message_id(), m.message_name(), serde_json::to_value(m).unwrap_or_default()),
-            Decoded::UnknownCommand { header, command_id, .. } => (*header, 76, "COMMAND_LONG", json!({ "command": command_id, "unknown_command": true })),
-        };
-        let record = MavRecord {
-            source,
-            destination,
-            system_id: header.system_id,
-            component_id: header.component_id,
-            sequence: header.sequence,
-            message_id: id,
-            name,
-            fields,
-            raw: base64::engine::general_purpose::STANDARD.encode(raw),
-        };
-        self.rec.write(Topic::Mavlink, t_ns, &record)
+        crate::record::record_mavlink(self.rec, t_ns, source, destination, decoded, raw)
     }
 
     fn outgoing(&mut self, t_ns: u64, destination: &str, out: &Outgoing, raw: &[u8], sequence: u8) -> Result<()> {
@@ -202,24 +173,7 @@ impl Log<'_> {
                 tf("ned", "platform", &p.pad_centre_in_ned, &pad_q),
             ] }),
         )?;
-        let c = &vehicle.world.last_contact;
-        self.rec.write(
-            Topic::TruthState,
-            t_ns,
-            &json!({
-                "time_s": t_ns as f64 * 1e-9,
-                "drone_pos_ned": [s.pos_in_ned.x, s.pos_in_ned.y, s.pos_in_ned.z],
-                "drone_vel_ned": [s.vel_in_ned.x, s.vel_in_ned.y, s.vel_in_ned.z],
-                "drone_quat_wxyz": [q.w, q.i, q.j, q.k],
-                "platform_pos_ned": [p.pad_centre_in_ned.x, p.pad_centre_in_ned.y, p.pad_centre_in_ned.z],
-                "platform_vel_ned": [p.vel_in_ned.x, p.vel_in_ned.y, p.vel_in_ned.z],
-                "platform_heading": p.heading,
-                "feet_in_contact": c.feet_in_contact,
-                "feet_on_pad": c.on_pad_feet,
-                "armed": vehicle.autopilot.armed,
-                "mode": vehicle.autopilot.mode.name(),
-            }),
-        )
+        self.rec.write(Topic::TruthState, t_ns, &crate::record::truth_state(&vehicle.world, t_ns, vehicle.autopilot.armed, vehicle.autopilot.mode.name()))
     }
 
     fn calibration(&mut self, t_ns: u64, camera: &CameraModel) -> Result<()> {

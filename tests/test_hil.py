@@ -1,0 +1,173 @@
+"""The rig as PX4's simulator (`rig hil`), against a scripted stand-in that behaves
+as `../shared/PX4.md` describes (tests/px4_standin.py): over TCP as PX4 SITL connects,
+and over a pty pair as a Pixhawk's serial link. Message order, timestamps, rates,
+units, field bits and lockstep are checked on the stand-in's side; the record is
+read back with the independent `mcap` reader. A real PX4 SITL runs when PX4_SITL_BIN
+names one."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+import tty
+
+import pytest
+from mcap.reader import make_reader
+
+from conftest import RIG, ROOT, RigProcess
+
+STANDIN = ROOT / "tests" / "px4_standin.py"
+
+
+def records(path, topic):
+    with open(path, "rb") as f:
+        return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
+
+
+def run_end(path):
+    [end] = records(path, "/run/end")
+    return end
+
+
+def hil(tmp_path, *args):
+    return RigProcess(["hil", "--out", str(tmp_path / "hil.mcap"), *map(str, args)], tmp_path)
+
+
+def standin(*args, **kwargs):
+    return subprocess.run([sys.executable, str(STANDIN), *map(str, args)], capture_output=True, text=True, timeout=120, **kwargs)
+
+
+def port_of(rig):
+    return int(rig.wait_for_line("listening ").split(":")[-1])
+
+
+def test_the_hil_stream_over_tcp_is_what_px4_expects(tmp_path):
+    rig = hil(tmp_path, "--listen", "127.0.0.1:0", "--duration", "2")
+    s = standin("tcp", port_of(rig), "--sensors", "100000", "--hold-ms", "30", "--throttle", "0.62")
+    assert s.returncode == 0, s.stderr
+    summary = json.loads(s.stdout)
+    assert rig.proc.wait(timeout=60) == 0, rig.report()
+    assert summary["problems"] == [], summary["problems"]
+    assert summary["closed_by_simulator"], "the rig ends the link at the end of its duration"
+    # Timestamps and rates: PX4's clock in 4 ms steps; GPS 10 Hz; ground truth as asked.
+    assert summary["first_time_usec"] == 4000 and summary["last_time_usec"] == 2_000_000
+    assert summary["sensors"] == 500 and summary["sensor_hz"] == pytest.approx(250.0)
+    assert summary["gps_hz"] == pytest.approx(10.0, rel=0.01)
+    assert summary["state_hz"] == pytest.approx(200.0, rel=0.02)
+    assert summary["mag"] == summary["baro"] == 100, "magnetometer and barometer at 50 Hz"
+    assert summary["first_sensor_before_gps"] and summary["acks"] == 1
+    # Units: SI, body FRD, gauss, hPa, degC; GPS in 1e7 degrees and millimetres.
+    sample = summary["sample"]
+    assert sample["accel"][2] == pytest.approx(-9.81, abs=0.3) and max(abs(v) for v in sample["gyro"]) < 0.05
+    assert 950 < sample["baro"]["abs_pressure"] < 960 and sample["baro"]["temperature"] == pytest.approx(11.8, abs=0.5)
+    assert sum(v * v for v in sample["mag"]) ** 0.5 == pytest.approx(0.482, abs=0.01)
+    gps = sample["gps"]
+    assert gps["fix_type"] >= 3 and gps["satellites"] >= 6 and gps["eph"] < 300 and gps["epv"] < 500
+    # The last fix: a few metres of climb above the 488 m home, metres of GPS error at most.
+    assert gps["lat"] == pytest.approx(473977420, abs=500) and 486_000 < gps["alt"] < 500_000
+
+    # The record: PX4's hello first, every HIL message both ways, the world flew on the controls.
+    path = tmp_path / "hil.mcap"
+    assert run_end(path)["cause"] == "duration_reached"
+    mav = records(path, "/mavlink")
+    from_px4 = [m["name"] for m in mav if m["source"] == "px4"]
+    assert from_px4[:2] == ["HEARTBEAT", "COMMAND_LONG"], from_px4[:5]
+    sent = [m for m in mav if m["source"] == "simulator" and m["name"] == "HIL_SENSOR"]
+    answers = [m for m in mav if m["source"] == "px4" and m["name"] == "HIL_ACTUATOR_CONTROLS"]
+    assert len(sent) == 500 and len(answers) >= 499
+    assert [a["fields"]["time_usec"] for a in answers[:50]] == [s["fields"]["time_usec"] for s in sent[:50]], "each answer carries its sensors' time"
+    truth = records(path, "/truth/state")
+    assert truth[-1]["armed"] and truth[-1]["drone_pos_ned"][2] < -0.3, truth[-1]
+
+
+def test_px4_that_dies_freezes_or_never_connects_ends_the_run_with_its_cause(tmp_path):
+    for name, extra, cause in [("dies", ["--die-after", "100"], "px4_disconnected"), ("freezes", ["--silent-after", "100"], "px4_unresponsive")]:
+        d = tmp_path / name
+        d.mkdir()
+        rig = hil(d, "--listen", "127.0.0.1:0", "--duration", "60", "--reply-timeout", "1")
+        started = time.monotonic()
+        standin("tcp", port_of(rig), "--sensors", "100000", *extra)
+        assert rig.proc.wait(timeout=30) == 1, rig.report()
+        assert time.monotonic() - started < 15, "the rig must not hang"
+        assert run_end(d / "hil.mcap")["cause"] == cause
+    d = tmp_path / "never"
+    d.mkdir()
+    rig = hil(d, "--listen", "127.0.0.1:0", "--duration", "60", "--connect-timeout", "1")
+    assert rig.proc.wait(timeout=30) == 1, rig.report()
+    end = run_end(d / "hil.mcap")
+    assert end["cause"] == "px4_never_connected" and "did not connect" in end["detail"]
+
+
+def pty_pair():
+    """A pty pair standing in for a USB serial cable: the rig opens the slave by name;
+    the test keeps only the master, so the rig's close reaches the stand-in."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    name = os.ttyname(slave)
+    os.close(slave)
+    return master, name
+
+
+def test_the_serial_path_over_a_pty_is_paced_by_the_wall_clock(tmp_path):
+    master, name = pty_pair()
+    try:
+        rig = hil(tmp_path, "--serial", name, "--baud", "921600", "--duration", "2")
+        rig.wait_for_line("serial ")
+        started = time.monotonic()
+        s = standin("fd", master, "--sensors", "100000", pass_fds=[master])
+        assert rig.proc.wait(timeout=60) == 0, rig.report()
+        summary = json.loads(s.stdout)
+        assert summary["problems"] == [], summary["problems"]
+        assert summary["sensors"] == 500 and summary["sensor_hz"] == pytest.approx(250.0)
+        assert 0.7 < summary["realtime_factor"] < 1.3, summary["realtime_factor"]
+        assert time.monotonic() - started > 1.5
+        ended = rig.wait_for_line("ended ")
+        assert "serial link load" in ended and "overruns" in ended
+        assert run_end(tmp_path / "hil.mcap")["hil"]["link_load"] > 0
+    finally:
+        os.close(master)
+
+
+def test_a_board_not_in_hitl_mode_is_named_and_a_vanished_port_ends_the_run(tmp_path):
+    master, name = pty_pair()
+    try:
+        rig = hil(tmp_path, "--serial", name, "--duration", "10")
+        rig.wait_for_line("serial ")
+        standin("fd", master, "--sensors", "100000", "--no-hitl", pass_fds=[master])
+        assert rig.proc.wait(timeout=30) == 1, rig.report()
+        end = run_end(tmp_path / "hil.mcap")
+        assert end["cause"] == "not_in_hitl_mode" and "SYS_HITL" in end["detail"], end
+    finally:
+        os.close(master)
+
+    d = tmp_path / "vanish"
+    d.mkdir()
+    master, name = pty_pair()
+    rig = hil(d, "--serial", name, "--duration", "60", "--reply-timeout", "2")
+    rig.wait_for_line("serial ")
+    p = subprocess.Popen([sys.executable, str(STANDIN), "fd", str(master), "--sensors", "100000"], pass_fds=[master], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    time.sleep(1.0)
+    p.kill()
+    p.wait()
+    os.close(master)  # the cable is pulled
+    started = time.monotonic()
+    assert rig.proc.wait(timeout=30) == 1, rig.report()
+    assert time.monotonic() - started < 10, "the rig must not hang"
+    assert run_end(d / "hil.mcap")["cause"] in ("link_error", "px4_disconnected", "px4_unresponsive")
+
+
+@pytest.mark.skipif(not os.environ.get("PX4_SITL_BIN"), reason="PX4_SITL_BIN is not set: no PX4 SITL binary on this machine, so PX4 itself does not fly here (the stand-in tests above cover the interface)")
+def test_real_px4_sitl_boots_on_the_rigs_sensors(tmp_path):
+    rig = hil(tmp_path, "--listen", "127.0.0.1:4560", "--duration", "20")
+    rig.wait_for_line("listening ")
+    work = tmp_path / "px4"
+    work.mkdir()
+    px4 = subprocess.Popen([os.environ["PX4_SITL_BIN"]], cwd=work, env={**os.environ, "PX4_SIM_MODEL": "none_iris", "PX4_SYS_AUTOSTART": "10016"}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert rig.proc.wait(timeout=300) == 0, rig.report()
+    finally:
+        px4.terminate()
+        out = px4.communicate(timeout=30)[0]
+    assert "Ready for takeoff" in out or "ready for takeoff" in out.lower(), out[-3000:]
+    assert "preflight" not in out.lower() or "fail" not in out.lower(), out[-3000:]
