@@ -171,3 +171,33 @@ def test_real_px4_sitl_boots_on_the_rigs_sensors(tmp_path):
         out = px4.communicate(timeout=30)[0]
     assert "Ready for takeoff" in out or "ready for takeoff" in out.lower(), out[-3000:]
     assert "preflight" not in out.lower() or "fail" not in out.lower(), out[-3000:]
+
+
+FAKE_PX4 = ROOT / "tests" / "fake-px4"
+
+
+def test_rig_starts_px4_in_its_own_folder_and_records_its_console(tmp_path):
+    # An instance of its own, so that parallel runs (and a real PX4) do not collide.
+    instance = 100 + os.getpid() % 300
+    rig = hil(tmp_path, "--px4", FAKE_PX4, "--instance", instance, "--duration", "2")
+    assert rig.wait_for_line("listening ").endswith(f":{4560 + instance}")
+    assert rig.proc.wait(timeout=60) == 0, rig.report()
+    started = (tmp_path / "hil-px4" / "started").read_text()
+    assert started.split() == ["model=none_iris", "autostart=10016", f"instance={instance}"], started
+    path = tmp_path / "hil.mcap"
+    console = [m["message"] for m in records(path, "/px4/log")]
+    assert any("fake PX4 instance" in line for line in console), console
+    summary = json.loads(next(line for line in console if line.startswith("{")))
+    assert summary["problems"] == [] and summary["sensors"] == 500
+    assert run_end(path)["cause"] == "duration_reached"
+
+    for name, env, cause, words in [
+        ("dies", {"FAKE_PX4_ARGS": "--die-after 100"}, "px4_disconnected", "PX4 exit status: 3"),
+        ("exits", {"FAKE_PX4_EXIT": "4"}, "px4_never_connected", "exited before it connected"),
+    ]:
+        d = tmp_path / name
+        d.mkdir()
+        r = subprocess.run([str(RIG), "hil", "--px4", str(FAKE_PX4), "--instance", str(instance), "--duration", "60", "--out", str(d / "hil.mcap")], capture_output=True, text=True, timeout=60, env={**os.environ, **env})
+        assert r.returncode == 1, r.stdout + r.stderr
+        end = run_end(d / "hil.mcap")
+        assert end["cause"] == cause and words in end["detail"], end

@@ -170,6 +170,16 @@ struct HilArgs {
     /// Fly a serial board that does not say it is in HITL mode (for stand-ins).
     #[arg(long)]
     no_hitl_check: bool,
+    /// Start PX4 SITL: this `px4` binary (default: PX4_SITL_BIN), model none_iris,
+    /// connecting to 127.0.0.1:4560 + instance; stopped at the end.
+    #[arg(long, conflicts_with = "serial")]
+    px4: Option<PathBuf>,
+    /// Start PX4 SITL from PX4_SITL_BIN.
+    #[arg(long, conflicts_with_all = ["serial", "px4"])]
+    px4_from_env: bool,
+    /// PX4's instance: its simulator port is 4560 + instance, so several run at once.
+    #[arg(long, default_value_t = 0)]
+    instance: u16,
 }
 
 #[derive(Args)]
@@ -562,17 +572,65 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
             println!("serial {} {}", path.display(), args.baud);
             return Ok(rig::hil::stream::run(&mut sim, port, &options, &mut rec, cancel).await?);
         }
-        let listener = tokio::net::TcpListener::bind(args.listen).await.with_context(|| format!("--listen {}", args.listen))?;
+        let px4_bin = match (&args.px4, args.px4_from_env) {
+            (Some(p), _) => Some(p.clone()),
+            (None, true) => Some(std::env::var_os("PX4_SITL_BIN").map(PathBuf::from).ok_or_else(|| anyhow::anyhow!("--px4-from-env: PX4_SITL_BIN is not set"))?),
+            (None, false) => None,
+        };
+        let listen = match &px4_bin {
+            Some(_) => SocketAddr::from(([127, 0, 0, 1], 4560 + args.instance)),
+            None => args.listen,
+        };
+        let listener = tokio::net::TcpListener::bind(listen).await.with_context(|| format!("the simulator port {listen}"))?;
         println!("listening {}", listener.local_addr()?);
+        let (console_tx, mut console) = tokio::sync::mpsc::unbounded_channel::<String>();
+        let mut px4 = match &px4_bin {
+            Some(bin) => Some(rig::hil::px4::start(bin, args.instance, &rig::hil::px4::working_dir(&out), console_tx).with_context(|| format!("starting PX4 SITL {}", bin.display()))?),
+            None => None,
+        };
+        let px4_exit = async {
+            match px4.as_mut() {
+                Some(p) => p.child.wait().await.ok(),
+                None => std::future::pending().await,
+            }
+        };
         let accepted = tokio::select! {
-            a = listener.accept() => Some(a?),
+            a = listener.accept() => Some(Ok(a?)),
+            status = px4_exit => Some(Err(status)),
             _ = tokio::time::sleep(std::time::Duration::from_secs_f64(args.connect_timeout)) => None,
             _ = cancel.cancelled() => None,
         };
-        let Some((stream, peer)) = accepted else { return Ok(never(format!("PX4 did not connect to {} within {} s", args.listen, args.connect_timeout))) };
+        let (stream, peer) = match accepted {
+            Some(Ok(a)) => a,
+            Some(Err(status)) => {
+                while let Ok(line) = console.try_recv() {
+                    rig::hil::stream::record_console(&mut rec, 0, &line)?;
+                }
+                return Ok(never(format!("PX4 exited before it connected ({})", status.map_or("status unknown".into(), |s| s.to_string()))));
+            }
+            None => {
+                if let Some(p) = px4.as_mut() {
+                    p.stop().await;
+                }
+                return Ok(never(format!("PX4 did not connect to {listen} within {} s", args.connect_timeout)));
+            }
+        };
         stream.set_nodelay(true)?;
         tracing::info!("PX4 connected from {peer}");
-        Ok(rig::hil::stream::run(&mut sim, stream, &options, &mut rec, cancel).await?)
+        let mut report = rig::hil::stream::run_with_console(&mut sim, stream, &options, &mut rec, Some(&mut console), cancel).await?;
+        if let Some(p) = px4.as_mut() {
+            // PX4 gone by itself says how; otherwise it is stopped now, the run over.
+            if let Ok(Some(status)) = p.child.try_wait() {
+                report.detail = format!("{} (PX4 {status})", report.detail);
+            }
+            p.stop().await;
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            let t_ns = (report.sim_time_s * 1e9) as u64;
+            while let Ok(line) = console.try_recv() {
+                rig::hil::stream::record_console(&mut rec, t_ns, &line)?;
+            }
+        }
+        Ok(report)
     });
     let report = match report {
         Ok(r) => r,

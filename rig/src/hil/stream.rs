@@ -66,6 +66,18 @@ const TRUTH_EVERY_PERIODS: u64 = 5;
 
 /// Flies the simulator against PX4 on `stream` until the duration, PX4's end, or `cancel`.
 pub async fn run<S: AsyncRead + AsyncWrite + Unpin>(sim: &mut HilSimulator, stream: S, options: &HilOptions, rec: &mut Recorder, cancel: CancellationToken) -> Result<HilReport> {
+    run_with_console(sim, stream, options, rec, None, cancel).await
+}
+
+/// As `run`, recording the lines of PX4's console (`/px4/log`) as they come.
+pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
+    sim: &mut HilSimulator,
+    stream: S,
+    options: &HilOptions,
+    rec: &mut Recorder,
+    mut console: Option<&mut tokio::sync::mpsc::UnboundedReceiver<String>>,
+    cancel: CancellationToken,
+) -> Result<HilReport> {
     let (mut reader, mut writer) = tokio::io::split(stream);
     let mut encoder = Encoder::new(super::SYSTEM_ID, super::COMPONENT_ID);
     let end_us = (options.duration_s * 1e6) as u64;
@@ -117,6 +129,11 @@ pub async fn run<S: AsyncRead + AsyncWrite + Unpin>(sim: &mut HilSimulator, stre
                 let seq = encoder.encode(&Outgoing { link: None, message: message.clone(), command_id_override: None }, &mut outbuf);
                 let header = mavlink::MavHeader { system_id: super::SYSTEM_ID as u32, component_id: super::COMPONENT_ID, sequence: seq };
                 record_mavlink(rec, t_ns, "simulator", "px4", &Decoded::Message(header, message), &outbuf[start..])?;
+            }
+            if let Some(lines) = console.as_deref_mut() {
+                while let Ok(line) = lines.try_recv() {
+                    record_console(rec, t_ns, &line)?;
+                }
             }
             if periods % TRUTH_EVERY_PERIODS == 0 {
                 rec.write(Topic::TruthState, t_ns, &truth_state(&sim.world, t_ns, sim.armed(), if sim.armed() { "ARMED" } else { "DISARMED" }))?;
@@ -198,6 +215,12 @@ pub async fn run<S: AsyncRead + AsyncWrite + Unpin>(sim: &mut HilSimulator, stre
             }
         }
     }
+}
+
+/// One line of PX4's console on `/px4/log`.
+pub fn record_console(rec: &mut Recorder, t_ns: u64, line: &str) -> Result<()> {
+    let level = if line.contains("ERROR") { 4 } else if line.contains("WARN") { 3 } else { 2 };
+    rec.write(Topic::Px4Log, t_ns, &json!({ "timestamp": crate::record::stamp(t_ns), "level": level, "message": line, "name": "px4", "file": "", "line": 0 }))
 }
 
 /// The run's end as the record's last message.

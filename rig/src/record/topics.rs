@@ -14,11 +14,13 @@ pub enum Topic {
     TruthContact,
     Events,
     AgentLog,
+    /// PX4's own console output (the px4-sitl backend).
+    Px4Log,
     RunEnd,
 }
 
 impl Topic {
-    pub const ALL: [Topic; 13] = [
+    pub const ALL: [Topic; 14] = [
         Topic::Mavlink,
         Topic::CameraImage,
         Topic::CameraCalibration,
@@ -31,6 +33,7 @@ impl Topic {
         Topic::TruthContact,
         Topic::Events,
         Topic::AgentLog,
+        Topic::Px4Log,
         Topic::RunEnd,
     ];
 
@@ -48,6 +51,7 @@ impl Topic {
             Topic::TruthContact => "/truth/contact",
             Topic::Events => "/events",
             Topic::AgentLog => "/agent/log",
+            Topic::Px4Log => "/px4/log",
             Topic::RunEnd => "/run/end",
         }
     }
@@ -63,7 +67,7 @@ impl Topic {
             Topic::TruthState => "rig.TruthState",
             Topic::Wind => "rig.Wind",
             Topic::TruthContact => "rig.Contact",
-            Topic::Events | Topic::AgentLog => "foxglove.Log",
+            Topic::Events | Topic::AgentLog | Topic::Px4Log => "foxglove.Log",
             Topic::RunEnd => "rig.RunEnd",
         }
     }
