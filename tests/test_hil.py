@@ -159,18 +159,13 @@ def test_a_board_not_in_hitl_mode_is_named_and_a_vanished_port_ends_the_run(tmp_
 
 @pytest.mark.skipif(not os.environ.get("PX4_SITL_BIN"), reason="PX4_SITL_BIN is not set: no PX4 SITL binary on this machine, so PX4 itself does not fly here (the stand-in tests above cover the interface)")
 def test_real_px4_sitl_boots_on_the_rigs_sensors(tmp_path):
-    rig = hil(tmp_path, "--listen", "127.0.0.1:4560", "--duration", "20")
-    rig.wait_for_line("listening ")
-    work = tmp_path / "px4"
-    work.mkdir()
-    px4 = subprocess.Popen([os.environ["PX4_SITL_BIN"]], cwd=work, env={**os.environ, "PX4_SIM_MODEL": "none_iris", "PX4_SYS_AUTOSTART": "10016"}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        assert rig.proc.wait(timeout=300) == 0, rig.report()
-    finally:
-        px4.terminate()
-        out = px4.communicate(timeout=30)[0]
-    assert "Ready for takeoff" in out or "ready for takeoff" in out.lower(), out[-3000:]
-    assert "preflight" not in out.lower() or "fail" not in out.lower(), out[-3000:]
+    # PX4 started by the rig, 20 simulated seconds on the rig's sensors.
+    r = subprocess.run([str(RIG), "hil", "--px4-from-env", "--instance", "7", "--duration", "20", "--out", str(tmp_path / "hil.mcap")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    console = "\n".join(m["message"] for m in records(tmp_path / "hil.mcap", "/px4/log"))
+    assert "ready for takeoff" in console.lower(), console[-3000:]
+    for bad in ["Preflight Fail", "Compass 0 fault", "heading estimate not stable", "High Accelerometer Bias", "barometer 0 missing", "STALE"]:
+        assert bad not in console, (bad, console[-3000:])
 
 
 FAKE_PX4 = ROOT / "tests" / "fake-px4"
