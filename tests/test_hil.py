@@ -82,7 +82,13 @@ def test_the_hil_stream_over_tcp_is_what_px4_expects(tmp_path):
 
 
 def test_px4_that_dies_freezes_or_never_connects_ends_the_run_with_its_cause(tmp_path):
-    for name, extra, cause in [("dies", ["--die-after", "100"], "px4_disconnected"), ("freezes", ["--silent-after", "100"], "px4_unresponsive")]:
+    cases = [
+        ("dies", ["--die-after", "100"], "px4_disconnected"),
+        ("freezes", ["--silent-after", "100"], "px4_unresponsive"),
+        # Never answers at all: the free run before the first reply must not go on forever.
+        ("freezes-at-boot", ["--silent-after", "1"], "px4_unresponsive"),
+    ]
+    for name, extra, cause in cases:
         d = tmp_path / name
         d.mkdir()
         rig = hil(d, "--listen", "127.0.0.1:0", "--duration", "60", "--reply-timeout", "1")

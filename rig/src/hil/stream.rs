@@ -92,6 +92,8 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
     let mut hitl_checked = !options.require_hitl;
     // Wall-clock time of simulated time zero, set at the first step.
     let mut clock: Option<Instant> = None;
+    // PX4 silent this long ends the run in any phase (a frozen boot included).
+    let mut last_heard = Instant::now();
     let finish = |end: HilEnd, detail: String, sim: &HilSimulator, bytes_out: u64, bytes_in: u64, overruns: u64, max_overrun_us: u64| {
         let wall_s = started.elapsed().as_secs_f64();
         let link_load = (options.link_bits_per_s > 0 && wall_s > 0.0).then(|| (bytes_out + bytes_in) as f64 * 10.0 / wall_s / options.link_bits_per_s as f64);
@@ -165,6 +167,9 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
                 let (end, what) = if sim.phase() == super::Phase::WaitingForPx4 { (HilEnd::Px4Unresponsive, "PX4 sent nothing") } else { (HilEnd::Px4Unresponsive, "PX4 stopped answering") };
                 return Ok(finish(end, format!("{what} for {:.1} s", options.reply_timeout.as_secs_f64()), sim, bytes_out, bytes_in, overruns, max_overrun_us));
             }
+            None if last_heard.elapsed() >= options.reply_timeout => {
+                return Ok(finish(HilEnd::Px4Unresponsive, format!("PX4 sent nothing for {:.1} s", options.reply_timeout.as_secs_f64()), sim, bytes_out, bytes_in, overruns, max_overrun_us));
+            }
             None => {}
             Some(Ok(0)) => return Ok(finish(HilEnd::Px4Disconnected, "PX4 closed the link".into(), sim, bytes_out, bytes_in, overruns, max_overrun_us)),
             Some(Err(e)) if matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionAborted) => {
@@ -172,6 +177,7 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
             }
             Some(Err(e)) => return Ok(finish(HilEnd::LinkError, format!("the link to PX4 failed: {e}"), sim, bytes_out, bytes_in, overruns, max_overrun_us)),
             Some(Ok(n)) => {
+                last_heard = Instant::now();
                 bytes_in += n as u64;
                 inbuf.extend_from_slice(&chunk[..n]);
                 decoded.clear();
