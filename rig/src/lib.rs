@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod camera;
 pub mod config;
+pub mod console;
 pub mod error;
 pub mod eval;
 pub mod hil;

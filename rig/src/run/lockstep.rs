@@ -17,7 +17,6 @@ use base64::Engine as _;
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use serde::Serialize;
 use serde_json::json;
-use tokio::io::AsyncBufReadExt;
 use tokio::net::UdpSocket;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
@@ -338,18 +337,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
         }
     };
     let (lines_tx, mut lines) = mpsc::unbounded_channel::<String>();
-    for stream in [child.stdout.take().map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Send + Unpin>), child.stderr.take().map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Send + Unpin>)].into_iter().flatten() {
-        let tx = lines_tx.clone();
-        tokio::spawn(async move {
-            let mut reader = tokio::io::BufReader::new(stream).lines();
-            while let Ok(Some(line)) = reader.next_line().await {
-                if tx.send(line).is_err() {
-                    return;
-                }
-            }
-        });
-    }
-    drop(lines_tx);
+    crate::console::forward_lines(&mut child, lines_tx);
     let record_lines = |log: &mut Log, lines: &mut mpsc::UnboundedReceiver<String>, t_ns: u64| -> Result<()> {
         while let Ok(line) = lines.try_recv() {
             let line = strip_ansi(&line);
