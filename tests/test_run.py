@@ -18,7 +18,8 @@ from mcap.stream_reader import StreamReader
 from conftest import RIG, ROOT
 
 SCENARIOS = ROOT / "fixtures/scenarios"
-TOPICS = re.findall(r"^\| `(/[a-z/]+)` \|", (ROOT / "schemas/topics.md").read_text(), re.M)
+# Every documented topic but PX4's console, which only runs that start PX4 have.
+TOPICS = [t for t in re.findall(r"^\| `(/[a-z0-9/]+)` \|", (ROOT / "schemas/topics.md").read_text(), re.M) if t != "/px4/log"]
 
 
 def rig_run(*args, timeout=600):
@@ -28,12 +29,15 @@ def rig_run(*args, timeout=600):
 def test_default_scenario_records_every_topic_and_eval_agrees(tmp_path):
     logs = tmp_path / "logs"
     junit = tmp_path / "junit.xml"
-    r = rig_run(SCENARIOS / "default.toml", "--logs", logs, "--json", "--junit", junit)
+    r = rig_run(SCENARIOS / "default.toml", "--logs", logs, "--json", "--junit", junit, "--review")
     assert r.returncode == 0, r.stdout + r.stderr[-3000:]
     [evaluation] = json.loads(r.stdout)
     assert evaluation["verdict"]["passed"]
     mcap_file = evaluation["file"]
     assert mcap_file.startswith(str(logs)) and "default-landing" in mcap_file and "seed1" in mcap_file
+    # --review: the report beside the record.
+    report = mcap_file[: -len(".mcap")] + "-review/index.html"
+    assert f"rig: report {report}" in r.stderr and 'id="verdict">PASS' in open(report).read()
 
     # The independent reader: every documented topic, schemas, attachments, metadata.
     assert len(TOPICS) == 13, TOPICS

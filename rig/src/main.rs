@@ -124,6 +124,9 @@ struct RunArgs {
     /// The agent to fly when a scenario names none (default: `agent` beside `rig`).
     #[arg(long)]
     agent: Option<PathBuf>,
+    /// Also write each run's report folder beside its record (as `rig review`).
+    #[arg(long)]
+    review: bool,
 }
 
 #[derive(Args)]
@@ -394,6 +397,15 @@ fn run_scenarios(args: RunArgs) -> Result<ExitCode, BadInput> {
         spawn_signal_handler(cancel.clone());
         rig::run::run_many(files.into_iter().map(|f| (f, None)).collect(), &options, args.jobs, cancel).await
     });
+    if args.review {
+        for e in evaluations.iter().filter(|e| e.file.extension().is_some_and(|x| x == "mcap") && e.file.is_file()) {
+            // A report that cannot be made does not change the verdict; say so.
+            match rig::review::review(&e.file, None, None) {
+                Ok(report) => eprintln!("rig: report {}", report.index.display()),
+                Err(err) => eprintln!("rig: no report for {}: {err}", e.file.display()),
+            }
+        }
+    }
     report_evaluations(&evaluations, args.json, args.junit.as_ref())
 }
 
