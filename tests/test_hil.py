@@ -202,3 +202,41 @@ def test_rig_starts_px4_in_its_own_folder_and_records_its_console(tmp_path):
         assert r.returncode == 1, r.stdout + r.stderr
         end = run_end(d / "hil.mcap")
         assert end["cause"] == cause and words in end["detail"], end
+
+
+def test_a_flight_stack_flies_through_the_rigs_simulator(tmp_path):
+    """`rig hil-client` (the built-in flight stack as a HIL client, a PX4 stand-in that
+    flies) against `rig hil`, in real time; pymavlink arms it and takes off over its
+    MAVLink API, as it would PX4 SITL; the simulator's record shows the climb."""
+    from pymavlink import mavutil
+
+    sim = hil(tmp_path, "--listen", "127.0.0.1:0", "--realtime", "--duration", "12")
+    client = RigProcess(["hil-client", "--sim", f"127.0.0.1:{port_of(sim)}", "--api-bind", "127.0.0.1:0"], tmp_path)
+    try:
+        api = int(client.wait_for_line("link api ").split()[2].rsplit(":", 1)[1])
+        client.wait_for_line("connected ")
+        m = mavutil.mavlink_connection(f"udpout:127.0.0.1:{api}", source_system=255)
+        heartbeat = None
+        deadline = time.monotonic() + 10
+        while heartbeat is None and time.monotonic() < deadline:
+            m.mav.heartbeat_send(6, 8, 0, 0, 0)
+            heartbeat = m.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+        assert heartbeat is not None and heartbeat.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
+        time.sleep(2.5)  # STANDBY about 2 s after boot, as PX4
+        m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+        assert ack is not None and ack.result == 0, ack
+        m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, float("nan"), float("nan"), 493.0)
+        highest, deadline = 0.0, time.monotonic() + 6
+        while time.monotonic() < deadline:
+            p = m.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1)
+            if p:
+                highest = max(highest, -p.z)
+        assert highest > 3.0, highest
+        assert sim.proc.wait(timeout=30) == 0, sim.report()
+    finally:
+        client.stop()
+        sim.stop()
+    truth = records(tmp_path / "hil.mcap", "/truth/state")
+    assert max(-t["drone_pos_ned"][2] for t in truth) > 3.0
+    assert any(t["armed"] for t in truth)

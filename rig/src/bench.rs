@@ -230,19 +230,14 @@ pub async fn hil_loop_speed(sim_seconds: f64, dir: &std::path::Path) -> Result<f
         if s.write_all(&out).await.is_err() {
             return;
         }
-        let (mut buf, mut chunk, mut decoded) = (Vec::new(), vec![0u8; 8192], Vec::new());
+        let (mut frames, mut chunk) = (crate::link::codec::StreamDecoder::default(), vec![0u8; 8192]);
         loop {
             let Ok(n) = s.read(&mut chunk).await else { return };
             if n == 0 {
                 return;
             }
-            buf.extend_from_slice(&chunk[..n]);
-            decoded.clear();
-            let mut ranges = Vec::new();
-            crate::link::codec::decode_with_ranges(&buf, &mut decoded, &mut ranges);
-            buf.drain(..ranges.last().map_or(0, |r| r.end));
             out.clear();
-            for d in &decoded {
+            for (d, _) in frames.push(&chunk[..n]) {
                 if let crate::link::codec::Decoded::Message(_, mavlink::dialects::common::MavMessage::HIL_SENSOR(h)) = d {
                     let reply = crate::vehicle::autopilot::Outgoing { link: None, message: crate::hil::actuator_controls(h.time_usec, [0.5; 4], true), command_id_override: None };
                     enc.encode(&reply, &mut out);

@@ -45,6 +45,10 @@ enum Command {
     /// HIL_STATE_QUATERNION) over TCP for PX4 SITL or a serial port for a Pixhawk in
     /// HITL, fly the world on its actuator controls, record everything.
     Hil(HilArgs),
+    /// A stand-in for PX4 SITL that flies, for tests: the built-in flight stack as a
+    /// client of the simulator API (`rig hil`), on its ground truth, serving its
+    /// MAVLink API over UDP as `rig vehicle` does.
+    HilClient(HilClientArgs),
     /// Run a grid of scenario variants (a sweep file), several seeds a cell, and
     /// tabulate each metric's mean and spread; or merge shards' results.
     Sweep(SweepArgs),
@@ -186,6 +190,25 @@ struct HilArgs {
 }
 
 #[derive(Args)]
+struct HilClientArgs {
+    /// The simulator to connect to, as PX4 does (retrying until it listens).
+    #[arg(long, default_value = "127.0.0.1:4560")]
+    sim: SocketAddr,
+    /// World file for the vehicle's parameters and home.
+    #[arg(long)]
+    world: Option<PathBuf>,
+    /// Local address of the MAVLink API link (PX4 binds 14580).
+    #[arg(long, default_value = "127.0.0.1:14580")]
+    api_bind: SocketAddr,
+    /// Where the API link sends before anyone talks to it; "none" for nowhere.
+    #[arg(long, default_value = "none")]
+    api_peer: String,
+    /// Seconds to keep trying to connect.
+    #[arg(long, default_value_t = 10.0)]
+    connect_timeout: f64,
+}
+
+#[derive(Args)]
 struct ServeArgs {
     /// The logs folder whose runs are listed (and where started runs go).
     #[arg(long, default_value = "logs")]
@@ -274,6 +297,7 @@ fn main() -> ExitCode {
         Command::Review(args) => run_review(args),
         Command::Serve(args) => run_serve(args),
         Command::Hil(args) => run_hil(args),
+        Command::HilClient(args) => run_hil_client(args),
         Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(BadInput),
         Command::Schema { name } => {
             let schema = match name.as_str() {
@@ -670,6 +694,90 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
         path.display()
     );
     Ok(if report.end == HilEnd::DurationReached { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}
+
+fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, BadInput> {
+    use rig::link::codec::{decode, Decoded, Encoder};
+    use rig::vehicle::autopilot::Outgoing;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let config = match &args.world {
+        Some(path) => SimConfig::load(path).map_err(|e| BadInput(e.into()))?,
+        None => SimConfig::default(),
+    };
+    let params = config.vehicle.param_store().map_err(|e| BadInput(e.into()))?;
+    let autopilot = rig::vehicle::autopilot::Autopilot::new(&rig::world::multicopter::Airframe::iris(), params, config.vehicle.home, &[LinkProfile::Onboard]);
+    let mut client = rig::hil::client::HilClient::new(autopilot, config.vehicle.home);
+    let first_peer = parse_peer(&args.api_peer, "api-peer")?;
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| BadInput(e.into()))?;
+    runtime.block_on(async move {
+        let api = tokio::net::UdpSocket::bind(args.api_bind).await.with_context(|| format!("--api-bind {}", args.api_bind)).map_err(BadInput)?;
+        println!("link api {} -> {}", api.local_addr().map_err(|e| BadInput(e.into()))?, first_peer.map_or("none".into(), |p| p.to_string()));
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(args.connect_timeout);
+        let mut sim = loop {
+            match tokio::net::TcpStream::connect(args.sim).await {
+                Ok(s) => break s,
+                Err(e) if std::time::Instant::now() > deadline => return Err(BadInput(anyhow::anyhow!("--sim {}: no simulator there within {} s ({e})", args.sim, args.connect_timeout))),
+                Err(_) => tokio::time::sleep(std::time::Duration::from_millis(1)).await,
+            }
+        };
+        sim.set_nodelay(true).map_err(|e| BadInput(e.into()))?;
+        println!("connected {}", args.sim);
+        let cancel = CancellationToken::new();
+        spawn_signal_handler(cancel.clone());
+        let (mut sim_encoder, mut api_encoder) = (Encoder::new(1, 1), Encoder::new(1, 1));
+        let mut out = Vec::new();
+        for m in rig::hil::client::HilClient::hello() {
+            sim_encoder.encode(&Outgoing { link: None, message: m, command_id_override: None }, &mut out);
+        }
+        sim.write_all(&out).await.map_err(|e| BadInput(e.into()))?;
+        let mut peers: Vec<SocketAddr> = first_peer.into_iter().collect();
+        let (mut frames, mut chunk, mut datagram) = (rig::link::codec::StreamDecoder::default(), vec![0u8; 65_536], vec![0u8; 65_536]);
+        loop {
+            tokio::select! {
+                _ = cancel.cancelled() => break,
+                r = sim.read(&mut chunk) => {
+                    let n = match r { Ok(0) | Err(_) => break, Ok(n) => n };
+                    out.clear();
+                    for (d, _) in frames.push(&chunk[..n]) {
+                        if let Decoded::Message(_, m) = d {
+                            if let Some(reply) = client.on_simulator_message(m) {
+                                sim_encoder.encode(&Outgoing { link: None, message: reply, command_id_override: None }, &mut out);
+                            }
+                        }
+                    }
+                    if !out.is_empty() && sim.write_all(&out).await.is_err() {
+                        break;
+                    }
+                    // The flight stack's telemetry, to whoever talks to its API link.
+                    let mut packet = Vec::new();
+                    for o in client.autopilot.drain_outbox() {
+                        api_encoder.encode(&o, &mut packet);
+                    }
+                    if !packet.is_empty() {
+                        for p in &peers {
+                            let _ = api.send_to(&packet, p).await;
+                        }
+                    }
+                }
+                r = api.recv_from(&mut datagram) => {
+                    let Ok((n, from)) = r else { continue };
+                    if !peers.contains(&from) {
+                        peers.push(from);
+                    }
+                    let mut messages = Vec::new();
+                    decode(&datagram[..n], &mut messages);
+                    for d in messages {
+                        match d {
+                            Decoded::Message(h, m) => client.autopilot.handle_message(0, &h, &m),
+                            Decoded::UnknownCommand { header, command_id, target_system, target_component } => client.autopilot.handle_unknown_command(0, &header, command_id, target_system, target_component),
+                        }
+                    }
+                }
+            }
+        }
+        println!("stopped");
+        Ok(ExitCode::SUCCESS)
+    })
 }
 
 fn run_review(args: ReviewArgs) -> Result<ExitCode, BadInput> {

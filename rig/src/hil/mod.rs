@@ -10,6 +10,7 @@
 //! HIL_SENSOR(t + 4000). HIL_SENSOR at 250 Hz carries accel and gyro every time and
 //! the magnetometer and barometer at 50 Hz (complete field groups); HIL_GPS at 10 Hz.
 
+pub mod client;
 pub mod px4;
 pub mod stream;
 

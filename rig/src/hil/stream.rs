@@ -13,7 +13,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::{HilSimulator, HilStats, SENSOR_PERIOD_US};
 use crate::error::Result;
-use crate::link::codec::{decode_with_ranges, Decoded, Encoder};
+use crate::link::codec::{Decoded, Encoder, StreamDecoder};
 use crate::record::{record_mavlink, truth_state, Recorder, Topic};
 use crate::vehicle::autopilot::Outgoing;
 
@@ -82,11 +82,9 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
     let mut encoder = Encoder::new(super::SYSTEM_ID, super::COMPONENT_ID);
     let end_us = (options.duration_s * 1e6) as u64;
     let started = Instant::now();
-    let mut inbuf: Vec<u8> = Vec::with_capacity(4096);
+    let mut frames_in = StreamDecoder::default();
     let mut chunk = vec![0u8; 4096];
     let mut outbuf: Vec<u8> = Vec::with_capacity(1024);
-    let mut decoded = Vec::new();
-    let mut ranges = Vec::new();
     let (mut bytes_out, mut bytes_in, mut overruns, mut max_overrun_us) = (0u64, 0u64, 0u64, 0u64);
     let mut periods = 0u64;
     let mut hitl_checked = !options.require_hitl;
@@ -179,14 +177,10 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
             Some(Ok(n)) => {
                 last_heard = Instant::now();
                 bytes_in += n as u64;
-                inbuf.extend_from_slice(&chunk[..n]);
-                decoded.clear();
-                ranges.clear();
-                decode_with_ranges(&inbuf, &mut decoded, &mut ranges);
                 let t_ns = sim.time_us() * 1000;
                 let mut replies = Vec::new();
-                for (d, range) in decoded.iter().zip(&ranges) {
-                    record_mavlink(rec, t_ns, "px4", "simulator", d, &inbuf[range.clone()])?;
+                for (d, raw) in frames_in.push(&chunk[..n]) {
+                    record_mavlink(rec, t_ns, "px4", "simulator", d, raw)?;
                     if let Decoded::Message(h, m) = d {
                         if !hitl_checked && h.component_id == 1 {
                             if let MavMessage::HEARTBEAT(hb) = m {
@@ -198,12 +192,6 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
                         }
                         replies.extend(sim.receive(m));
                     }
-                }
-                // Keep a frame cut short for the next read; drop what could never parse.
-                let used = ranges.last().map_or(0, |r| r.end);
-                inbuf.drain(..used);
-                if inbuf.len() > 512 {
-                    inbuf.clear();
                 }
                 outbuf.clear();
                 for message in replies {

@@ -107,6 +107,36 @@ pub fn decode_with_ranges(bytes: &[u8], out: &mut Vec<Decoded>, ranges: &mut Vec
     stats
 }
 
+/// Frames from a byte stream (TCP, serial) that may split a frame across reads: the
+/// tail of a frame cut short waits for the next bytes.
+#[derive(Debug, Default)]
+pub struct StreamDecoder {
+    buf: Vec<u8>,
+    consumed: usize,
+    decoded: Vec<Decoded>,
+    ranges: Vec<std::ops::Range<usize>>,
+}
+
+/// A tail longer than any MAVLink frame without one in it is garbage.
+const MAX_PENDING_BYTES: usize = 512;
+
+impl StreamDecoder {
+    /// Adds what arrived; returns every frame now complete, with its raw bytes.
+    pub fn push(&mut self, bytes: &[u8]) -> impl Iterator<Item = (&Decoded, &[u8])> {
+        self.buf.drain(..self.consumed);
+        self.buf.extend_from_slice(bytes);
+        self.decoded.clear();
+        self.ranges.clear();
+        decode_with_ranges(&self.buf, &mut self.decoded, &mut self.ranges);
+        self.consumed = self.ranges.last().map_or(0, |r| r.end);
+        if self.buf.len() - self.consumed > MAX_PENDING_BYTES {
+            self.consumed = self.buf.len();
+        }
+        let buf = &self.buf;
+        self.decoded.iter().zip(self.ranges.iter()).map(move |(d, r)| (d, &buf[r.clone()]))
+    }
+}
+
 /// Encodes outgoing messages of one link, numbering them in sequence.
 #[derive(Debug, Clone)]
 pub struct Encoder {
@@ -154,6 +184,27 @@ fn patch_command_ack(frame: &mut [u8], command_id: u16) {
     frame[10..12].copy_from_slice(&command_id.to_le_bytes());
     let crc = mavlink::calculate_crc(&frame[1..10 + len], COMMAND_ACK_CRC_EXTRA);
     frame[10 + len..12 + len].copy_from_slice(&crc.to_le_bytes());
+}
+
+#[cfg(test)]
+mod stream_tests {
+    use super::*;
+
+    #[test]
+    fn a_frame_split_across_reads_comes_out_once_whole() {
+        let mut enc = Encoder::new(1, 1);
+        let mut bytes = Vec::new();
+        for _ in 0..2 {
+            enc.encode(&Outgoing { link: None, message: MavMessage::HEARTBEAT(Default::default()), command_id_override: None }, &mut bytes);
+        }
+        let cut = bytes.len() / 2 + 3;
+        let mut s = StreamDecoder::default();
+        assert_eq!(s.push(&bytes[..cut]).count(), 1);
+        let rest: Vec<usize> = s.push(&bytes[cut..]).map(|(_, raw)| raw.len()).collect();
+        assert_eq!(rest, vec![bytes.len() / 2]);
+        assert_eq!(s.push(&[0u8; 600]).count(), 0);
+        assert_eq!(s.push(&bytes).count(), 2, "garbage is dropped, not kept in front of frames");
+    }
 }
 
 #[cfg(test)]

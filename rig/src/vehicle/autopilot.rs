@@ -58,6 +58,13 @@ impl GeoOrigin {
         let lon = self.lon_deg + (east_m / (EARTH_RADIUS_M * self.lat_deg.to_radians().cos())).to_degrees();
         (lat, lon)
     }
+
+    /// The inverse of `lat_lon_of`: metres north and east of the origin.
+    pub fn north_east_of(&self, lat_deg: f64, lon_deg: f64) -> (f64, f64) {
+        let north = (lat_deg - self.lat_deg).to_radians() * EARTH_RADIUS_M;
+        let east = (lon_deg - self.lon_deg).to_radians() * EARTH_RADIUS_M * self.lat_deg.to_radians().cos();
+        (north, east)
+    }
 }
 
 /// What the flight stack knows of the vehicle: the true state (the built-in vehicle's
