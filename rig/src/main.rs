@@ -600,11 +600,7 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
         let never = |detail: String| HilReport { end: HilEnd::Px4NeverConnected, detail, sim_time_s: 0.0, wall_s: args.connect_timeout, stats: Default::default(), bytes_out: 0, bytes_in: 0, overruns: 0, max_overrun_us: 0, link_load: None };
         if let Some(path) = &args.serial {
             use tokio_serial::SerialPortBuilderExt;
-            let port = tokio_serial::new(path.to_string_lossy(), args.baud).open_native_async().map_err(|e| BadInput(anyhow::anyhow!("{}: cannot open the serial port: {e}", path.display())));
-            let port = match port {
-                Ok(p) => p,
-                Err(BadInput(e)) => return Err(e),
-            };
+            let port = tokio_serial::new(path.to_string_lossy(), args.baud).open_native_async().with_context(|| format!("{}: cannot open the serial port", path.display()))?;
             println!("serial {} {}", path.display(), args.baud);
             return Ok(rig::hil::stream::run(&mut sim, port, &options, &mut rec, cancel).await?);
         }

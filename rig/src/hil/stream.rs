@@ -69,6 +69,29 @@ pub async fn run<S: AsyncRead + AsyncWrite + Unpin>(sim: &mut HilSimulator, stre
     run_with_console(sim, stream, options, rec, None, cancel).await
 }
 
+/// What the link carried and how the pacing kept up, for the report.
+#[derive(Debug, Clone, Copy, Default)]
+struct LinkCounts {
+    bytes_out: u64,
+    bytes_in: u64,
+    overruns: u64,
+    max_overrun_us: u64,
+}
+
+/// Encodes the simulator's messages into `out` and records each with its frame.
+fn encode_recorded(encoder: &mut Encoder, rec: &mut Recorder, t_ns: u64, messages: Vec<MavMessage>, out: &mut Vec<u8>) -> Result<()> {
+    out.clear();
+    for message in messages {
+        let start = out.len();
+        let sequence = encoder.encode(&Outgoing { link: None, message: message.clone(), command_id_override: None }, out);
+        let header = mavlink::MavHeader { system_id: super::SYSTEM_ID as u32, component_id: super::COMPONENT_ID, sequence };
+        record_mavlink(rec, t_ns, "simulator", "px4", &Decoded::Message(header, message), &out[start..])?;
+    }
+    Ok(())
+}
+
+const NOT_IN_HITL: &str = "the board is not in HITL mode: its HEARTBEAT lacks MAV_MODE_FLAG_HIL_ENABLED; set SYS_HITL = 1 and the airframe HIL Quadcopter X (SYS_AUTOSTART 1001), then reboot";
+
 /// As `run`, recording the lines of PX4's console (`/px4/log`) as they come.
 pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
     sim: &mut HilSimulator,
@@ -85,24 +108,24 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
     let mut frames_in = StreamDecoder::default();
     let mut chunk = vec![0u8; 4096];
     let mut outbuf: Vec<u8> = Vec::with_capacity(1024);
-    let (mut bytes_out, mut bytes_in, mut overruns, mut max_overrun_us) = (0u64, 0u64, 0u64, 0u64);
+    let mut counts = LinkCounts::default();
     let mut periods = 0u64;
     let mut hitl_checked = !options.require_hitl;
     // Wall-clock time of simulated time zero, set at the first step.
     let mut clock: Option<Instant> = None;
     // PX4 silent this long ends the run in any phase (a frozen boot included).
     let mut last_heard = Instant::now();
-    let finish = |end: HilEnd, detail: String, sim: &HilSimulator, bytes_out: u64, bytes_in: u64, overruns: u64, max_overrun_us: u64| {
+    let finish = |end: HilEnd, detail: String, sim: &HilSimulator, c: LinkCounts| {
         let wall_s = started.elapsed().as_secs_f64();
-        let link_load = (options.link_bits_per_s > 0 && wall_s > 0.0).then(|| (bytes_out + bytes_in) as f64 * 10.0 / wall_s / options.link_bits_per_s as f64);
-        HilReport { end, detail, sim_time_s: sim.time_us() as f64 * 1e-6, wall_s, stats: sim.stats, bytes_out, bytes_in, overruns, max_overrun_us, link_load }
+        let link_load = (options.link_bits_per_s > 0 && wall_s > 0.0).then(|| (c.bytes_out + c.bytes_in) as f64 * 10.0 / wall_s / options.link_bits_per_s as f64);
+        Ok(HilReport { end, detail, sim_time_s: sim.time_us() as f64 * 1e-6, wall_s, stats: sim.stats, bytes_out: c.bytes_out, bytes_in: c.bytes_in, overruns: c.overruns, max_overrun_us: c.max_overrun_us, link_load })
     };
     loop {
         if cancel.is_cancelled() {
-            return Ok(finish(HilEnd::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), sim, bytes_out, bytes_in, overruns, max_overrun_us));
+            return finish(HilEnd::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), sim, counts);
         }
         if sim.time_us() >= end_us {
-            return Ok(finish(HilEnd::DurationReached, format!("the duration of {} s was reached", options.duration_s), sim, bytes_out, bytes_in, overruns, max_overrun_us));
+            return finish(HilEnd::DurationReached, format!("the duration of {} s was reached", options.duration_s), sim, counts);
         }
         // Paced by the wall clock: a Pixhawk always, PX4 SITL until its first reply
         // (sensors free-run in real time while its modules start).
@@ -114,8 +137,8 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
                 let due = origin + Duration::from_micros(sim.time_us() + SENSOR_PERIOD_US);
                 let now = Instant::now();
                 if now > due + Duration::from_micros(SENSOR_PERIOD_US) {
-                    overruns += 1;
-                    max_overrun_us = max_overrun_us.max((now - due).as_micros() as u64);
+                    counts.overruns += 1;
+                    counts.max_overrun_us = counts.max_overrun_us.max((now - due).as_micros() as u64);
                 } else if due > now {
                     tokio::time::sleep_until(due.into()).await;
                 }
@@ -123,13 +146,7 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
             let out = sim.step();
             periods += 1;
             let t_ns = sim.time_us() * 1000;
-            outbuf.clear();
-            for message in out {
-                let start = outbuf.len();
-                let seq = encoder.encode(&Outgoing { link: None, message: message.clone(), command_id_override: None }, &mut outbuf);
-                let header = mavlink::MavHeader { system_id: super::SYSTEM_ID as u32, component_id: super::COMPONENT_ID, sequence: seq };
-                record_mavlink(rec, t_ns, "simulator", "px4", &Decoded::Message(header, message), &outbuf[start..])?;
-            }
+            encode_recorded(&mut encoder, rec, t_ns, out, &mut outbuf)?;
             if let Some(lines) = console.as_deref_mut() {
                 while let Ok(line) = lines.try_recv() {
                     record_console(rec, t_ns, &line)?;
@@ -139,15 +156,15 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
                 rec.write(Topic::TruthState, t_ns, &truth_state(&sim.world, t_ns, sim.armed(), if sim.armed() { "ARMED" } else { "DISARMED" }))?;
             }
             match writer.write_all(&outbuf).await {
-                Ok(()) => bytes_out += outbuf.len() as u64,
-                Err(e) => return Ok(finish(HilEnd::Px4Disconnected, format!("the link to PX4 closed: {e}"), sim, bytes_out, bytes_in, overruns, max_overrun_us)),
+                Ok(()) => counts.bytes_out += outbuf.len() as u64,
+                Err(e) => return finish(HilEnd::Px4Disconnected, format!("the link to PX4 closed: {e}"), sim, counts),
             }
         }
         // Read what PX4 sent: in lockstep wait for the answer; otherwise take what is
         // there (paced: until the next period is due).
         let wait = if sim.phase() == super::Phase::WaitingForPx4 {
             options.reply_timeout
-        } else if options.paced || sim.phase() == super::Phase::FreeRun {
+        } else if paced {
             let origin = clock.unwrap_or(started);
             (origin + Duration::from_micros(sim.time_us() + SENSOR_PERIOD_US)).saturating_duration_since(Instant::now())
         } else if sim.ready_to_step() {
@@ -161,50 +178,38 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
             _ = cancel.cancelled() => continue,
         };
         match read {
-            None if wait >= options.reply_timeout => {
-                let (end, what) = if sim.phase() == super::Phase::WaitingForPx4 { (HilEnd::Px4Unresponsive, "PX4 sent nothing") } else { (HilEnd::Px4Unresponsive, "PX4 stopped answering") };
-                return Ok(finish(end, format!("{what} for {:.1} s", options.reply_timeout.as_secs_f64()), sim, bytes_out, bytes_in, overruns, max_overrun_us));
-            }
             None if last_heard.elapsed() >= options.reply_timeout => {
-                return Ok(finish(HilEnd::Px4Unresponsive, format!("PX4 sent nothing for {:.1} s", options.reply_timeout.as_secs_f64()), sim, bytes_out, bytes_in, overruns, max_overrun_us));
+                let what = if sim.phase() == super::Phase::Lockstep { "PX4 stopped answering" } else { "PX4 sent nothing" };
+                return finish(HilEnd::Px4Unresponsive, format!("{what} for {:.1} s", options.reply_timeout.as_secs_f64()), sim, counts);
             }
             None => {}
-            Some(Ok(0)) => return Ok(finish(HilEnd::Px4Disconnected, "PX4 closed the link".into(), sim, bytes_out, bytes_in, overruns, max_overrun_us)),
+            Some(Ok(0)) => return finish(HilEnd::Px4Disconnected, "PX4 closed the link".into(), sim, counts),
             Some(Err(e)) if matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionAborted) => {
-                return Ok(finish(HilEnd::Px4Disconnected, format!("PX4 closed the link: {e}"), sim, bytes_out, bytes_in, overruns, max_overrun_us))
+                return finish(HilEnd::Px4Disconnected, format!("PX4 closed the link: {e}"), sim, counts);
             }
-            Some(Err(e)) => return Ok(finish(HilEnd::LinkError, format!("the link to PX4 failed: {e}"), sim, bytes_out, bytes_in, overruns, max_overrun_us)),
+            Some(Err(e)) => return finish(HilEnd::LinkError, format!("the link to PX4 failed: {e}"), sim, counts),
             Some(Ok(n)) => {
                 last_heard = Instant::now();
-                bytes_in += n as u64;
+                counts.bytes_in += n as u64;
                 let t_ns = sim.time_us() * 1000;
                 let mut replies = Vec::new();
                 for (d, raw) in frames_in.push(&chunk[..n]) {
                     record_mavlink(rec, t_ns, "px4", "simulator", d, raw)?;
-                    if let Decoded::Message(h, m) = d {
-                        if !hitl_checked && h.component_id == 1 {
-                            if let MavMessage::HEARTBEAT(hb) = m {
-                                hitl_checked = true;
-                                if !hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_HIL_ENABLED) {
-                                    return Ok(finish(HilEnd::NotInHitlMode, "the board is not in HITL mode: its HEARTBEAT lacks MAV_MODE_FLAG_HIL_ENABLED; set SYS_HITL = 1 and the airframe HIL Quadcopter X (SYS_AUTOSTART 1001), then reboot".into(), sim, bytes_out, bytes_in, overruns, max_overrun_us));
-                                }
-                            }
+                    let Decoded::Message(h, m) = d else { continue };
+                    if let (false, 1, MavMessage::HEARTBEAT(hb)) = (hitl_checked, h.component_id, m) {
+                        hitl_checked = true;
+                        if !hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_HIL_ENABLED) {
+                            return finish(HilEnd::NotInHitlMode, NOT_IN_HITL.into(), sim, counts);
                         }
-                        replies.extend(sim.receive(m));
                     }
+                    replies.extend(sim.receive(m));
                 }
-                outbuf.clear();
-                for message in replies {
-                    let start = outbuf.len();
-                    let seq = encoder.encode(&Outgoing { link: None, message: message.clone(), command_id_override: None }, &mut outbuf);
-                    let header = mavlink::MavHeader { system_id: super::SYSTEM_ID as u32, component_id: super::COMPONENT_ID, sequence: seq };
-                    record_mavlink(rec, t_ns, "simulator", "px4", &Decoded::Message(header, message), &outbuf[start..])?;
-                }
+                encode_recorded(&mut encoder, rec, t_ns, replies, &mut outbuf)?;
                 if !outbuf.is_empty() {
                     if writer.write_all(&outbuf).await.is_err() {
-                        return Ok(finish(HilEnd::Px4Disconnected, "the link to PX4 closed".into(), sim, bytes_out, bytes_in, overruns, max_overrun_us));
+                        return finish(HilEnd::Px4Disconnected, "the link to PX4 closed".into(), sim, counts);
                     }
-                    bytes_out += outbuf.len() as u64;
+                    counts.bytes_out += outbuf.len() as u64;
                 }
             }
         }

@@ -68,25 +68,38 @@ fn walk(root: &Path, dir: &Path, out: &mut Vec<String>) {
 }
 
 /// Evaluates one record into an entry.
+impl Entry {
+    /// A file known by name, size and time only.
+    fn bare(path: &str, size: u64, modified_ns: u64, verdict: &str) -> Self {
+        Self {
+            path: path.to_string(),
+            size,
+            modified_ns,
+            scenario: String::new(),
+            verdict: verdict.into(),
+            cause: None,
+            started_utc: None,
+            seed: None,
+            backend: None,
+            landed_on_pad: false,
+            touchdown_error_m: None,
+            tracking_efficiency: None,
+            time_to_land_s: None,
+            duration_s: 0.0,
+            failures: Vec::new(),
+        }
+    }
+}
+
 pub fn entry_of(root: &Path, rel: &str, size: u64, modified_ns: u64) -> Entry {
     let path = root.join(rel);
     let metadata = std::fs::read(&path).map(|b| crate::review::data::metadata(&b)).unwrap_or_default();
     let mut entry = Entry {
-        path: rel.to_string(),
-        size,
-        modified_ns,
         scenario: metadata.get("scenario").cloned().unwrap_or_default(),
-        verdict: "unreadable".into(),
-        cause: None,
         started_utc: metadata.get("start_time_utc").cloned(),
         seed: metadata.get("seed").and_then(|s| s.parse().ok()),
         backend: metadata.get("backend").cloned(),
-        landed_on_pad: false,
-        touchdown_error_m: None,
-        tracking_efficiency: None,
-        time_to_land_s: None,
-        duration_s: 0.0,
-        failures: Vec::new(),
+        ..Entry::bare(rel, size, modified_ns, "unreadable")
     };
     match crate::eval::evaluate(&path, None) {
         Ok(e) => {
@@ -126,7 +139,7 @@ impl RunIndex {
         for rel in &found {
             let Some((size, modified)) = stat(&self.root.join(rel)) else { continue };
             if running.contains(rel) {
-                let mut e = self.entries.get(rel).cloned().unwrap_or_else(|| Entry { path: rel.clone(), size, modified_ns: modified, scenario: String::new(), verdict: String::new(), cause: None, started_utc: None, seed: None, backend: None, landed_on_pad: false, touchdown_error_m: None, tracking_efficiency: None, time_to_land_s: None, duration_s: 0.0, failures: vec![] });
+                let mut e = self.entries.get(rel).cloned().unwrap_or_else(|| Entry::bare(rel, size, modified, "running"));
                 e.verdict = "running".into();
                 out.push(e);
                 continue;

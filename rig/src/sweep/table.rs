@@ -71,8 +71,8 @@ impl Results {
     }
 }
 
-/// Joins shards of one sweep. `dirs` are where each part's MCAP paths are relative
-/// to; the merged paths are relative to `out` by way of the part's folder.
+/// Joins shards of one sweep, each with the folder its MCAP paths are relative to;
+/// the merged paths are that folder joined to the part's own.
 pub fn merge(parts: Vec<(std::path::PathBuf, Results)>) -> Result<Results, String> {
     let Some((_, first)) = parts.first() else { return Err("no results to merge".into()) };
     let mut merged = Results { shard: None, runs: Vec::new(), ..first.clone() };
