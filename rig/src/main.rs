@@ -206,6 +206,16 @@ struct HilClientArgs {
     /// Seconds to keep trying to connect.
     #[arg(long, default_value_t = 10.0)]
     connect_timeout: f64,
+    /// Be a Pixhawk in HITL instead: the simulator API and the MAVLink API on this
+    /// serial port.
+    #[arg(long, conflicts_with_all = ["sim", "api_bind", "api_peer"])]
+    serial: Option<PathBuf>,
+    #[arg(long, default_value_t = 921_600)]
+    baud: u32,
+    /// Say HITL mode in the first HEARTBEAT (MAV_MODE_FLAG_HIL_ENABLED), as a board with
+    /// SYS_HITL = 1 does.
+    #[arg(long)]
+    hitl: bool,
 }
 
 #[derive(Args)]
@@ -693,9 +703,6 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
 }
 
 fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, BadInput> {
-    use rig::link::codec::{decode, Decoded, Encoder};
-    use rig::vehicle::autopilot::Outgoing;
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let config = match &args.world {
         Some(path) => SimConfig::load(path).map_err(|e| BadInput(e.into()))?,
         None => SimConfig::default(),
@@ -706,10 +713,21 @@ fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, BadInput> {
     let first_peer = parse_peer(&args.api_peer, "api-peer")?;
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| BadInput(e.into()))?;
     runtime.block_on(async move {
+        let cancel = CancellationToken::new();
+        spawn_signal_handler(cancel.clone());
+        if let Some(path) = &args.serial {
+            // A Pixhawk in HITL: the simulator API and the flight stack's MAVLink on one link.
+            use tokio_serial::SerialPortBuilderExt;
+            let port = tokio_serial::new(path.to_string_lossy(), args.baud).open_native_async().with_context(|| format!("--serial {}: cannot open the serial port", path.display())).map_err(BadInput)?;
+            println!("connected {}", path.display());
+            rig::hil::client::run(&mut client, port, None, args.hitl, cancel).await.map_err(|e| BadInput(e.into()))?;
+            println!("stopped");
+            return Ok(ExitCode::SUCCESS);
+        }
         let api = tokio::net::UdpSocket::bind(args.api_bind).await.with_context(|| format!("--api-bind {}", args.api_bind)).map_err(BadInput)?;
         println!("link api {} -> {}", api.local_addr().map_err(|e| BadInput(e.into()))?, first_peer.map_or("none".into(), |p| p.to_string()));
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(args.connect_timeout);
-        let mut sim = loop {
+        let sim = loop {
             match tokio::net::TcpStream::connect(args.sim).await {
                 Ok(s) => break s,
                 Err(e) if std::time::Instant::now() > deadline => return Err(BadInput(anyhow::anyhow!("--sim {}: no simulator there within {} s ({e})", args.sim, args.connect_timeout))),
@@ -718,59 +736,7 @@ fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, BadInput> {
         };
         sim.set_nodelay(true).map_err(|e| BadInput(e.into()))?;
         println!("connected {}", args.sim);
-        let cancel = CancellationToken::new();
-        spawn_signal_handler(cancel.clone());
-        let (mut sim_encoder, mut api_encoder) = (Encoder::new(1, 1), Encoder::new(1, 1));
-        let mut out = Vec::new();
-        for m in rig::hil::client::HilClient::hello() {
-            sim_encoder.encode(&Outgoing { link: None, message: m, command_id_override: None }, &mut out);
-        }
-        sim.write_all(&out).await.map_err(|e| BadInput(e.into()))?;
-        let mut peers: Vec<SocketAddr> = first_peer.into_iter().collect();
-        let (mut frames, mut chunk, mut datagram) = (rig::link::codec::StreamDecoder::default(), vec![0u8; 65_536], vec![0u8; 65_536]);
-        loop {
-            tokio::select! {
-                _ = cancel.cancelled() => break,
-                r = sim.read(&mut chunk) => {
-                    let n = match r { Ok(0) | Err(_) => break, Ok(n) => n };
-                    out.clear();
-                    for (d, _) in frames.push(&chunk[..n]) {
-                        if let Decoded::Message(_, m) = d {
-                            if let Some(reply) = client.on_simulator_message(m) {
-                                sim_encoder.encode(&Outgoing { link: None, message: reply, command_id_override: None }, &mut out);
-                            }
-                        }
-                    }
-                    if !out.is_empty() && sim.write_all(&out).await.is_err() {
-                        break;
-                    }
-                    // The flight stack's telemetry, to whoever talks to its API link.
-                    let mut packet = Vec::new();
-                    for o in client.autopilot.drain_outbox() {
-                        api_encoder.encode(&o, &mut packet);
-                    }
-                    if !packet.is_empty() {
-                        for p in &peers {
-                            let _ = api.send_to(&packet, p).await;
-                        }
-                    }
-                }
-                r = api.recv_from(&mut datagram) => {
-                    let Ok((n, from)) = r else { continue };
-                    if !peers.contains(&from) {
-                        peers.push(from);
-                    }
-                    let mut messages = Vec::new();
-                    decode(&datagram[..n], &mut messages);
-                    for d in messages {
-                        match d {
-                            Decoded::Message(h, m) => client.autopilot.handle_message(0, &h, &m),
-                            Decoded::UnknownCommand { header, command_id, target_system, target_component } => client.autopilot.handle_unknown_command(0, &header, command_id, target_system, target_component),
-                        }
-                    }
-                }
-            }
-        }
+        rig::hil::client::run(&mut client, sim, Some((api, first_peer)), args.hitl, cancel).await.map_err(|e| BadInput(e.into()))?;
         println!("stopped");
         Ok(ExitCode::SUCCESS)
     })

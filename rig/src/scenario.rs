@@ -53,6 +53,78 @@ pub enum Backend {
     /// The rig's own PX4-compatible vehicle.
     #[default]
     Builtin,
+    /// PX4 SITL, started by the rig and flying the rig's world through the simulator
+    /// API (TCP 4560 + instance); its offboard link (UDP 14540/14580 + instance) is
+    /// routed to the agent.
+    Px4Sitl {
+        /// The `px4` binary (relative to the scenario); default: PX4_SITL_BIN.
+        #[serde(default)]
+        px4: Option<PathBuf>,
+        /// PX4's instance; default: the first whose ports are free.
+        #[serde(default)]
+        instance: Option<u16>,
+        /// Seconds PX4 has to connect to the simulator port.
+        #[serde(default = "default_connect_timeout_s")]
+        connect_timeout_s: f64,
+        /// Seconds of PX4's silence that end the run.
+        #[serde(default = "default_reply_timeout_s")]
+        reply_timeout_s: f64,
+    },
+    /// A Pixhawk in HITL mode on a serial port: the simulator API and its MAVLink on
+    /// the one link, paced by the wall clock.
+    Pixhawk {
+        serial: PathBuf,
+        #[serde(default = "default_baud")]
+        baud: u32,
+        /// Refuse a board whose HEARTBEAT does not say HITL (off only for stand-ins).
+        #[serde(default = "default_true")]
+        hitl_check: bool,
+        #[serde(default = "default_reply_timeout_s")]
+        reply_timeout_s: f64,
+    },
+    /// A vehicle already flying with its own simulator (PX4 SITL with Gazebo or SIH):
+    /// the camera is rendered from its telemetry, paced by the wall clock; the
+    /// scenario's wind cannot reach it.
+    Attach {
+        /// Where its MAVLink is: `udpin:HOST:PORT` (the rig listens there; PX4 SITL
+        /// sends its offboard link to 14540) or `udpout:HOST:PORT` (the rig sends first).
+        #[serde(default = "default_attach_address")]
+        address: String,
+        /// Seconds without its telemetry that end the run.
+        #[serde(default = "default_reply_timeout_s")]
+        telemetry_timeout_s: f64,
+    },
+}
+
+impl Backend {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Backend::Builtin => "builtin",
+            Backend::Px4Sitl { .. } => "px4-sitl",
+            Backend::Pixhawk { .. } => "pixhawk",
+            Backend::Attach { .. } => "attach",
+        }
+    }
+}
+
+fn default_connect_timeout_s() -> f64 {
+    60.0
+}
+
+fn default_reply_timeout_s() -> f64 {
+    5.0
+}
+
+fn default_baud() -> u32 {
+    921_600
+}
+
+fn default_true() -> bool {
+    true
+}
+
+fn default_attach_address() -> String {
+    "udpin:127.0.0.1:14540".into()
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -224,6 +296,12 @@ impl Scenario {
         if let Some(c) = &mut s.wind.csv {
             resolve(c);
         }
+        if let Backend::Px4Sitl { px4: Some(p), .. } = &mut s.backend {
+            // A bare name is looked up on PATH, as a shell would.
+            if p.components().count() > 1 {
+                resolve(p);
+            }
+        }
         s.validate(text, path)?;
         Ok(s)
     }
@@ -267,6 +345,37 @@ impl Scenario {
                     if parse_comparison(c).is_none() {
                         return bad("criteria", name, "a comparison: <, <=, >, >=, == or != and a number, such as \"< 0.15\"");
                     }
+                }
+            }
+        }
+        let timeout_ok = |v: f64| v.is_finite() && v > 0.0 && v <= 3600.0;
+        match &self.backend {
+            Backend::Builtin => {}
+            Backend::Px4Sitl { px4, connect_timeout_s, reply_timeout_s, .. } => {
+                if px4.is_none() && std::env::var_os("PX4_SITL_BIN").is_none() {
+                    return bad("backend", "px4", "the path of PX4's `px4` binary (or PX4_SITL_BIN set in the environment)");
+                }
+                if !timeout_ok(*connect_timeout_s) {
+                    return bad("backend", "connect_timeout_s", "seconds, above 0 and at most 3600");
+                }
+                if !timeout_ok(*reply_timeout_s) {
+                    return bad("backend", "reply_timeout_s", "seconds, above 0 and at most 3600");
+                }
+            }
+            Backend::Pixhawk { baud, reply_timeout_s, .. } => {
+                if *baud == 0 {
+                    return bad("backend", "baud", "a baud rate such as 921600");
+                }
+                if !timeout_ok(*reply_timeout_s) {
+                    return bad("backend", "reply_timeout_s", "seconds, above 0 and at most 3600");
+                }
+            }
+            Backend::Attach { address, telemetry_timeout_s } => {
+                if crate::run::attach::AttachAddress::parse(address).is_none() {
+                    return bad("backend", "address", "udpin:HOST:PORT or udpout:HOST:PORT, HOST an IP address");
+                }
+                if !timeout_ok(*telemetry_timeout_s) {
+                    return bad("backend", "telemetry_timeout_s", "seconds, above 0 and at most 3600");
                 }
             }
         }

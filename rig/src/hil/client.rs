@@ -3,12 +3,23 @@
 //! does (HEARTBEAT and SET_MESSAGE_INTERVAL first, one HIL_ACTUATOR_CONTROLS per
 //! HIL_SENSOR, stamped with it) and serves its MAVLink API as the built-in vehicle
 //! does. Unlike PX4 it has no estimator: it flies on the simulator's ground truth
-//! (HIL_STATE_QUATERNION, asked for every sensor period). No I/O.
+//! (HIL_STATE_QUATERNION, asked for every sensor period). `HilClient` has no I/O;
+//! `run` is its adapter to a stream (TCP as PX4 SITL, or a serial port as a Pixhawk,
+//! whose one link carries the MAVLink API too).
 
 use mavlink::dialects::common::{MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavState, MavType, COMMAND_LONG_DATA, HEARTBEAT_DATA, HIL_STATE_QUATERNION_DATA};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
+use std::net::SocketAddr;
+
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::net::UdpSocket;
+use tokio_util::sync::CancellationToken;
+
 use super::{actuator_controls, SENSOR_PERIOD_US};
+use crate::error::{Error, Result};
+use crate::link::codec::{decode, Decoded, Encoder, StreamDecoder};
+use crate::vehicle::autopilot::Outgoing;
 use crate::vehicle::autopilot::{Autopilot, GeoOrigin, VehicleTruth};
 
 pub struct HilClient {
@@ -23,10 +34,11 @@ impl HilClient {
         Self { autopilot, home, state: None, origin_set: false }
     }
 
-    /// What PX4 sends first on the simulator link.
-    pub fn hello() -> Vec<MavMessage> {
+    /// What PX4 sends first on the simulator link (a board in HITL mode says so).
+    pub fn hello(hitl: bool) -> Vec<MavMessage> {
+        let base_mode = if hitl { MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MavModeFlag::MAV_MODE_FLAG_HIL_ENABLED } else { MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED };
         vec![
-            MavMessage::HEARTBEAT(HEARTBEAT_DATA { mavtype: MavType::MAV_TYPE_QUADROTOR, autopilot: MavAutopilot::MAV_AUTOPILOT_PX4, base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, system_status: MavState::MAV_STATE_BOOT, ..Default::default() }),
+            MavMessage::HEARTBEAT(HEARTBEAT_DATA { mavtype: MavType::MAV_TYPE_QUADROTOR, autopilot: MavAutopilot::MAV_AUTOPILOT_PX4, base_mode, system_status: MavState::MAV_STATE_BOOT, ..Default::default() }),
             MavMessage::COMMAND_LONG(COMMAND_LONG_DATA { command: MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, param1: 115.0, param2: SENSOR_PERIOD_US as f32, ..Default::default() }),
         ]
     }
@@ -67,6 +79,95 @@ impl HilClient {
                 Some(actuator_controls(sensor.time_usec, motors.map(|m| m as f32), self.autopilot.armed))
             }
             _ => None,
+        }
+    }
+}
+
+/// Flies `client` against the simulator on `sim` until the link closes or `cancel`:
+/// answers the simulator, and serves the flight stack's MAVLink on `api` (a UDP socket
+/// and whom to send to before anyone speaks) or, with none, on `sim` itself.
+pub async fn run<S: AsyncRead + AsyncWrite>(client: &mut HilClient, sim: S, api: Option<(UdpSocket, Option<SocketAddr>)>, hitl: bool, cancel: CancellationToken) -> Result<()> {
+    let (mut reader, mut writer) = tokio::io::split(sim);
+    let (mut sim_encoder, mut api_encoder) = (Encoder::new(1, 1), Encoder::new(1, 1));
+    let mut out = Vec::new();
+    for m in HilClient::hello(hitl) {
+        sim_encoder.encode(&Outgoing { link: None, message: m, command_id_override: None }, &mut out);
+    }
+    let gone = |e: std::io::Error| Error::Address { address: "the simulator link".into(), message: e.to_string() };
+    writer.write_all(&out).await.map_err(gone)?;
+    let (socket, mut peers) = match api {
+        Some((socket, first)) => (Some(socket), first.into_iter().collect::<Vec<_>>()),
+        None => (None, Vec::new()),
+    };
+    let (mut frames, mut chunk, mut datagram) = (StreamDecoder::default(), vec![0u8; 65_536], vec![0u8; 65_536]);
+    loop {
+        tokio::select! {
+            _ = cancel.cancelled() => break,
+            r = reader.read(&mut chunk) => {
+                let n = match r { Ok(0) | Err(_) => break, Ok(n) => n };
+                out.clear();
+                let mut from_link = Vec::new();
+                for (d, _) in frames.push(&chunk[..n]) {
+                    if let Decoded::Message(_, m) = d {
+                        if let Some(reply) = client.on_simulator_message(m) {
+                            sim_encoder.encode(&Outgoing { link: None, message: reply, command_id_override: None }, &mut out);
+                            continue;
+                        }
+                    }
+                    if socket.is_none() {
+                        from_link.push(d.clone());
+                    }
+                }
+                // A Pixhawk's link carries the ground's messages too.
+                for d in from_link {
+                    client.handle_api(&d);
+                }
+                // The flight stack's telemetry: on the link itself, or to whoever talks
+                // to its API port.
+                let mut packet = Vec::new();
+                for o in client.autopilot.drain_outbox() {
+                    api_encoder.encode(&o, &mut packet);
+                }
+                if socket.is_none() {
+                    out.extend_from_slice(&packet);
+                } else if !packet.is_empty() {
+                    for p in &peers {
+                        let _ = socket.as_ref().expect("checked").send_to(&packet, p).await;
+                    }
+                }
+                if !out.is_empty() && writer.write_all(&out).await.is_err() {
+                    break;
+                }
+            }
+            r = recv_api(socket.as_ref(), &mut datagram) => {
+                let Ok((n, from)) = r else { continue };
+                if !peers.contains(&from) {
+                    peers.push(from);
+                }
+                let mut messages = Vec::new();
+                decode(&datagram[..n], &mut messages);
+                for d in &messages {
+                    client.handle_api(d);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+async fn recv_api(socket: Option<&UdpSocket>, buf: &mut [u8]) -> std::io::Result<(usize, SocketAddr)> {
+    match socket {
+        Some(s) => s.recv_from(buf).await,
+        None => std::future::pending().await,
+    }
+}
+
+impl HilClient {
+    /// A message for the flight stack from its API link.
+    pub fn handle_api(&mut self, d: &Decoded) {
+        match d {
+            Decoded::Message(h, m) => self.autopilot.handle_message(0, h, m),
+            Decoded::UnknownCommand { header, command_id, target_system, target_component } => self.autopilot.handle_unknown_command(0, header, *command_id, *target_system, *target_component),
         }
     }
 }

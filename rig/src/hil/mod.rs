@@ -38,7 +38,7 @@ pub const DEFAULT_STATE_INTERVAL_US: u64 = 5000;
 /// The simulator's MAVLink identity (PX4 does not check it).
 pub const SYSTEM_ID: u8 = 1;
 pub const COMPONENT_ID: u8 = 51;
-const HIL_STATE_QUATERNION_ID: f32 = 115.0;
+pub(crate) const HIL_STATE_QUATERNION_ID: f32 = 115.0;
 
 /// `fields_updated` groups: PX4 ignores partial ones.
 pub const ACCEL_BITS: u32 = 0x7;

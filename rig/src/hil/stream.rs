@@ -65,7 +65,7 @@ pub struct HilReport {
 const TRUTH_EVERY_PERIODS: u64 = 5;
 
 /// Flies the simulator against PX4 on `stream` until the duration, PX4's end, or `cancel`.
-pub async fn run<S: AsyncRead + AsyncWrite + Unpin>(sim: &mut HilSimulator, stream: S, options: &HilOptions, rec: &mut Recorder, cancel: CancellationToken) -> Result<HilReport> {
+pub async fn run<S: AsyncRead + AsyncWrite>(sim: &mut HilSimulator, stream: S, options: &HilOptions, rec: &mut Recorder, cancel: CancellationToken) -> Result<HilReport> {
     run_with_console(sim, stream, options, rec, None, cancel).await
 }
 
@@ -92,8 +92,209 @@ fn encode_recorded(encoder: &mut Encoder, rec: &mut Recorder, t_ns: u64, message
 
 const NOT_IN_HITL: &str = "the board is not in HITL mode: its HEARTBEAT lacks MAV_MODE_FLAG_HIL_ENABLED; set SYS_HITL = 1 and the airframe HIL Quadcopter X (SYS_AUTOSTART 1001), then reboot";
 
+/// The simulator's end of the link to PX4: reads PX4's frames, writes the simulator's,
+/// records both, and paces the world in lockstep or by the wall clock, one sensor
+/// period at a time (`period`), so that a scenario's flight can step it too.
+pub struct HilLink<S> {
+    reader: tokio::io::ReadHalf<S>,
+    writer: tokio::io::WriteHalf<S>,
+    options: HilOptions,
+    encoder: Encoder,
+    frames_in: StreamDecoder,
+    chunk: Vec<u8>,
+    outbuf: Vec<u8>,
+    counts: LinkCounts,
+    hitl_checked: bool,
+    started: Instant,
+    /// Wall-clock time of simulated time zero, set at the first step.
+    clock: Option<Instant>,
+    /// PX4 silent this long ends the run in any phase (a frozen boot included).
+    last_heard: Instant,
+    /// PX4's frames that are not for the simulator (a Pixhawk's MAVLink on the one
+    /// serial link), kept for the agent when forwarding is on.
+    forwarded: Option<Vec<(Decoded, Vec<u8>)>>,
+    /// Frames for PX4 from elsewhere (the agent), written before the next sensors.
+    to_px4: Vec<u8>,
+}
+
+/// How the link ended, and why in words.
+pub type LinkEnd = (HilEnd, String);
+
+impl<S: AsyncRead + AsyncWrite> HilLink<S> {
+    pub fn new(stream: S, options: &HilOptions) -> Self {
+        let (reader, writer) = tokio::io::split(stream);
+        Self {
+            reader,
+            writer,
+            options: options.clone(),
+            encoder: Encoder::new(super::SYSTEM_ID, super::COMPONENT_ID),
+            frames_in: StreamDecoder::default(),
+            chunk: vec![0u8; 4096],
+            outbuf: Vec::with_capacity(1024),
+            counts: LinkCounts::default(),
+            hitl_checked: !options.require_hitl,
+            started: Instant::now(),
+            clock: None,
+            last_heard: Instant::now(),
+            forwarded: None,
+            to_px4: Vec::new(),
+        }
+    }
+
+    /// Keep PX4's other MAVLink (telemetry, acknowledgements) for `take_forwarded`
+    /// instead of recording it as the simulator's.
+    pub fn forward_api(&mut self) {
+        self.forwarded = Some(Vec::new());
+    }
+
+    pub fn take_forwarded(&mut self) -> Vec<(Decoded, Vec<u8>)> {
+        self.forwarded.as_mut().map(std::mem::take).unwrap_or_default()
+    }
+
+    /// MAVLink for PX4 from elsewhere, sent with the next sensors.
+    pub fn queue_to_px4(&mut self, bytes: &[u8]) {
+        self.to_px4.extend_from_slice(bytes);
+    }
+
+    /// Paced by the wall clock: a Pixhawk always, PX4 SITL until its first reply
+    /// (sensors free-run in real time while its modules start).
+    fn paced(&self, sim: &HilSimulator) -> bool {
+        self.options.paced || sim.phase() == super::Phase::FreeRun
+    }
+
+    fn can_step(&self, sim: &HilSimulator) -> bool {
+        if self.options.paced {
+            sim.phase() != super::Phase::WaitingForPx4
+        } else {
+            sim.ready_to_step()
+        }
+    }
+
+    /// The wall-clock time the next sensor period is due at (paced runs).
+    fn next_due(&self, sim: &HilSimulator) -> Instant {
+        self.clock.unwrap_or(self.started) + Duration::from_micros(sim.time_us() + SENSOR_PERIOD_US)
+    }
+
+    /// One sensor period: waits until the world may step (PX4 heard from; in lockstep
+    /// its answer to the last sensors), steps it, sends what is due, and takes PX4's
+    /// replies until the next period may start. Some when the link is over.
+    pub async fn period(&mut self, sim: &mut HilSimulator, rec: &mut Recorder, cancel: &CancellationToken) -> Result<Option<LinkEnd>> {
+        while !self.can_step(sim) {
+            if cancel.is_cancelled() {
+                return Ok(Some((HilEnd::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into())));
+            }
+            if let Some(end) = self.read_once(sim, rec, self.options.reply_timeout, cancel).await? {
+                return Ok(Some(end));
+            }
+        }
+        let origin = *self.clock.get_or_insert_with(|| Instant::now() - Duration::from_micros(sim.time_us()));
+        if self.paced(sim) {
+            let due = origin + Duration::from_micros(sim.time_us() + SENSOR_PERIOD_US);
+            let now = Instant::now();
+            if now > due + Duration::from_micros(SENSOR_PERIOD_US) {
+                self.counts.overruns += 1;
+                self.counts.max_overrun_us = self.counts.max_overrun_us.max((now - due).as_micros() as u64);
+            } else if due > now {
+                tokio::time::sleep_until(due.into()).await;
+            }
+        }
+        let out = sim.step();
+        let t_ns = sim.time_us() * 1000;
+        encode_recorded(&mut self.encoder, rec, t_ns, out, &mut self.outbuf)?;
+        if !self.to_px4.is_empty() {
+            self.outbuf.splice(0..0, self.to_px4.drain(..));
+        }
+        match self.writer.write_all(&self.outbuf).await {
+            Ok(()) => self.counts.bytes_out += self.outbuf.len() as u64,
+            Err(e) => return Ok(Some((HilEnd::Px4Disconnected, format!("the link to PX4 closed: {e}")))),
+        }
+        // Read what PX4 sent: in lockstep wait for the answer; otherwise take what is
+        // there (paced: until the next period is due).
+        loop {
+            if cancel.is_cancelled() {
+                return Ok(Some((HilEnd::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into())));
+            }
+            let wait = if self.paced(sim) {
+                self.next_due(sim).saturating_duration_since(Instant::now())
+            } else if sim.ready_to_step() {
+                Duration::ZERO
+            } else {
+                self.options.reply_timeout
+            };
+            if let Some(end) = self.read_once(sim, rec, wait, cancel).await? {
+                return Ok(Some(end));
+            }
+            let done = if self.paced(sim) { Instant::now() >= self.next_due(sim) } else { sim.ready_to_step() };
+            if done {
+                return Ok(None);
+            }
+        }
+    }
+
+    /// Reads once (up to `wait`) and hands what PX4 sent to the simulator, answering it.
+    async fn read_once(&mut self, sim: &mut HilSimulator, rec: &mut Recorder, wait: Duration, cancel: &CancellationToken) -> Result<Option<LinkEnd>> {
+        let read = tokio::select! {
+            r = self.reader.read(&mut self.chunk) => Some(r),
+            _ = tokio::time::sleep(wait) => None,
+            _ = cancel.cancelled() => return Ok(Some((HilEnd::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into()))),
+        };
+        let n = match read {
+            None if self.last_heard.elapsed() >= self.options.reply_timeout => {
+                let what = if sim.phase() == super::Phase::Lockstep { "PX4 stopped answering" } else { "PX4 sent nothing" };
+                return Ok(Some((HilEnd::Px4Unresponsive, format!("{what} for {:.1} s", self.options.reply_timeout.as_secs_f64()))));
+            }
+            None => return Ok(None),
+            Some(Ok(0)) => return Ok(Some((HilEnd::Px4Disconnected, "PX4 closed the link".into()))),
+            Some(Err(e)) if matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionAborted) => {
+                return Ok(Some((HilEnd::Px4Disconnected, format!("PX4 closed the link: {e}"))));
+            }
+            Some(Err(e)) => return Ok(Some((HilEnd::LinkError, format!("the link to PX4 failed: {e}")))),
+            Some(Ok(n)) => n,
+        };
+        self.last_heard = Instant::now();
+        self.counts.bytes_in += n as u64;
+        let t_ns = sim.time_us() * 1000;
+        let mut replies = Vec::new();
+        for (d, raw) in self.frames_in.push(&self.chunk[..n]) {
+            let for_simulator = match d {
+                Decoded::Message(_, MavMessage::HIL_ACTUATOR_CONTROLS(_)) => true,
+                Decoded::Message(_, MavMessage::COMMAND_LONG(c)) => c.command == mavlink::dialects::common::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL && c.param1 == super::HIL_STATE_QUATERNION_ID,
+                _ => false,
+            };
+            match &mut self.forwarded {
+                Some(kept) if !for_simulator => kept.push((d.clone(), raw.to_vec())),
+                _ => record_mavlink(rec, t_ns, "px4", "simulator", d, raw)?,
+            }
+            let Decoded::Message(h, m) = d else { continue };
+            if let (false, 1, MavMessage::HEARTBEAT(hb)) = (self.hitl_checked, h.component_id, m) {
+                self.hitl_checked = true;
+                if !hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_HIL_ENABLED) {
+                    return Ok(Some((HilEnd::NotInHitlMode, NOT_IN_HITL.into())));
+                }
+            }
+            replies.extend(sim.receive(m));
+        }
+        encode_recorded(&mut self.encoder, rec, t_ns, replies, &mut self.outbuf)?;
+        if !self.outbuf.is_empty() {
+            if self.writer.write_all(&self.outbuf).await.is_err() {
+                return Ok(Some((HilEnd::Px4Disconnected, "the link to PX4 closed".into())));
+            }
+            self.counts.bytes_out += self.outbuf.len() as u64;
+        }
+        Ok(None)
+    }
+
+    /// The run's figures, as the link ended.
+    pub fn report(&self, (end, detail): LinkEnd, sim: &HilSimulator) -> HilReport {
+        let c = self.counts;
+        let wall_s = self.started.elapsed().as_secs_f64();
+        let link_load = (self.options.link_bits_per_s > 0 && wall_s > 0.0).then(|| (c.bytes_out + c.bytes_in) as f64 * 10.0 / wall_s / self.options.link_bits_per_s as f64);
+        HilReport { end, detail, sim_time_s: sim.time_us() as f64 * 1e-6, wall_s, stats: sim.stats, bytes_out: c.bytes_out, bytes_in: c.bytes_in, overruns: c.overruns, max_overrun_us: c.max_overrun_us, link_load }
+    }
+}
+
 /// As `run`, recording the lines of PX4's console (`/px4/log`) as they come.
-pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
+pub async fn run_with_console<S: AsyncRead + AsyncWrite>(
     sim: &mut HilSimulator,
     stream: S,
     options: &HilOptions,
@@ -101,117 +302,25 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite + Unpin>(
     mut console: Option<&mut tokio::sync::mpsc::UnboundedReceiver<String>>,
     cancel: CancellationToken,
 ) -> Result<HilReport> {
-    let (mut reader, mut writer) = tokio::io::split(stream);
-    let mut encoder = Encoder::new(super::SYSTEM_ID, super::COMPONENT_ID);
+    let mut link = HilLink::new(stream, options);
     let end_us = (options.duration_s * 1e6) as u64;
-    let started = Instant::now();
-    let mut frames_in = StreamDecoder::default();
-    let mut chunk = vec![0u8; 4096];
-    let mut outbuf: Vec<u8> = Vec::with_capacity(1024);
-    let mut counts = LinkCounts::default();
     let mut periods = 0u64;
-    let mut hitl_checked = !options.require_hitl;
-    // Wall-clock time of simulated time zero, set at the first step.
-    let mut clock: Option<Instant> = None;
-    // PX4 silent this long ends the run in any phase (a frozen boot included).
-    let mut last_heard = Instant::now();
-    let finish = |end: HilEnd, detail: String, sim: &HilSimulator, c: LinkCounts| {
-        let wall_s = started.elapsed().as_secs_f64();
-        let link_load = (options.link_bits_per_s > 0 && wall_s > 0.0).then(|| (c.bytes_out + c.bytes_in) as f64 * 10.0 / wall_s / options.link_bits_per_s as f64);
-        Ok(HilReport { end, detail, sim_time_s: sim.time_us() as f64 * 1e-6, wall_s, stats: sim.stats, bytes_out: c.bytes_out, bytes_in: c.bytes_in, overruns: c.overruns, max_overrun_us: c.max_overrun_us, link_load })
-    };
     loop {
-        if cancel.is_cancelled() {
-            return finish(HilEnd::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), sim, counts);
-        }
         if sim.time_us() >= end_us {
-            return finish(HilEnd::DurationReached, format!("the duration of {} s was reached", options.duration_s), sim, counts);
+            return Ok(link.report((HilEnd::DurationReached, format!("the duration of {} s was reached", options.duration_s)), sim));
         }
-        // Paced by the wall clock: a Pixhawk always, PX4 SITL until its first reply
-        // (sensors free-run in real time while its modules start).
-        let paced = options.paced || sim.phase() == super::Phase::FreeRun;
-        let can_step = if options.paced { sim.phase() != super::Phase::WaitingForPx4 } else { sim.ready_to_step() };
-        if can_step {
-            let origin = *clock.get_or_insert_with(|| Instant::now() - Duration::from_micros(sim.time_us()));
-            if paced {
-                let due = origin + Duration::from_micros(sim.time_us() + SENSOR_PERIOD_US);
-                let now = Instant::now();
-                if now > due + Duration::from_micros(SENSOR_PERIOD_US) {
-                    counts.overruns += 1;
-                    counts.max_overrun_us = counts.max_overrun_us.max((now - due).as_micros() as u64);
-                } else if due > now {
-                    tokio::time::sleep_until(due.into()).await;
-                }
-            }
-            let out = sim.step();
-            periods += 1;
-            let t_ns = sim.time_us() * 1000;
-            encode_recorded(&mut encoder, rec, t_ns, out, &mut outbuf)?;
-            if let Some(lines) = console.as_deref_mut() {
-                while let Ok(line) = lines.try_recv() {
-                    record_console(rec, t_ns, &line)?;
-                }
-            }
-            if periods % TRUTH_EVERY_PERIODS == 0 {
-                rec.write(Topic::TruthState, t_ns, &truth_state(&sim.world, t_ns, sim.armed(), if sim.armed() { "ARMED" } else { "DISARMED" }))?;
-            }
-            match writer.write_all(&outbuf).await {
-                Ok(()) => counts.bytes_out += outbuf.len() as u64,
-                Err(e) => return finish(HilEnd::Px4Disconnected, format!("the link to PX4 closed: {e}"), sim, counts),
+        if let Some(end) = link.period(sim, rec, &cancel).await? {
+            return Ok(link.report(end, sim));
+        }
+        periods += 1;
+        let t_ns = sim.time_us() * 1000;
+        if let Some(lines) = console.as_deref_mut() {
+            while let Ok(line) = lines.try_recv() {
+                record_console(rec, t_ns, &line)?;
             }
         }
-        // Read what PX4 sent: in lockstep wait for the answer; otherwise take what is
-        // there (paced: until the next period is due).
-        let wait = if sim.phase() == super::Phase::WaitingForPx4 {
-            options.reply_timeout
-        } else if paced {
-            let origin = clock.unwrap_or(started);
-            (origin + Duration::from_micros(sim.time_us() + SENSOR_PERIOD_US)).saturating_duration_since(Instant::now())
-        } else if sim.ready_to_step() {
-            Duration::ZERO
-        } else {
-            options.reply_timeout
-        };
-        let read = tokio::select! {
-            r = reader.read(&mut chunk) => Some(r),
-            _ = tokio::time::sleep(wait) => None,
-            _ = cancel.cancelled() => continue,
-        };
-        match read {
-            None if last_heard.elapsed() >= options.reply_timeout => {
-                let what = if sim.phase() == super::Phase::Lockstep { "PX4 stopped answering" } else { "PX4 sent nothing" };
-                return finish(HilEnd::Px4Unresponsive, format!("{what} for {:.1} s", options.reply_timeout.as_secs_f64()), sim, counts);
-            }
-            None => {}
-            Some(Ok(0)) => return finish(HilEnd::Px4Disconnected, "PX4 closed the link".into(), sim, counts),
-            Some(Err(e)) if matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionAborted) => {
-                return finish(HilEnd::Px4Disconnected, format!("PX4 closed the link: {e}"), sim, counts);
-            }
-            Some(Err(e)) => return finish(HilEnd::LinkError, format!("the link to PX4 failed: {e}"), sim, counts),
-            Some(Ok(n)) => {
-                last_heard = Instant::now();
-                counts.bytes_in += n as u64;
-                let t_ns = sim.time_us() * 1000;
-                let mut replies = Vec::new();
-                for (d, raw) in frames_in.push(&chunk[..n]) {
-                    record_mavlink(rec, t_ns, "px4", "simulator", d, raw)?;
-                    let Decoded::Message(h, m) = d else { continue };
-                    if let (false, 1, MavMessage::HEARTBEAT(hb)) = (hitl_checked, h.component_id, m) {
-                        hitl_checked = true;
-                        if !hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_HIL_ENABLED) {
-                            return finish(HilEnd::NotInHitlMode, NOT_IN_HITL.into(), sim, counts);
-                        }
-                    }
-                    replies.extend(sim.receive(m));
-                }
-                encode_recorded(&mut encoder, rec, t_ns, replies, &mut outbuf)?;
-                if !outbuf.is_empty() {
-                    if writer.write_all(&outbuf).await.is_err() {
-                        return finish(HilEnd::Px4Disconnected, "the link to PX4 closed".into(), sim, counts);
-                    }
-                    counts.bytes_out += outbuf.len() as u64;
-                }
-            }
+        if periods % TRUTH_EVERY_PERIODS == 0 {
+            rec.write(Topic::TruthState, t_ns, &truth_state(&sim.world, t_ns, sim.armed(), if sim.armed() { "ARMED" } else { "DISARMED" }))?;
         }
     }
 }

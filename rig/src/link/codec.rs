@@ -17,6 +17,15 @@ pub enum Decoded {
     UnknownCommand { header: MavHeader, command_id: u16, target_system: u8, target_component: u8 },
 }
 
+impl Decoded {
+    pub fn header(&self) -> &MavHeader {
+        match self {
+            Decoded::Message(h, _) => h,
+            Decoded::UnknownCommand { header, .. } => header,
+        }
+    }
+}
+
 /// What a decode pass found, besides the messages.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct DecodeStats {

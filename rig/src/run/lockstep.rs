@@ -1,7 +1,9 @@
-//! One flight of the agent process against the built-in vehicle, in lockstep: the
-//! world advances only once the agent has answered the current frame and the MAVLink
-//! messages its answer names have arrived, so a flight is deterministic for a seed and
-//! as fast as the machine allows (or paced by the wall clock with `realtime`).
+//! One flight of the agent process against a vehicle side (`side::VehicleSide`: the
+//! built-in vehicle, PX4 SITL or a Pixhawk on the rig's world, or a vehicle attached
+//! to), in lockstep: the world advances only once the agent has answered the current
+//! frame and the MAVLink messages its answer names have arrived, so a flight against
+//! the built-in vehicle is deterministic for a seed and as fast as the machine allows
+//! (or paced by the wall clock with `realtime`).
 //!
 //! Wires: MAVLink over UDP on 127.0.0.1 (the agent connects with `udpout:`, as a
 //! companion computer to PX4's API port; an optional GCS gets the vehicle's GCS link),
@@ -29,12 +31,12 @@ use crate::camera::capture::{blur_reference, CameraTimeline, Exposure};
 use crate::camera::render::{PadPose, RenderSettings, Renderer};
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
-use crate::link::codec::{Decoded, Encoder};
+use crate::link::codec::Decoded;
 use crate::record::{stamp, Recorder, Topic};
-use crate::vehicle::autopilot::{Outgoing, COMPONENT_ID, SYSTEM_ID};
-use crate::vehicle::telemetry::LinkProfile;
-use crate::vehicle::BuiltinVehicle;
 use crate::world::contact::{Surface, Touchdown};
+use crate::world::World;
+
+use super::side::VehicleSide;
 
 /// The agent's MAVLink identity (MAV_COMP_ID_ONBOARD_COMPUTER of system 1).
 const AGENT_SYSTEM: u32 = 1;
@@ -42,10 +44,15 @@ const AGENT_COMPONENT: u8 = 191;
 /// How long the world waits for an answer, or for the messages it names, before the
 /// agent counts as hung.
 pub const ANSWER_TIMEOUT: Duration = Duration::from_secs(5);
-const TRUTH_EVERY_STEPS: u64 = 20;
-const WIND_EVERY_STEPS: u64 = 100;
-const API_LINK: usize = 0;
-const GCS_LINK: usize = 1;
+/// How often the truth, the wind and the camera's calibration go into the record.
+const TRUTH_EVERY_US: u64 = 20_000;
+const WIND_EVERY_US: u64 = 100_000;
+const CALIBRATION_EVERY_US: u64 = 1_000_000;
+pub(crate) const API_LINK: usize = 0;
+pub(crate) const GCS_LINK: usize = 1;
+/// The vehicle's MAVLink identity, whose sequence numbers the frames' barriers name.
+const VEHICLE_SYSTEM: u32 = 1;
+const VEHICLE_COMPONENT: u8 = 1;
 
 pub struct FlightSetup {
     pub sim: SimConfig,
@@ -93,6 +100,18 @@ pub enum EndCause {
     NeverArmed,
     /// Ctrl-C or SIGTERM.
     Interrupted,
+    /// PX4 closed the simulator link (it exited, or the serial port vanished).
+    Px4Disconnected,
+    /// PX4 stopped answering the simulator.
+    Px4Unresponsive,
+    /// PX4 never connected to the simulator port (or exited before it did).
+    Px4NeverConnected,
+    /// The Pixhawk is not in HITL mode.
+    NotInHitlMode,
+    /// The link to the flight controller failed.
+    LinkError,
+    /// The attached vehicle's telemetry stopped.
+    VehicleLost,
 }
 
 impl EndCause {
@@ -119,6 +138,10 @@ pub struct FlightReport {
     /// Wall-clock seconds of the flight proper, from the agent's connection to the end
     /// (for the speed figure; not part of any metric).
     pub flight_wall_s: f64,
+    /// Which vehicle side flew (`builtin`, `px4-sitl`, `pixhawk`, `attach`).
+    pub backend: &'static str,
+    /// The simulator link's figures (px4-sitl, pixhawk).
+    pub link: Option<serde_json::Value>,
 }
 
 fn addr_err(e: std::io::Error) -> Error {
@@ -126,28 +149,24 @@ fn addr_err(e: std::io::Error) -> Error {
 }
 
 /// The recorder's side of the flight: every write goes through here.
-struct Log<'a> {
-    rec: &'a mut Recorder,
+pub(crate) struct Log<'a> {
+    pub(crate) rec: &'a mut Recorder,
 }
 
 impl Log<'_> {
-    fn event(&mut self, t_ns: u64, level: u8, message: &str) -> Result<()> {
+    pub(crate) fn event(&mut self, t_ns: u64, level: u8, message: &str) -> Result<()> {
         tracing::info!(target: "run", "{message}");
         self.rec.write(Topic::Events, t_ns, &json!({ "timestamp": stamp(t_ns), "level": level, "message": message, "name": "rig", "file": "", "line": 0 }))
     }
 
-    fn mavlink(&mut self, t_ns: u64, source: &str, destination: &str, decoded: &Decoded, raw: &[u8]) -> Result<()> {
+    pub(crate) fn mavlink(&mut self, t_ns: u64, source: &str, destination: &str, decoded: &Decoded, raw: &[u8]) -> Result<()> {
         crate::record::record_mavlink(self.rec, t_ns, source, destination, decoded, raw)
     }
 
-    fn outgoing(&mut self, t_ns: u64, destination: &str, out: &Outgoing, raw: &[u8], sequence: u8) -> Result<()> {
-        let header = mavlink::MavHeader { system_id: SYSTEM_ID as u32, component_id: COMPONENT_ID, sequence };
-        self.mavlink(t_ns, "vehicle", destination, &Decoded::Message(header, out.message.clone()), raw)
-    }
-
-    fn truth(&mut self, t_ns: u64, vehicle: &BuiltinVehicle, camera: &CameraModel) -> Result<()> {
-        let s = &vehicle.world.vehicle.state;
-        let p = &vehicle.world.platform.state;
+    fn truth(&mut self, t_ns: u64, side: &impl VehicleSide, camera: &CameraModel) -> Result<()> {
+        let world = side.world();
+        let s = &world.vehicle.state;
+        let p = &world.platform.state;
         let q = s.ned_from_body;
         let pad_q = UnitQuaternion::from_euler_angles(0.0, 0.0, p.heading);
         let pose = |pos: &Vector3<f64>, q: &UnitQuaternion<f64>| {
@@ -172,7 +191,7 @@ impl Log<'_> {
                 tf("ned", "platform", &p.pad_centre_in_ned, &pad_q),
             ] }),
         )?;
-        self.rec.write(Topic::TruthState, t_ns, &crate::record::truth_state(&vehicle.world, t_ns, vehicle.autopilot.armed, vehicle.autopilot.mode.name()))
+        self.rec.write(Topic::TruthState, t_ns, &crate::record::truth_state(world, t_ns, side.armed(), &side.mode_name()))
     }
 
     fn calibration(&mut self, t_ns: u64, camera: &CameraModel) -> Result<()> {
@@ -233,23 +252,74 @@ fn jpeg(frame: &opencv::core::Mat) -> Result<Vec<u8>> {
     Ok(buf.to_vec())
 }
 
-struct Wires {
+/// The agent's MAVLink link (and a GCS's): what the vehicle side sends goes out in
+/// datagrams of up to 1400 bytes; the sequence of the vehicle's last message to the
+/// agent is the next frame's barrier.
+pub(crate) struct Wires {
     api: UdpSocket,
     gcs: Option<(UdpSocket, SocketAddr)>,
     agent_peer: Option<SocketAddr>,
     last_from_agent: Option<u8>,
+    last_sent: Option<u8>,
+    datagrams: [Vec<u8>; 2],
     buf: Vec<u8>,
 }
 
 impl Wires {
-    /// Feeds a datagram from the agent (API socket) or the GCS to the vehicle.
-    fn deliver(&mut self, vehicle: &mut BuiltinVehicle, log: &mut Log, n: usize, from_gcs: bool) -> Result<()> {
-        let t_ns = vehicle.time_us() * 1000;
-        let (source, link) = if from_gcs { ("gcs", GCS_LINK) } else { ("agent", API_LINK) };
+    pub(crate) fn has_gcs(&self) -> bool {
+        self.gcs.is_some()
+    }
+
+    /// One MAVLink frame from the vehicle side for the agent (`API_LINK`) or the GCS,
+    /// recorded as sent by `source`.
+    pub(crate) fn send(&mut self, link: usize, t_ns: u64, source: &str, decoded: &Decoded, raw: &[u8], log: &mut Log) -> Result<()> {
+        let destination = if link == API_LINK { "agent" } else { "gcs" };
+        log.mavlink(t_ns, source, destination, decoded, raw)?;
+        let h = decoded.header();
+        if link == API_LINK && h.system_id == VEHICLE_SYSTEM && h.component_id == VEHICLE_COMPONENT {
+            self.last_sent = Some(h.sequence);
+        }
+        if self.datagrams[link].len() + raw.len() > 1400 {
+            self.flush_link(link);
+        }
+        self.datagrams[link].extend_from_slice(raw);
+        Ok(())
+    }
+
+    fn flush_link(&mut self, link: usize) {
+        let d = &mut self.datagrams[link];
+        if d.is_empty() {
+            return;
+        }
+        match link {
+            API_LINK => {
+                if let Some(peer) = self.agent_peer {
+                    let _ = self.api.try_send_to(d, peer);
+                }
+            }
+            _ => {
+                if let Some((s, addr)) = &self.gcs {
+                    let _ = s.try_send_to(d, *addr);
+                }
+            }
+        }
+        d.clear();
+    }
+
+    /// Sends what is queued.
+    pub(crate) fn flush(&mut self) {
+        self.flush_link(API_LINK);
+        self.flush_link(GCS_LINK);
+    }
+
+    /// Feeds a datagram from the agent (API socket) or the GCS to the vehicle side.
+    fn deliver(&mut self, side: &mut impl VehicleSide, log: &mut Log, n: usize, from_gcs: bool) -> Result<()> {
+        let t_ns = side.time_us() * 1000;
+        let (source, destination) = (if from_gcs { "gcs" } else { "agent" }, side.speaker());
         let mut records = Vec::new();
-        let last = vehicle.receive_bytes_seen(link, &self.buf[..n], |d, raw| records.push((d.clone(), raw.to_vec())));
+        let last = side.receive(from_gcs, &self.buf[..n], &mut |d, raw| records.push((d.clone(), raw.to_vec())));
         for (d, raw) in &records {
-            log.mavlink(t_ns, source, "vehicle", d, raw)?;
+            log.mavlink(t_ns, source, destination, d, raw)?;
         }
         if !from_gcs {
             if let Some(h) = last {
@@ -264,47 +334,57 @@ impl Wires {
     /// What a ground station sent since the last step. The agent's messages are taken
     /// only at frame barriers (`Waiter`), so that they land at the same simulated time
     /// in every run.
-    fn poll_gcs(&mut self, vehicle: &mut BuiltinVehicle, log: &mut Log) -> Result<()> {
+    fn poll_gcs(&mut self, side: &mut impl VehicleSide, log: &mut Log) -> Result<()> {
         while let Some(Ok((n, _))) = self.gcs.as_ref().map(|(s, _)| s.try_recv_from(&mut self.buf)) {
-            self.deliver(vehicle, log, n, true)?;
+            self.deliver(side, log, n, true)?;
         }
         Ok(())
     }
 
     /// Everything left at the end of the flight.
-    fn drain(&mut self, vehicle: &mut BuiltinVehicle, log: &mut Log) -> Result<()> {
+    fn drain(&mut self, side: &mut impl VehicleSide, log: &mut Log) -> Result<()> {
         while let Ok((n, from)) = self.api.try_recv_from(&mut self.buf) {
             self.agent_peer = Some(from);
-            self.deliver(vehicle, log, n, false)?;
+            self.deliver(side, log, n, false)?;
         }
-        self.poll_gcs(vehicle, log)
+        self.poll_gcs(side, log)
     }
 }
 
 /// Flies the agent until it exits, hangs, the duration is over or `cancel` fires,
 /// recording everything, the run's end last; the MCAP is finished by the caller.
-pub async fn fly(setup: &FlightSetup, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
-    let report = fly_recorded(setup, rec, cancel).await?;
+pub(crate) async fn fly(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+    let mut report = fly_recorded(setup, side, rec, cancel).await?;
+    let t_ns = (report.sim_time_s * 1e9) as u64;
+    let mut log = Log { rec };
+    let summary = side.finish(t_ns, &mut log).await?;
+    if let Some(note) = summary.note {
+        report.detail = format!("{} ({note})", report.detail);
+    }
+    report.link = summary.link;
+    record_run_end(log.rec, &report)?;
+    Ok(report)
+}
+
+/// The run's end, the record's last messages.
+pub fn record_run_end(rec: &mut Recorder, report: &FlightReport) -> Result<()> {
     let t_ns = (report.sim_time_s * 1e9) as u64;
     let mut log = Log { rec };
     log.event(t_ns, if report.cause.is_failure() { 4 } else { 2 }, &format!("the run ended: {}", report.detail))?;
     log.rec.write(Topic::RunEnd, t_ns, &json!({ "time_s": report.sim_time_s, "cause": report.cause, "detail": report.detail, "agent_exit_code": report.agent_exit_code,
         "frames_sent": report.frames_sent, "frames_dropped": report.frames_dropped, "lockstep_timeouts": report.lockstep_timeouts,
-        "flight_wall_s": report.flight_wall_s }))?;
-    Ok(report)
+        "flight_wall_s": report.flight_wall_s, "backend": report.backend, "hil": report.link }))
 }
 
-async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
     let mut log = Log { rec };
-    let links: &[LinkProfile] = if setup.gcs.is_some() { &[LinkProfile::Onboard, LinkProfile::Normal] } else { &[LinkProfile::Onboard] };
-    let mut vehicle = BuiltinVehicle::new(&setup.sim, links)?;
     let api = UdpSocket::bind("127.0.0.1:0").await.map_err(addr_err)?;
     let mavlink_port = api.local_addr().map_err(addr_err)?.port();
     let gcs = match setup.gcs {
         Some(addr) => Some((UdpSocket::bind("127.0.0.1:0").await.map_err(addr_err)?, addr)),
         None => None,
     };
-    let mut wires = Wires { api, gcs, agent_peer: None, last_from_agent: None, buf: vec![0u8; 65_536] };
+    let mut wires = Wires { api, gcs, agent_peer: None, last_from_agent: None, last_sent: None, datagrams: [Vec::with_capacity(2048), Vec::with_capacity(2048)], buf: vec![0u8; 65_536] };
     let server = FrameServer::bind(&"tcp://127.0.0.1:0".parse().map_err(Error::Render)?).await?;
 
     let (program, args) = setup.agent_command.split_first().ok_or_else(|| Error::Render("no agent command".into()))?;
@@ -333,7 +413,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
         Err(e) => {
             let detail = format!("the agent could not start: {}: {e}", program.to_string_lossy());
             log.event(0, 4, &detail)?;
-            return Ok(report(&vehicle, EndCause::AgentCrashed, detail, None, 0, 0, 0, 0));
+            return Ok(report(side, EndCause::AgentCrashed, detail, None, 0, 0, 0, 0));
         }
     };
     let (lines_tx, mut lines) = mpsc::unbounded_channel::<String>();
@@ -355,7 +435,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
                 record_lines(&mut log, &mut lines, 0)?;
                 let detail = "the agent never connected to the frame stream within 10 s".to_string();
                 log.event(0, 4, &detail)?;
-                return Ok(report(&vehicle, EndCause::AgentHung, detail, None, 0, 0, 0, 0));
+                return Ok(report(side, EndCause::AgentHung, detail, None, 0, 0, 0, 0));
             }
         },
         status = child.wait() => {
@@ -365,7 +445,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             let detail = format!("the agent exited before connecting (status {code:?})");
             log.event(0, 4, &detail)?;
             let cause = if code.is_some() { EndCause::AgentFailed } else { EndCause::AgentCrashed };
-            return Ok(report(&vehicle, cause, detail, code, 0, 0, 0, 0));
+            return Ok(report(side, cause, detail, code, 0, 0, 0, 0));
         }
     };
     log.event(0, 2, "the agent connected to the frame stream")?;
@@ -375,10 +455,6 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
     let mut timeline = CameraTimeline::new(&setup.camera);
     let latency_us = (setup.camera.latency_s * 1e6).round() as u64;
     let mut deliveries: VecDeque<(u64, Exposure)> = VecDeque::new();
-    let mut encoders = [Encoder::new(SYSTEM_ID, COMPONENT_ID), Encoder::new(SYSTEM_ID, COMPONENT_ID)];
-    let mut last_sent: Option<u8> = None;
-    let mut datagrams = [Vec::with_capacity(2048), Vec::with_capacity(2048)];
-    let mut frame_bytes = Vec::with_capacity(300);
     let (mut sent, mut detected_count, mut timeouts) = (0u64, 0u64, 0u64);
     let mut sequence = 0u64;
     let end_us = (setup.duration_s * 1e6) as u64;
@@ -387,13 +463,12 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
     let mut touchdowns_logged = 0;
     let mut crash_logged = false;
     let started = Instant::now();
-    let mut step: u64 = 0;
     let mut gone_at_end = false;
     let mut pending: Option<(FrameHeader, serde_json::Value)> = None;
 
     let mut platform_stopped = false;
-    'flight: while vehicle.time_us() < end_us {
-        if setup.stop_with_platform && vehicle.world.platform.arrived() {
+    'flight: while side.time_us() < end_us {
+        if setup.stop_with_platform && side.world().platform.arrived() {
             platform_stopped = true;
             break;
         }
@@ -401,75 +476,30 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             ended = Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None));
             break;
         }
-        wires.poll_gcs(&mut vehicle, &mut log)?;
-        vehicle.step();
-        step += 1;
-        let t_ns = vehicle.time_us() * 1000;
-        armed_ever |= vehicle.autopilot.armed;
-        for d in &mut datagrams {
-            d.clear();
+        wires.poll_gcs(side, &mut log)?;
+        let before_us = side.time_us();
+        if let Some((cause, detail)) = side.step(&mut wires, &mut log, &cancel).await? {
+            log.event(side.time_us() * 1000, 4, &detail)?;
+            ended = Some((cause, detail, None));
+            break;
         }
-        let outbox: Vec<Outgoing> = vehicle.drain_outbox().collect();
-        for out in &outbox {
-            let targets: &[usize] = match out.link {
-                Some(API_LINK) => &[API_LINK],
-                Some(_) => &[GCS_LINK],
-                None if wires.gcs.is_some() => &[API_LINK, GCS_LINK],
-                None => &[API_LINK],
-            };
-            for &link in targets {
-                frame_bytes.clear();
-                let seq = encoders[link].encode(out, &mut frame_bytes);
-                if link == API_LINK {
-                    last_sent = Some(seq);
-                }
-                let destination = if link == API_LINK { "agent" } else { "gcs" };
-                log.outgoing(t_ns, destination, out, &frame_bytes, seq)?;
-                let (socket, peer) = match link {
-                    API_LINK => (&wires.api, wires.agent_peer),
-                    _ => match &wires.gcs {
-                        Some((s, addr)) => (s, Some(*addr)),
-                        None => continue,
-                    },
-                };
-                if datagrams[link].len() + frame_bytes.len() > 1400 {
-                    if let Some(peer) = peer {
-                        let _ = socket.try_send_to(&datagrams[link], peer);
-                    }
-                    datagrams[link].clear();
-                }
-                datagrams[link].extend_from_slice(&frame_bytes);
-            }
-        }
-        for (link, d) in datagrams.iter().enumerate() {
-            if d.is_empty() {
-                continue;
-            }
-            match link {
-                API_LINK => {
-                    if let Some(peer) = wires.agent_peer {
-                        let _ = wires.api.try_send_to(d, peer);
-                    }
-                }
-                _ => {
-                    if let Some((s, addr)) = &wires.gcs {
-                        let _ = s.try_send_to(d, *addr);
-                    }
-                }
-            }
-        }
-        if step % TRUTH_EVERY_STEPS == 0 {
-            log.truth(t_ns, &vehicle, &setup.camera)?;
+        wires.flush();
+        let now_us = side.time_us();
+        let t_ns = now_us * 1000;
+        let crossed = |every_us: u64| now_us / every_us != before_us / every_us;
+        armed_ever |= side.armed();
+        if crossed(TRUTH_EVERY_US) {
+            log.truth(t_ns, side, &setup.camera)?;
             record_lines(&mut log, &mut lines, t_ns)?;
         }
-        if step % WIND_EVERY_STEPS == 0 {
-            let w = vehicle.world.air_vel_in_ned;
+        if crossed(WIND_EVERY_US) {
+            let w = side.world().air_vel_in_ned;
             log.rec.write(Topic::Wind, t_ns, &json!({ "time_s": t_ns as f64 * 1e-9, "air_vel_ned": [w.x, w.y, w.z] }))?;
         }
-        if step % 1000 == 0 {
+        if crossed(CALIBRATION_EVERY_US) {
             log.calibration(t_ns, &setup.camera)?;
         }
-        let contact = &vehicle.world.contact;
+        let contact = &side.world().contact;
         while touchdowns_logged < contact.touchdowns.len() {
             let td = contact.touchdowns[touchdowns_logged];
             touchdowns_logged += 1;
@@ -483,13 +513,13 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             log.event(t_ns, 4, &format!("crash: {cause:?} at {t:.2} s"))?;
         }
 
-        let s = &vehicle.world.vehicle.state;
-        let p = &vehicle.world.platform.state;
-        timeline.record(vehicle.time_us(), &Isometry3::from_parts(s.pos_in_ned.into(), s.ned_from_body), PadPose { centre_in_ned: p.pad_centre_in_ned, heading: p.heading });
-        if let Some(exposure) = timeline.due(vehicle.time_us()) {
+        let s = &side.world().vehicle.state;
+        let p = &side.world().platform.state;
+        timeline.record(now_us, &Isometry3::from_parts(s.pos_in_ned.into(), s.ned_from_body), PadPose { centre_in_ned: p.pad_centre_in_ned, heading: p.heading });
+        if let Some(exposure) = timeline.due(now_us) {
             deliveries.push_back((exposure.mid_us + latency_us, exposure));
         }
-        while deliveries.front().is_some_and(|(at, _)| *at <= vehicle.time_us()) {
+        while deliveries.front().is_some_and(|(at, _)| *at <= now_us) {
             let (_, exposure) = deliveries.pop_front().expect("checked");
             let reference = blur_reference(&exposure);
             let blur = renderer.motion_blur_px(&exposure.ned_from_camera_start, &exposure.ned_from_camera_end, &reference);
@@ -498,7 +528,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             let header = FrameHeader {
                 sequence,
                 capture_time_us: exposure.mid_us,
-                mavlink_barrier: if wires.agent_peer.is_some() { last_sent } else { None },
+                mavlink_barrier: if wires.agent_peer.is_some() { wires.last_sent } else { None },
                 pixel_format: setup.render.format,
                 width: setup.camera.width,
                 height: setup.camera.height,
@@ -519,7 +549,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             // Pipelined: the previous frame's reaction lands now, before this frame goes.
             let pixels = pixels.to_vec();
             if let Some((previous, previous_record)) = pending.take() {
-                let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, vehicle: &mut vehicle, log: &mut log, child: &mut child, cancel: &cancel };
+                let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, cancel: &cancel };
                 let outcome = waiter.answer(&previous, previous_record, t_ns, &mut detected_count).await?;
                 if let Some(end) = outcome {
                     if end.0 == EndCause::AgentHung {
@@ -545,7 +575,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
                 pending = Some((header, record));
                 continue;
             }
-            let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, vehicle: &mut vehicle, log: &mut log, child: &mut child, cancel: &cancel };
+            let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, cancel: &cancel };
             if let Some(end) = waiter.answer(&header, record, t_ns, &mut detected_count).await? {
                 if end.0 == EndCause::AgentHung {
                     timeouts += 1;
@@ -555,7 +585,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             }
         }
         if setup.realtime {
-            let ahead = Duration::from_micros(vehicle.time_us()).saturating_sub(started.elapsed());
+            let ahead = Duration::from_micros(side.time_us()).saturating_sub(started.elapsed());
             if ahead > Duration::from_millis(2) {
                 tokio::time::sleep(ahead).await;
             }
@@ -563,9 +593,9 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
     }
     // The last frame's answer, when the flight ended with one outstanding.
     if let (Some((previous, record)), None) = (pending.take(), &ended) {
-        let t_ns = vehicle.time_us() * 1000;
+        let t_ns = side.time_us() * 1000;
         if !frames.is_gone() {
-            let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, vehicle: &mut vehicle, log: &mut log, child: &mut child, cancel: &cancel };
+            let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, cancel: &cancel };
             if let Some(end) = waiter.answer(&previous, record, t_ns, &mut detected_count).await? {
                 if end.0 == EndCause::AgentHung {
                     timeouts += 1;
@@ -574,8 +604,8 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             }
         }
     }
-    wires.drain(&mut vehicle, &mut log)?;
-    let t_ns = vehicle.time_us() * 1000;
+    wires.drain(side, &mut log)?;
+    let t_ns = side.time_us() * 1000;
     let dropped = frames.dropped() - gone_at_end as u64;
     frames.end(&End { reason: EndReason::Finished, message: "the run is over".into() }).await;
     let (cause, detail, code) = match ended {
@@ -584,7 +614,7 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
             // The duration is over (or the agent closed its stream): let it exit.
             match tokio::time::timeout(Duration::from_secs(5), child.wait()).await {
                 Ok(Ok(status)) if platform_stopped => (EndCause::PlatformStopped, "the platform drove its whole path".into(), status.code()),
-                Ok(Ok(status)) if vehicle.time_us() < end_us => agent_exit(status.code()),
+                Ok(Ok(status)) if side.time_us() < end_us => agent_exit(status.code()),
                 Ok(Ok(status)) => (EndCause::DurationReached, format!("the duration of {} s was reached", setup.duration_s), status.code()),
                 _ if platform_stopped => {
                     let _ = child.kill().await;
@@ -605,17 +635,17 @@ async fn fly_recorded(setup: &FlightSetup, rec: &mut Recorder, cancel: Cancellat
     let flight_wall_s = started.elapsed().as_secs_f64();
     tokio::time::sleep(Duration::from_millis(20)).await;
     record_lines(&mut log, &mut lines, t_ns)?;
-    let mut report = report(&vehicle, cause, detail, code, sent, dropped, detected_count, timeouts);
+    let mut report = report(side, cause, detail, code, sent, dropped, detected_count, timeouts);
     report.flight_wall_s = flight_wall_s;
     Ok(report)
 }
 
 /// Waits, in lockstep, for a frame's answer and every MAVLink message it names, while
 /// delivering what the agent sends; records the frame.
-struct Waiter<'a, 'b> {
+struct Waiter<'a, 'b, V> {
     frames: &'a mut vision_contract::stream_io::FrameLink,
     wires: &'a mut Wires,
-    vehicle: &'a mut BuiltinVehicle,
+    side: &'a mut V,
     log: &'a mut Log<'b>,
     child: &'a mut tokio::process::Child,
     cancel: &'a CancellationToken,
@@ -623,7 +653,7 @@ struct Waiter<'a, 'b> {
 
 type Ending = (EndCause, Option<(EndCause, String, Option<i32>)>);
 
-impl Waiter<'_, '_> {
+impl<V: VehicleSide> Waiter<'_, '_, V> {
     /// None when the answer came; otherwise how the flight ends (the inner None: the
     /// agent closed its stream, the ordinary end of a finished agent).
     async fn answer(&mut self, header: &FrameHeader, mut record: serde_json::Value, t_ns: u64, detected: &mut u64) -> Result<Option<Ending>> {
@@ -659,7 +689,7 @@ impl Waiter<'_, '_> {
                 },
                 r = self.wires.api.recv_from(&mut self.wires.buf) => if let Ok((n, from)) = r {
                     self.wires.agent_peer = Some(from);
-                    self.wires.deliver(self.vehicle, self.log, n, false)?;
+                    self.wires.deliver(self.side, self.log, n, false)?;
                 },
                 _ = tokio::time::sleep_until(deadline) => {
                     let detail = format!("the agent did not answer frame {} within {:?}", header.sequence, ANSWER_TIMEOUT);
@@ -686,23 +716,41 @@ fn agent_exit(code: Option<i32>) -> (EndCause, String, Option<i32>) {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn report(vehicle: &BuiltinVehicle, cause: EndCause, detail: String, agent_exit_code: Option<i32>, sent: u64, dropped: u64, detected: u64, timeouts: u64) -> FlightReport {
-    let touchdowns = vehicle.world.contact.touchdowns.clone();
-    let on_pad = touchdowns.iter().rfind(|t| t.surface == Surface::Pad);
-    FlightReport {
-        sim_time_s: vehicle.time_us() as f64 * 1e-6,
-        cause,
-        detail,
-        agent_exit_code,
-        frames_sent: sent,
-        frames_dropped: dropped,
-        frames_detected: detected,
-        lockstep_timeouts: timeouts,
-        landed_on_pad: on_pad.is_some() && vehicle.world.contact.crash.is_none() && vehicle.world.last_contact.on_pad_feet > 0,
-        touchdown_error_m: on_pad.and_then(|t| t.offset_in_pad_m).map(|[x, y]| (x * x + y * y).sqrt()),
-        crash: vehicle.world.contact.crash.map(|(t, c)| format!("{c:?} at {t:.2} s")),
-        final_armed: vehicle.autopilot.armed,
-        touchdowns,
-        flight_wall_s: 0.0,
+fn report(side: &impl VehicleSide, cause: EndCause, detail: String, agent_exit_code: Option<i32>, sent: u64, dropped: u64, detected: u64, timeouts: u64) -> FlightReport {
+    let world = side.world();
+    let mut report = FlightReport::from_world(world, side.time_us(), cause, detail, side.name());
+    report.agent_exit_code = agent_exit_code;
+    report.frames_sent = sent;
+    report.frames_dropped = dropped;
+    report.frames_detected = detected;
+    report.lockstep_timeouts = timeouts;
+    report.final_armed = side.armed();
+    report
+}
+
+impl FlightReport {
+    /// A report of the world as it is, before any frame (a flight that never began
+    /// has one too).
+    pub fn from_world(world: &World, time_us: u64, cause: EndCause, detail: String, backend: &'static str) -> Self {
+        let touchdowns = world.contact.touchdowns.clone();
+        let on_pad = touchdowns.iter().rfind(|t| t.surface == Surface::Pad);
+        FlightReport {
+            sim_time_s: time_us as f64 * 1e-6,
+            cause,
+            detail,
+            agent_exit_code: None,
+            frames_sent: 0,
+            frames_dropped: 0,
+            frames_detected: 0,
+            lockstep_timeouts: 0,
+            landed_on_pad: on_pad.is_some() && world.contact.crash.is_none() && world.last_contact.on_pad_feet > 0,
+            touchdown_error_m: on_pad.and_then(|t| t.offset_in_pad_m).map(|[x, y]| (x * x + y * y).sqrt()),
+            crash: world.contact.crash.map(|(t, c)| format!("{c:?} at {t:.2} s")),
+            final_armed: false,
+            touchdowns,
+            flight_wall_s: 0.0,
+            backend,
+            link: None,
+        }
     }
 }

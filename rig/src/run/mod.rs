@@ -1,7 +1,10 @@
 //! Scenario runs: one scenario flown, recorded to one MCAP file and judged from it;
 //! suites of them, several at once.
 
+pub mod attach;
+pub mod hil_side;
 pub mod lockstep;
+pub mod side;
 
 use std::collections::BTreeMap;
 use std::ffi::OsString;
@@ -18,7 +21,7 @@ use crate::camera::render::RenderSettings;
 use crate::error::{Error, Result};
 use crate::eval::{evaluate, Evaluation};
 use crate::record::{stamp, Recorder, Topic};
-use crate::scenario::Scenario;
+use crate::scenario::{Backend, Scenario};
 
 #[derive(Debug, Clone)]
 pub struct RunOptions {
@@ -116,7 +119,7 @@ pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &P
     metadata.insert("scenario".to_string(), s.name.clone());
     metadata.insert("scenario_file".to_string(), file.path.display().to_string());
     metadata.insert("seed".to_string(), s.seed.to_string());
-    metadata.insert("backend".to_string(), "builtin".to_string());
+    metadata.insert("backend".to_string(), s.backend.name().to_string());
     metadata.insert("start_time_utc".to_string(), humantime::format_rfc3339_seconds(started).to_string());
     metadata.insert("rig_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
     metadata.insert("agent_command".to_string(), agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" "));
@@ -151,7 +154,19 @@ pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &P
         realtime: options.realtime,
         pipelined: s.agent.reaction == crate::scenario::Reaction::NextFrame,
     };
-    let flown = lockstep::fly(&setup, &mut rec, cancel).await;
+    let flown = match &s.backend {
+        Backend::Builtin => match side::BuiltinSide::new(&setup.sim, setup.gcs.is_some()) {
+            Ok(mut side) => lockstep::fly(&setup, &mut side, &mut rec, cancel).await,
+            Err(e) => Err(e),
+        },
+        Backend::Px4Sitl { px4, instance, connect_timeout_s, reply_timeout_s } => {
+            // Checked when the scenario was read: one of the two is there.
+            let bin = px4.clone().or_else(|| std::env::var_os("PX4_SITL_BIN").map(PathBuf::from)).unwrap_or_default();
+            hil_side::fly_px4_sitl(&setup, &bin, *instance, *connect_timeout_s, *reply_timeout_s, path, &mut rec, cancel).await
+        }
+        Backend::Pixhawk { serial, baud, hitl_check, reply_timeout_s } => hil_side::fly_pixhawk(&setup, serial, *baud, *hitl_check, *reply_timeout_s, &mut rec, cancel).await,
+        Backend::Attach { address, telemetry_timeout_s } => attach::fly_attach(&setup, address, *telemetry_timeout_s, &mut rec, cancel).await,
+    };
     if let Ok(report) = &flown {
         tracing::info!("{}: {:.1} s simulated in {:.2} s of flight", s.name, report.sim_time_s, report.flight_wall_s);
     }

@@ -92,6 +92,19 @@ impl World {
         self.last_contact = contact;
         self.time_us += PHYSICS_STEP_US;
     }
+
+    /// A step with the vehicle's state given from outside (an attached vehicle's
+    /// telemetry, flown by another simulator): the platform moves on and the contact
+    /// tracker watches the vehicle's pose; nothing integrates it, and no wind reaches
+    /// it.
+    pub fn step_observed(&mut self, dt_us: u64, state: BodyState) {
+        let t = self.time_s();
+        self.platform.step(dt_us as f64 * 1e-6);
+        self.air_vel_in_ned = Vector3::zeros();
+        self.vehicle.state = state;
+        self.last_contact = self.contact.step(t, &self.contact_model, &self.vehicle.airframe, &self.vehicle.state, &self.platform);
+        self.time_us += dt_us;
+    }
 }
 
 #[cfg(test)]

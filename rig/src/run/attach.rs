@@ -1,0 +1,250 @@
+//! The `attach` backend: a vehicle already flying with its own simulator (PX4 SITL
+//! with Gazebo or SIH, say). Nothing can hold it, so the flight runs on the wall
+//! clock; its telemetry (LOCAL_POSITION_NED, ATTITUDE_QUATERNION or ATTITUDE) places
+//! the drone in the rig's world, where the rig's platform carries the pad and the
+//! camera is rendered. The scenario's wind cannot reach it, and the rig says so.
+
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::common::{MavAutopilot, MavMessage, MavModeFlag, MavType, HEARTBEAT_DATA};
+use mavlink::MavHeader;
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use tokio::net::UdpSocket;
+use tokio_util::sync::CancellationToken;
+
+use super::lockstep::{fly, EndCause, FlightReport, FlightSetup, Log, Wires, API_LINK, GCS_LINK};
+use super::side::{SideEnd, SideSummary, VehicleSide};
+use crate::error::{Error, Result};
+use crate::link::codec::{decode_with_ranges, Decoded, Encoder};
+use crate::record::Recorder;
+use crate::vehicle::autopilot::Outgoing;
+use crate::vehicle::modes::FlightMode;
+use crate::world::multicopter::{Airframe, BodyState};
+use crate::world::wind::{Wind, WindConfig};
+use crate::world::World;
+
+/// Where the attached vehicle's MAVLink is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AttachAddress {
+    /// The rig listens here; the vehicle sends first (PX4 SITL's offboard link: 14540).
+    Listen(SocketAddr),
+    /// The rig sends here first.
+    Send(SocketAddr),
+}
+
+impl AttachAddress {
+    pub fn parse(text: &str) -> Option<Self> {
+        let (kind, addr) = text.split_once(':')?;
+        let addr: SocketAddr = addr.parse().ok()?;
+        match kind {
+            "udpin" => Some(Self::Listen(addr)),
+            "udpout" => Some(Self::Send(addr)),
+            _ => None,
+        }
+    }
+}
+
+/// The rig's step on an attached vehicle: the wall clock, 4 ms at a time.
+const STEP_US: u64 = 4000;
+
+/// A vehicle flying elsewhere as the vehicle side: its telemetry places the drone in
+/// the rig's world (the pad and the camera are the rig's), its MAVLink goes to the
+/// agent and the agent's back to it.
+pub(crate) struct AttachSide {
+    world: World,
+    socket: UdpSocket,
+    /// Where the vehicle is (known at once for `udpout`, learned for `udpin`).
+    peer: Option<SocketAddr>,
+    telemetry_timeout: Duration,
+    started: Instant,
+    last_heard: Instant,
+    /// The world's position of the vehicle's local origin (its first position maps to
+    /// the world's take-off point).
+    offset_in_ned: Option<Vector3<f64>>,
+    state: BodyState,
+    armed: bool,
+    mode: String,
+    heard_any: bool,
+    buf: Vec<u8>,
+    decoded: Vec<Decoded>,
+    ranges: Vec<std::ops::Range<usize>>,
+}
+
+impl AttachSide {
+    pub async fn connect(setup: &FlightSetup, address: AttachAddress, telemetry_timeout_s: f64) -> Result<Self> {
+        let (bind, peer) = match address {
+            AttachAddress::Listen(a) => (a, None),
+            AttachAddress::Send(a) => (SocketAddr::from(([0, 0, 0, 0], 0)), Some(a)),
+        };
+        let socket = UdpSocket::bind(bind).await.map_err(|e| Error::Address { address: bind.to_string(), message: e.to_string() })?;
+        let world = World::new(Airframe::iris(), Wind::calm(), &setup.sim.platform, setup.sim.seed);
+        let state = world.vehicle.state;
+        let now = Instant::now();
+        let side = Self {
+            world,
+            socket,
+            peer,
+            telemetry_timeout: Duration::from_secs_f64(telemetry_timeout_s),
+            started: now,
+            last_heard: now,
+            offset_in_ned: None,
+            state,
+            armed: false,
+            mode: "unknown".into(),
+            heard_any: false,
+            buf: vec![0u8; 65_536],
+            decoded: Vec::new(),
+            ranges: Vec::new(),
+        };
+        if let Some(p) = side.peer {
+            // Say hello as a ground station would, so that the vehicle starts sending.
+            side.send_heartbeat(p);
+        }
+        Ok(side)
+    }
+
+    fn send_heartbeat(&self, peer: SocketAddr) {
+        let heartbeat = MavMessage::HEARTBEAT(HEARTBEAT_DATA { mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER, autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID, ..Default::default() });
+        let mut frame = Vec::new();
+        Encoder::new(RIG_SYSTEM, RIG_COMPONENT).encode(&Outgoing { link: None, message: heartbeat, command_id_override: None }, &mut frame);
+        let _ = self.socket.try_send_to(&frame, peer);
+    }
+
+    /// What the vehicle's telemetry says about its pose.
+    fn absorb(&mut self, header: &MavHeader, message: &MavMessage) {
+        if header.system_id != 1 || header.component_id != 1 {
+            return;
+        }
+        match message {
+            MavMessage::HEARTBEAT(hb) => {
+                self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                self.mode = FlightMode::from_custom_mode(hb.custom_mode).map_or_else(|| format!("custom {}", hb.custom_mode), |m| m.name().to_string());
+            }
+            MavMessage::LOCAL_POSITION_NED(p) => {
+                let local = Vector3::new(p.x as f64, p.y as f64, p.z as f64);
+                let start = self.world.vehicle.state.pos_in_ned;
+                let offset = *self.offset_in_ned.get_or_insert(start - local);
+                self.state.pos_in_ned = local + offset;
+                self.state.vel_in_ned = Vector3::new(p.vx as f64, p.vy as f64, p.vz as f64);
+            }
+            MavMessage::ATTITUDE_QUATERNION(a) => {
+                self.state.ned_from_body = UnitQuaternion::from_quaternion(Quaternion::new(a.q1 as f64, a.q2 as f64, a.q3 as f64, a.q4 as f64));
+                self.state.rate_in_body = Vector3::new(a.rollspeed as f64, a.pitchspeed as f64, a.yawspeed as f64);
+            }
+            MavMessage::ATTITUDE(a) => {
+                self.state.ned_from_body = UnitQuaternion::from_euler_angles(a.roll as f64, a.pitch as f64, a.yaw as f64);
+                self.state.rate_in_body = Vector3::new(a.rollspeed as f64, a.pitchspeed as f64, a.yawspeed as f64);
+            }
+            _ => {}
+        }
+    }
+}
+
+/// The rig's identity towards an attached vehicle before the agent speaks.
+const RIG_SYSTEM: u8 = 255;
+const RIG_COMPONENT: u8 = 190;
+
+impl VehicleSide for AttachSide {
+    fn name(&self) -> &'static str {
+        "attach"
+    }
+
+    fn speaker(&self) -> &'static str {
+        "vehicle"
+    }
+
+    fn time_us(&self) -> u64 {
+        self.world.time_us()
+    }
+
+    fn world(&self) -> &World {
+        &self.world
+    }
+
+    fn armed(&self) -> bool {
+        self.armed
+    }
+
+    fn mode_name(&self) -> String {
+        self.mode.clone()
+    }
+
+    async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {
+        let due = self.started + Duration::from_micros(self.world.time_us() + STEP_US);
+        loop {
+            let received = tokio::select! {
+                r = self.socket.recv_from(&mut self.buf) => r.ok(),
+                _ = tokio::time::sleep_until(due.into()) => break,
+                _ = cancel.cancelled() => return Ok(Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into()))),
+            };
+            let Some((n, from)) = received else { continue };
+            self.peer = Some(from);
+            self.last_heard = Instant::now();
+            self.heard_any = true;
+            let t_ns = (self.world.time_us() + STEP_US) * 1000;
+            let (mut decoded, mut ranges) = (std::mem::take(&mut self.decoded), std::mem::take(&mut self.ranges));
+            decoded.clear();
+            ranges.clear();
+            decode_with_ranges(&self.buf[..n], &mut decoded, &mut ranges);
+            let datagram = self.buf[..n].to_vec();
+            for (d, r) in decoded.iter().zip(&ranges) {
+                if let Decoded::Message(h, m) = d {
+                    self.absorb(h, m);
+                }
+                wires.send(API_LINK, t_ns, "vehicle", d, &datagram[r.clone()], log)?;
+                if wires.has_gcs() {
+                    wires.send(GCS_LINK, t_ns, "vehicle", d, &datagram[r.clone()], log)?;
+                }
+            }
+            (self.decoded, self.ranges) = (decoded, ranges);
+        }
+        if self.last_heard.elapsed() >= self.telemetry_timeout {
+            let what = if self.heard_any { "the vehicle's telemetry stopped" } else { "the vehicle sent nothing" };
+            return Ok(Some((EndCause::VehicleLost, format!("{what} for {:.1} s", self.telemetry_timeout.as_secs_f64()))));
+        }
+        if !self.heard_any {
+            if let Some(p) = self.peer {
+                if self.world.time_us() % 1_000_000 == 0 {
+                    self.send_heartbeat(p);
+                }
+            }
+        }
+        self.world.step_observed(STEP_US, self.state);
+        Ok(None)
+    }
+
+    fn receive(&mut self, _from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader> {
+        self.decoded.clear();
+        self.ranges.clear();
+        decode_with_ranges(bytes, &mut self.decoded, &mut self.ranges);
+        for (d, r) in self.decoded.iter().zip(&self.ranges) {
+            seen(d, &bytes[r.clone()]);
+        }
+        if let Some(p) = self.peer {
+            let _ = self.socket.try_send_to(bytes, p);
+        }
+        self.decoded.last().map(|d| *d.header())
+    }
+
+    async fn finish(&mut self, _t_ns: u64, _log: &mut Log<'_>) -> Result<SideSummary> {
+        Ok(SideSummary::default())
+    }
+}
+
+/// The `attach` backend: flies the agent against a vehicle already running.
+pub(crate) async fn fly_attach(setup: &FlightSetup, address: &str, telemetry_timeout_s: f64, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+    // Checked when the scenario was read.
+    let address = AttachAddress::parse(address).ok_or_else(|| Error::Address { address: address.into(), message: "expected udpin:HOST:PORT or udpout:HOST:PORT".into() })?;
+    let mut side = AttachSide::connect(setup, address, telemetry_timeout_s).await?;
+    let wind_note = if setup.sim.wind == WindConfig::default() {
+        (2, "attach: the vehicle flies in its own simulator; the rig renders the camera from its telemetry and cannot set wind")
+    } else {
+        (3, "attach: the scenario's wind is NOT applied: the vehicle flies in its own simulator, and no MAVLink message sets wind; use the px4-sitl backend for wind")
+    };
+    if wind_note.0 == 3 {
+        tracing::warn!("{}", wind_note.1);
+    }
+    Log { rec }.event(0, wind_note.0, wind_note.1)?;
+    fly(setup, &mut side, rec, cancel).await
+}

@@ -1,0 +1,348 @@
+//! The `px4-sitl` and `pixhawk` backends: PX4 flies the rig's world through the
+//! simulator API (`crate::hil`), one sensor period per step, and the agent talks to
+//! PX4 through the rig, which records both directions.
+//!
+//! PX4 SITL: the simulator link is TCP (4560 + instance) and PX4's offboard link is
+//! UDP: PX4 sends to 14540 + instance, where the rig listens, and the rig forwards the
+//! agent's messages to where PX4 sends from (it binds 14580 + instance). A Pixhawk:
+//! one serial link carries both, and the rig separates them.
+
+use std::net::SocketAddr;
+use std::path::Path;
+
+use mavlink::dialects::common::{MavMessage, MavModeFlag};
+use mavlink::MavHeader;
+use tokio::io::{AsyncRead, AsyncWrite};
+use tokio::net::{TcpListener, UdpSocket};
+use tokio::sync::mpsc::UnboundedReceiver;
+use tokio_util::sync::CancellationToken;
+
+use super::lockstep::{fly, record_run_end, EndCause, FlightReport, FlightSetup, Log, Wires, API_LINK, GCS_LINK};
+use super::side::{SideEnd, SideSummary, VehicleSide};
+use crate::error::{Error, Result};
+use crate::hil::px4::Px4Process;
+use crate::hil::stream::{record_console, HilEnd, HilLink, HilOptions, LinkEnd};
+use crate::hil::HilSimulator;
+use crate::link::codec::{decode_with_ranges, Decoded};
+use crate::record::Recorder;
+use crate::sensors::SensorConfig;
+use crate::vehicle::modes::FlightMode;
+use crate::world::World;
+
+/// PX4 SITL's ports for an instance.
+pub const SIMULATOR_PORT: u16 = 4560;
+pub const OFFBOARD_PEER_PORT: u16 = 14540;
+pub const OFFBOARD_LOCAL_PORT: u16 = 14580;
+pub const GCS_LOCAL_PORT: u16 = 18570;
+/// Instances tried when the scenario names none.
+const INSTANCES: u16 = 100;
+
+/// The rig's ends of PX4 SITL's links for one instance, bound before PX4 starts so
+/// that two runs cannot take the same instance.
+pub struct Px4Ports {
+    pub instance: u16,
+    pub simulator: TcpListener,
+    pub offboard: UdpSocket,
+}
+
+fn localhost(port: u16) -> SocketAddr {
+    SocketAddr::from(([127, 0, 0, 1], port))
+}
+
+/// Binds the rig's ports for `instance`, or for the first instance whose ports (PX4's
+/// own included) are all free.
+pub async fn bind_px4_ports(instance: Option<u16>) -> Result<Px4Ports> {
+    let candidates: Vec<u16> = match instance {
+        Some(i) => vec![i],
+        None => (0..INSTANCES).collect(),
+    };
+    let mut last_error = String::new();
+    for i in candidates {
+        // PX4's own ports must be free too; it binds them once started.
+        let px4_free = [OFFBOARD_LOCAL_PORT, GCS_LOCAL_PORT].iter().all(|p| std::net::UdpSocket::bind(localhost(p + i)).is_ok());
+        if !px4_free {
+            last_error = format!("PX4's UDP ports {} and {} are taken", OFFBOARD_LOCAL_PORT + i, GCS_LOCAL_PORT + i);
+            continue;
+        }
+        let simulator = match TcpListener::bind(localhost(SIMULATOR_PORT + i)).await {
+            Ok(l) => l,
+            Err(e) => {
+                last_error = format!("{}: {e}", localhost(SIMULATOR_PORT + i));
+                continue;
+            }
+        };
+        match UdpSocket::bind(localhost(OFFBOARD_PEER_PORT + i)).await {
+            Ok(offboard) => return Ok(Px4Ports { instance: i, simulator, offboard }),
+            Err(e) => last_error = format!("{}: {e}", localhost(OFFBOARD_PEER_PORT + i)),
+        }
+    }
+    Err(Error::Address { address: format!("PX4 instance {}", instance.map_or("0-99".into(), |i| i.to_string())), message: last_error })
+}
+
+/// PX4 as the vehicle side, over a simulator link `S`.
+pub(crate) struct HilSide<S> {
+    name: &'static str,
+    sim: HilSimulator,
+    link: HilLink<S>,
+    /// PX4 SITL's offboard link; None for a Pixhawk (its MAVLink is on `link`).
+    offboard: Option<UdpSocket>,
+    /// Where PX4's offboard link sends from (learned; 14580 + instance at first).
+    px4_peer: SocketAddr,
+    px4: Option<Px4Process>,
+    console: Option<UnboundedReceiver<String>>,
+    armed: bool,
+    mode: String,
+    ended: Option<LinkEnd>,
+    buf: Vec<u8>,
+    decoded: Vec<Decoded>,
+    ranges: Vec<std::ops::Range<usize>>,
+}
+
+impl<S: AsyncRead + AsyncWrite> HilSide<S> {
+    /// PX4 SITL connected on `stream`, its offboard link on `offboard`.
+    pub fn sitl(sim: HilSimulator, stream: S, options: &HilOptions, offboard: UdpSocket, instance: u16, px4: Option<Px4Process>, console: UnboundedReceiver<String>) -> Self {
+        let mut side = Self::new("px4-sitl", sim, HilLink::new(stream, options));
+        side.offboard = Some(offboard);
+        side.px4_peer = localhost(OFFBOARD_LOCAL_PORT + instance);
+        side.px4 = px4;
+        side.console = Some(console);
+        side
+    }
+
+    /// A Pixhawk on `stream` (a serial port): its MAVLink shares the link.
+    pub fn pixhawk(sim: HilSimulator, stream: S, options: &HilOptions) -> Self {
+        let mut link = HilLink::new(stream, options);
+        link.forward_api();
+        Self::new("pixhawk", sim, link)
+    }
+
+    fn new(name: &'static str, sim: HilSimulator, link: HilLink<S>) -> Self {
+        Self {
+            name,
+            sim,
+            link,
+            offboard: None,
+            px4_peer: localhost(OFFBOARD_LOCAL_PORT),
+            px4: None,
+            console: None,
+            armed: false,
+            mode: "BOOT".into(),
+            ended: None,
+            buf: vec![0u8; 65_536],
+            decoded: Vec::new(),
+            ranges: Vec::new(),
+        }
+    }
+
+    /// One frame of PX4's for the agent (and a GCS): noted, recorded, sent on.
+    fn forward(&mut self, wires: &mut Wires, log: &mut Log, t_ns: u64, d: &Decoded, raw: &[u8]) -> Result<()> {
+        if let Decoded::Message(h, MavMessage::HEARTBEAT(hb)) = d {
+            if h.system_id == 1 && h.component_id == 1 {
+                self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                self.mode = FlightMode::from_custom_mode(hb.custom_mode).map_or_else(|| format!("custom {}", hb.custom_mode), |m| m.name().to_string());
+            }
+        }
+        wires.send(API_LINK, t_ns, "px4", d, raw, log)?;
+        if wires.has_gcs() {
+            wires.send(GCS_LINK, t_ns, "px4", d, raw, log)?;
+        }
+        Ok(())
+    }
+
+    fn record_console(&mut self, log: &mut Log, t_ns: u64) -> Result<()> {
+        if let Some(lines) = self.console.as_mut() {
+            while let Ok(line) = lines.try_recv() {
+                record_console(log.rec, t_ns, &line)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn end_cause(end: HilEnd) -> EndCause {
+    match end {
+        HilEnd::DurationReached => EndCause::DurationReached,
+        HilEnd::Px4Disconnected => EndCause::Px4Disconnected,
+        HilEnd::Px4Unresponsive => EndCause::Px4Unresponsive,
+        HilEnd::Px4NeverConnected => EndCause::Px4NeverConnected,
+        HilEnd::NotInHitlMode => EndCause::NotInHitlMode,
+        HilEnd::LinkError => EndCause::LinkError,
+        HilEnd::Interrupted => EndCause::Interrupted,
+    }
+}
+
+impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn speaker(&self) -> &'static str {
+        "px4"
+    }
+
+    fn time_us(&self) -> u64 {
+        self.sim.time_us()
+    }
+
+    fn world(&self) -> &World {
+        &self.sim.world
+    }
+
+    fn armed(&self) -> bool {
+        self.armed || self.sim.armed()
+    }
+
+    fn mode_name(&self) -> String {
+        self.mode.clone()
+    }
+
+    async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {
+        if let Some(end) = self.link.period(&mut self.sim, log.rec, cancel).await? {
+            self.ended = Some(end.clone());
+            return Ok(Some((end_cause(end.0), end.1)));
+        }
+        let t_ns = self.sim.time_us() * 1000;
+        for (d, raw) in self.link.take_forwarded() {
+            self.forward(wires, log, t_ns, &d, &raw)?;
+        }
+        if let Some(offboard) = self.offboard.take() {
+            // What PX4's offboard link sent while it ran this period.
+            while let Ok((n, from)) = offboard.try_recv_from(&mut self.buf) {
+                self.px4_peer = from;
+                let mut decoded = std::mem::take(&mut self.decoded);
+                let mut ranges = std::mem::take(&mut self.ranges);
+                decoded.clear();
+                ranges.clear();
+                decode_with_ranges(&self.buf[..n], &mut decoded, &mut ranges);
+                let datagram = self.buf[..n].to_vec();
+                for (d, r) in decoded.iter().zip(&ranges) {
+                    self.forward(wires, log, t_ns, d, &datagram[r.clone()])?;
+                }
+                (self.decoded, self.ranges) = (decoded, ranges);
+            }
+            self.offboard = Some(offboard);
+        }
+        self.record_console(log, t_ns)?;
+        Ok(None)
+    }
+
+    fn receive(&mut self, _from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader> {
+        self.decoded.clear();
+        self.ranges.clear();
+        decode_with_ranges(bytes, &mut self.decoded, &mut self.ranges);
+        for (d, r) in self.decoded.iter().zip(&self.ranges) {
+            seen(d, &bytes[r.clone()]);
+        }
+        // On to PX4 as they came: its offboard port, or the Pixhawk's serial link.
+        match &self.offboard {
+            Some(socket) => {
+                let _ = socket.try_send_to(bytes, self.px4_peer);
+            }
+            None => self.link.queue_to_px4(bytes),
+        }
+        self.decoded.last().map(|d| *d.header())
+    }
+
+    async fn finish(&mut self, t_ns: u64, log: &mut Log<'_>) -> Result<SideSummary> {
+        let mut note = None;
+        if let Some(px4) = self.px4.as_mut() {
+            // PX4 gone by itself says how; otherwise it is stopped now, the run over.
+            if let Ok(Some(status)) = px4.child.try_wait() {
+                note = Some(format!("PX4 {status}"));
+            }
+            px4.stop().await;
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        self.record_console(log, t_ns)?;
+        let end = self.ended.clone().unwrap_or((HilEnd::DurationReached, "the flight is over".into()));
+        let report = self.link.report(end, &self.sim);
+        let load = report.link_load.map_or(String::new(), |l| format!(", link load {:.1}%", l * 100.0));
+        log.event(
+            t_ns,
+            if report.overruns > 0 { 3 } else { 2 },
+            &format!(
+                "simulator link: {} HIL_SENSOR, {} HIL_GPS sent, {} HIL_ACTUATOR_CONTROLS received ({} out of step), {} overruns (worst {:.1} ms){load}",
+                report.stats.sensors_sent,
+                report.stats.gps_sent,
+                report.stats.actuators_received,
+                report.stats.actuators_out_of_step,
+                report.overruns,
+                report.max_overrun_us as f64 * 1e-3
+            ),
+        )?;
+        Ok(SideSummary { note, link: serde_json::to_value(&report).ok() })
+    }
+}
+
+fn hil_options(reply_timeout_s: f64, paced: bool, link_bits_per_s: u64, require_hitl: bool) -> HilOptions {
+    // The flight loop owns the duration; the link only paces and watches PX4.
+    HilOptions { duration_s: f64::INFINITY, paced, reply_timeout: std::time::Duration::from_secs_f64(reply_timeout_s), link_bits_per_s, require_hitl }
+}
+
+/// A flight that ended before it began (PX4 never connected): its end recorded.
+fn never_flown(setup: &FlightSetup, rec: &mut Recorder, backend: &'static str, cause: EndCause, detail: String) -> Result<FlightReport> {
+    let world = HilSimulator::new(&setup.sim, &SensorConfig::default())?.world;
+    let report = FlightReport::from_world(&world, 0, cause, detail, backend);
+    Log { rec }.event(0, 4, &report.detail)?;
+    record_run_end(rec, &report)?;
+    Ok(report)
+}
+
+/// The `px4-sitl` backend: starts PX4 SITL (`bin`) on the first free instance (or the
+/// one given) with its working folder beside the record, waits for it to connect to
+/// the simulator port, flies, and stops it.
+pub(crate) async fn fly_px4_sitl(setup: &FlightSetup, bin: &Path, instance: Option<u16>, connect_timeout_s: f64, reply_timeout_s: f64, record: &Path, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+    let ports = bind_px4_ports(instance).await?;
+    let working_dir = crate::hil::px4::working_dir(record);
+    let (console_tx, mut console) = tokio::sync::mpsc::unbounded_channel::<String>();
+    Log { rec }.event(0, 2, &format!("starting PX4 SITL {} as instance {} in {}", bin.display(), ports.instance, working_dir.display()))?;
+    let mut px4 = match crate::hil::px4::start(bin, ports.instance, &working_dir, console_tx) {
+        Ok(p) => p,
+        Err(e) => return never_flown(setup, rec, "px4-sitl", EndCause::Px4NeverConnected, format!("PX4 could not start: {e}")),
+    };
+    let timeout = std::time::Duration::from_secs_f64(connect_timeout_s);
+    let accepted = tokio::select! {
+        a = ports.simulator.accept() => Ok(a),
+        status = px4.child.wait() => Err(format!("PX4 exited before it connected ({})", status.map_or("status unknown".into(), |s| s.to_string()))),
+        _ = tokio::time::sleep(timeout) => Err(format!("PX4 did not connect to {} within {connect_timeout_s} s", localhost(SIMULATOR_PORT + ports.instance))),
+        _ = cancel.cancelled() => Err("interrupted (Ctrl-C or SIGTERM) before PX4 connected".into()),
+    };
+    let stream = match accepted {
+        Ok(Ok((stream, _))) => stream,
+        failed => {
+            px4.stop().await;
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            while let Ok(line) = console.try_recv() {
+                record_console(rec, 0, &line)?;
+            }
+            let (cause, detail) = match failed {
+                Err(detail) if cancel.is_cancelled() => (EndCause::Interrupted, detail),
+                Err(detail) => (EndCause::Px4NeverConnected, detail),
+                Ok(Err(e)) => (EndCause::LinkError, format!("the simulator port: {e}")),
+                Ok(Ok(_)) => unreachable!("matched above"),
+            };
+            return never_flown(setup, rec, "px4-sitl", cause, detail);
+        }
+    };
+    stream.set_nodelay(true).map_err(|e| Error::io(record, e))?;
+    Log { rec }.event(0, 2, "PX4 connected to the simulator port")?;
+    let sim = HilSimulator::new(&setup.sim, &SensorConfig::default())?;
+    let options = hil_options(reply_timeout_s, setup.realtime, 0, false);
+    let mut side = HilSide::sitl(sim, stream, &options, ports.offboard, ports.instance, Some(px4), console);
+    fly(setup, &mut side, rec, cancel).await
+}
+
+/// The `pixhawk` backend: a board in HITL mode on a serial port, paced by the wall
+/// clock.
+pub(crate) async fn fly_pixhawk(setup: &FlightSetup, serial: &Path, baud: u32, hitl_check: bool, reply_timeout_s: f64, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+    use tokio_serial::SerialPortBuilderExt;
+    let port = match tokio_serial::new(serial.to_string_lossy(), baud).open_native_async() {
+        Ok(p) => p,
+        Err(e) => return never_flown(setup, rec, "pixhawk", EndCause::LinkError, format!("{}: cannot open the serial port: {e}", serial.display())),
+    };
+    Log { rec }.event(0, 2, &format!("serial {} at {baud} baud", serial.display()))?;
+    let sim = HilSimulator::new(&setup.sim, &SensorConfig::default())?;
+    let options = hil_options(reply_timeout_s, true, u64::from(baud), hitl_check);
+    let mut side = HilSide::pixhawk(sim, port, &options);
+    fly(setup, &mut side, rec, cancel).await
+}

@@ -1,0 +1,121 @@
+//! The vehicle side of a flight: what the agent flies, and where the world the camera
+//! sees comes from. The flight loop (`lockstep`) steps it, hands it the agent's
+//! MAVLink and sends on what it says; each backend of a scenario is one side.
+
+use mavlink::MavHeader;
+use tokio_util::sync::CancellationToken;
+
+use super::lockstep::{EndCause, Log, Wires, API_LINK, GCS_LINK};
+use crate::config::SimConfig;
+use crate::error::Result;
+use crate::link::codec::{Decoded, Encoder};
+use crate::vehicle::autopilot::{COMPONENT_ID, SYSTEM_ID};
+use crate::vehicle::telemetry::LinkProfile;
+use crate::vehicle::BuiltinVehicle;
+use crate::world::World;
+
+/// How a flight ends from the vehicle's side, and why in words.
+pub type SideEnd = (EndCause, String);
+
+/// What a side says when the flight is over.
+#[derive(Debug, Default)]
+pub struct SideSummary {
+    /// Words to add to how the run ended (a PX4 that exited by itself says how).
+    pub note: Option<String>,
+    /// The flight controller link's figures, for the run's end.
+    pub link: Option<serde_json::Value>,
+}
+
+pub(crate) trait VehicleSide {
+    /// The backend's name (`builtin`, `px4-sitl`, `pixhawk`, `attach`).
+    fn name(&self) -> &'static str;
+    /// Who speaks MAVLink on this side, as the record names it (`vehicle`, `px4`).
+    fn speaker(&self) -> &'static str;
+    /// Simulated time (the flight controller's clock).
+    fn time_us(&self) -> u64;
+    /// The world the camera sees and the truth is recorded from.
+    fn world(&self) -> &World;
+    fn armed(&self) -> bool;
+    fn mode_name(&self) -> String;
+    /// Advances the world one step; what the vehicle says goes to `wires`. Some when
+    /// the vehicle is gone.
+    async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>>;
+    /// MAVLink bytes from the agent (or a GCS), each frame shown to `seen` first; the
+    /// header of the last frame.
+    fn receive(&mut self, from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader>;
+    /// The flight is over: stop what the side started.
+    async fn finish(&mut self, t_ns: u64, log: &mut Log<'_>) -> Result<SideSummary>;
+}
+
+/// The built-in vehicle: the rig's world flown by its own PX4-like flight stack.
+pub(crate) struct BuiltinSide {
+    pub vehicle: BuiltinVehicle,
+    encoders: [Encoder; 2],
+    frame: Vec<u8>,
+}
+
+impl BuiltinSide {
+    /// With a GCS link besides the API link when `with_gcs`.
+    pub fn new(sim: &SimConfig, with_gcs: bool) -> Result<Self> {
+        let links: &[LinkProfile] = if with_gcs { &[LinkProfile::Onboard, LinkProfile::Normal] } else { &[LinkProfile::Onboard] };
+        Ok(Self { vehicle: BuiltinVehicle::new(sim, links)?, encoders: [Encoder::new(SYSTEM_ID, COMPONENT_ID), Encoder::new(SYSTEM_ID, COMPONENT_ID)], frame: Vec::with_capacity(300) })
+    }
+}
+
+impl VehicleSide for BuiltinSide {
+    fn name(&self) -> &'static str {
+        "builtin"
+    }
+
+    fn speaker(&self) -> &'static str {
+        "vehicle"
+    }
+
+    fn time_us(&self) -> u64 {
+        self.vehicle.time_us()
+    }
+
+    fn world(&self) -> &World {
+        &self.vehicle.world
+    }
+
+    fn armed(&self) -> bool {
+        self.vehicle.autopilot.armed
+    }
+
+    fn mode_name(&self) -> String {
+        self.vehicle.autopilot.mode.name().to_string()
+    }
+
+    async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, _cancel: &CancellationToken) -> Result<Option<SideEnd>> {
+        self.vehicle.step();
+        let t_ns = self.vehicle.time_us() * 1000;
+        let with_gcs = wires.has_gcs();
+        for out in self.vehicle.autopilot.drain_outbox() {
+            let targets: &[usize] = match out.link {
+                Some(API_LINK) => &[API_LINK],
+                Some(_) => &[GCS_LINK],
+                None if with_gcs => &[API_LINK, GCS_LINK],
+                None => &[API_LINK],
+            };
+            for &link in targets {
+                if link == GCS_LINK && !with_gcs {
+                    continue;
+                }
+                self.frame.clear();
+                let sequence = self.encoders[link].encode(&out, &mut self.frame);
+                let header = MavHeader { system_id: SYSTEM_ID as u32, component_id: COMPONENT_ID, sequence };
+                wires.send(link, t_ns, "vehicle", &Decoded::Message(header, out.message.clone()), &self.frame, log)?;
+            }
+        }
+        Ok(None)
+    }
+
+    fn receive(&mut self, from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader> {
+        self.vehicle.receive_bytes_seen(if from_gcs { GCS_LINK } else { API_LINK }, bytes, seen)
+    }
+
+    async fn finish(&mut self, _t_ns: u64, _log: &mut Log<'_>) -> Result<SideSummary> {
+        Ok(SideSummary::default())
+    }
+}

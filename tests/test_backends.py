@@ -1,0 +1,310 @@
+"""Scenario backends other than the built-in vehicle, end to end with `rig run`:
+`px4-sitl` (the rig starts a `px4` binary and is its simulator), `pixhawk` (the same
+stream over a serial cable, paced by the wall clock) and `attach` (a vehicle already
+flying in its own simulator).
+
+PX4 itself is not on this machine. Its place is taken by `rig hil-client`, the built-in
+flight stack as a client of the simulator API (it answers every HIL_SENSOR with its
+motors and serves its MAVLink API as PX4 does, flying on the simulator's ground truth):
+`tests/px4-hil-client` is it behind PX4's command line and ports, and
+`rig hil-client --serial` is it as a Pixhawk on a serial cable. The agent under test
+is the real one. With PX4_SITL_BIN set, the last test flies real PX4."""
+
+import json
+import os
+import select
+import subprocess
+import threading
+import time
+import tty
+
+import pytest
+from mcap.reader import make_reader
+
+from conftest import RIG, ROOT, RigProcess
+
+FIXTURES = ROOT / "fixtures"
+PX4_HIL_CLIENT = ROOT / "tests" / "px4-hil-client"
+FAKE_PX4 = ROOT / "tests" / "fake-px4"
+
+
+def records(path, topic):
+    with open(path, "rb") as f:
+        return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
+
+
+def run_end(path):
+    [end] = records(path, "/run/end")
+    return end
+
+
+def scenario(tmp_path, name, backend, duration_s=40, extra=""):
+    """A still-pad landing (the pad 1.5 m ahead on a 0.3 m deck) on the backend given."""
+    text = f"""
+name = "{name}"
+duration_s = {duration_s}
+seed = 3
+{extra}
+[backend]
+{backend}
+
+[platform]
+start_north_m = 1.5
+start_east_m = 0.4
+deck_height_m = 0.3
+
+[camera]
+model = "{FIXTURES / 'cameras' / 'logitech-640x480.toml'}"
+pad = "{FIXTURES / 'pads' / 'paper-pad.toml'}"
+
+[criteria]
+landed_on_pad = true
+touchdown_error_m = "< 0.15"
+"""
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def rig_run(tmp_path, *args, env=None, timeout=180):
+    logs = tmp_path / "logs"
+    r = subprocess.run([str(RIG), "run", *map(str, args), "--logs", str(logs), "--json"], capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})}, cwd=tmp_path)
+    return r, logs
+
+
+def the_record(logs, name):
+    [path] = [p for p in logs.glob(f"{name}-*.mcap")]
+    return path
+
+
+def mavlink_counts(path):
+    counts = {}
+    for m in records(path, "/mavlink"):
+        key = (m["source"], m["destination"], m["name"])
+        counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
+def test_px4_sitl_backend_lands_the_agent_through_the_simulator_api(tmp_path):
+    """The rig starts the `px4` binary (the stand-in), is its simulator in lockstep,
+    routes its offboard port to the agent, records all of it and stops it."""
+    path_scenario = scenario(tmp_path, "sitl", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"')
+    r, logs = rig_run(tmp_path, path_scenario)
+    assert r.returncode == 0, r.stdout + r.stderr
+    path = the_record(logs, "sitl")
+    end = run_end(path)
+    assert end["backend"] == "px4-sitl" and end["cause"] == "agent_finished", end
+    counts = mavlink_counts(path)
+    # The simulator link: one actuator answer per sensor message, in lockstep.
+    sensors = counts[("simulator", "px4", "HIL_SENSOR")]
+    assert sensors > 2000 and counts[("px4", "simulator", "HIL_ACTUATOR_CONTROLS")] == sensors
+    assert end["hil"]["stats"]["actuators_out_of_step"] == 0
+    assert counts[("simulator", "px4", "HIL_GPS")] > 0
+    # The offboard link, both ways through the rig.
+    for message in ["HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE", "COMMAND_ACK"]:
+        assert counts.get(("px4", "agent", message), 0) > 0, (message, counts)
+    for message in ["SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG", "LANDING_TARGET"]:
+        assert counts.get(("agent", "px4", message), 0) > 0, (message, counts)
+    # PX4's own folder beside the record, its console in the record.
+    assert (logs / (path.stem + "-px4")).is_dir()
+    console = [m["message"] for m in records(path, "/px4/log")]
+    assert any("standing in for PX4 instance" in line and "none_iris" in line for line in console), console
+    # The verdict comes from the record alone, as for the built-in vehicle.
+    [result] = json.loads(r.stdout)
+    assert result["verdict"]["passed"] and result["metrics"]["landed_on_pad"], result
+
+
+def test_two_px4_sitl_runs_at_once_take_different_instances(tmp_path):
+    a = scenario(tmp_path, "sitl-a", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"')
+    b = scenario(tmp_path, "sitl-b", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"')
+    r, logs = rig_run(tmp_path, a, b, "--jobs", "2")
+    assert r.returncode == 0, r.stdout + r.stderr
+    instances = set()
+    for name in ["sitl-a", "sitl-b"]:
+        events = [e["message"] for e in records(the_record(logs, name), "/events")]
+        started = [e for e in events if e.startswith("starting PX4 SITL")]
+        assert started, events
+        instances.add(started[0].split(" as instance ")[1].split()[0])
+    assert len(instances) == 2, instances
+
+
+def test_px4_that_dies_or_never_connects_ends_the_run_with_that_cause(tmp_path):
+    cases = [
+        # PX4 killed mid-flight.
+        ("dies", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"', {"PX4_HIL_CLIENT_DIE_AFTER": "1.5"}, "px4_disconnected", "PX4 closed the link"),
+        # PX4 exits before it connects.
+        ("exits", f'kind = "px4-sitl"\npx4 = "{FAKE_PX4}"', {"FAKE_PX4_EXIT": "4"}, "px4_never_connected", "exited before it connected"),
+        # PX4 that never connects at all.
+        ("silent", f'kind = "px4-sitl"\npx4 = "/bin/sleep"\nconnect_timeout_s = 2', {}, "px4_never_connected", "did not connect"),
+    ]
+    for name, backend, env, cause, words in cases:
+        started = time.monotonic()
+        r, logs = rig_run(tmp_path, scenario(tmp_path, name, backend), env=env, timeout=120)
+        assert r.returncode == 1, (name, r.stdout + r.stderr)
+        assert time.monotonic() - started < 60, f"{name}: the rig must not hang"
+        end = run_end(the_record(logs, name))
+        assert end["cause"] == cause and words in end["detail"], (name, end)
+        [result] = json.loads(r.stdout)
+        assert not result["verdict"]["passed"], result
+
+
+def test_a_px4_sitl_scenario_without_a_binary_is_bad_input(tmp_path):
+    path = scenario(tmp_path, "nobin", 'kind = "px4-sitl"')
+    env = {k: v for k, v in os.environ.items() if k != "PX4_SITL_BIN"}
+    r = subprocess.run([str(RIG), "run", str(path), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "nobin.toml" in r.stderr and "backend.px4" in r.stderr and "PX4_SITL_BIN" in r.stderr, r.stderr
+    bad = scenario(tmp_path, "badaddr", 'kind = "attach"\naddress = "serial:/dev/ttyUSB0"')
+    r = subprocess.run([str(RIG), "run", str(bad), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "backend.address" in r.stderr and "udpin:HOST:PORT" in r.stderr, r.stderr
+
+
+class SerialCable:
+    """Two pty pairs joined by a thread: a serial cable with a named port at each end
+    (the rig opens one, the Pixhawk stand-in the other). `pull()` cuts it: both ends
+    see the other side vanish."""
+
+    def __init__(self):
+        self.masters, self.names = [], []
+        for _ in range(2):
+            master, slave = os.openpty()
+            tty.setraw(slave)
+            self.masters.append(master)
+            self.names.append(os.ttyname(slave))
+            os.close(slave)
+        self.bytes = [0, 0]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._pump, daemon=True)
+        self._thread.start()
+
+    def _pump(self):
+        a, b = self.masters
+        while not self._stop.is_set():
+            ready, _, _ = select.select([a, b], [], [], 0.05)
+            for fd in ready:
+                try:
+                    data = os.read(fd, 65536)
+                except OSError:
+                    continue  # the far end is not open (yet)
+                other = b if fd == a else a
+                self.bytes[0 if fd == a else 1] += len(data)
+                try:
+                    os.write(other, data)
+                except OSError:
+                    pass
+
+    def pull(self):
+        self._stop.set()
+        self._thread.join()
+        for m in self.masters:
+            os.close(m)
+
+
+def test_pixhawk_backend_flies_a_hitl_board_over_a_serial_cable(tmp_path):
+    """The simulator API and the board's MAVLink share the one link; the rig separates
+    them, paces the world by the wall clock and reports overruns and the link's load."""
+    cable = SerialCable()
+    board = RigProcess(["hil-client", "--serial", cable.names[1], "--hitl"], tmp_path)
+    try:
+        board.wait_for_line("connected ")
+        path_scenario = scenario(tmp_path, "pixhawk", f'kind = "pixhawk"\nserial = "{cable.names[0]}"\nbaud = 921600', duration_s=30)
+        started = time.monotonic()
+        r, logs = rig_run(tmp_path, path_scenario, timeout=120)
+        wall = time.monotonic() - started
+        assert r.returncode == 0, r.stdout + r.stderr + board.report()
+        path = the_record(logs, "pixhawk")
+        end = run_end(path)
+        assert end["backend"] == "pixhawk" and end["cause"] == "agent_finished", end
+        # Paced by the wall clock: a flight of t simulated seconds takes about t seconds.
+        assert wall > 0.8 * end["time_s"], (wall, end["time_s"])
+        hil = end["hil"]
+        assert 0 < hil["link_load"] < 1 and hil["overruns"] >= 0 and "max_overrun_us" in hil
+        counts = mavlink_counts(path)
+        assert counts[("simulator", "px4", "HIL_SENSOR")] > 1000
+        assert counts.get(("px4", "agent", "LOCAL_POSITION_NED"), 0) > 0 and counts.get(("agent", "px4", "SET_POSITION_TARGET_LOCAL_NED"), 0) > 0
+        # The board's telemetry is not the simulator's.
+        assert ("px4", "simulator", "LOCAL_POSITION_NED") not in counts
+        [result] = json.loads(r.stdout)
+        assert result["verdict"]["passed"], result
+    finally:
+        board.stop()
+        cable.pull()
+
+
+def test_a_board_not_in_hitl_mode_or_a_pulled_cable_ends_a_pixhawk_run(tmp_path):
+    cable = SerialCable()
+    board = RigProcess(["hil-client", "--serial", cable.names[1]], tmp_path)  # no --hitl
+    try:
+        board.wait_for_line("connected ")
+        r, logs = rig_run(tmp_path, scenario(tmp_path, "nohitl", f'kind = "pixhawk"\nserial = "{cable.names[0]}"'), timeout=60)
+        assert r.returncode == 1, r.stdout + r.stderr
+        end = run_end(the_record(logs, "nohitl"))
+        assert end["cause"] == "not_in_hitl_mode" and "SYS_HITL" in end["detail"], end
+    finally:
+        board.stop()
+        cable.pull()
+
+    cable = SerialCable()
+    board = RigProcess(["hil-client", "--serial", cable.names[1], "--hitl"], tmp_path)
+    board.wait_for_line("connected ")
+    path_scenario = scenario(tmp_path, "pulled", f'kind = "pixhawk"\nserial = "{cable.names[0]}"\nreply_timeout_s = 2', duration_s=60)
+    proc = subprocess.Popen([str(RIG), "run", str(path_scenario), "--logs", str(tmp_path / "logs")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    cable.pull()
+    board.stop()
+    started = time.monotonic()
+    out, err = proc.communicate(timeout=60)
+    assert time.monotonic() - started < 20, "the rig must not hang"
+    assert proc.returncode == 1, out + err
+    end = run_end(the_record(tmp_path / "logs", "pulled"))
+    assert end["cause"] in ("px4_disconnected", "px4_unresponsive", "link_error"), end
+
+
+def test_attach_flies_a_vehicle_already_running_and_says_wind_cannot_be_set(tmp_path):
+    """A vehicle flying in its own simulator (`rig hil` with the flight stack as its
+    client, standing in for PX4 with Gazebo): the rig renders the camera from its
+    telemetry, the agent lands it, and the scenario's wind is refused in words."""
+    world = tmp_path / "world.toml"
+    world.write_text("seed = 3\n[platform]\nstart_north_m = 1.5\nstart_east_m = 0.4\ndeck_height_m = 0.3\n")
+    sim = RigProcess(["hil", "--world", str(world), "--listen", "127.0.0.1:0", "--realtime", "--duration", "120", "--out", str(tmp_path / "own-sim.mcap")], tmp_path)
+    port = int(sim.wait_for_line("listening ").split(":")[-1])
+    vehicle = RigProcess(["hil-client", "--world", str(world), "--sim", f"127.0.0.1:{port}", "--api-bind", "127.0.0.1:0"], tmp_path)
+    try:
+        api = int(vehicle.wait_for_line("link api ").split()[2].rsplit(":", 1)[1])
+        vehicle.wait_for_line("connected ")
+        wind = "[wind]\nsteady = { speed_mps = 3.0, from_deg = 90.0 }\n"
+        path_scenario = scenario(tmp_path, "attached", f'kind = "attach"\naddress = "udpout:127.0.0.1:{api}"', duration_s=45, extra=wind)
+        r, logs = rig_run(tmp_path, path_scenario, timeout=120)
+        assert r.returncode == 0, r.stdout + r.stderr + sim.report()
+        path = the_record(logs, "attached")
+        end = run_end(path)
+        assert end["backend"] == "attach" and end["cause"] == "agent_finished", end
+        events = [e for e in records(path, "/events")]
+        assert any("wind is NOT applied" in e["message"] and e["level"] == 3 for e in events), events
+        assert "wind is NOT applied" in r.stderr
+        counts = mavlink_counts(path)
+        assert counts.get(("vehicle", "agent", "LOCAL_POSITION_NED"), 0) > 0 and counts.get(("agent", "vehicle", "SET_POSITION_TARGET_LOCAL_NED"), 0) > 0
+        [result] = json.loads(r.stdout)
+        assert result["verdict"]["passed"], result
+        # Its telemetry gone, the run ends so.
+        vehicle.stop()
+        sim.stop()
+        lost = scenario(tmp_path, "lost", f'kind = "attach"\naddress = "udpout:127.0.0.1:{api}"\ntelemetry_timeout_s = 2', duration_s=30)
+        r, logs = rig_run(tmp_path, lost, timeout=60)
+        assert r.returncode == 1, r.stdout + r.stderr
+        assert run_end(the_record(logs, "lost"))["cause"] == "vehicle_lost"
+    finally:
+        vehicle.stop()
+        sim.stop()
+
+
+@pytest.mark.skipif(not os.environ.get("PX4_SITL_BIN"), reason="PX4_SITL_BIN is not set: no PX4 SITL binary on this machine, so real PX4 does not fly here (the stand-in tests above cover the backend)")
+def test_real_px4_sitl_lands_the_agent_on_a_moving_pad_in_wind(tmp_path):
+    r, logs = rig_run(tmp_path, FIXTURES / "px4" / "moving-pad-wind.toml", timeout=1200)
+    assert r.returncode == 0, r.stdout + r.stderr
+    path = next(logs.glob("*.mcap"))
+    console = "\n".join(m["message"] for m in records(path, "/px4/log"))
+    for bad in ["Preflight Fail", "Compass 0 fault", "heading estimate not stable", "High Accelerometer Bias"]:
+        assert bad not in console, (bad, console[-3000:])
+    [result] = json.loads(r.stdout)
+    assert result["verdict"]["passed"] and result["metrics"]["landed_on_pad"], result
