@@ -129,13 +129,16 @@ def test_two_px4_sitl_runs_at_once_take_different_instances(tmp_path):
 
 
 def test_px4_that_dies_or_never_connects_ends_the_run_with_that_cause(tmp_path):
+    silent = tmp_path / "silent-px4"
+    silent.write_text("#!/bin/sh\n# A px4 that starts and never connects.\nexec sleep 600\n")
+    silent.chmod(0o755)
     cases = [
         # PX4 killed mid-flight.
         ("dies", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"', {"PX4_HIL_CLIENT_DIE_AFTER": "1.5"}, "px4_disconnected", "PX4 closed the link"),
         # PX4 exits before it connects.
         ("exits", f'kind = "px4-sitl"\npx4 = "{FAKE_PX4}"', {"FAKE_PX4_EXIT": "4"}, "px4_never_connected", "exited before it connected"),
         # PX4 that never connects at all.
-        ("silent", f'kind = "px4-sitl"\npx4 = "/bin/sleep"\nconnect_timeout_s = 2', {}, "px4_never_connected", "did not connect"),
+        ("silent", f'kind = "px4-sitl"\npx4 = "{silent}"\nconnect_timeout_s = 2', {}, "px4_never_connected", "did not connect"),
     ]
     for name, backend, env, cause, words in cases:
         started = time.monotonic()

@@ -627,7 +627,10 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             }
         }
     };
-    let (cause, detail) = if !armed_ever && cause != EndCause::Interrupted && !matches!(cause, EndCause::AgentCrashed | EndCause::AgentHung) {
+    // A flight that ended by itself without ever arming says so; one cut short by the
+    // agent, the vehicle side or a signal keeps its own cause.
+    let ended_by_itself = matches!(cause, EndCause::DurationReached | EndCause::PlatformStopped | EndCause::AgentFinished | EndCause::AgentFailed);
+    let (cause, detail) = if !armed_ever && ended_by_itself {
         (EndCause::NeverArmed, format!("the vehicle never armed ({detail})"))
     } else {
         (cause, detail)
