@@ -1,6 +1,7 @@
 """End-to-end harness: starts the real `rig` binary on 127.0.0.1 with port 0 and, when
 a test fails, prints the command, its working folder and both outputs."""
 
+import json
 import os
 import signal
 import subprocess
@@ -12,6 +13,20 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 RIG = ROOT / "target" / "release" / "rig"
+
+
+def records(path, topic):
+    """The messages on `topic` of an MCAP file, read with the independent reader."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
+
+
+def run_end(path):
+    """The run's end: the one message on /run/end."""
+    [end] = records(path, "/run/end")
+    return end
 
 
 class RigProcess:

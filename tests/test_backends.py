@@ -19,23 +19,13 @@ import time
 import tty
 
 import pytest
-from mcap.reader import make_reader
 
-from conftest import RIG, ROOT, RigProcess
+from conftest import RIG, ROOT, RigProcess, records, run_end
 
 FIXTURES = ROOT / "fixtures"
 PX4_HIL_CLIENT = ROOT / "tests" / "px4-hil-client"
 FAKE_PX4 = ROOT / "tests" / "fake-px4"
 
-
-def records(path, topic):
-    with open(path, "rb") as f:
-        return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
-
-
-def run_end(path):
-    [end] = records(path, "/run/end")
-    return end
 
 
 def scenario(tmp_path, name, backend, duration_s=40, extra=""):

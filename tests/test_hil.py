@@ -13,21 +13,11 @@ import time
 import tty
 
 import pytest
-from mcap.reader import make_reader
 
-from conftest import RIG, ROOT, RigProcess
+from conftest import RIG, ROOT, RigProcess, records, run_end
 
 STANDIN = ROOT / "tests" / "px4_standin.py"
 
-
-def records(path, topic):
-    with open(path, "rb") as f:
-        return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
-
-
-def run_end(path):
-    [end] = records(path, "/run/end")
-    return end
 
 
 def hil(tmp_path, *args):

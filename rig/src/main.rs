@@ -626,39 +626,33 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
         let listener = tokio::net::TcpListener::bind(listen).await.with_context(|| format!("the simulator port {listen}"))?;
         println!("listening {}", listener.local_addr()?);
         let (console_tx, mut console) = tokio::sync::mpsc::unbounded_channel::<String>();
-        let mut px4 = match &px4_bin {
-            Some(bin) => Some(rig::hil::px4::start(bin, args.instance, &rig::hil::px4::working_dir(&out), console_tx).with_context(|| format!("starting PX4 SITL {}", bin.display()))?),
-            None => None,
-        };
-        let px4_exit = async {
-            match px4.as_mut() {
-                Some(p) => p.child.wait().await.ok(),
-                None => std::future::pending().await,
-            }
-        };
-        let accepted = tokio::select! {
-            a = listener.accept() => Some(Ok(a?)),
-            status = px4_exit => Some(Err(status)),
-            _ = tokio::time::sleep(std::time::Duration::from_secs_f64(args.connect_timeout)) => None,
-            _ = cancel.cancelled() => None,
-        };
-        let (stream, peer) = match accepted {
-            Some(Ok(a)) => a,
-            Some(Err(status)) => {
-                while let Ok(line) = console.try_recv() {
-                    rig::hil::stream::record_console(&mut rec, 0, &line)?;
+        let timeout = std::time::Duration::from_secs_f64(args.connect_timeout);
+        let (mut px4, stream) = match &px4_bin {
+            Some(bin) => match rig::hil::px4::start_connected(bin, args.instance, &rig::hil::px4::working_dir(&out), &listener, timeout, console_tx, &cancel).await {
+                rig::hil::px4::Started::Connected { process, stream } => (Some(process), stream),
+                rig::hil::px4::Started::Failed { detail, .. } => {
+                    while let Ok(line) = console.try_recv() {
+                        rig::hil::stream::record_console(&mut rec, 0, &line)?;
+                    }
+                    return Ok(never(detail));
                 }
-                return Ok(never(format!("PX4 exited before it connected ({})", status.map_or("status unknown".into(), |s| s.to_string()))));
-            }
+            },
             None => {
-                if let Some(p) = px4.as_mut() {
-                    p.stop().await;
+                let accepted = tokio::select! {
+                    a = listener.accept() => Some(a?),
+                    _ = tokio::time::sleep(timeout) => None,
+                    _ = cancel.cancelled() => None,
+                };
+                match accepted {
+                    Some((stream, _)) => {
+                        stream.set_nodelay(true)?;
+                        (None, stream)
+                    }
+                    None => return Ok(never(format!("PX4 did not connect to {listen} within {} s", args.connect_timeout))),
                 }
-                return Ok(never(format!("PX4 did not connect to {listen} within {} s", args.connect_timeout)));
             }
         };
-        stream.set_nodelay(true)?;
-        tracing::info!("PX4 connected from {peer}");
+        tracing::info!("PX4 connected from {}", stream.peer_addr().map_or("?".into(), |a| a.to_string()));
         let mut report = rig::hil::stream::run_with_console(&mut sim, stream, &options, &mut rec, Some(&mut console), cancel).await?;
         if let Some(p) = px4.as_mut() {
             // PX4 gone by itself says how; otherwise it is stopped now, the run over.

@@ -63,3 +63,35 @@ impl Px4Process {
         }
     }
 }
+
+/// PX4 started and connected to the simulator port, or why not.
+pub enum Started {
+    Connected { process: Px4Process, stream: tokio::net::TcpStream },
+    /// PX4 could not start, exited, or did not connect in time; or `cancel` fired.
+    Failed { detail: String, interrupted: bool },
+}
+
+/// Starts PX4 and waits for it to connect to `listener` (within `timeout`, while it
+/// runs, until `cancel`). PX4 that does not connect is stopped again.
+pub async fn start_connected(bin: &Path, instance: u16, working_dir: &Path, listener: &tokio::net::TcpListener, timeout: Duration, console: UnboundedSender<String>, cancel: &tokio_util::sync::CancellationToken) -> Started {
+    let mut process = match start(bin, instance, working_dir, console) {
+        Ok(p) => p,
+        Err(e) => return Started::Failed { detail: format!("PX4 could not start: {e}"), interrupted: false },
+    };
+    let failed = tokio::select! {
+        a = listener.accept() => match a {
+            Ok((stream, _)) => {
+                let _ = stream.set_nodelay(true);
+                return Started::Connected { process, stream };
+            }
+            Err(e) => format!("the simulator port: {e}"),
+        },
+        status = process.child.wait() => format!("PX4 exited before it connected ({})", status.map_or("status unknown".into(), |s| s.to_string())),
+        _ = tokio::time::sleep(timeout) => format!("PX4 did not connect to {} within {} s", listener.local_addr().map_or("the simulator port".into(), |a| a.to_string()), timeout.as_secs_f64()),
+        _ = cancel.cancelled() => "interrupted (Ctrl-C or SIGTERM) before PX4 connected".into(),
+    };
+    process.stop().await;
+    // Its last words reach the console channel.
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    Started::Failed { detail: failed, interrupted: cancel.is_cancelled() }
+}

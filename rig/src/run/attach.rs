@@ -14,9 +14,9 @@ use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
 use super::lockstep::{fly, EndCause, FlightReport, FlightSetup, Log, Wires, API_LINK, GCS_LINK};
-use super::side::{SideEnd, SideSummary, VehicleSide};
+use super::side::{Frames, SideEnd, SideSummary, VehicleSide};
 use crate::error::{Error, Result};
-use crate::link::codec::{decode_with_ranges, Decoded, Encoder};
+use crate::link::codec::{Decoded, Encoder};
 use crate::record::Recorder;
 use crate::vehicle::autopilot::Outgoing;
 use crate::vehicle::modes::FlightMode;
@@ -67,8 +67,7 @@ pub(crate) struct AttachSide {
     mode: String,
     heard_any: bool,
     buf: Vec<u8>,
-    decoded: Vec<Decoded>,
-    ranges: Vec<std::ops::Range<usize>>,
+    frames: Frames,
 }
 
 impl AttachSide {
@@ -94,8 +93,7 @@ impl AttachSide {
             mode: "unknown".into(),
             heard_any: false,
             buf: vec![0u8; 65_536],
-            decoded: Vec::new(),
-            ranges: Vec::new(),
+            frames: Frames::default(),
         };
         if let Some(p) = side.peer {
             // Say hello as a ground station would, so that the vehicle starts sending.
@@ -183,21 +181,20 @@ impl VehicleSide for AttachSide {
             self.last_heard = Instant::now();
             self.heard_any = true;
             let t_ns = (self.world.time_us() + STEP_US) * 1000;
-            let (mut decoded, mut ranges) = (std::mem::take(&mut self.decoded), std::mem::take(&mut self.ranges));
-            decoded.clear();
-            ranges.clear();
-            decode_with_ranges(&self.buf[..n], &mut decoded, &mut ranges);
             let datagram = self.buf[..n].to_vec();
-            for (d, r) in decoded.iter().zip(&ranges) {
+            let mut frames = std::mem::take(&mut self.frames);
+            let forwarded = frames.each(&datagram, |d, raw| {
                 if let Decoded::Message(h, m) = d {
                     self.absorb(h, m);
                 }
-                wires.send(API_LINK, t_ns, "vehicle", d, &datagram[r.clone()], log)?;
+                wires.send(API_LINK, t_ns, "vehicle", d, raw, log)?;
                 if wires.has_gcs() {
-                    wires.send(GCS_LINK, t_ns, "vehicle", d, &datagram[r.clone()], log)?;
+                    wires.send(GCS_LINK, t_ns, "vehicle", d, raw, log)?;
                 }
-            }
-            (self.decoded, self.ranges) = (decoded, ranges);
+                Ok(())
+            });
+            self.frames = frames;
+            forwarded?;
         }
         if self.last_heard.elapsed() >= self.telemetry_timeout {
             let what = if self.heard_any { "the vehicle's telemetry stopped" } else { "the vehicle sent nothing" };
@@ -215,16 +212,14 @@ impl VehicleSide for AttachSide {
     }
 
     fn receive(&mut self, _from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader> {
-        self.decoded.clear();
-        self.ranges.clear();
-        decode_with_ranges(bytes, &mut self.decoded, &mut self.ranges);
-        for (d, r) in self.decoded.iter().zip(&self.ranges) {
-            seen(d, &bytes[r.clone()]);
-        }
+        let last = self.frames.each(bytes, |d, raw| {
+            seen(d, raw);
+            Ok(())
+        }).unwrap_or(None);
         if let Some(p) = self.peer {
             let _ = self.socket.try_send_to(bytes, p);
         }
-        self.decoded.last().map(|d| *d.header())
+        last
     }
 
     async fn finish(&mut self, _t_ns: u64, _log: &mut Log<'_>) -> Result<SideSummary> {

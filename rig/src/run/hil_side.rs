@@ -18,12 +18,12 @@ use tokio::sync::mpsc::UnboundedReceiver;
 use tokio_util::sync::CancellationToken;
 
 use super::lockstep::{fly, record_run_end, EndCause, FlightReport, FlightSetup, Log, Wires, API_LINK, GCS_LINK};
-use super::side::{SideEnd, SideSummary, VehicleSide};
+use super::side::{Frames, SideEnd, SideSummary, VehicleSide};
 use crate::error::{Error, Result};
-use crate::hil::px4::Px4Process;
+use crate::hil::px4::{Px4Process, Started};
 use crate::hil::stream::{record_console, HilEnd, HilLink, HilOptions, LinkEnd};
 use crate::hil::HilSimulator;
-use crate::link::codec::{decode_with_ranges, Decoded};
+use crate::link::codec::Decoded;
 use crate::record::Recorder;
 use crate::sensors::SensorConfig;
 use crate::vehicle::modes::FlightMode;
@@ -94,8 +94,7 @@ pub(crate) struct HilSide<S> {
     mode: String,
     ended: Option<LinkEnd>,
     buf: Vec<u8>,
-    decoded: Vec<Decoded>,
-    ranges: Vec<std::ops::Range<usize>>,
+    frames: Frames,
 }
 
 impl<S: AsyncRead + AsyncWrite> HilSide<S> {
@@ -129,8 +128,7 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
             mode: "BOOT".into(),
             ended: None,
             buf: vec![0u8; 65_536],
-            decoded: Vec::new(),
-            ranges: Vec::new(),
+            frames: Frames::default(),
         }
     }
 
@@ -207,32 +205,23 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
         }
         if let Some(offboard) = self.offboard.take() {
             // What PX4's offboard link sent while it ran this period.
+            let mut frames = std::mem::take(&mut self.frames);
             while let Ok((n, from)) = offboard.try_recv_from(&mut self.buf) {
                 self.px4_peer = from;
-                let mut decoded = std::mem::take(&mut self.decoded);
-                let mut ranges = std::mem::take(&mut self.ranges);
-                decoded.clear();
-                ranges.clear();
-                decode_with_ranges(&self.buf[..n], &mut decoded, &mut ranges);
                 let datagram = self.buf[..n].to_vec();
-                for (d, r) in decoded.iter().zip(&ranges) {
-                    self.forward(wires, log, t_ns, d, &datagram[r.clone()])?;
-                }
-                (self.decoded, self.ranges) = (decoded, ranges);
+                frames.each(&datagram, |d, raw| self.forward(wires, log, t_ns, d, raw))?;
             }
-            self.offboard = Some(offboard);
+            (self.frames, self.offboard) = (frames, Some(offboard));
         }
         self.record_console(log, t_ns)?;
         Ok(None)
     }
 
     fn receive(&mut self, _from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader> {
-        self.decoded.clear();
-        self.ranges.clear();
-        decode_with_ranges(bytes, &mut self.decoded, &mut self.ranges);
-        for (d, r) in self.decoded.iter().zip(&self.ranges) {
-            seen(d, &bytes[r.clone()]);
-        }
+        let last = self.frames.each(bytes, |d, raw| {
+            seen(d, raw);
+            Ok(())
+        }).unwrap_or(None);
         // On to PX4 as they came: its offboard port, or the Pixhawk's serial link.
         match &self.offboard {
             Some(socket) => {
@@ -240,7 +229,7 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
             }
             None => self.link.queue_to_px4(bytes),
         }
-        self.decoded.last().map(|d| *d.header())
+        last
     }
 
     async fn finish(&mut self, t_ns: u64, log: &mut Log<'_>) -> Result<SideSummary> {
@@ -296,35 +285,17 @@ pub(crate) async fn fly_px4_sitl(setup: &FlightSetup, bin: &Path, instance: Opti
     let working_dir = crate::hil::px4::working_dir(record);
     let (console_tx, mut console) = tokio::sync::mpsc::unbounded_channel::<String>();
     Log { rec }.event(0, 2, &format!("starting PX4 SITL {} as instance {} in {}", bin.display(), ports.instance, working_dir.display()))?;
-    let mut px4 = match crate::hil::px4::start(bin, ports.instance, &working_dir, console_tx) {
-        Ok(p) => p,
-        Err(e) => return never_flown(setup, rec, "px4-sitl", EndCause::Px4NeverConnected, format!("PX4 could not start: {e}")),
-    };
     let timeout = std::time::Duration::from_secs_f64(connect_timeout_s);
-    let accepted = tokio::select! {
-        a = ports.simulator.accept() => Ok(a),
-        status = px4.child.wait() => Err(format!("PX4 exited before it connected ({})", status.map_or("status unknown".into(), |s| s.to_string()))),
-        _ = tokio::time::sleep(timeout) => Err(format!("PX4 did not connect to {} within {connect_timeout_s} s", localhost(SIMULATOR_PORT + ports.instance))),
-        _ = cancel.cancelled() => Err("interrupted (Ctrl-C or SIGTERM) before PX4 connected".into()),
-    };
-    let stream = match accepted {
-        Ok(Ok((stream, _))) => stream,
-        failed => {
-            px4.stop().await;
-            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    let (px4, stream) = match crate::hil::px4::start_connected(bin, ports.instance, &working_dir, &ports.simulator, timeout, console_tx, &cancel).await {
+        Started::Connected { process, stream } => (process, stream),
+        Started::Failed { detail, interrupted } => {
             while let Ok(line) = console.try_recv() {
                 record_console(rec, 0, &line)?;
             }
-            let (cause, detail) = match failed {
-                Err(detail) if cancel.is_cancelled() => (EndCause::Interrupted, detail),
-                Err(detail) => (EndCause::Px4NeverConnected, detail),
-                Ok(Err(e)) => (EndCause::LinkError, format!("the simulator port: {e}")),
-                Ok(Ok(_)) => unreachable!("matched above"),
-            };
+            let cause = if interrupted { EndCause::Interrupted } else { EndCause::Px4NeverConnected };
             return never_flown(setup, rec, "px4-sitl", cause, detail);
         }
     };
-    stream.set_nodelay(true).map_err(|e| Error::io(record, e))?;
     Log { rec }.event(0, 2, "PX4 connected to the simulator port")?;
     let sim = HilSimulator::new(&setup.sim, &SensorConfig::default())?;
     let options = hil_options(reply_timeout_s, setup.realtime, 0, false);

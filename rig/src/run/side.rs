@@ -8,7 +8,7 @@ use tokio_util::sync::CancellationToken;
 use super::lockstep::{EndCause, Log, Wires, API_LINK, GCS_LINK};
 use crate::config::SimConfig;
 use crate::error::Result;
-use crate::link::codec::{Decoded, Encoder};
+use crate::link::codec::{decode_with_ranges, Decoded, Encoder};
 use crate::vehicle::autopilot::{COMPONENT_ID, SYSTEM_ID};
 use crate::vehicle::telemetry::LinkProfile;
 use crate::vehicle::BuiltinVehicle;
@@ -45,6 +45,27 @@ pub(crate) trait VehicleSide {
     fn receive(&mut self, from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader>;
     /// The flight is over: stop what the side started.
     async fn finish(&mut self, t_ns: u64, log: &mut Log<'_>) -> Result<SideSummary>;
+}
+
+/// Reusable room for splitting datagrams into MAVLink frames.
+#[derive(Default)]
+pub(crate) struct Frames {
+    decoded: Vec<Decoded>,
+    ranges: Vec<std::ops::Range<usize>>,
+}
+
+impl Frames {
+    /// Splits `bytes` into frames, hands each with its raw bytes to `each`, and returns
+    /// the header of the last.
+    pub fn each(&mut self, bytes: &[u8], mut each: impl FnMut(&Decoded, &[u8]) -> Result<()>) -> Result<Option<MavHeader>> {
+        self.decoded.clear();
+        self.ranges.clear();
+        decode_with_ranges(bytes, &mut self.decoded, &mut self.ranges);
+        for (d, r) in self.decoded.iter().zip(&self.ranges) {
+            each(d, &bytes[r.clone()])?;
+        }
+        Ok(self.decoded.last().map(|d| *d.header()))
+    }
 }
 
 /// The built-in vehicle: the rig's world flown by its own PX4-like flight stack.
