@@ -13,6 +13,7 @@ is the real one. With PX4_SITL_BIN set, the last test flies real PX4."""
 import json
 import os
 import select
+import signal
 import subprocess
 import threading
 import time
@@ -139,6 +140,34 @@ def test_px4_that_dies_or_never_connects_ends_the_run_with_that_cause(tmp_path):
         assert end["cause"] == cause and words in end["detail"], (name, end)
         [result] = json.loads(r.stdout)
         assert not result["verdict"]["passed"], result
+
+
+def test_the_px4_fixture_flies_its_moving_pad_in_wind_through_the_stand_in(tmp_path):
+    """`fixtures/px4/moving-pad-wind.toml` (the real-PX4 scenario) with the stand-in as
+    PX4_SITL_BIN: the backend carries the rig's wind and moving pad to the flight stack."""
+    r, logs = rig_run(tmp_path, FIXTURES / "px4" / "moving-pad-wind.toml", env={"PX4_SITL_BIN": str(PX4_HIL_CLIENT)}, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    [result] = json.loads(r.stdout)
+    assert result["verdict"]["passed"], result
+    path = the_record(logs, "px4-moving-pad-wind")
+    winds = [w["air_vel_ned"] for w in records(path, "/wind")]
+    assert max(abs(w[1]) for w in winds) > 1.0, "the wind blows in the px4-sitl world"
+    pads = [m["pose"]["position"]["x"] for m in records(path, "/truth/platform")]
+    assert pads[-1] - pads[0] > 2.0, "the pad moves"
+
+
+def test_an_interrupted_px4_sitl_run_stops_px4_and_leaves_a_readable_record(tmp_path):
+    path_scenario = scenario(tmp_path, "stopped", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"\ninstance = {200 + os.getpid() % 100}', duration_s=60)
+    proc = subprocess.Popen([str(RIG), "run", str(path_scenario), "--logs", str(tmp_path / "logs"), "--realtime"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 1, out + err
+    end = run_end(the_record(tmp_path / "logs", "stopped"))
+    assert end["cause"] == "interrupted", end
+    instance = 200 + os.getpid() % 100
+    left = subprocess.run(["pgrep", "-f", f"hil-client --sim 127.0.0.1:{4560 + instance}"], capture_output=True, text=True)
+    assert left.stdout.strip() == "", "PX4 (the stand-in) is still running: " + left.stdout
 
 
 def test_a_px4_sitl_scenario_without_a_binary_is_bad_input(tmp_path):

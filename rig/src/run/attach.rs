@@ -212,10 +212,7 @@ impl VehicleSide for AttachSide {
     }
 
     fn receive(&mut self, _from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader> {
-        let last = self.frames.each(bytes, |d, raw| {
-            seen(d, raw);
-            Ok(())
-        }).unwrap_or(None);
+        let last = self.frames.show(bytes, seen);
         if let Some(p) = self.peer {
             let _ = self.socket.try_send_to(bytes, p);
         }

@@ -218,10 +218,7 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
     }
 
     fn receive(&mut self, _from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader> {
-        let last = self.frames.each(bytes, |d, raw| {
-            seen(d, raw);
-            Ok(())
-        }).unwrap_or(None);
+        let last = self.frames.show(bytes, seen);
         // On to PX4 as they came: its offboard port, or the Pixhawk's serial link.
         match &self.offboard {
             Some(socket) => {

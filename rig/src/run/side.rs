@@ -66,6 +66,15 @@ impl Frames {
         }
         Ok(self.decoded.last().map(|d| *d.header()))
     }
+
+    /// As `each`, for `VehicleSide::receive`: every frame shown to `seen`.
+    pub fn show(&mut self, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader> {
+        self.each(bytes, |d, raw| {
+            seen(d, raw);
+            Ok(())
+        })
+        .unwrap_or(None)
+    }
 }
 
 /// The built-in vehicle: the rig's world flown by its own PX4-like flight stack.
