@@ -166,7 +166,7 @@ def test_an_interrupted_px4_sitl_run_stops_px4_and_leaves_a_readable_record(tmp_
     end = run_end(the_record(tmp_path / "logs", "stopped"))
     assert end["cause"] == "interrupted", end
     instance = 200 + os.getpid() % 100
-    left = subprocess.run(["pgrep", "-f", f"hil-client --sim 127.0.0.1:{4560 + instance}"], capture_output=True, text=True)
+    left = subprocess.run(["pgrep", "-f", f"hil-client --instance {instance}$"], capture_output=True, text=True)
     assert left.stdout.strip() == "", "PX4 (the stand-in) is still running: " + left.stdout
 
 

@@ -6,7 +6,7 @@ use crate::config::SimConfig;
 use crate::link::codec::Encoder;
 use crate::vehicle::telemetry::LinkProfile;
 use crate::vehicle::BuiltinVehicle;
-use crate::Result;
+use crate::{Error, Result};
 use crate::camera::render::{LightingPreset, PadPose, RenderSettings, Renderer};
 use nalgebra::{Isometry3, UnitQuaternion, Vector2, Vector3};
 use vision_contract::camera::CameraModel;
@@ -263,4 +263,22 @@ pub async fn hil_loop_speed(sim_seconds: f64, dir: &std::path::Path) -> Result<f
     }
     // Includes the free run before the first reply (one sensor period in real time).
     Ok(report.sim_time_s / report.wall_s)
+}
+
+/// The px4-sitl backend's whole flight (the real-PX4 fixture: moving pad, wind) with
+/// `rig hil-client` in PX4's place, started by a script with PX4's command line;
+/// simulated seconds per wall-clock second of the flight.
+pub async fn px4_sitl_standin_speed(scenario: &std::path::Path, rig: &std::path::Path, agent: &std::path::Path, logs: &std::path::Path) -> Result<f64> {
+    std::fs::create_dir_all(logs).map_err(|e| Error::io(logs, e))?;
+    let script = logs.join("px4");
+    let text = format!("#!/bin/sh\ni=0\nwhile [ $# -gt 0 ]; do case \"$1\" in -i) i=\"$2\"; shift 2;; *) shift;; esac; done\nexec '{}' hil-client --instance \"$i\"\n", rig.display());
+    std::fs::write(&script, text).map_err(|e| Error::io(&script, e))?;
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&script, std::fs::Permissions::from_mode(0o755)).map_err(|e| Error::io(&script, e))?;
+    let source = std::fs::read_to_string(scenario).map_err(|e| Error::io(scenario, e))?;
+    let text = source.replacen("kind = \"px4-sitl\"", &format!("kind = \"px4-sitl\"\npx4 = \"{}\"", script.display()), 1);
+    let file = crate::run::ScenarioFile { path: scenario.to_path_buf(), scenario: crate::scenario::Scenario::parse(&text, scenario)?, text };
+    let options = crate::run::RunOptions { logs_dir: logs.to_path_buf(), realtime: false, gcs: None, default_agent: agent.to_path_buf(), tap: None };
+    let (sim, flight_wall) = crate::run::flight_speed(&file, &options, true).await?;
+    Ok(sim / flight_wall)
 }

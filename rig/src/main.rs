@@ -206,6 +206,10 @@ struct HilClientArgs {
     /// Seconds to keep trying to connect.
     #[arg(long, default_value_t = 10.0)]
     connect_timeout: f64,
+    /// Take PX4 SITL's ports for this instance, as `px4 -i INSTANCE` would: connect to
+    /// 4560 + INSTANCE, bind 14580 + INSTANCE, send to 14540 + INSTANCE.
+    #[arg(long, conflicts_with_all = ["sim", "api_bind", "api_peer"])]
+    instance: Option<u16>,
     /// Be a Pixhawk in HITL instead: the simulator API and the MAVLink API on this
     /// serial port.
     #[arg(long, conflicts_with_all = ["sim", "api_bind", "api_peer"])]
@@ -704,7 +708,12 @@ fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, BadInput> {
     let params = config.vehicle.param_store().map_err(|e| BadInput(e.into()))?;
     let autopilot = rig::vehicle::autopilot::Autopilot::new(&rig::world::multicopter::Airframe::iris(), params, config.vehicle.home, &[LinkProfile::Onboard]);
     let mut client = rig::hil::client::HilClient::new(autopilot, config.vehicle.home);
-    let first_peer = parse_peer(&args.api_peer, "api-peer")?;
+    let mut args = args;
+    let mut first_peer = parse_peer(&args.api_peer, "api-peer")?;
+    if let Some(i) = args.instance {
+        use rig::hil::px4::{localhost, OFFBOARD_LOCAL_PORT, OFFBOARD_PEER_PORT, SIMULATOR_PORT};
+        (args.sim, args.api_bind, first_peer) = (localhost(SIMULATOR_PORT + i), localhost(OFFBOARD_LOCAL_PORT + i), Some(localhost(OFFBOARD_PEER_PORT + i)));
+    }
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| BadInput(e.into()))?;
     runtime.block_on(async move {
         let cancel = CancellationToken::new();
@@ -791,8 +800,11 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
     let review_s = rig::bench::review_time(&evaluation.file, &logs.join("review"), 3)?;
     let (list_ms, evaluation_s) = runtime.block_on(rig::bench::dashboard_list(&evaluation.file, &logs, 1000))?;
     let hil = runtime.block_on(rig::bench::hil_loop_speed(args.seconds, &logs))?;
+    let rig_exe = std::env::current_exe()?;
+    let sitl = runtime.block_on(rig::bench::px4_sitl_standin_speed(&root.join("px4/moving-pad-wind.toml"), &rig_exe, &agent, &logs.join("px4-sitl")))?;
     let _ = std::fs::remove_dir_all(&logs);
     println!("{}", rig::bench::Figure { name: "hil_loop_250hz_realtime_factor", value: hil, unit: "x" });
+    println!("{}", rig::bench::Figure { name: "px4_sitl_standin_flight_realtime_factor", value: sitl, unit: "x" });
     println!("{}", rig::bench::Figure { name: "review_60s_run_s", value: review_s, unit: "s" });
     println!("{}", rig::bench::Figure { name: "dashboard_list_1000_runs_ms", value: list_ms, unit: "ms" });
     println!("{}", rig::bench::Figure { name: "dashboard_index_one_60s_run_s", value: evaluation_s, unit: "s" });

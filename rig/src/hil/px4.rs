@@ -11,6 +11,17 @@ use tokio::sync::mpsc::UnboundedSender;
 
 use crate::error::{Error, Result};
 
+/// PX4 SITL's ports, each plus the instance: the simulator port it connects to, where
+/// its offboard link sends and where it binds, where its GCS link binds.
+pub const SIMULATOR_PORT: u16 = 4560;
+pub const OFFBOARD_PEER_PORT: u16 = 14540;
+pub const OFFBOARD_LOCAL_PORT: u16 = 14580;
+pub const GCS_LOCAL_PORT: u16 = 18570;
+
+pub fn localhost(port: u16) -> std::net::SocketAddr {
+    std::net::SocketAddr::from(([127, 0, 0, 1], port))
+}
+
 pub struct Px4Process {
     pub child: tokio::process::Child,
     pub working_dir: PathBuf,

@@ -20,7 +20,7 @@ use tokio_util::sync::CancellationToken;
 use super::lockstep::{fly, record_run_end, EndCause, FlightReport, FlightSetup, Log, Wires, API_LINK, GCS_LINK};
 use super::side::{Frames, SideEnd, SideSummary, VehicleSide};
 use crate::error::{Error, Result};
-use crate::hil::px4::{Px4Process, Started};
+use crate::hil::px4::{Px4Process, Started, GCS_LOCAL_PORT, OFFBOARD_LOCAL_PORT, OFFBOARD_PEER_PORT, SIMULATOR_PORT};
 use crate::hil::stream::{record_console, HilEnd, HilLink, HilOptions, LinkEnd};
 use crate::hil::HilSimulator;
 use crate::link::codec::Decoded;
@@ -29,11 +29,6 @@ use crate::sensors::SensorConfig;
 use crate::vehicle::modes::FlightMode;
 use crate::world::World;
 
-/// PX4 SITL's ports for an instance.
-pub const SIMULATOR_PORT: u16 = 4560;
-pub const OFFBOARD_PEER_PORT: u16 = 14540;
-pub const OFFBOARD_LOCAL_PORT: u16 = 14580;
-pub const GCS_LOCAL_PORT: u16 = 18570;
 /// Instances tried when the scenario names none.
 const INSTANCES: u16 = 100;
 
@@ -45,9 +40,7 @@ pub struct Px4Ports {
     pub offboard: UdpSocket,
 }
 
-fn localhost(port: u16) -> SocketAddr {
-    SocketAddr::from(([127, 0, 0, 1], port))
-}
+use crate::hil::px4::localhost;
 
 /// Binds the rig's ports for `instance`, or for the first instance whose ports (PX4's
 /// own included) are all free.
