@@ -207,7 +207,8 @@ class SerialCable:
                 try:
                     data = os.read(fd, 65536)
                 except OSError:
-                    continue  # the far end is not open (yet)
+                    time.sleep(0.01)  # this end's port is not open (yet, or any more)
+                    continue
                 other = b if fd == a else a
                 self.bytes[0 if fd == a else 1] += len(data)
                 try:
