@@ -213,8 +213,16 @@ def test_a_flight_stack_flies_through_the_rigs_simulator(tmp_path):
             heartbeat = m.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
         assert heartbeat is not None and heartbeat.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
         time.sleep(2.5)  # STANDBY about 2 s after boot, as PX4
-        m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
-        ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+        # As a ground station does: what piled up while it slept is read first (a full
+        # socket buffer would drop the answer), and the command is retried.
+        ack = None
+        for _ in range(3):
+            while m.recv_match(blocking=False) is not None:
+                pass
+            m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=1)
+            if ack is not None:
+                break
         assert ack is not None and ack.result == 0, ack
         m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, float("nan"), float("nan"), 493.0)
         highest, deadline = 0.0, time.monotonic() + 6
