@@ -241,7 +241,12 @@ def test_pixhawk_backend_flies_a_hitl_board_over_a_serial_cable(tmp_path):
         # Paced by the wall clock: a flight of t simulated seconds takes about t seconds.
         assert wall > 0.8 * end["time_s"], (wall, end["time_s"])
         hil = end["hil"]
-        assert 0 < hil["link_load"] < 1 and hil["overruns"] >= 0 and "max_overrun_us" in hil
+        assert 0 < hil["link_load"] and hil["overruns"] >= 0 and "max_overrun_us" in hil
+        # A stand-in asking for ground truth every 4 ms loads 921600 baud heavily: said.
+        events = [e["message"] for e in records(path, "/events")]
+        assert any(e.startswith("simulator link: ") and "link load" in e for e in events), events
+        if hil["link_load"] > 0.8:
+            assert any("of its capacity" in e for e in events), events
         counts = mavlink_counts(path)
         assert counts[("simulator", "px4", "HIL_SENSOR")] > 1000
         assert counts.get(("px4", "agent", "LOCAL_POSITION_NED"), 0) > 0 and counts.get(("agent", "px4", "SET_POSITION_TARGET_LOCAL_NED"), 0) > 0

@@ -29,6 +29,8 @@ use crate::sensors::SensorConfig;
 use crate::vehicle::modes::FlightMode;
 use crate::world::World;
 
+/// A serial link loaded beyond this share of its capacity is warned about.
+const LINK_LOAD_WARNING: f64 = 0.8;
 /// Instances tried when the scenario names none.
 const INSTANCES: u16 = 100;
 
@@ -249,6 +251,11 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
                 report.max_overrun_us as f64 * 1e-3
             ),
         )?;
+        if let Some(load) = report.link_load.filter(|l| *l > LINK_LOAD_WARNING) {
+            let warning = format!("the serial link ran at {:.0}% of its capacity: a real cable at this baud drops messages; raise the baud or lower the board's MAVLink rates", load * 100.0);
+            tracing::warn!("{warning}");
+            log.event(t_ns, 3, &warning)?;
+        }
         Ok(SideSummary { note, link: serde_json::to_value(&report).ok() })
     }
 }
