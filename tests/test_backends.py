@@ -14,6 +14,7 @@ import json
 import os
 import select
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -321,6 +322,37 @@ def test_attach_flies_a_vehicle_already_running_and_says_wind_cannot_be_set(tmp_
         r, logs = rig_run(tmp_path, lost, timeout=60)
         assert r.returncode == 1, r.stdout + r.stderr
         assert run_end(the_record(logs, "lost"))["cause"] == "vehicle_lost"
+    finally:
+        vehicle.stop()
+        sim.stop()
+
+
+def free_udp_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_attach_listens_where_the_vehicle_sends(tmp_path):
+    """`udpin:` (the default, where PX4 SITL's offboard link sends): the vehicle speaks
+    first, the rig learns where it is and the agent's messages go back there."""
+    port = free_udp_port()
+    sim = RigProcess(["hil", "--listen", "127.0.0.1:0", "--realtime", "--duration", "60", "--out", str(tmp_path / "own-sim.mcap")], tmp_path)
+    sim_port = int(sim.wait_for_line("listening ").split(":")[-1])
+    vehicle = RigProcess(["hil-client", "--sim", f"127.0.0.1:{sim_port}", "--api-bind", "127.0.0.1:0", "--api-peer", f"127.0.0.1:{port}"], tmp_path)
+    try:
+        vehicle.wait_for_line("connected ")
+        r, logs = rig_run(tmp_path, scenario(tmp_path, "listening", f'kind = "attach"\naddress = "udpin:127.0.0.1:{port}"', duration_s=4), timeout=60)
+        path = the_record(logs, "listening")
+        end = run_end(path)
+        assert end["backend"] == "attach" and end["cause"] in ("duration_reached", "never_armed"), end
+        counts = mavlink_counts(path)
+        assert counts.get(("vehicle", "agent", "HEARTBEAT"), 0) > 0, counts
+        assert counts.get(("agent", "vehicle", "HEARTBEAT"), 0) > 0, counts
+        # The agent's commands reached the vehicle: it answered them.
+        assert counts.get(("vehicle", "agent", "COMMAND_ACK"), 0) > 0, counts
+        events = [e["message"] for e in records(path, "/events")]
+        assert any("cannot set wind" in e for e in events), events
     finally:
         vehicle.stop()
         sim.stop()
