@@ -128,12 +128,14 @@ pub async fn run<S: AsyncRead + AsyncWrite>(client: &mut HilClient, sim: S, api:
                 for o in client.autopilot.drain_outbox() {
                     api_encoder.encode(&o, &mut packet);
                 }
-                if socket.is_none() {
-                    out.extend_from_slice(&packet);
-                } else if !packet.is_empty() {
-                    for p in &peers {
-                        let _ = socket.as_ref().expect("checked").send_to(&packet, p).await;
+                match &socket {
+                    None => out.extend_from_slice(&packet),
+                    Some(api) if !packet.is_empty() => {
+                        for p in &peers {
+                            let _ = api.send_to(&packet, p).await;
+                        }
                     }
+                    Some(_) => {}
                 }
                 if !out.is_empty() && writer.write_all(&out).await.is_err() {
                     break;

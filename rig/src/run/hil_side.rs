@@ -20,7 +20,7 @@ use tokio_util::sync::CancellationToken;
 use super::lockstep::{fly, record_run_end, EndCause, FlightReport, FlightSetup, Log, Wires, API_LINK, GCS_LINK};
 use super::side::{Frames, SideEnd, SideSummary, VehicleSide};
 use crate::error::{Error, Result};
-use crate::hil::px4::{Px4Process, Started, GCS_LOCAL_PORT, OFFBOARD_LOCAL_PORT, OFFBOARD_PEER_PORT, SIMULATOR_PORT};
+use crate::hil::px4::{localhost, Px4Process, Started, GCS_LOCAL_PORT, OFFBOARD_LOCAL_PORT, OFFBOARD_PEER_PORT, SIMULATOR_PORT};
 use crate::hil::stream::{record_console, HilEnd, HilLink, HilOptions, LinkEnd};
 use crate::hil::HilSimulator;
 use crate::link::codec::Decoded;
@@ -41,8 +41,6 @@ pub struct Px4Ports {
     pub simulator: TcpListener,
     pub offboard: UdpSocket,
 }
-
-use crate::hil::px4::localhost;
 
 /// Binds the rig's ports for `instance`, or for the first instance whose ports (PX4's
 /// own included) are all free.
@@ -277,6 +275,7 @@ fn never_flown(setup: &FlightSetup, rec: &mut Recorder, backend: &'static str, c
 /// The `px4-sitl` backend: starts PX4 SITL (`bin`) on the first free instance (or the
 /// one given) with its working folder beside the record, waits for it to connect to
 /// the simulator port, flies, and stops it.
+#[allow(clippy::too_many_arguments)]
 pub(crate) async fn fly_px4_sitl(setup: &FlightSetup, bin: &Path, instance: Option<u16>, connect_timeout_s: f64, reply_timeout_s: f64, record: &Path, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
     let ports = bind_px4_ports(instance).await?;
     let working_dir = crate::hil::px4::working_dir(record);
