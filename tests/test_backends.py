@@ -301,6 +301,9 @@ def test_attach_flies_a_vehicle_already_running_and_says_wind_cannot_be_set(tmp_
     try:
         api = int(vehicle.wait_for_line("link api ").split()[2].rsplit(":", 1)[1])
         vehicle.wait_for_line("connected ")
+        # The vehicle's clock runs ahead of the run's (it booted earlier): longer than
+        # the agent's 2 s of pose history, so frames must carry the vehicle's time.
+        time.sleep(3.0)
         wind = "[wind]\nsteady = { speed_mps = 3.0, from_deg = 90.0 }\n"
         path_scenario = scenario(tmp_path, "attached", f'kind = "attach"\naddress = "udpout:127.0.0.1:{api}"', duration_s=45, extra=wind)
         r, logs = rig_run(tmp_path, path_scenario, timeout=120)
@@ -314,7 +317,7 @@ def test_attach_flies_a_vehicle_already_running_and_says_wind_cannot_be_set(tmp_
         counts = mavlink_counts(path)
         assert counts.get(("vehicle", "agent", "LOCAL_POSITION_NED"), 0) > 0 and counts.get(("agent", "vehicle", "SET_POSITION_TARGET_LOCAL_NED"), 0) > 0
         [result] = json.loads(r.stdout)
-        assert result["verdict"]["passed"], result
+        assert result["verdict"]["passed"] and result["metrics"]["tracking_efficiency"] > 0.8, result
         # Its telemetry gone, the run ends so.
         vehicle.stop()
         sim.stop()

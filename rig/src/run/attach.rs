@@ -62,6 +62,9 @@ pub(crate) struct AttachSide {
     /// The world's position of the vehicle's local origin (its first position maps to
     /// the world's take-off point).
     offset_in_ned: Option<Vector3<f64>>,
+    /// The vehicle's clock (its telemetry's time_boot_ms) minus the rig's, from the
+    /// latest pose: a frame rendered from that pose is stamped with its time.
+    clock_offset_us: Option<i64>,
     state: BodyState,
     armed: bool,
     mode: String,
@@ -88,6 +91,7 @@ impl AttachSide {
             started: now,
             last_heard: now,
             offset_in_ned: None,
+            clock_offset_us: None,
             state,
             armed: false,
             mode: "unknown".into(),
@@ -113,6 +117,16 @@ impl AttachSide {
     fn absorb(&mut self, header: &MavHeader, message: &MavMessage) {
         if header.system_id != 1 || header.component_id != 1 {
             return;
+        }
+        let stamp_ms = match message {
+            MavMessage::ATTITUDE(a) => Some(a.time_boot_ms),
+            MavMessage::ATTITUDE_QUATERNION(a) => Some(a.time_boot_ms),
+            MavMessage::LOCAL_POSITION_NED(p) => Some(p.time_boot_ms),
+            _ => None,
+        };
+        if let Some(ms) = stamp_ms {
+            // The pose is used from the coming step on.
+            self.clock_offset_us = Some(i64::from(ms) * 1000 - (self.world.time_us() + STEP_US) as i64);
         }
         match message {
             MavMessage::HEARTBEAT(hb) => {
@@ -166,6 +180,10 @@ impl VehicleSide for AttachSide {
 
     fn mode_name(&self) -> String {
         self.mode.clone()
+    }
+
+    fn clock_offset_us(&self) -> i64 {
+        self.clock_offset_us.unwrap_or(0)
     }
 
     async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {

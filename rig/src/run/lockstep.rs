@@ -527,7 +527,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             let frame = renderer.render(&exposure.ned_from_camera_mid, &exposure.pad_mid, blur)?;
             let header = FrameHeader {
                 sequence,
-                capture_time_us: exposure.mid_us,
+                capture_time_us: exposure.mid_us.saturating_add_signed(side.clock_offset_us()),
                 mavlink_barrier: if wires.agent_peer.is_some() { wires.last_sent } else { None },
                 pixel_format: setup.render.format,
                 width: setup.camera.width,

@@ -37,6 +37,12 @@ pub(crate) trait VehicleSide {
     fn world(&self) -> &World;
     fn armed(&self) -> bool;
     fn mode_name(&self) -> String;
+    /// The vehicle's clock minus the rig's, µs: frames are stamped on the vehicle's
+    /// clock, which its telemetry's timestamps use (zero unless attached to a vehicle
+    /// that booted before the run).
+    fn clock_offset_us(&self) -> i64 {
+        0
+    }
     /// Advances the world one step; what the vehicle says goes to `wires`. Some when
     /// the vehicle is gone.
     async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>>;
