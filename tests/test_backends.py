@@ -228,7 +228,9 @@ def test_pixhawk_backend_flies_a_hitl_board_over_a_serial_cable(tmp_path):
     """The simulator API and the board's MAVLink share the one link; the rig separates
     them, paces the world by the wall clock and reports overruns and the link's load."""
     cable = SerialCable()
-    board = RigProcess(["hil-client", "--serial", cable.names[1], "--hitl"], tmp_path)
+    # A board powered on a minute before the run: its telemetry's clock is its own, and
+    # the frames must carry that clock's time for the agent to look its poses up.
+    board = RigProcess(["hil-client", "--serial", cable.names[1], "--hitl", "--clock-ahead-s", "60"], tmp_path)
     try:
         board.wait_for_line("connected ")
         path_scenario = scenario(tmp_path, "pixhawk", f'kind = "pixhawk"\nserial = "{cable.names[0]}"\nbaud = 921600', duration_s=30)
@@ -254,7 +256,7 @@ def test_pixhawk_backend_flies_a_hitl_board_over_a_serial_cable(tmp_path):
         # The board's telemetry is not the simulator's.
         assert ("px4", "simulator", "LOCAL_POSITION_NED") not in counts
         [result] = json.loads(r.stdout)
-        assert result["verdict"]["passed"], result
+        assert result["verdict"]["passed"] and result["metrics"]["tracking_efficiency"] > 0.8, result
     finally:
         board.stop()
         cable.pull()

@@ -220,6 +220,10 @@ struct HilClientArgs {
     /// SYS_HITL = 1 does.
     #[arg(long)]
     hitl: bool,
+    /// Run the flight stack's clock this many seconds ahead of the simulator's, as a
+    /// Pixhawk powered on before the run does (PX4 in HITL keeps its own clock).
+    #[arg(long, default_value_t = 0.0)]
+    clock_ahead_s: f64,
 }
 
 #[derive(Args)]
@@ -708,6 +712,10 @@ fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, BadInput> {
     let params = config.vehicle.param_store().map_err(|e| BadInput(e.into()))?;
     let autopilot = rig::vehicle::autopilot::Autopilot::new(&rig::world::multicopter::Airframe::iris(), params, config.vehicle.home, &[LinkProfile::Onboard]);
     let mut client = rig::hil::client::HilClient::new(autopilot, config.vehicle.home);
+    if !(args.clock_ahead_s.is_finite() && args.clock_ahead_s >= 0.0) {
+        return Err(BadInput(anyhow::anyhow!("--clock-ahead-s {}: expected seconds, 0 or more", args.clock_ahead_s)));
+    }
+    client.clock_offset_us = (args.clock_ahead_s * 1e6) as u64;
     let mut args = args;
     let mut first_peer = parse_peer(&args.api_peer, "api-peer")?;
     if let Some(i) = args.instance {

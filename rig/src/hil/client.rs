@@ -24,6 +24,9 @@ use crate::vehicle::autopilot::{Autopilot, GeoOrigin, VehicleTruth};
 
 pub struct HilClient {
     pub autopilot: Autopilot,
+    /// The flight stack's clock minus the simulator's: a Pixhawk in HITL keeps its own
+    /// clock from power-on, PX4 SITL runs on the simulator's (0).
+    pub clock_offset_us: u64,
     home: GeoOrigin,
     state: Option<HIL_STATE_QUATERNION_DATA>,
     origin_set: bool,
@@ -31,7 +34,7 @@ pub struct HilClient {
 
 impl HilClient {
     pub fn new(autopilot: Autopilot, home: GeoOrigin) -> Self {
-        Self { autopilot, home, state: None, origin_set: false }
+        Self { autopilot, clock_offset_us: 0, home, state: None, origin_set: false }
     }
 
     /// What PX4 sends first on the simulator link (a board in HITL mode says so).
@@ -72,7 +75,7 @@ impl HilClient {
                             self.autopilot.set_origin(truth.pos_in_ned);
                             self.origin_set = true;
                         }
-                        self.autopilot.update(sensor.time_usec, &truth)
+                        self.autopilot.update(sensor.time_usec + self.clock_offset_us, &truth)
                     }
                     None => [0.0; 4],
                 };

@@ -14,7 +14,7 @@ use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
 use super::lockstep::{fly, EndCause, FlightReport, FlightSetup, Log, Wires, API_LINK, GCS_LINK};
-use super::side::{Frames, SideEnd, SideSummary, VehicleSide};
+use super::side::{Frames, SideEnd, SideSummary, VehicleClock, VehicleSide};
 use crate::error::{Error, Result};
 use crate::link::codec::{Decoded, Encoder};
 use crate::record::Recorder;
@@ -62,9 +62,7 @@ pub(crate) struct AttachSide {
     /// The world's position of the vehicle's local origin (its first position maps to
     /// the world's take-off point).
     offset_in_ned: Option<Vector3<f64>>,
-    /// The vehicle's clock (its telemetry's time_boot_ms) minus the rig's, from the
-    /// latest pose: a frame rendered from that pose is stamped with its time.
-    clock_offset_us: Option<i64>,
+    clock: VehicleClock,
     state: BodyState,
     armed: bool,
     mode: String,
@@ -91,7 +89,7 @@ impl AttachSide {
             started: now,
             last_heard: now,
             offset_in_ned: None,
-            clock_offset_us: None,
+            clock: VehicleClock::default(),
             state,
             armed: false,
             mode: "unknown".into(),
@@ -118,16 +116,8 @@ impl AttachSide {
         if header.system_id != 1 || header.component_id != 1 {
             return;
         }
-        let stamp_ms = match message {
-            MavMessage::ATTITUDE(a) => Some(a.time_boot_ms),
-            MavMessage::ATTITUDE_QUATERNION(a) => Some(a.time_boot_ms),
-            MavMessage::LOCAL_POSITION_NED(p) => Some(p.time_boot_ms),
-            _ => None,
-        };
-        if let Some(ms) = stamp_ms {
-            // The pose is used from the coming step on.
-            self.clock_offset_us = Some(i64::from(ms) * 1000 - (self.world.time_us() + STEP_US) as i64);
-        }
+        // The pose is used from the coming step on.
+        self.clock.observe(message, self.world.time_us() + STEP_US);
         match message {
             MavMessage::HEARTBEAT(hb) => {
                 self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
@@ -183,7 +173,7 @@ impl VehicleSide for AttachSide {
     }
 
     fn clock_offset_us(&self) -> i64 {
-        self.clock_offset_us.unwrap_or(0)
+        self.clock.offset_us()
     }
 
     async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {

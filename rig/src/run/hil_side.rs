@@ -18,7 +18,7 @@ use tokio::sync::mpsc::UnboundedReceiver;
 use tokio_util::sync::CancellationToken;
 
 use super::lockstep::{fly, record_run_end, EndCause, FlightReport, FlightSetup, Log, Wires, API_LINK, GCS_LINK};
-use super::side::{Frames, SideEnd, SideSummary, VehicleSide};
+use super::side::{Frames, SideEnd, SideSummary, VehicleClock, VehicleSide};
 use crate::error::{Error, Result};
 use crate::hil::px4::{localhost, Px4Process, Started, GCS_LOCAL_PORT, OFFBOARD_LOCAL_PORT, OFFBOARD_PEER_PORT, SIMULATOR_PORT};
 use crate::hil::stream::{record_console, HilEnd, HilLink, HilOptions, LinkEnd};
@@ -85,6 +85,8 @@ pub(crate) struct HilSide<S> {
     console: Option<UnboundedReceiver<String>>,
     armed: bool,
     mode: String,
+    /// A Pixhawk's own clock (PX4 SITL runs on the rig's: None).
+    clock: Option<VehicleClock>,
     ended: Option<LinkEnd>,
     buf: Vec<u8>,
     frames: Frames,
@@ -105,7 +107,9 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
     pub fn pixhawk(sim: HilSimulator, stream: S, options: &HilOptions) -> Self {
         let mut link = HilLink::new(stream, options);
         link.forward_api();
-        Self::new("pixhawk", sim, link)
+        let mut side = Self::new("pixhawk", sim, link);
+        side.clock = Some(VehicleClock::default());
+        side
     }
 
     fn new(name: &'static str, sim: HilSimulator, link: HilLink<S>) -> Self {
@@ -119,6 +123,7 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
             console: None,
             armed: false,
             mode: "BOOT".into(),
+            clock: None,
             ended: None,
             buf: vec![0u8; 65_536],
             frames: Frames::default(),
@@ -127,10 +132,15 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
 
     /// One frame of PX4's for the agent (and a GCS): noted, recorded, sent on.
     fn forward(&mut self, wires: &mut Wires, log: &mut Log, t_ns: u64, d: &Decoded, raw: &[u8]) -> Result<()> {
-        if let Decoded::Message(h, MavMessage::HEARTBEAT(hb)) = d {
+        if let Decoded::Message(h, m) = d {
             if h.system_id == 1 && h.component_id == 1 {
-                self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-                self.mode = FlightMode::from_custom_mode(hb.custom_mode).map_or_else(|| format!("custom {}", hb.custom_mode), |m| m.name().to_string());
+                if let MavMessage::HEARTBEAT(hb) = m {
+                    self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                    self.mode = FlightMode::from_custom_mode(hb.custom_mode).map_or_else(|| format!("custom {}", hb.custom_mode), |m| m.name().to_string());
+                }
+                if let Some(clock) = self.clock.as_mut() {
+                    clock.observe(m, self.sim.time_us());
+                }
             }
         }
         wires.send(API_LINK, t_ns, "px4", d, raw, log)?;
@@ -185,6 +195,10 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
 
     fn mode_name(&self) -> String {
         self.mode.clone()
+    }
+
+    fn clock_offset_us(&self) -> i64 {
+        self.clock.as_ref().map_or(0, VehicleClock::offset_us)
     }
 
     async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {

@@ -2,6 +2,7 @@
 //! sees comes from. The flight loop (`lockstep`) steps it, hands it the agent's
 //! MAVLink and sends on what it says; each backend of a scenario is one side.
 
+use mavlink::dialects::common::MavMessage;
 use mavlink::MavHeader;
 use tokio_util::sync::CancellationToken;
 
@@ -80,6 +81,32 @@ impl Frames {
             Ok(())
         })
         .unwrap_or(None)
+    }
+}
+
+/// The clock of a vehicle that keeps its own (a Pixhawk in HITL counts from its power-on,
+/// an attached vehicle from its boot): its pose messages' time_boot_ms against the rig's
+/// time of the step that uses them. A frame rendered from that pose carries its time.
+#[derive(Debug, Default)]
+pub(crate) struct VehicleClock {
+    offset_us: Option<i64>,
+}
+
+impl VehicleClock {
+    /// A message from the vehicle, taken at the rig's `rig_time_us`.
+    pub fn observe(&mut self, message: &MavMessage, rig_time_us: u64) {
+        let stamp_ms = match message {
+            MavMessage::ATTITUDE(a) => a.time_boot_ms,
+            MavMessage::ATTITUDE_QUATERNION(a) => a.time_boot_ms,
+            MavMessage::LOCAL_POSITION_NED(p) => p.time_boot_ms,
+            _ => return,
+        };
+        self.offset_us = Some(i64::from(stamp_ms) * 1000 - rig_time_us as i64);
+    }
+
+    /// The vehicle's clock minus the rig's (0 before any pose).
+    pub fn offset_us(&self) -> i64 {
+        self.offset_us.unwrap_or(0)
     }
 }
 
