@@ -86,7 +86,9 @@ impl Frames {
 
 /// The clock of a vehicle that keeps its own (a Pixhawk in HITL counts from its power-on,
 /// an attached vehicle from its boot): its pose messages' time_boot_ms against the rig's
-/// time of the step that uses them. A frame rendered from that pose carries its time.
+/// time of the step that uses them, so that frames carry the vehicle's time. Delivery
+/// only ever delays a message, so the largest difference seen is the offset; keeping
+/// the largest also keeps frame times free of the delivery's jitter.
 #[derive(Debug, Default)]
 pub(crate) struct VehicleClock {
     offset_us: Option<i64>,
@@ -101,7 +103,8 @@ impl VehicleClock {
             MavMessage::LOCAL_POSITION_NED(p) => p.time_boot_ms,
             _ => return,
         };
-        self.offset_us = Some(i64::from(stamp_ms) * 1000 - rig_time_us as i64);
+        let offset = i64::from(stamp_ms) * 1000 - rig_time_us as i64;
+        self.offset_us = Some(self.offset_us.map_or(offset, |o| o.max(offset)));
     }
 
     /// The vehicle's clock minus the rig's (0 before any pose).
@@ -180,5 +183,27 @@ impl VehicleSide for BuiltinSide {
 
     async fn finish(&mut self, _t_ns: u64, _log: &mut Log<'_>) -> Result<SideSummary> {
         Ok(SideSummary::default())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::ATTITUDE_DATA;
+
+    fn attitude(time_boot_ms: u32) -> MavMessage {
+        MavMessage::ATTITUDE(ATTITUDE_DATA { time_boot_ms, ..Default::default() })
+    }
+
+    #[test]
+    fn a_vehicles_clock_is_its_least_delayed_pose() {
+        let mut clock = VehicleClock::default();
+        assert_eq!(clock.offset_us(), 0, "nothing heard yet");
+        // Booted 60 s before the rig; its messages arrive 1-7 ms late.
+        clock.observe(&attitude(60_100), 100_000 + 7_000);
+        clock.observe(&attitude(60_110), 110_000 + 1_000);
+        clock.observe(&attitude(60_120), 120_000 + 4_000);
+        clock.observe(&MavMessage::HEARTBEAT(Default::default()), 0);
+        assert_eq!(clock.offset_us(), 60_000_000 - 1_000);
     }
 }
