@@ -247,8 +247,8 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
         }
         self.record_console(log, t_ns)?;
-        let end = self.ended.clone().unwrap_or((HilEnd::DurationReached, "the flight is over".into()));
-        let report = self.link.report(end, &self.sim);
+        // The link's figures; how it ended only when the link ended the run.
+        let report = self.link.report(self.ended.clone().unwrap_or((HilEnd::DurationReached, String::new())), &self.sim);
         let load = report.link_load.map_or(String::new(), |l| format!(", link load {:.1}%", l * 100.0));
         log.event(
             t_ns,
@@ -268,7 +268,12 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
             tracing::warn!("{warning}");
             log.event(t_ns, 3, &warning)?;
         }
-        Ok(SideSummary { note, link: serde_json::to_value(&report).ok() })
+        let mut figures = serde_json::to_value(&report).unwrap_or_default();
+        if let (None, Some(fields)) = (&self.ended, figures.as_object_mut()) {
+            fields.remove("end");
+            fields.remove("detail");
+        }
+        Ok(SideSummary { note, link: Some(figures) })
     }
 }
 
