@@ -142,7 +142,7 @@ pub async fn stream_frames(frames: u64) -> Result<f64> {
 /// simulated seconds per wall-clock second of the flight and of the whole run
 /// (the agent's start-up and the evaluation included).
 pub async fn scenario_speed(scenario: &std::path::Path, agent: &std::path::Path, logs: &std::path::Path, record: bool) -> Result<(f64, f64)> {
-    let file = crate::run::ScenarioFile::load(scenario)?;
+    let file = crate::run::PreparedRun::load(scenario)?;
     let options = crate::run::RunOptions { logs_dir: logs.to_path_buf(), realtime: false, gcs: None, default_agent: agent.to_path_buf(), tap: None };
     let started = Instant::now();
     let (sim, flight_wall) = crate::run::flight_speed(&file, &options, record).await?;
@@ -277,7 +277,7 @@ pub async fn px4_sitl_standin_speed(scenario: &std::path::Path, rig: &std::path:
     std::fs::set_permissions(&script, std::fs::Permissions::from_mode(0o755)).map_err(|e| Error::io(&script, e))?;
     let source = std::fs::read_to_string(scenario).map_err(|e| Error::io(scenario, e))?;
     let text = source.replacen("kind = \"px4-sitl\"", &format!("kind = \"px4-sitl\"\npx4 = \"{}\"", script.display()), 1);
-    let file = crate::run::ScenarioFile { path: scenario.to_path_buf(), scenario: crate::scenario::Scenario::parse(&text, scenario)?, text };
+    let file = crate::run::PreparedRun::prepare(crate::run::ScenarioFile { path: scenario.to_path_buf(), scenario: crate::scenario::Scenario::parse(&text, scenario)?, text })?;
     let options = crate::run::RunOptions { logs_dir: logs.to_path_buf(), realtime: false, gcs: None, default_agent: agent.to_path_buf(), tap: None };
     let (sim, flight_wall) = crate::run::flight_speed(&file, &options, true).await?;
     Ok(sim / flight_wall)

@@ -28,8 +28,11 @@ pub struct SimConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct HomeConfig {
+    #[schemars(range(min = -89, max = 89))]
     pub lat_deg: f64,
+    #[schemars(range(min = -180, max = 180))]
     pub lon_deg: f64,
+    #[schemars(range(min = -500, max = 10000))]
     pub alt_amsl_m: f64,
 }
 
@@ -103,14 +106,18 @@ impl SimConfig {
     /// Checks what the types cannot: signs, ranges, and that parameters exist.
     pub fn validate(&self, file: &Path) -> Result<()> {
         let bad = |field: &str, expected: &str| Err(Error::invalid(file, field, expected));
+        // The bounds are physical and generous (README, "Limits"); NaN and infinities
+        // fail every comparison, so they are refused too.
         let finite_nonneg = |v: f64| v.is_finite() && v >= 0.0;
         let finite_pos = |v: f64| v.is_finite() && v > 0.0;
+        let within = |v: f64, limit: f64| v.is_finite() && v.abs() <= limit;
+        let speed_ok = |v: f64| finite_nonneg(v) && v <= 50.0;
         if let Some(s) = &self.wind.steady {
             if !finite_nonneg(s.speed_mps) || s.speed_mps > 60.0 {
                 return bad("wind.steady.speed_mps", "a speed from 0 to 60 m/s");
             }
-            if !s.from_deg.is_finite() {
-                return bad("wind.steady.from_deg", "a bearing in degrees");
+            if !within(s.from_deg, 360.0) {
+                return bad("wind.steady.from_deg", "a bearing within +-360 degrees");
             }
         }
         if let Some(t) = &self.wind.turbulence {
@@ -119,68 +126,74 @@ impl SimConfig {
             }
         }
         for (i, g) in self.wind.gusts.iter().enumerate() {
-            if !finite_nonneg(g.start_s) {
-                return bad(&format!("wind.gusts[{i}].start_s"), "a time of 0 s or later");
+            if !finite_nonneg(g.start_s) || g.start_s > 3600.0 {
+                return bad(&format!("wind.gusts[{i}].start_s"), "a time from 0 to 3600 s");
             }
-            if !finite_pos(g.duration_s) {
-                return bad(&format!("wind.gusts[{i}].duration_s"), "a duration above 0 s");
+            if !finite_pos(g.duration_s) || g.duration_s > 3600.0 {
+                return bad(&format!("wind.gusts[{i}].duration_s"), "a duration above 0 s, at most 3600 s");
+            }
+            if !within(g.from_deg, 360.0) {
+                return bad(&format!("wind.gusts[{i}].from_deg"), "a bearing within +-360 degrees");
             }
             if !g.peak_mps.is_finite() || g.peak_mps.abs() > 60.0 {
                 return bad(&format!("wind.gusts[{i}].peak_mps"), "a speed from -60 to 60 m/s");
             }
         }
         let p = &self.platform;
-        for (field, v) in [("platform.start_north_m", p.start_north_m), ("platform.start_east_m", p.start_east_m), ("platform.heading_deg", p.heading_deg)] {
-            if !v.is_finite() {
-                return bad(field, "a finite number");
+        for (field, v) in [("platform.start_north_m", p.start_north_m), ("platform.start_east_m", p.start_east_m)] {
+            if !within(v, 10_000.0) {
+                return bad(field, "a distance within +-10000 m of the take-off point");
             }
+        }
+        if !within(p.heading_deg, 360.0) {
+            return bad("platform.heading_deg", "a heading within +-360 degrees");
         }
         if !finite_nonneg(p.deck_height_m) || p.deck_height_m > 5.0 {
             return bad("platform.deck_height_m", "a height from 0 to 5 m");
         }
-        if !finite_pos(p.pad_size_m) {
-            return bad("platform.pad_size_m", "a size above 0 m");
+        if !finite_pos(p.pad_size_m) || p.pad_size_m > 20.0 {
+            return bad("platform.pad_size_m", "a size above 0 m, at most 20 m");
         }
         for (field, v) in [
             ("platform.max_accel_mps2", p.max_accel_mps2),
             ("platform.max_decel_mps2", p.max_decel_mps2),
             ("platform.max_lateral_accel_mps2", p.max_lateral_accel_mps2),
         ] {
-            if !finite_pos(v) {
-                return bad(field, "an acceleration above 0 m/s^2");
+            if !finite_pos(v) || v > 20.0 {
+                return bad(field, "an acceleration above 0, at most 20 m/s^2");
             }
         }
-        if !finite_nonneg(p.start_delay_s) {
-            return bad("platform.start_delay_s", "a delay of 0 s or more");
+        if !finite_nonneg(p.start_delay_s) || p.start_delay_s > 3600.0 {
+            return bad("platform.start_delay_s", "a delay from 0 to 3600 s");
         }
         for (i, seg) in p.path.iter().enumerate() {
             let at = |f: &str| format!("platform.path[{i}].{f}");
             match seg {
                 Segment::Straight { length_m, speed_mps } => {
-                    if !finite_pos(*length_m) {
-                        return bad(&at("length_m"), "a length above 0 m");
+                    if !finite_pos(*length_m) || *length_m > 100_000.0 {
+                        return bad(&at("length_m"), "a length above 0 m, at most 100000 m");
                     }
-                    if !finite_nonneg(*speed_mps) {
-                        return bad(&at("speed_mps"), "a speed of 0 m/s or more");
+                    if !speed_ok(*speed_mps) {
+                        return bad(&at("speed_mps"), "a speed from 0 to 50 m/s");
                     }
                 }
                 Segment::Arc { radius_m, angle_deg, speed_mps } => {
-                    if !finite_pos(*radius_m) {
-                        return bad(&at("radius_m"), "a radius above 0 m");
+                    if !finite_pos(*radius_m) || *radius_m > 10_000.0 {
+                        return bad(&at("radius_m"), "a radius above 0 m, at most 10000 m");
                     }
-                    if !angle_deg.is_finite() || *angle_deg == 0.0 {
-                        return bad(&at("angle_deg"), "a non-zero angle (positive turns right)");
+                    if !within(*angle_deg, 3600.0) || *angle_deg == 0.0 {
+                        return bad(&at("angle_deg"), "a non-zero angle within +-3600 degrees (positive turns right)");
                     }
-                    if !finite_nonneg(*speed_mps) {
-                        return bad(&at("speed_mps"), "a speed of 0 m/s or more");
+                    if !speed_ok(*speed_mps) {
+                        return bad(&at("speed_mps"), "a speed from 0 to 50 m/s");
                     }
                 }
                 Segment::Waypoints { points, speeds_mps } => {
-                    if points.is_empty() || points.iter().flatten().any(|v| !v.is_finite()) {
-                        return bad(&at("points"), "one or more finite [north, east] points");
+                    if points.is_empty() || points.iter().flatten().any(|v| !within(*v, 10_000.0)) {
+                        return bad(&at("points"), "one or more [north, east] points within +-10000 m");
                     }
-                    if speeds_mps.is_empty() || speeds_mps.iter().any(|v| !finite_nonneg(*v)) {
-                        return bad(&at("speeds_mps"), "one speed for all legs or one per leg, each 0 m/s or more");
+                    if speeds_mps.is_empty() || speeds_mps.iter().any(|v| !speed_ok(*v)) {
+                        return bad(&at("speeds_mps"), "one speed for all legs or one per leg, each 0 to 50 m/s");
                     }
                 }
             }
@@ -194,6 +207,9 @@ impl SimConfig {
             if !v.is_finite() || v.abs() > limit {
                 return bad(field, &format!("degrees within +-{limit}"));
             }
+        }
+        if !(self.vehicle.home.alt_amsl_m.is_finite() && (-500.0..=10_000.0).contains(&self.vehicle.home.alt_amsl_m)) {
+            return bad("vehicle.home.alt_amsl_m", "an altitude from -500 to 10000 m above mean sea level");
         }
         Ok(())
     }

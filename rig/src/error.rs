@@ -48,6 +48,17 @@ pub enum Error {
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
+    /// Whether the user's input is at fault (a file, a field, a value), so the command
+    /// line exits 2; otherwise the rig failed at run time (I/O, a port in use, the
+    /// record unwritable, a peer gone) and it exits 1.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            Error::Toml { .. } | Error::Invalid { .. } | Error::Csv { .. } => true,
+            Error::Contract(e) => matches!(e, vision_contract::Error::Toml { .. } | vision_contract::Error::Invalid { .. } | vision_contract::Error::Io { .. }),
+            Error::Io { .. } | Error::Record { .. } | Error::Render(_) | Error::Address { .. } => false,
+        }
+    }
+
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Self::Io {
             path: path.into(),

@@ -288,8 +288,38 @@ struct BenchArgs {
     seconds: f64,
 }
 
-/// Input errors exit with status 2; everything else with 1.
-struct BadInput(anyhow::Error);
+/// Why a command failed, which its exit status says: 2 for bad input or usage (a file,
+/// a field, a flag), 1 for a failure at run time (I/O, a port in use, a peer gone).
+enum Failure {
+    BadInput(anyhow::Error),
+    Runtime(anyhow::Error),
+}
+use Failure::{BadInput, Runtime};
+
+impl Failure {
+    /// The one place errors are sorted: the libraries' errors say whether they are the
+    /// user's input; anything else (I/O, the OS) is a runtime failure.
+    fn of(e: anyhow::Error) -> Self {
+        let bad_input = if let Some(e) = e.downcast_ref::<rig::Error>() {
+            e.is_bad_input()
+        } else if let Some(e) = e.downcast_ref::<vision_contract::Error>() {
+            matches!(e, vision_contract::Error::Toml { .. } | vision_contract::Error::Invalid { .. } | vision_contract::Error::Io { .. })
+        } else {
+            false
+        };
+        if bad_input {
+            BadInput(e)
+        } else {
+            Runtime(e)
+        }
+    }
+}
+
+impl From<rig::Error> for Failure {
+    fn from(e: rig::Error) -> Self {
+        Self::of(e.into())
+    }
+}
 
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
@@ -308,7 +338,7 @@ fn main() -> ExitCode {
         .init();
     let result = match cli.command {
         Command::Vehicle(args) => run_vehicle(args),
-        Command::Bench(args) => run_bench(args).map_err(BadInput),
+        Command::Bench(args) => run_bench(args).map_err(Failure::of),
         Command::Run(args) => run_scenarios(args),
         Command::Eval(args) => run_eval(args),
         Command::Sweep(args) => run_sweep(args),
@@ -316,7 +346,7 @@ fn main() -> ExitCode {
         Command::Serve(args) => run_serve(args),
         Command::Hil(args) => run_hil(args),
         Command::HilClient(args) => run_hil_client(args),
-        Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(BadInput),
+        Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(Failure::of),
         Command::Schema { name } => {
             let schema = match name.as_str() {
                 "pad" => vision_contract::pad::schema(),
@@ -335,10 +365,14 @@ fn main() -> ExitCode {
             eprintln!("rig: error: {e:#}");
             ExitCode::from(2)
         }
+        Err(Runtime(e)) => {
+            eprintln!("rig: error: {e:#}");
+            ExitCode::from(1)
+        }
     }
 }
 
-fn parse_peer(text: &str, flag: &str) -> Result<Option<SocketAddr>, BadInput> {
+fn parse_peer(text: &str, flag: &str) -> Result<Option<SocketAddr>, Failure> {
     if text == "none" {
         return Ok(None);
     }
@@ -347,7 +381,7 @@ fn parse_peer(text: &str, flag: &str) -> Result<Option<SocketAddr>, BadInput> {
         .map_err(|e| BadInput(anyhow::anyhow!("--{flag} {text}: expected HOST:PORT or \"none\" ({e})")))
 }
 
-fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, BadInput> {
+fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, Failure> {
     if args.list_params {
         for e in rig::vehicle::params::ParamStore::default().entries() {
             println!("{} {:?}", e.name, e.value);
@@ -355,7 +389,7 @@ fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, BadInput> {
         return Ok(ExitCode::SUCCESS);
     }
     let mut config = match &args.world {
-        Some(path) => SimConfig::load(path).map_err(|e| BadInput(e.into()))?,
+        Some(path) => SimConfig::load(path).map_err(|e| Failure::of(e.into()))?,
         None => SimConfig::default(),
     };
     if let Some(speed) = args.wind_speed {
@@ -375,10 +409,10 @@ fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, BadInput> {
         UdpLinkConfig { name: "gcs".into(), bind: args.gcs_bind, peer: parse_peer(&args.gcs_peer, "gcs-peer")?, profile: LinkProfile::Normal },
     ];
     let profiles: Vec<LinkProfile> = links.iter().map(|l| l.profile).collect();
-    let vehicle = BuiltinVehicle::new(&config, &profiles).map_err(|e| BadInput(e.into()))?;
-    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| BadInput(e.into()))?;
+    let vehicle = BuiltinVehicle::new(&config, &profiles).map_err(|e| Failure::of(e.into()))?;
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| Failure::of(e.into()))?;
     runtime.block_on(async move {
-        let sockets = udp::bind_links(&links).await.map_err(|e| BadInput(e.into()))?;
+        let sockets = udp::bind_links(&links).await.map_err(|e| Failure::of(e.into()))?;
         for ((_, local), link) in sockets.iter().zip(&links) {
             // Machine-readable: tests and scripts read the bound ports from here.
             println!("link {} {} -> {}", link.name, local, link.peer.map_or("none".into(), |p| p.to_string()));
@@ -389,7 +423,7 @@ fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, BadInput> {
         let summary = udp::serve(vehicle, &links, sockets, &options, cancel)
             .await
             .context("serving the vehicle")
-            .map_err(BadInput)?;
+            .map_err(Failure::of)?;
         println!(
             "stopped at {:.3} s simulated: {} frames in ({} unparsed), {} datagrams out",
             summary.sim_time_s, summary.frames_received, summary.frames_unparsed, summary.datagrams_sent
@@ -402,7 +436,7 @@ fn default_agent() -> PathBuf {
     std::env::current_exe().ok().and_then(|p| p.parent().map(|d| d.join("agent"))).unwrap_or_else(|| PathBuf::from("agent"))
 }
 
-fn report_evaluations(evaluations: &[rig::eval::Evaluation], json: bool, junit: Option<&PathBuf>) -> Result<ExitCode, BadInput> {
+fn report_evaluations(evaluations: &[rig::eval::Evaluation], json: bool, junit: Option<&PathBuf>) -> Result<ExitCode, Failure> {
     if json {
         println!("{}", serde_json::to_string_pretty(evaluations).unwrap_or_default());
     } else {
@@ -411,34 +445,37 @@ fn report_evaluations(evaluations: &[rig::eval::Evaluation], json: bool, junit: 
         println!("{passed} passed, {} failed", evaluations.len() - passed);
     }
     if let Some(path) = junit {
-        std::fs::write(path, rig::eval::junit(evaluations)).map_err(|e| BadInput(anyhow::anyhow!("{}: {e}", path.display())))?;
+        std::fs::write(path, rig::eval::junit(evaluations)).map_err(|e| Runtime(anyhow::anyhow!("{}: {e}", path.display())))?;
     }
     Ok(if evaluations.iter().all(|e| e.verdict.passed) { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
-fn run_scenarios(args: RunArgs) -> Result<ExitCode, BadInput> {
-    let paths = rig::run::collect(&args.scenarios).map_err(|e| BadInput(e.into()))?;
-    // Every file is read and checked before anything starts.
-    let mut files = Vec::new();
-    for p in &paths {
-        files.push(rig::run::ScenarioFile::load(p).map_err(|e| BadInput(e.into()))?);
-    }
-    if let Some(f) = &args.filter {
-        files.retain(|s| s.scenario.name.contains(f.as_str()) || s.scenario.tags.iter().any(|t| t.contains(f.as_str())));
-    }
-    if files.is_empty() {
-        return Err(BadInput(anyhow::anyhow!("no scenario to run{}", args.filter.as_ref().map_or(String::new(), |f| format!(" matches --filter {f}")))));
-    }
+fn run_scenarios(args: RunArgs) -> Result<ExitCode, Failure> {
     if args.jobs == 0 {
         return Err(BadInput(anyhow::anyhow!("--jobs 0: expected at least 1")));
     }
+    let paths = rig::run::collect(&args.scenarios)?;
+    // Every file, and every file each names, is read and checked before anything starts.
+    let mut runs = Vec::new();
+    for p in &paths {
+        runs.push(rig::run::PreparedRun::load(p)?);
+    }
+    if let Some(f) = &args.filter {
+        runs.retain(|r| r.file.scenario.name.contains(f.as_str()) || r.file.scenario.tags.iter().any(|t| t.contains(f.as_str())));
+    }
+    if runs.is_empty() {
+        return Err(BadInput(anyhow::anyhow!("no scenario to run{}", args.filter.as_ref().map_or(String::new(), |f| format!(" matches --filter {f}")))));
+    }
+    rig::run::check_logs_dir(&args.logs, "--logs")?;
     let options = rig::run::RunOptions { logs_dir: args.logs.clone(), realtime: args.realtime, gcs: args.gcs, default_agent: args.agent.clone().unwrap_or_else(default_agent), tap: None };
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| BadInput(e.into()))?;
-    let evaluations = runtime.block_on(async {
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| Runtime(e.into()))?;
+    let outcomes = runtime.block_on(async {
         let cancel = CancellationToken::new();
         spawn_signal_handler(cancel.clone());
-        rig::run::run_many(files.into_iter().map(|f| (f, None)).collect(), &options, args.jobs, cancel).await
+        rig::run::run_many(runs.into_iter().map(|r| ((), r, None)).collect(), &options, args.jobs, cancel).await
     });
+    let not_run = outcomes.iter().filter(|(_, o)| o.is_none()).count();
+    let evaluations: Vec<rig::eval::Evaluation> = outcomes.into_iter().filter_map(|(_, o)| o).collect();
     if args.review {
         for e in evaluations.iter().filter(|e| e.file.extension().is_some_and(|x| x == "mcap") && e.file.is_file()) {
             // A report that cannot be made does not change the verdict; say so.
@@ -448,16 +485,25 @@ fn run_scenarios(args: RunArgs) -> Result<ExitCode, BadInput> {
             }
         }
     }
-    report_evaluations(&evaluations, args.json, args.junit.as_ref())
+    let code = report_evaluations(&evaluations, args.json, args.junit.as_ref())?;
+    if not_run > 0 {
+        // Stopped by a signal: the queue's runs never started and have no record.
+        if !args.json {
+            println!("{not_run} not run (interrupted)");
+        }
+        eprintln!("rig: interrupted: {not_run} of {} runs not run", evaluations.len() + not_run);
+        return Ok(ExitCode::from(1));
+    }
+    Ok(code)
 }
 
-fn write_tables(dir: &std::path::Path, results: &rig::sweep::table::Results) -> Result<rig::sweep::table::Table, BadInput> {
+fn write_tables(dir: &std::path::Path, results: &rig::sweep::table::Results) -> Result<rig::sweep::table::Table, Failure> {
     let table = rig::sweep::table::table(results);
     let write = |name: &str, text: String| {
         let path = dir.join(name);
-        std::fs::write(&path, text).map_err(|e| BadInput(anyhow::anyhow!("{}: {e}", path.display())))
+        std::fs::write(&path, text).map_err(|e| Runtime(anyhow::anyhow!("{}: {e}", path.display())))
     };
-    std::fs::create_dir_all(dir).map_err(|e| BadInput(anyhow::anyhow!("{}: {e}", dir.display())))?;
+    std::fs::create_dir_all(dir).map_err(|e| Runtime(anyhow::anyhow!("{}: {e}", dir.display())))?;
     write("sweep.json", serde_json::to_string_pretty(results).unwrap_or_default())?;
     write("table.md", table.markdown())?;
     write("table.csv", table.csv())?;
@@ -465,7 +511,7 @@ fn write_tables(dir: &std::path::Path, results: &rig::sweep::table::Results) -> 
     Ok(table)
 }
 
-fn run_sweep(args: SweepArgs) -> Result<ExitCode, BadInput> {
+fn run_sweep(args: SweepArgs) -> Result<ExitCode, Failure> {
     use rig::sweep::table::{merge, Results, RunResult};
     if !args.merge.is_empty() {
         let mut parts = Vec::new();
@@ -489,7 +535,7 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, BadInput> {
         return Ok(if complete { ExitCode::SUCCESS } else { ExitCode::from(1) });
     }
     let Some(file) = &args.file else { return Err(BadInput(anyhow::anyhow!("a sweep file, or --merge DIR..."))) };
-    let sweep = rig::sweep::Sweep::load(file).map_err(|e| BadInput(e.into()))?;
+    let sweep = rig::sweep::Sweep::load(file).map_err(|e| Failure::of(e.into()))?;
     let shard = match &args.shard {
         Some(text) => Some(rig::sweep::parse_shard(text).ok_or_else(|| BadInput(anyhow::anyhow!("--shard {text}: expected K/N with 1 <= K <= N, e.g. 1/2")))?),
         None => None,
@@ -502,11 +548,22 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, BadInput> {
         let shard = shard.map_or(String::new(), |(k, n)| format!("-shard-{k}-of-{n}"));
         PathBuf::from("logs/sweeps").join(format!("{}-{time}{shard}", sweep.spec.name))
     });
-    // Every cell is made and checked before anything runs.
-    let mut cell_files = Vec::new();
-    for cell in 0..sweep.cells.len() {
-        cell_files.push(sweep.materialize(cell, &out).map_err(|e| BadInput(e.into()))?);
-    }
+    // Every cell is made and checked, with every file it names, before anything runs;
+    // a bad one leaves no folder the sweep made.
+    rig::run::check_logs_dir(&out, "--out")?;
+    let made_out = !out.exists();
+    let prepared: Result<Vec<Vec<rig::run::PreparedRun>>, rig::Error> = (0..sweep.cells.len())
+        .map(|cell| sweep.materialize(cell, &out)?.into_iter().map(rig::run::PreparedRun::prepare).collect())
+        .collect();
+    let cell_files = match prepared {
+        Ok(c) => c,
+        Err(e) => {
+            if made_out {
+                let _ = std::fs::remove_dir_all(&out);
+            }
+            return Err(e.into());
+        }
+    };
     let ids = match shard {
         Some((k, n)) => sweep.shard(k, n),
         None => sweep.runs(),
@@ -516,18 +573,19 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, BadInput> {
         .map(|id| {
             let index = sweep.seeds.iter().position(|s| *s == id.seed).unwrap_or(0);
             let mcap = out.join("runs").join(format!("{}-seed{}.mcap", sweep.cell_name(id.cell), id.seed));
-            (cell_files[id.cell][index].clone(), Some(mcap))
+            (*id, cell_files[id.cell][index].clone(), Some(mcap))
         })
         .collect();
     eprintln!("rig: sweep {}: {} cells x {} seeds; {} runs here, {} at once; into {}", sweep.spec.name, sweep.cells.len(), sweep.seeds.len(), runs.len(), args.jobs, out.display());
     let options = rig::run::RunOptions { logs_dir: out.join("runs"), realtime: false, gcs: None, default_agent: args.agent.clone().unwrap_or_else(default_agent), tap: None };
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| BadInput(e.into()))?;
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| Failure::of(e.into()))?;
     let started = std::time::Instant::now();
-    let evaluations = runtime.block_on(async {
+    let outcomes = runtime.block_on(async {
         let cancel = CancellationToken::new();
         spawn_signal_handler(cancel.clone());
         rig::run::run_many(runs, &options, args.jobs, cancel).await
     });
+    let not_run = outcomes.iter().filter(|(_, o)| o.is_none()).count();
     let results = Results {
         sweep: sweep.spec.name.clone(),
         digest: sweep.digest.clone(),
@@ -538,9 +596,10 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, BadInput> {
         seeds: sweep.seeds.clone(),
         metrics: sweep.spec.metrics.clone(),
         reference: sweep.reference_column(),
-        runs: ids
+        // Each result under its own run id; runs a signal kept from starting are left out.
+        runs: outcomes
             .iter()
-            .zip(&evaluations)
+            .filter_map(|(id, e)| e.as_ref().map(|e| (id, e)))
             .map(|(id, e)| {
                 let file = e.file.strip_prefix(&out).unwrap_or(&e.file).display().to_string();
                 RunResult::new(id.cell, id.seed, file, &e.metrics, e.verdict.passed, e.verdict.failures.clone())
@@ -554,10 +613,13 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, BadInput> {
     for r in &incomplete {
         eprintln!("rig: {}: {}", r.file, r.failures.join("; "));
     }
-    Ok(if incomplete.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
+    if not_run > 0 {
+        eprintln!("rig: interrupted: {not_run} of {} runs not run", ids.len());
+    }
+    Ok(if incomplete.is_empty() && not_run == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
-fn run_serve(args: ServeArgs) -> Result<ExitCode, BadInput> {
+fn run_serve(args: ServeArgs) -> Result<ExitCode, Failure> {
     use rand::Rng;
     let token = args.token.clone().or_else(|| std::env::var("RIG_SERVE_TOKEN").ok()).unwrap_or_else(|| {
         let mut rng = rand::rng();
@@ -570,20 +632,20 @@ fn run_serve(args: ServeArgs) -> Result<ExitCode, BadInput> {
         return Err(BadInput(anyhow::anyhow!("--scenarios {}: expected a folder of scenario files", args.scenarios.display())));
     }
     let config = rig::serve::ServeConfig { logs: args.logs, addr: args.addr, token: token.clone(), scenarios: args.scenarios, agent: args.agent.unwrap_or_else(default_agent) };
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| BadInput(e.into()))?;
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| Failure::of(e.into()))?;
     runtime.block_on(async {
         let cancel = CancellationToken::new();
         spawn_signal_handler(cancel.clone());
         println!("token {token}");
-        rig::serve::serve(config, cancel).await.map_err(|e| BadInput(e.into()))
+        rig::serve::serve(config, cancel).await.map_err(|e| Failure::of(e.into()))
     })?;
     Ok(ExitCode::SUCCESS)
 }
 
-fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
+fn run_hil(args: HilArgs) -> Result<ExitCode, Failure> {
     use rig::hil::stream::{HilEnd, HilOptions, HilReport};
     let config = match &args.world {
-        Some(path) => SimConfig::load(path).map_err(|e| BadInput(e.into()))?,
+        Some(path) => SimConfig::load(path).map_err(|e| Failure::of(e.into()))?,
         None => SimConfig::default(),
     };
     for (flag, v) in [("duration", args.duration), ("connect-timeout", args.connect_timeout), ("reply-timeout", args.reply_timeout)] {
@@ -591,7 +653,7 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
             return Err(BadInput(anyhow::anyhow!("--{flag} {v}: expected a positive number of seconds")));
         }
     }
-    let mut sim = rig::hil::HilSimulator::new(&config, &rig::sensors::SensorConfig::default()).map_err(|e| BadInput(e.into()))?;
+    let mut sim = rig::hil::HilSimulator::new(&config, &rig::sensors::SensorConfig::default()).map_err(|e| Failure::of(e.into()))?;
     let out = args.out.clone().unwrap_or_else(|| {
         let time = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string().replace(':', "");
         PathBuf::from("logs").join(format!("hil-{time}.mcap"))
@@ -602,7 +664,7 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
     metadata.insert("seed".to_string(), config.seed.to_string());
     metadata.insert("start_time_utc".to_string(), humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string());
     metadata.insert("rig_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
-    let mut rec = rig::record::Recorder::create(&out, metadata).map_err(|e| BadInput(e.into()))?;
+    let mut rec = rig::record::Recorder::create(&out, metadata).map_err(|e| Failure::of(e.into()))?;
     let paced = args.serial.is_some() || args.realtime;
     let options = HilOptions {
         duration_s: args.duration,
@@ -611,7 +673,7 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
         link_bits_per_s: if args.serial.is_some() { u64::from(args.baud) } else { 0 },
         require_hitl: args.serial.is_some() && !args.no_hitl_check,
     };
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| BadInput(e.into()))?;
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| Failure::of(e.into()))?;
     let report: anyhow::Result<HilReport> = runtime.block_on(async {
         let cancel = CancellationToken::new();
         spawn_signal_handler(cancel.clone());
@@ -680,11 +742,11 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
         Ok(r) => r,
         Err(e) => {
             let _ = rec.finish();
-            return Err(BadInput(e));
+            return Err(Failure::of(e));
         }
     };
-    rig::hil::stream::record_end(&mut rec, &report).map_err(|e| BadInput(e.into()))?;
-    let path = rec.finish().map_err(|e| BadInput(e.into()))?;
+    rig::hil::stream::record_end(&mut rec, &report).map_err(|e| Failure::of(e.into()))?;
+    let path = rec.finish().map_err(|e| Failure::of(e.into()))?;
     let s = &report.stats;
     println!(
         "ended {}: {} ({:.2} s simulated in {:.2} s; {} HIL_SENSOR, {} HIL_GPS, {} HIL_STATE_QUATERNION sent; {} HIL_ACTUATOR_CONTROLS received, {} out of step; {} overruns{}) {}",
@@ -704,12 +766,12 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
     Ok(if report.end == HilEnd::DurationReached { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
-fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, BadInput> {
+fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, Failure> {
     let config = match &args.world {
-        Some(path) => SimConfig::load(path).map_err(|e| BadInput(e.into()))?,
+        Some(path) => SimConfig::load(path).map_err(|e| Failure::of(e.into()))?,
         None => SimConfig::default(),
     };
-    let params = config.vehicle.param_store().map_err(|e| BadInput(e.into()))?;
+    let params = config.vehicle.param_store().map_err(|e| Failure::of(e.into()))?;
     let autopilot = rig::vehicle::autopilot::Autopilot::new(&rig::world::multicopter::Airframe::iris(), params, config.vehicle.home, &[LinkProfile::Onboard]);
     let mut client = rig::hil::client::HilClient::new(autopilot, config.vehicle.home);
     if !(args.clock_ahead_s.is_finite() && args.clock_ahead_s >= 0.0) {
@@ -722,7 +784,7 @@ fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, BadInput> {
         use rig::hil::px4::{localhost, OFFBOARD_LOCAL_PORT, OFFBOARD_PEER_PORT, SIMULATOR_PORT};
         (args.sim, args.api_bind, first_peer) = (localhost(SIMULATOR_PORT + i), localhost(OFFBOARD_LOCAL_PORT + i), Some(localhost(OFFBOARD_PEER_PORT + i)));
     }
-    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| BadInput(e.into()))?;
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| Failure::of(e.into()))?;
     runtime.block_on(async move {
         let cancel = CancellationToken::new();
         spawn_signal_handler(cancel.clone());
@@ -731,44 +793,53 @@ fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, BadInput> {
             use tokio_serial::SerialPortBuilderExt;
             let port = tokio_serial::new(path.to_string_lossy(), args.baud).open_native_async().with_context(|| format!("--serial {}: cannot open the serial port", path.display())).map_err(BadInput)?;
             println!("connected {}", path.display());
-            rig::hil::client::run(&mut client, port, None, args.hitl, cancel).await.map_err(|e| BadInput(e.into()))?;
+            rig::hil::client::run(&mut client, port, None, args.hitl, cancel).await.map_err(|e| Failure::of(e.into()))?;
             println!("stopped");
             return Ok(ExitCode::SUCCESS);
         }
-        let api = tokio::net::UdpSocket::bind(args.api_bind).await.with_context(|| format!("--api-bind {}", args.api_bind)).map_err(BadInput)?;
-        println!("link api {} -> {}", api.local_addr().map_err(|e| BadInput(e.into()))?, first_peer.map_or("none".into(), |p| p.to_string()));
+        let api = tokio::net::UdpSocket::bind(args.api_bind).await.with_context(|| format!("--api-bind {}", args.api_bind)).map_err(Runtime)?;
+        println!("link api {} -> {}", api.local_addr().map_err(|e| Failure::of(e.into()))?, first_peer.map_or("none".into(), |p| p.to_string()));
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(args.connect_timeout);
         let sim = loop {
             match tokio::net::TcpStream::connect(args.sim).await {
                 Ok(s) => break s,
-                Err(e) if std::time::Instant::now() > deadline => return Err(BadInput(anyhow::anyhow!("--sim {}: no simulator there within {} s ({e})", args.sim, args.connect_timeout))),
+                Err(e) if std::time::Instant::now() > deadline => return Err(Runtime(anyhow::anyhow!("--sim {}: no simulator there within {} s ({e})", args.sim, args.connect_timeout))),
                 Err(_) => tokio::time::sleep(std::time::Duration::from_millis(1)).await,
             }
         };
-        sim.set_nodelay(true).map_err(|e| BadInput(e.into()))?;
+        sim.set_nodelay(true).map_err(|e| Failure::of(e.into()))?;
         println!("connected {}", args.sim);
-        rig::hil::client::run(&mut client, sim, Some((api, first_peer)), args.hitl, cancel).await.map_err(|e| BadInput(e.into()))?;
+        rig::hil::client::run(&mut client, sim, Some((api, first_peer)), args.hitl, cancel).await.map_err(|e| Failure::of(e.into()))?;
         println!("stopped");
         Ok(ExitCode::SUCCESS)
     })
 }
 
-fn run_review(args: ReviewArgs) -> Result<ExitCode, BadInput> {
-    let report = rig::review::review(&args.file, args.out.as_deref(), None).map_err(|e| BadInput(e.into()))?;
+fn run_review(args: ReviewArgs) -> Result<ExitCode, Failure> {
+    let report = rig::review::review(&args.file, args.out.as_deref(), None).map_err(|e| record_input(&args.file, e))?;
     let e = &report.evaluation;
     let verdict = if report.cut_short { "CUT SHORT" } else if e.verdict.passed { "PASS" } else { "FAIL" };
     println!("{} {verdict}: {}", e.scenario, report.index.display());
     Ok(ExitCode::SUCCESS)
 }
 
-fn run_eval(args: EvalArgs) -> Result<ExitCode, BadInput> {
+/// A record named on the command line that cannot be read is the user's input (2);
+/// a report that cannot be written is a runtime failure (1).
+fn record_input(file: &std::path::Path, e: rig::Error) -> Failure {
+    match &e {
+        rig::Error::Record { path, .. } | rig::Error::Io { path, .. } if path == file => BadInput(e.into()),
+        _ => Failure::of(e.into()),
+    }
+}
+
+fn run_eval(args: EvalArgs) -> Result<ExitCode, Failure> {
     let scenario = match &args.scenario {
-        Some(p) => Some(rig::scenario::Scenario::load(p).map_err(|e| BadInput(e.into()))?),
+        Some(p) => Some(rig::scenario::Scenario::load(p).map_err(|e| Failure::of(e.into()))?),
         None => None,
     };
     let mut evaluations = Vec::new();
     for f in &args.files {
-        evaluations.push(rig::eval::evaluate(f, scenario.as_ref()).map_err(|e| BadInput(e.into()))?);
+        evaluations.push(rig::eval::evaluate(f, scenario.as_ref()).map_err(|e| record_input(f, e))?);
     }
     report_evaluations(&evaluations, args.json, args.junit.as_ref())
 }
@@ -804,6 +875,7 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
     long.scenario.duration_s = 60.0;
     long.scenario.stop_with_platform = false;
     let options = rig::run::RunOptions { logs_dir: logs.clone(), realtime: false, gcs: None, default_agent: agent.clone(), tap: None };
+    let long = rig::run::PreparedRun::prepare(long)?;
     let evaluation = runtime.block_on(rig::run::run_scenario(&long, &options, CancellationToken::new()))?;
     let review_s = rig::bench::review_time(&evaluation.file, &logs.join("review"), 3)?;
     let (list_ms, evaluation_s) = runtime.block_on(rig::bench::dashboard_list(&evaluation.file, &logs, 1000))?;

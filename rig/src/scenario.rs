@@ -21,6 +21,7 @@ pub struct Scenario {
     #[serde(default)]
     pub description: String,
     /// Simulated seconds at most.
+    #[schemars(range(min = 0, max = 3600))]
     pub duration_s: f64,
     /// End the run when the platform has driven its whole path (the paper's follow
     /// test: "the end of the experiment"); `duration_s` stays the upper bound.
@@ -65,9 +66,11 @@ pub enum Backend {
         instance: Option<u16>,
         /// Seconds PX4 has to connect to the simulator port.
         #[serde(default = "default_connect_timeout_s")]
+        #[schemars(range(min = 0, max = 3600))]
         connect_timeout_s: f64,
         /// Seconds of PX4's silence that end the run.
         #[serde(default = "default_reply_timeout_s")]
+        #[schemars(range(min = 0, max = 3600))]
         reply_timeout_s: f64,
     },
     /// A Pixhawk in HITL mode on a serial port: the simulator API and its MAVLink on
@@ -80,6 +83,7 @@ pub enum Backend {
         #[serde(default = "default_true")]
         hitl_check: bool,
         #[serde(default = "default_reply_timeout_s")]
+        #[schemars(range(min = 0, max = 3600))]
         reply_timeout_s: f64,
     },
     /// A vehicle already flying with its own simulator (PX4 SITL with Gazebo or SIH):
@@ -92,6 +96,7 @@ pub enum Backend {
         address: String,
         /// Seconds without its telemetry that end the run.
         #[serde(default = "default_reply_timeout_s")]
+        #[schemars(range(min = 0, max = 3600))]
         telemetry_timeout_s: f64,
     },
 }
@@ -151,6 +156,7 @@ pub struct CameraSection {
     pub lighting: LightingChoice,
     /// Sensor noise, grey levels.
     #[serde(default)]
+    #[schemars(range(min = 0, max = 100))]
     pub noise: f64,
 }
 
@@ -254,7 +260,7 @@ pub fn parse_comparison(text: &str) -> Option<(Op, f64)> {
 }
 
 /// Where a field of a TOML document starts: the line of `key` inside `[table]`.
-fn line_of(text: &str, table: &str, key: &str) -> Option<usize> {
+pub(crate) fn line_of(text: &str, table: &str, key: &str) -> Option<usize> {
     let mut in_table = table.is_empty();
     for (i, line) in text.lines().enumerate() {
         let l = line.trim();

@@ -51,7 +51,8 @@ fn scenario_schema_is_current_and_every_scenario_fixture_loads() {
     let files = rig::run::collect(&[root]).unwrap();
     assert!(files.len() >= 6, "{files:?}");
     for f in files {
-        rig::run::ScenarioFile::load(&f).unwrap_or_else(|e| panic!("{e}"));
+        // The scenario and every file it names (pad, camera, agent configuration, wind).
+        rig::run::PreparedRun::load(&f).unwrap_or_else(|e| panic!("{e}"));
     }
 }
 

@@ -12,20 +12,25 @@ use std::path::Path;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{invalid, load_toml, Result};
+use crate::error::{invalid, load_toml, parse_toml, Result};
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Distortion {
     #[serde(default)]
+    #[schemars(range(min = -10, max = 10))]
     pub k1: f64,
     #[serde(default)]
+    #[schemars(range(min = -10, max = 10))]
     pub k2: f64,
     #[serde(default)]
+    #[schemars(range(min = -10, max = 10))]
     pub p1: f64,
     #[serde(default)]
+    #[schemars(range(min = -10, max = 10))]
     pub p2: f64,
     #[serde(default)]
+    #[schemars(range(min = -10, max = 10))]
     pub k3: f64,
 }
 
@@ -33,16 +38,22 @@ pub struct Distortion {
 #[serde(deny_unknown_fields)]
 pub struct Mount {
     /// Position of the optical centre in the body frame (FRD), metres.
+    #[schemars(range(min = -2, max = 2))]
     pub x_m: f64,
+    #[schemars(range(min = -2, max = 2))]
     pub y_m: f64,
+    #[schemars(range(min = -2, max = 2))]
     pub z_m: f64,
     /// Rotations from the straight-down base orientation, degrees (about the camera's
     /// z, then y, then x).
     #[serde(default)]
+    #[schemars(range(min = -180, max = 180))]
     pub roll_deg: f64,
     #[serde(default)]
+    #[schemars(range(min = -180, max = 180))]
     pub pitch_deg: f64,
     #[serde(default)]
+    #[schemars(range(min = -180, max = 180))]
     pub yaw_deg: f64,
 }
 
@@ -50,19 +61,30 @@ pub struct Mount {
 #[serde(deny_unknown_fields)]
 pub struct CameraModel {
     pub name: String,
+    #[schemars(range(min = 16, max = 8192))]
     pub width: u32,
+    #[schemars(range(min = 16, max = 8192))]
     pub height: u32,
+    /// Focal lengths, pixels.
+    #[schemars(range(min = 1, max = 100000))]
     pub fx: f64,
+    #[schemars(range(min = 1, max = 100000))]
     pub fy: f64,
+    /// Principal point, pixels (inside the image).
+    #[schemars(range(min = 0, max = 8192))]
     pub cx: f64,
+    #[schemars(range(min = 0, max = 8192))]
     pub cy: f64,
     #[serde(default)]
     pub distortion: Distortion,
+    #[schemars(range(min = 0, max = 1000))]
     pub fps: f64,
     /// From the middle of the exposure to the frame reaching the agent.
     #[serde(default)]
+    #[schemars(range(min = 0, max = 1))]
     pub latency_s: f64,
     #[serde(default)]
+    #[schemars(range(min = 0, max = 1))]
     pub exposure_s: f64,
     pub mount: Mount,
 }
@@ -70,6 +92,13 @@ pub struct CameraModel {
 impl CameraModel {
     pub fn load(path: &Path) -> Result<Self> {
         let model: CameraModel = load_toml(path)?;
+        model.validate(path)?;
+        Ok(model)
+    }
+
+    /// As `load`, from the text of the file at `path` (already read).
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        let model: CameraModel = parse_toml(text, path)?;
         model.validate(path)?;
         Ok(model)
     }
@@ -83,8 +112,8 @@ impl CameraModel {
             return bad("height", "16 to 8192 pixels");
         }
         for (field, v) in [("fx", self.fx), ("fy", self.fy)] {
-            if !(v.is_finite() && v > 1.0) {
-                return bad(field, "a focal length above 1 pixel");
+            if !(v.is_finite() && v > 1.0 && v <= 100_000.0) {
+                return bad(field, "a focal length above 1 pixel, at most 100000 pixels");
             }
         }
         if !(self.cx.is_finite() && self.cx >= 0.0 && self.cx <= self.width as f64) {

@@ -32,5 +32,9 @@ pub(crate) fn invalid(file: &std::path::Path, field: impl Into<String>, expected
 
 pub(crate) fn load_toml<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
-    toml::from_str(&text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })
+    parse_toml(&text, path)
+}
+
+pub(crate) fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, path: &std::path::Path) -> Result<T> {
+    toml::from_str(text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })
 }

@@ -12,7 +12,7 @@ use std::path::Path;
 use nalgebra::{Rotation2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{invalid, load_toml, Result};
+use crate::error::{invalid, load_toml, parse_toml, Result};
 
 /// The tag families the rig can render and the agent detect.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -43,6 +43,7 @@ pub struct PadLayout {
     pub name: String,
     pub family: TagFamily,
     /// Side of the square pad, metres.
+    #[schemars(range(min = 0, max = 20))]
     pub size_m: f64,
     pub bundles: Vec<Bundle>,
 }
@@ -54,7 +55,9 @@ pub struct Bundle {
     pub name: String,
     /// Heights of a level camera above the pad centre (the fixture camera) between
     /// which every tag of the bundle is in view and detectable: the layout's promise.
+    #[schemars(range(min = 0, max = 1000))]
     pub visible_from_m: f64,
+    #[schemars(range(min = 0, max = 1000))]
     pub visible_to_m: f64,
     pub tags: Vec<TagPlacement>,
 }
@@ -64,11 +67,15 @@ pub struct Bundle {
 pub struct TagPlacement {
     pub id: u32,
     /// Edge of the black square, metres.
+    #[schemars(range(min = 0, max = 20))]
     pub size_m: f64,
     /// Centre in the pad frame, metres.
+    #[schemars(range(min = -10, max = 10))]
     pub x_m: f64,
+    #[schemars(range(min = -10, max = 10))]
     pub y_m: f64,
     #[serde(default)]
+    #[schemars(range(min = -360, max = 360))]
     pub yaw_deg: f64,
 }
 
@@ -115,6 +122,13 @@ impl PadLayout {
         Ok(layout)
     }
 
+    /// As `load`, from the text of the file at `path` (already read).
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
+        let layout: PadLayout = parse_toml(text, path)?;
+        layout.validate(path)?;
+        Ok(layout)
+    }
+
     pub fn tags(&self) -> impl Iterator<Item = (&Bundle, &TagPlacement)> {
         self.bundles.iter().flat_map(|b| b.tags.iter().map(move |t| (b, t)))
     }
@@ -126,8 +140,8 @@ impl PadLayout {
     /// Rejects what a printer or a detector could not honour: duplicate ids, ids the
     /// family lacks, tags off the pad, overlapping tags or quiet zones.
     pub fn validate(&self, file: &Path) -> Result<()> {
-        if !(self.size_m.is_finite() && self.size_m > 0.0) {
-            return Err(invalid(file, "size_m", "a pad size above 0 m"));
+        if !(self.size_m.is_finite() && self.size_m > 0.0 && self.size_m <= 20.0) {
+            return Err(invalid(file, "size_m", "a pad size above 0 m, at most 20 m"));
         }
         if self.bundles.is_empty() {
             return Err(invalid(file, "bundles", "at least one bundle"));
@@ -144,8 +158,8 @@ impl PadLayout {
             if b.tags.is_empty() {
                 return Err(invalid(file, format!("bundles[{bi}].tags"), "at least one tag"));
             }
-            if !(b.visible_to_m > 0.0 && b.visible_from_m >= b.visible_to_m && b.visible_from_m.is_finite()) {
-                return Err(invalid(file, format!("bundles[{bi}].visible_from_m"), "heights with visible_from_m >= visible_to_m > 0"));
+            if !(b.visible_to_m > 0.0 && b.visible_from_m >= b.visible_to_m && b.visible_from_m <= 1000.0) {
+                return Err(invalid(file, format!("bundles[{bi}].visible_from_m"), "heights with 1000 m >= visible_from_m >= visible_to_m > 0"));
             }
         }
         for (at, t) in &placed {
@@ -158,8 +172,11 @@ impl PadLayout {
             if !(t.size_m.is_finite() && t.size_m > 0.0) {
                 return Err(invalid(file, format!("{at}.size_m"), "a tag size above 0 m"));
             }
-            if ![t.x_m, t.y_m, t.yaw_deg].iter().all(|v| v.is_finite()) {
-                return Err(invalid(file, format!("{at}.x_m"), "finite x_m, y_m and yaw_deg"));
+            if !(t.yaw_deg.is_finite() && t.yaw_deg.abs() <= 360.0) {
+                return Err(invalid(file, format!("{at}.yaw_deg"), "an angle within +-360 degrees"));
+            }
+            if ![t.x_m, t.y_m].iter().all(|v| v.is_finite()) {
+                return Err(invalid(file, format!("{at}.x_m"), "finite x_m and y_m"));
             }
             for c in t.outer_corners_in_pad(self.family) {
                 if c.x.abs() > half_pad || c.y.abs() > half_pad {

@@ -33,10 +33,13 @@ const NOISE_SLACK: usize = 8192;
 #[serde(deny_unknown_fields)]
 pub struct Lighting {
     /// Multiplies the signal (exposure and sensor gain).
+    #[schemars(range(min = 0, max = 10))]
     pub gain: f64,
     /// Scales contrast about mid-grey (1 = as printed; overcast skies flatten it).
+    #[schemars(range(min = 0, max = 10))]
     pub contrast: f64,
     /// Applied after contrast (above 1 darkens the mid-tones).
+    #[schemars(range(min = 0, max = 10))]
     pub gamma: f64,
 }
 

@@ -24,7 +24,7 @@ use crate::error::Result;
 use crate::sensors::{SensorConfig, Sensors, Truth};
 use crate::vehicle::autopilot::GeoOrigin;
 use crate::world::multicopter::Airframe;
-use crate::world::wind::{read_wind_csv, Wind};
+use crate::world::wind::{read_wind_csv, Wind, WindSample};
 use crate::world::{World, PHYSICS_STEP_US};
 
 /// 250 Hz, PX4's IMU_INTEG_RATE.
@@ -91,6 +91,11 @@ impl HilSimulator {
             Some(path) => read_wind_csv(path)?,
             None => Vec::new(),
         };
+        Self::with_wind_series(config, series, sensor_config)
+    }
+
+    /// As `new`, with `[wind] csv` already read and checked (a prepared run's).
+    pub fn with_wind_series(config: &SimConfig, series: Vec<WindSample>, sensor_config: &SensorConfig) -> Result<Self> {
         let world = World::new(Airframe::iris(), Wind::new(&config.wind, series), &config.platform, config.seed);
         let home = config.vehicle.home;
         let sensors = Sensors::new(sensor_config, home, config.seed)?;

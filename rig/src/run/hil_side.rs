@@ -284,7 +284,7 @@ fn hil_options(reply_timeout_s: f64, paced: bool, link_bits_per_s: u64, require_
 
 /// A flight that ended before it began (PX4 never connected): its end recorded.
 fn never_flown(setup: &FlightSetup, rec: &mut Recorder, backend: &'static str, cause: EndCause, detail: String) -> Result<FlightReport> {
-    let world = HilSimulator::new(&setup.sim, &SensorConfig::default())?.world;
+    let world = HilSimulator::with_wind_series(&setup.sim, setup.wind_series.clone(), &SensorConfig::default())?.world;
     let report = FlightReport::from_world(&world, 0, cause, detail, backend);
     Log { rec }.event(0, 4, &report.detail)?;
     record_run_end(rec, &report)?;
@@ -312,7 +312,7 @@ pub(crate) async fn fly_px4_sitl(setup: &FlightSetup, bin: &Path, instance: Opti
         }
     };
     Log { rec }.event(0, 2, "PX4 connected to the simulator port")?;
-    let sim = HilSimulator::new(&setup.sim, &SensorConfig::default())?;
+    let sim = HilSimulator::with_wind_series(&setup.sim, setup.wind_series.clone(), &SensorConfig::default())?;
     let options = hil_options(reply_timeout_s, setup.realtime, 0, false);
     let mut side = HilSide::sitl(sim, stream, &options, ports.offboard, ports.instance, Some(px4), console);
     fly(setup, &mut side, rec, cancel).await
@@ -327,7 +327,7 @@ pub(crate) async fn fly_pixhawk(setup: &FlightSetup, serial: &Path, baud: u32, h
         Err(e) => return never_flown(setup, rec, "pixhawk", EndCause::LinkError, format!("{}: cannot open the serial port: {e}", serial.display())),
     };
     Log { rec }.event(0, 2, &format!("serial {} at {baud} baud", serial.display()))?;
-    let sim = HilSimulator::new(&setup.sim, &SensorConfig::default())?;
+    let sim = HilSimulator::with_wind_series(&setup.sim, setup.wind_series.clone(), &SensorConfig::default())?;
     let options = hil_options(reply_timeout_s, true, u64::from(baud), hitl_check);
     let mut side = HilSide::pixhawk(sim, port, &options);
     fly(setup, &mut side, rec, cancel).await

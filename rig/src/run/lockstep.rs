@@ -56,6 +56,8 @@ const VEHICLE_COMPONENT: u8 = 1;
 
 pub struct FlightSetup {
     pub sim: SimConfig,
+    /// The world's `[wind] csv`, read and checked when the run was prepared.
+    pub wind_series: Vec<crate::world::wind::WindSample>,
     pub layout: PadLayout,
     pub layout_path: std::path::PathBuf,
     pub camera: CameraModel,

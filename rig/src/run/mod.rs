@@ -4,7 +4,10 @@
 pub mod attach;
 pub mod hil_side;
 pub mod lockstep;
+pub mod prepare;
 pub mod side;
+
+pub use prepare::PreparedRun;
 
 use std::collections::BTreeMap;
 use std::ffi::OsString;
@@ -13,8 +16,6 @@ use std::path::{Path, PathBuf};
 
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
-use vision_contract::camera::CameraModel;
-use vision_contract::pad::PadLayout;
 use vision_contract::stream::PixelFormat;
 
 use crate::camera::render::RenderSettings;
@@ -67,6 +68,25 @@ pub fn collect(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// Checks that the runs' folder can be one: it is a folder, or it does not exist yet
+/// and its nearest existing parent is one (nothing is created here).
+pub fn check_logs_dir(dir: &Path, flag: &str) -> Result<()> {
+    let mut at = dir;
+    loop {
+        if at.as_os_str().is_empty() || at.is_dir() {
+            return Ok(());
+        }
+        if at.exists() {
+            let expected = if at == dir { "a folder for the run files, not a file".to_string() } else { format!("a folder for the run files, but {} is a file", at.display()) };
+            return Err(Error::invalid(dir, flag, expected));
+        }
+        match at.parent() {
+            Some(parent) => at = parent,
+            None => return Ok(()),
+        }
+    }
+}
+
 fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
     for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
         let path = entry.map_err(|e| Error::io(dir, e))?.path();
@@ -79,8 +99,19 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
     Ok(())
 }
 
+/// Longest slug of a scenario name in a file name: with the time, the seed and the
+/// extension the name stays well within the 255 bytes a file name may have.
+const SLUG_MAX: usize = 120;
+
+/// The scenario's name as a file name: ASCII letters, digits, `-` and `_`; a longer
+/// name is cut and ends with a hash of the whole, so two long names stay distinct.
 fn slug(name: &str) -> String {
-    name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '-' }).collect()
+    let slug: String = name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '-' }).collect();
+    if slug.len() <= SLUG_MAX {
+        return slug;
+    }
+    let hash = crate::sweep::fnv1a(&[name.as_bytes()]);
+    format!("{}-{}", &slug[..SLUG_MAX - 17], &hash)
 }
 
 /// The MCAP path of a run: scenario, start time (UTC) and seed.
@@ -90,22 +121,21 @@ pub fn run_file(logs_dir: &Path, scenario: &Scenario, started: std::time::System
 }
 
 /// Flies one scenario, records it and evaluates the record.
-pub async fn run_scenario(file: &ScenarioFile, options: &RunOptions, cancel: CancellationToken) -> Result<Evaluation> {
+pub async fn run_scenario(file: &PreparedRun, options: &RunOptions, cancel: CancellationToken) -> Result<Evaluation> {
     run_scenario_with(file, options, cancel, true).await
 }
 
 /// As `run_scenario`; with `record` false only the end of the run is written (the
 /// benchmark of what recording costs).
-pub async fn run_scenario_with(file: &ScenarioFile, options: &RunOptions, cancel: CancellationToken, record: bool) -> Result<Evaluation> {
-    let path = run_file(&options.logs_dir, &file.scenario, std::time::SystemTime::now());
+pub async fn run_scenario_with(file: &PreparedRun, options: &RunOptions, cancel: CancellationToken, record: bool) -> Result<Evaluation> {
+    let path = run_file(&options.logs_dir, &file.file.scenario, std::time::SystemTime::now());
     run_scenario_to(file, options, &path, cancel, record).await
 }
 
 /// As `run_scenario_with`, into the MCAP file given.
-pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &Path, cancel: CancellationToken, record: bool) -> Result<Evaluation> {
+pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Path, cancel: CancellationToken, record: bool) -> Result<Evaluation> {
+    let file = &run.file;
     let s = &file.scenario;
-    let layout = PadLayout::load(&s.camera.pad)?;
-    let camera = CameraModel::load(&s.camera.model)?;
     let agent_command: Vec<OsString> = if s.agent.command.is_empty() {
         vec![options.default_agent.clone().into_os_string()]
     } else {
@@ -129,20 +159,18 @@ pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &P
         rec.set_tap(tap.clone());
     }
     rec.attach("scenario.toml", "application/toml", file.text.as_bytes())?;
-    for (name, p) in [("pad.toml", Some(&s.camera.pad)), ("camera.toml", Some(&s.camera.model)), ("agent.toml", s.agent.config.as_ref())] {
-        if let Some(p) = p {
-            let data = std::fs::read(p).map_err(|e| Error::io(p, e))?;
-            rec.attach(name, "application/toml", &data)?;
-        }
+    for a in &run.attachments {
+        rec.attach(a.name, "application/toml", &a.data)?;
     }
     if !record {
         rec.disable();
     }
     let setup = lockstep::FlightSetup {
         sim: s.sim(),
-        layout,
+        wind_series: run.wind_series.clone(),
+        layout: run.layout.clone(),
         layout_path: s.camera.pad.clone(),
-        camera,
+        camera: run.camera.clone(),
         camera_path: s.camera.model.clone(),
         render: RenderSettings { format: PixelFormat::Mono8, lighting: s.lighting(), noise_sigma: s.camera.noise, seed: s.seed },
         agent_command,
@@ -155,7 +183,7 @@ pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &P
         pipelined: s.agent.reaction == crate::scenario::Reaction::NextFrame,
     };
     let flown = match &s.backend {
-        Backend::Builtin => match side::BuiltinSide::new(&setup.sim, setup.gcs.is_some()) {
+        Backend::Builtin => match side::BuiltinSide::new(&setup.sim, setup.wind_series.clone(), setup.gcs.is_some()) {
             Ok(mut side) => lockstep::fly(&setup, &mut side, &mut rec, cancel).await,
             Err(e) => Err(e),
         },
@@ -182,7 +210,7 @@ pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &P
 
 /// Flies a scenario and returns its simulated and flight wall-clock seconds, recorded
 /// or not (the benchmark).
-pub async fn flight_speed(file: &ScenarioFile, options: &RunOptions, record: bool) -> Result<(f64, f64)> {
+pub async fn flight_speed(file: &PreparedRun, options: &RunOptions, record: bool) -> Result<(f64, f64)> {
     let evaluation = run_scenario_with(file, options, CancellationToken::new(), record).await?;
     let bytes = std::fs::read(&evaluation.file).map_err(|e| Error::io(&evaluation.file, e))?;
     let wall = mcap::MessageStream::new(&bytes)
@@ -196,37 +224,108 @@ pub async fn flight_speed(file: &ScenarioFile, options: &RunOptions, record: boo
 }
 
 /// Runs scenarios, up to `jobs` at once, with a progress bar; each into the MCAP
-/// file given or one named by `run_file`. A run the rig could not even record still
-/// comes back, failed. The evaluations are in the order of `runs`.
-pub async fn run_many(runs: Vec<(ScenarioFile, Option<PathBuf>)>, options: &RunOptions, jobs: usize, cancel: CancellationToken) -> Vec<Evaluation> {
+/// file given or one named by `run_file`. Every run comes back under its key, in the
+/// order of `runs`: `Some` with its evaluation (a run the rig could not record, or
+/// whose task panicked, is a failed one), or `None` for a run not started because
+/// `cancel` (a signal) came first: it has no record.
+pub async fn run_many<K>(runs: Vec<(K, PreparedRun, Option<PathBuf>)>, options: &RunOptions, jobs: usize, cancel: CancellationToken) -> Vec<(K, Option<Evaluation>)> {
     let progress = indicatif::ProgressBar::new(runs.len() as u64);
     progress.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed_precise} eta {eta} {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
     let semaphore = std::sync::Arc::new(tokio::sync::Semaphore::new(jobs.max(1)));
     let mut tasks = tokio::task::JoinSet::new();
-    for (index, (file, path)) in runs.into_iter().enumerate() {
+    let mut slots = Vec::new();
+    for (key, run, path) in runs {
+        // What a panicked task's slot says: kept here, outside the task.
+        let failed = (path.clone().unwrap_or_else(|| run_file(&options.logs_dir, &run.file.scenario, std::time::SystemTime::now())), run.file.scenario.name.clone());
         let (options, cancel, semaphore, progress) = (options.clone(), cancel.clone(), semaphore.clone(), progress.clone());
-        tasks.spawn(async move {
+        let handle = tasks.spawn(async move {
             let _permit = semaphore.acquire_owned().await;
-            progress.set_message(file.scenario.name.clone());
-            let path = path.unwrap_or_else(|| run_file(&options.logs_dir, &file.scenario, std::time::SystemTime::now()));
-            let result = run_scenario_to(&file, &options, &path, cancel, true).await;
+            if cancel.is_cancelled() {
+                return None;
+            }
+            progress.set_message(run.file.scenario.name.clone());
+            // The file is named by the run's start, not the queue's.
+            let path = path.unwrap_or_else(|| run_file(&options.logs_dir, &run.file.scenario, std::time::SystemTime::now()));
+            let result = run_scenario_to(&run, &options, &path, cancel, true).await;
             progress.inc(1);
-            let evaluation = result.unwrap_or_else(|e| Evaluation {
-                file: path,
-                scenario: file.scenario.name.clone(),
-                metrics: crate::eval::Metrics::default(),
-                verdict: crate::eval::Verdict { passed: false, failures: vec![format!("rig error: {e}")] },
-            });
-            (index, evaluation)
+            Some(result.unwrap_or_else(|e| failed_evaluation(&path, &run.file.scenario.name, format!("rig error: {e}"))))
         });
+        slots.push((key, handle.id(), failed));
     }
-    let mut results = Vec::new();
-    while let Some(joined) = tasks.join_next().await {
-        if let Ok(r) = joined {
-            results.push(r);
-        }
-    }
+    let mut joined = join_by_id(&mut tasks).await;
     progress.finish_and_clear();
-    results.sort_by_key(|(i, _)| *i);
-    results.into_iter().map(|(_, e)| e).collect()
+    slots
+        .into_iter()
+        .map(|(key, id, (path, name))| {
+            let outcome = match joined.remove(&id) {
+                Some(Ok(outcome)) => outcome,
+                Some(Err(panic)) => Some(failed_evaluation(&path, &name, format!("rig error: the run's task failed: {panic}"))),
+                None => Some(failed_evaluation(&path, &name, "rig error: the run's task was lost".to_string())),
+            };
+            (key, outcome)
+        })
+        .collect()
+}
+
+/// Awaits every task of `tasks` and keeps each result, a panic included, under its
+/// task's id: a task that failed never shifts another's result.
+async fn join_by_id<T: 'static>(tasks: &mut tokio::task::JoinSet<T>) -> std::collections::HashMap<tokio::task::Id, std::result::Result<T, tokio::task::JoinError>> {
+    let mut out = std::collections::HashMap::new();
+    while let Some(joined) = tasks.join_next_with_id().await {
+        match joined {
+            Ok((id, value)) => out.insert(id, Ok(value)),
+            Err(e) => out.insert(e.id(), Err(e)),
+        };
+    }
+    out
+}
+
+/// The evaluation of a run the rig could not fly or record.
+fn failed_evaluation(path: &Path, scenario: &str, failure: String) -> Evaluation {
+    Evaluation {
+        file: path.to_path_buf(),
+        scenario: scenario.to_string(),
+        metrics: crate::eval::Metrics::default(),
+        verdict: crate::eval::Verdict { passed: false, failures: vec![failure] },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn long_names_are_cut_and_stay_distinct() {
+        let a = "a".repeat(540);
+        let b = format!("{}b", "a".repeat(539));
+        let started = std::time::SystemTime::UNIX_EPOCH;
+        let s = |name: &str| Scenario::parse_unresolved(&format!("name = \"{name}\"\nduration_s = 1\nseed = 18446744073709551615\n[camera]\nmodel = \"c\"\npad = \"p\"\n"), Path::new("s.toml")).unwrap();
+        let (fa, fb) = (run_file(Path::new("logs"), &s(&a), started), run_file(Path::new("logs"), &s(&b), started));
+        for f in [&fa, &fb] {
+            assert!(f.file_name().unwrap().len() <= 255, "{}", f.display());
+        }
+        assert_ne!(fa, fb);
+        assert_eq!(slug("still-pad"), "still-pad");
+    }
+
+    #[tokio::test]
+    async fn a_panicked_task_keeps_its_own_slot() {
+        let mut tasks = tokio::task::JoinSet::new();
+        let ids: Vec<tokio::task::Id> = (0..4u32)
+            .map(|i| {
+                tasks
+                    .spawn(async move {
+                        tokio::task::yield_now().await;
+                        if i == 1 {
+                            panic!("run {i} broke");
+                        }
+                        i * 10
+                    })
+                    .id()
+            })
+            .collect();
+        let mut joined = join_by_id(&mut tasks).await;
+        let slots: Vec<Option<u32>> = ids.iter().map(|id| joined.remove(id).and_then(|r| r.ok())).collect();
+        assert_eq!(slots, vec![Some(0), None, Some(20), Some(30)]);
+    }
 }

@@ -122,9 +122,9 @@ pub(crate) struct BuiltinSide {
 
 impl BuiltinSide {
     /// With a GCS link besides the API link when `with_gcs`.
-    pub fn new(sim: &SimConfig, with_gcs: bool) -> Result<Self> {
+    pub fn new(sim: &SimConfig, wind_series: Vec<crate::world::wind::WindSample>, with_gcs: bool) -> Result<Self> {
         let links: &[LinkProfile] = if with_gcs { &[LinkProfile::Onboard, LinkProfile::Normal] } else { &[LinkProfile::Onboard] };
-        Ok(Self { vehicle: BuiltinVehicle::new(sim, links)?, encoders: [Encoder::new(SYSTEM_ID, COMPONENT_ID), Encoder::new(SYSTEM_ID, COMPONENT_ID)], frame: Vec::with_capacity(300) })
+        Ok(Self { vehicle: BuiltinVehicle::with_wind_series(sim, wind_series, links)?, encoders: [Encoder::new(SYSTEM_ID, COMPONENT_ID), Encoder::new(SYSTEM_ID, COMPONENT_ID)], frame: Vec::with_capacity(300) })
     }
 }
 

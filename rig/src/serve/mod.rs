@@ -223,11 +223,12 @@ async fn start_run(State(state): State<Shared>, headers: HeaderMap, Json(request
         Ok(p) => p,
         Err(r) => return refused(r),
     };
-    let file = match crate::run::ScenarioFile::load(&path) {
+    // The scenario and every file it names, checked before the run starts.
+    let run = match crate::run::PreparedRun::load(&path) {
         Ok(f) => f,
         Err(e) => return (StatusCode::BAD_REQUEST, format!("{e}\n")).into_response(),
     };
-    let mcap = crate::run::run_file(&state.root, &file.scenario, std::time::SystemTime::now());
+    let mcap = crate::run::run_file(&state.root, &run.file.scenario, std::time::SystemTime::now());
     let rel = mcap.strip_prefix(&state.root).map(|p| p.display().to_string()).unwrap_or_default();
     let cancel = state.cancel.child_token();
     {
@@ -235,13 +236,13 @@ async fn start_run(State(state): State<Shared>, headers: HeaderMap, Json(request
         if let Some(r) = running.as_ref() {
             return (StatusCode::CONFLICT, format!("a run is going on: {}\n", r.rel)).into_response();
         }
-        *running = Some(Running { rel: rel.clone(), scenario: file.scenario.name.clone(), cancel: cancel.clone() });
+        *running = Some(Running { rel: rel.clone(), scenario: run.file.scenario.name.clone(), cancel: cancel.clone() });
     }
     let options = crate::run::RunOptions { logs_dir: state.root.clone(), realtime: request.realtime, gcs: None, default_agent: state.agent.clone(), tap: Some(state.live.clone()) };
     let s = state.clone();
-    let name = file.scenario.name.clone();
+    let name = run.file.scenario.name.clone();
     tokio::spawn(async move {
-        let result = crate::run::run_scenario_to(&file, &options, &mcap, cancel, true).await;
+        let result = crate::run::run_scenario_to(&run, &options, &mcap, cancel, true).await;
         let message = match &result {
             Ok(e) => format!("run finished: {} ({})", if e.verdict.passed { "PASS" } else { "FAIL" }, e.metrics.cause.as_deref().unwrap_or("cut short")),
             Err(e) => format!("run failed: {e}"),

@@ -160,7 +160,7 @@ pub struct RunId {
 }
 
 /// FNV-1a: stable across builds and machines (std's hasher is not promised to be).
-fn fnv1a(parts: &[&[u8]]) -> String {
+pub(crate) fn fnv1a(parts: &[&[u8]]) -> String {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for part in parts {
         for b in part.iter().chain(&[0xff]) {
@@ -218,6 +218,8 @@ impl Sweep {
             other => other,
         })?;
         let seeds: Vec<u64> = match &spec.seeds {
+            // Checked before it is counted out: `seeds = 1e18` must not fill memory.
+            Seeds::Count(n) if *n > 1000 => return Err(bad("seeds".into(), "seeds", "1 to 1000 seeds: a count or a list".into())),
             Seeds::Count(n) => (1..=*n).collect(),
             Seeds::List(list) => list.clone(),
         };

@@ -15,7 +15,7 @@ use crate::config::SimConfig;
 use crate::error::Result;
 use crate::link::codec::{self, Decoded, DecodeStats};
 use crate::world::multicopter::Airframe;
-use crate::world::wind::{read_wind_csv, Wind};
+use crate::world::wind::{read_wind_csv, Wind, WindSample};
 use crate::world::World;
 
 pub struct BuiltinVehicle {
@@ -34,6 +34,11 @@ impl BuiltinVehicle {
             Some(path) => read_wind_csv(path)?,
             None => Vec::new(),
         };
+        Self::with_wind_series(config, series, links)
+    }
+
+    /// As `new`, with `[wind] csv` already read and checked (a prepared run's).
+    pub fn with_wind_series(config: &SimConfig, series: Vec<WindSample>, links: &[LinkProfile]) -> Result<Self> {
         let airframe = Airframe::iris();
         let wind = Wind::new(&config.wind, series);
         let world = World::new(airframe.clone(), wind, &config.platform, config.seed);

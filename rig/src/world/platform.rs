@@ -11,26 +11,35 @@ use super::frames::wrap_pi;
 pub struct PlatformConfig {
     /// Where the pad's centre starts, metres north and east of the take-off point.
     #[serde(default)]
+    #[schemars(range(min = -10000, max = 10000))]
     pub start_north_m: f64,
     #[serde(default)]
+    #[schemars(range(min = -10000, max = 10000))]
     pub start_east_m: f64,
     /// Initial heading, degrees clockwise from north.
     #[serde(default)]
+    #[schemars(range(min = -360, max = 360))]
     pub heading_deg: f64,
     /// Height of the pad's surface above the ground.
     #[serde(default = "default_deck_height")]
+    #[schemars(range(min = 0, max = 5))]
     pub deck_height_m: f64,
     /// Side of the square pad (the deck is the pad).
     #[serde(default = "default_pad_size")]
+    #[schemars(range(min = 0, max = 20))]
     pub pad_size_m: f64,
     /// The rover waits this long before it starts to drive.
     #[serde(default)]
+    #[schemars(range(min = 0, max = 3600))]
     pub start_delay_s: f64,
     #[serde(default = "default_accel")]
+    #[schemars(range(min = 0, max = 20))]
     pub max_accel_mps2: f64,
     #[serde(default = "default_decel")]
+    #[schemars(range(min = 0, max = 20))]
     pub max_decel_mps2: f64,
     #[serde(default = "default_lateral")]
+    #[schemars(range(min = 0, max = 20))]
     pub max_lateral_accel_mps2: f64,
     #[serde(default)]
     pub path: Vec<Segment>,
@@ -73,10 +82,23 @@ impl Default for PlatformConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum Segment {
-    Straight { length_m: f64, speed_mps: f64 },
+    Straight {
+        #[schemars(range(min = 0, max = 100000))]
+        length_m: f64,
+        #[schemars(range(min = 0, max = 50))]
+        speed_mps: f64,
+    },
     /// Positive `angle_deg` turns right (clockwise seen from above).
-    Arc { radius_m: f64, angle_deg: f64, speed_mps: f64 },
-    /// Legs through absolute points `[north, east]`; one speed for all legs or one per leg.
+    Arc {
+        #[schemars(range(min = 0, max = 10000))]
+        radius_m: f64,
+        #[schemars(range(min = -3600, max = 3600))]
+        angle_deg: f64,
+        #[schemars(range(min = 0, max = 50))]
+        speed_mps: f64,
+    },
+    /// Legs through absolute points `[north, east]`, within 10 km of the take-off
+    /// point; one speed for all legs or one per leg, each 0 to 50 m/s.
     Waypoints { points: Vec<[f64; 2]>, speeds_mps: Vec<f64> },
 }
 

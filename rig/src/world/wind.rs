@@ -27,7 +27,9 @@ pub struct WindConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SteadyWind {
+    #[schemars(range(min = 0, max = 60))]
     pub speed_mps: f64,
+    #[schemars(range(min = -360, max = 360))]
     pub from_deg: f64,
 }
 
@@ -36,6 +38,7 @@ pub struct SteadyWind {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Turbulence {
+    #[schemars(range(min = 0, max = 20))]
     pub intensity_mps: f64,
 }
 
@@ -43,9 +46,13 @@ pub struct Turbulence {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Gust {
+    #[schemars(range(min = 0, max = 3600))]
     pub start_s: f64,
+    #[schemars(range(min = 0, max = 3600))]
     pub duration_s: f64,
+    #[schemars(range(min = -60, max = 60))]
     pub peak_mps: f64,
+    #[schemars(range(min = -360, max = 360))]
     pub from_deg: f64,
 }
 
@@ -66,10 +73,13 @@ struct CsvRow {
 
 /// Reads a wind CSV: header `t,north,east,down`, times strictly increasing, values finite.
 pub fn read_wind_csv(path: &Path) -> Result<Vec<WindSample>> {
-    let mut reader = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_path(path)
-        .map_err(|e| csv_error(path, &e, 1))?;
+    let text = std::fs::read_to_string(path).map_err(|e| Error::Csv { file: path.to_path_buf(), line: 1, message: e.to_string() })?;
+    parse_wind_csv(&text, path)
+}
+
+/// As `read_wind_csv`, from the text of the file at `path` (already read).
+pub fn parse_wind_csv(text: &str, path: &Path) -> Result<Vec<WindSample>> {
+    let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(text.as_bytes());
     let headers = reader.headers().map_err(|e| csv_error(path, &e, 1))?.clone();
     let expected = ["t", "north", "east", "down"];
     if headers.iter().collect::<Vec<_>>() != expected {
