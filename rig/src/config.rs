@@ -86,7 +86,7 @@ pub fn world_schema() -> serde_json::Value {
 impl SimConfig {
     /// Reads a configuration file; relative paths inside it are taken from its folder.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| Error::input(path, e))?;
         Self::parse(&text, path)
     }
 

@@ -13,6 +13,14 @@ pub enum Error {
         #[source]
         source: std::io::Error,
     },
+    /// A file the user named (on the command line, or in a file they named) could not
+    /// be read: bad input, unlike `Io`.
+    #[error("{path}: {source}")]
+    Input {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     /// A TOML file did not parse or did not match its schema. `message` comes from the
     /// parser and already names the line, column and field.
     #[error("{file}: {message}")]
@@ -53,7 +61,7 @@ impl Error {
     /// record unwritable, a peer gone) and it exits 1.
     pub fn is_bad_input(&self) -> bool {
         match self {
-            Error::Toml { .. } | Error::Invalid { .. } | Error::Csv { .. } => true,
+            Error::Input { .. } | Error::Toml { .. } | Error::Invalid { .. } | Error::Csv { .. } => true,
             Error::Contract(e) => matches!(e, vision_contract::Error::Toml { .. } | vision_contract::Error::Invalid { .. } | vision_contract::Error::Io { .. }),
             Error::Io { .. } | Error::Record { .. } | Error::Render(_) | Error::Address { .. } => false,
         }
@@ -64,6 +72,11 @@ impl Error {
             path: path.into(),
             source,
         }
+    }
+
+    /// A file the user named could not be read.
+    pub fn input(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Input { path: path.into(), source }
     }
 
     pub fn invalid(

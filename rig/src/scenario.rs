@@ -277,7 +277,7 @@ pub(crate) fn line_of(text: &str, table: &str, key: &str) -> Option<usize> {
 
 impl Scenario {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| Error::input(path, e))?;
         Self::parse(&text, path)
     }
 

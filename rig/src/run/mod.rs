@@ -45,7 +45,7 @@ pub struct ScenarioFile {
 
 impl ScenarioFile {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| Error::input(path, e))?;
         let scenario = Scenario::parse(&text, path)?;
         Ok(Self { path: path.to_path_buf(), text, scenario })
     }
@@ -88,8 +88,8 @@ pub fn check_logs_dir(dir: &Path, flag: &str) -> Result<()> {
 }
 
 fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
-        let path = entry.map_err(|e| Error::io(dir, e))?.path();
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::input(dir, e))? {
+        let path = entry.map_err(|e| Error::input(dir, e))?.path();
         if path.is_dir() {
             walk(&path, out)?;
         } else if path.extension().is_some_and(|e| e == "toml") {

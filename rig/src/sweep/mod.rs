@@ -202,7 +202,7 @@ fn json_to_toml(v: &Json) -> Option<toml::Value> {
 
 impl Sweep {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| Error::input(path, e))?;
         let spec: SweepSpec = toml::from_str(&text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })?;
         let at = |field: String, needle: &str| match line_with(&text, needle) {
             Some(line) => format!("{field} (line {line})"),
@@ -214,7 +214,7 @@ impl Sweep {
         }
         let base_path = path.parent().unwrap_or(Path::new(".")).join(&spec.base);
         let base = ScenarioFile::load(&base_path).map_err(|e| match e {
-            Error::Io { source, .. } => bad("base".into(), "base", format!("a scenario file ({}: {source})", base_path.display())),
+            Error::Input { source, .. } => bad("base".into(), "base", format!("a scenario file ({}: {source})", base_path.display())),
             other => other,
         })?;
         let seeds: Vec<u64> = match &spec.seeds {
@@ -287,7 +287,7 @@ impl Sweep {
         let mut parts: Vec<Vec<u8>> = vec![text.clone().into_bytes(), base.text.clone().into_bytes()];
         for target in [Target::Agent, Target::Camera, Target::Pad] {
             if let Some(p) = Self::referenced(&base.scenario, target) {
-                parts.push(std::fs::read(&p).map_err(|e| Error::io(&p, e))?);
+                parts.push(std::fs::read(&p).map_err(|e| Error::input(&p, e))?);
             }
         }
         let digest = fnv1a(&parts.iter().map(Vec::as_slice).collect::<Vec<_>>());
@@ -347,7 +347,7 @@ impl Sweep {
     /// file it names (an empty one where it names no agent configuration).
     fn base_document(base: &ScenarioFile, target: Target) -> Result<toml::Table> {
         let (text, file) = match Self::referenced(&base.scenario, target) {
-            Some(p) => (std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?, p),
+            Some(p) => (std::fs::read_to_string(&p).map_err(|e| Error::input(&p, e))?, p),
             None if target == Target::Scenario => (base.text.clone(), base.path.clone()),
             None => (String::new(), base.path.clone()),
         };
