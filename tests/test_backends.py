@@ -23,6 +23,7 @@ import tty
 import pytest
 
 from conftest import RIG, ROOT, RigProcess, records, run_end
+from record_contract import check_record
 
 FIXTURES = ROOT / "fixtures"
 PX4_HIL_CLIENT = ROOT / "tests" / "px4-hil-client"
@@ -86,6 +87,8 @@ def test_px4_sitl_backend_lands_the_agent_through_the_simulator_api(tmp_path):
     path = the_record(logs, "sitl")
     end = run_end(path)
     assert end["backend"] == "px4-sitl" and end["cause"] == "agent_finished", end
+    # Every message fits its schema, PX4's and the simulator's MAVLink too.
+    check_record(path)
     counts = mavlink_counts(path)
     # The simulator link: one actuator answer per sensor message, in lockstep.
     sensors = counts[("simulator", "px4", "HIL_SENSOR")]

@@ -6,9 +6,9 @@
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
-use serde_json::Value;
 
 use crate::error::{Error, Result};
+use crate::record::topics::{decode, CameraFrame, Contact, RunEnd, Surface, Topic, TruthState};
 use crate::scenario::{parse_comparison, Criterion, Scenario};
 
 /// A horizontal error below this counts as settled over the pad.
@@ -54,10 +54,10 @@ pub struct Verdict {
 /// What an MCAP holds for evaluation: the messages of interest, the scenario text.
 struct Record {
     scenario_text: Option<String>,
-    frames: Vec<Value>,
-    truth: Vec<Value>,
-    contacts: Vec<Value>,
-    run_end: Option<Value>,
+    frames: Vec<CameraFrame>,
+    truth: Vec<TruthState>,
+    contacts: Vec<Contact>,
+    run_end: Option<RunEnd>,
     last_time_ns: u64,
 }
 
@@ -74,18 +74,13 @@ fn read(path: &Path) -> Result<Record> {
         // A file cut short ends in an incomplete record: stop there.
         let Ok(message) = message else { break };
         record.last_time_ns = record.last_time_ns.max(message.log_time);
-        let list = match message.channel.topic.as_str() {
-            "/camera/frames" => &mut record.frames,
-            "/truth/state" => &mut record.truth,
-            "/truth/contact" => &mut record.contacts,
-            "/run/end" => {
-                record.run_end = serde_json::from_slice(&message.data).ok();
-                continue;
-            }
-            _ => continue,
-        };
-        if let Ok(v) = serde_json::from_slice::<Value>(&message.data) {
-            list.push(v);
+        let topic = message.channel.topic.as_str();
+        match Topic::from_name(topic) {
+            Some(Topic::CameraFrames) => record.frames.push(decode(topic, &message.data).map_err(bad)?),
+            Some(Topic::TruthState) => record.truth.push(decode(topic, &message.data).map_err(bad)?),
+            Some(Topic::TruthContact) => record.contacts.push(decode(topic, &message.data).map_err(bad)?),
+            Some(Topic::RunEnd) => record.run_end = Some(decode(topic, &message.data).map_err(bad)?),
+            _ => {}
         }
     }
     // Attachments come after the data; a linear pass over the records finds them.
@@ -103,41 +98,32 @@ fn read(path: &Path) -> Result<Record> {
     Ok(record)
 }
 
-fn f(v: &Value, key: &str) -> Option<f64> {
-    v.get(key).and_then(Value::as_f64)
-}
-
-fn vec3(v: &Value, key: &str) -> Option<[f64; 3]> {
-    let a = v.get(key)?.as_array()?;
-    Some([a.first()?.as_f64()?, a.get(1)?.as_f64()?, a.get(2)?.as_f64()?])
-}
-
 /// Reads a run's MCAP and computes its metrics.
 pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
     let r = read(path)?;
     let mut m = Metrics { duration_s: r.last_time_ns as f64 * 1e-9, ..Default::default() };
     m.frames = r.frames.len() as u64;
-    m.frames_dropped = r.frames.iter().filter(|f| f.get("dropped") == Some(&Value::Bool(true))).count() as u64;
+    m.frames_dropped = r.frames.iter().filter(|f| f.dropped).count() as u64;
     if let Some(end) = &r.run_end {
         m.completed = true;
-        m.cause = end.get("cause").and_then(Value::as_str).map(str::to_string);
-        m.detail = end.get("detail").and_then(Value::as_str).map(str::to_string);
-        m.agent_exit_code = end.get("agent_exit_code").and_then(Value::as_i64);
+        m.cause = Some(end.cause.name());
+        m.detail = Some(end.detail.clone());
+        m.agent_exit_code = end.agent_exit_code.map(i64::from);
     }
-    m.armed = r.truth.iter().any(|t| t.get("armed") == Some(&Value::Bool(true)));
-    m.crashed = r.contacts.iter().any(|c| c.get("kind").and_then(Value::as_str) == Some("crash"));
+    m.armed = r.truth.iter().any(|t| t.armed);
+    m.crashed = r.contacts.iter().any(|c| matches!(c, Contact::Crash { .. }));
 
     // The paper's tracking efficiency: from the first detection to the end, the share
     // of frames in which the marker was detected.
-    let detected = |f: &Value| f.get("detected") == Some(&Value::Bool(true));
+    let detected = |f: &CameraFrame| f.detected;
     let first = r.frames.iter().position(detected);
     if let Some(i) = first {
         let window = &r.frames[i..];
         m.tracking_efficiency = Some(window.iter().filter(|f| detected(f)).count() as f64 / window.len() as f64);
     }
-    let first_detection_s = first.and_then(|i| f(&r.frames[i], "capture_time_s"));
-    let seen_at: Vec<f64> = r.frames.iter().filter(|fr| detected(fr)).filter_map(|fr| f(fr, "capture_time_s")).collect();
-    let last_frame_s = r.frames.iter().rev().find_map(|fr| f(fr, "capture_time_s"));
+    let first_detection_s = first.map(|i| r.frames[i].capture_time_s);
+    let seen_at: Vec<f64> = r.frames.iter().filter(|fr| detected(fr)).map(|fr| fr.capture_time_s).collect();
+    let last_frame_s = r.frames.last().map(|fr| fr.capture_time_s);
     if let (Some(&last_seen), Some(end)) = (seen_at.last(), last_frame_s) {
         let trailing = end - last_seen;
         m.pad_losses = seen_at.windows(2).filter(|w| w[1] - w[0] > LOSS_GAP_S).count() as u64 + u64::from(trailing > LOSS_GAP_S);
@@ -146,12 +132,15 @@ pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
 
     // The landing is the last touchdown on the pad (an earlier one may be a bounce, or
     // the deck passing under a vehicle that had not yet climbed).
-    let touchdown = r.contacts.iter().rfind(|c| c.get("kind").and_then(Value::as_str) == Some("touchdown") && c.get("surface").and_then(Value::as_str) == Some("pad"));
-    if let Some(t) = touchdown {
-        m.time_to_land_s = f(t, "time_s");
-        m.touchdown_speed_mps = f(t, "impact_speed_mps");
-        m.touchdown_error_m = t.get("offset_in_pad_m").and_then(Value::as_array).and_then(|a| Some((a.first()?.as_f64()?.powi(2) + a.get(1)?.as_f64()?.powi(2)).sqrt()));
-        let resting = r.truth.last().and_then(|s| s.get("feet_on_pad")).and_then(Value::as_u64).unwrap_or(0) > 0;
+    let touchdown = r.contacts.iter().rev().find_map(|c| match c {
+        Contact::Touchdown { time_s, surface: Surface::Pad, offset_in_pad_m, impact_speed_mps, .. } => Some((*time_s, *offset_in_pad_m, *impact_speed_mps)),
+        _ => None,
+    });
+    if let Some((time_s, offset_in_pad_m, impact_speed_mps)) = touchdown {
+        m.time_to_land_s = Some(time_s);
+        m.touchdown_speed_mps = Some(impact_speed_mps);
+        m.touchdown_error_m = offset_in_pad_m.map(|[x, y]| (x.powi(2) + y.powi(2)).sqrt());
+        let resting = r.truth.last().map_or(0, |s| s.feet_on_pad) > 0;
         m.landed_on_pad = resting && !m.crashed;
     }
     m.lost_for_good &= !m.landed_on_pad;
@@ -163,9 +152,7 @@ pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
             .truth
             .iter()
             .filter_map(|s| {
-                let t = f(s, "time_s")?;
-                let d = vec3(s, "drone_pos_ned")?;
-                let p = vec3(s, "platform_pos_ned")?;
+                let (t, d, p) = (s.time_s, s.drone_pos_ned, s.platform_pos_ned);
                 (t >= start && t <= stop).then(|| (t, ((d[0] - p[0]).powi(2) + (d[1] - p[1]).powi(2)).sqrt()))
             })
             .collect();

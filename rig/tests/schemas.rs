@@ -74,3 +74,36 @@ fn sweep_schema_is_current_and_the_paper_table_plans_whole() {
         rig::sweep::Sweep::load(&entry.unwrap().path()).unwrap_or_else(|e| panic!("{e}"));
     }
 }
+
+/// The topics' schemas, as every record carries them, one file per schema name; no
+/// file left over from a schema that is gone.
+#[test]
+fn topic_schemas_are_current() {
+    let schemas = rig::record::topics::schemas();
+    for (name, schema) in &schemas {
+        check(&format!("topics/{name}.json"), schema.clone());
+    }
+    let folder = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../schemas/topics");
+    for entry in std::fs::read_dir(&folder).unwrap() {
+        let file = entry.unwrap().file_name().to_string_lossy().into_owned();
+        let name = file.strip_suffix(".json").unwrap_or(&file);
+        assert!(schemas.iter().any(|(n, _)| *n == name), "schemas/topics/{file} belongs to no topic: remove it");
+    }
+}
+
+/// `schemas/topics.md` lists every field of every topic, as generated.
+#[test]
+fn topics_doc_lists_every_field() {
+    const START: &str = "do not edit below -->\n";
+    const END: &str = "<!-- end of the generated fields -->";
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../schemas/topics.md");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let (Some(a), Some(b)) = (text.find(START), text.find(END)) else { panic!("{} has lost its markers", path.display()) };
+    let generated = rig::record::topics::doc::fields_markdown();
+    let updated = format!("{}{generated}{}", &text[..a + START.len()], &text[b..]);
+    if std::env::var_os("UPDATE_SCHEMAS").is_some() {
+        std::fs::write(&path, &updated).unwrap();
+        return;
+    }
+    assert!(text == updated, "{}'s fields are out of date: run UPDATE_SCHEMAS=1 cargo test --test schemas", path.display());
+}

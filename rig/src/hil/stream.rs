@@ -7,14 +7,14 @@ use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::{MavMessage, MavModeFlag};
 use serde::Serialize;
-use serde_json::json;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio_util::sync::CancellationToken;
 
 use super::{HilSimulator, HilStats, SENSOR_PERIOD_US};
 use crate::error::Result;
 use crate::link::codec::{Decoded, Encoder, StreamDecoder};
-use crate::record::{record_mavlink, truth_state, Recorder, Topic};
+use crate::record::topics::{self, EndCause, Party, RunEnd, TruthState};
+use crate::record::{record_mavlink, Recorder, Topic};
 use crate::vehicle::autopilot::Outgoing;
 
 #[derive(Debug, Clone)]
@@ -85,7 +85,7 @@ fn encode_recorded(encoder: &mut Encoder, rec: &mut Recorder, t_ns: u64, message
         let start = out.len();
         let sequence = encoder.encode(&Outgoing { link: None, message: message.clone(), command_id_override: None }, out);
         let header = mavlink::MavHeader { system_id: super::SYSTEM_ID as u32, component_id: super::COMPONENT_ID, sequence };
-        record_mavlink(rec, t_ns, "simulator", "px4", &Decoded::Message(header, message), &out[start..])?;
+        record_mavlink(rec, t_ns, Party::Simulator, Party::Px4, &Decoded::Message(header, message), &out[start..])?;
     }
     Ok(())
 }
@@ -263,7 +263,7 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
             };
             match &mut self.forwarded {
                 Some(kept) if !for_simulator => kept.push((d.clone(), raw.to_vec())),
-                _ => record_mavlink(rec, t_ns, "px4", "simulator", d, raw)?,
+                _ => record_mavlink(rec, t_ns, Party::Px4, Party::Simulator, d, raw)?,
             }
             let Decoded::Message(h, m) = d else { continue };
             if let (false, 1, MavMessage::HEARTBEAT(hb)) = (self.hitl_checked, h.component_id, m) {
@@ -320,7 +320,7 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite>(
             }
         }
         if periods % TRUTH_EVERY_PERIODS == 0 {
-            rec.write(Topic::TruthState, t_ns, &truth_state(&sim.world, t_ns, sim.armed(), if sim.armed() { "ARMED" } else { "DISARMED" }))?;
+            rec.write(Topic::TruthState, t_ns, &TruthState::of(&sim.world, t_ns, sim.armed(), if sim.armed() { "ARMED" } else { "DISARMED" }))?;
         }
     }
 }
@@ -328,13 +328,40 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite>(
 /// One line of PX4's console on `/px4/log`.
 pub fn record_console(rec: &mut Recorder, t_ns: u64, line: &str) -> Result<()> {
     let level = if line.contains("ERROR") { 4 } else if line.contains("WARN") { 3 } else { 2 };
-    rec.write(Topic::Px4Log, t_ns, &json!({ "timestamp": crate::record::stamp(t_ns), "level": level, "message": line, "name": "px4", "file": "", "line": 0 }))
+    rec.write(Topic::Px4Log, t_ns, &topics::Log::line(t_ns, level, "px4", line))
 }
 
 /// The run's end as the record's last message.
 pub fn record_end(rec: &mut Recorder, report: &HilReport) -> Result<()> {
-    let t_ns = (report.sim_time_s * 1e9) as u64;
-    rec.write(Topic::Events, t_ns, &json!({ "timestamp": crate::record::stamp(t_ns), "level": if report.end == HilEnd::DurationReached { 2 } else { 4 }, "message": report.detail, "name": "rig hil", "file": "", "line": 0 }))?;
-    let cause = serde_json::to_value(report.end).unwrap_or_default();
-    rec.write(Topic::RunEnd, t_ns, &json!({ "time_s": report.sim_time_s, "cause": cause, "detail": report.detail, "agent_exit_code": null, "frames_sent": 0, "frames_dropped": 0, "lockstep_timeouts": 0, "flight_wall_s": report.wall_s, "hil": report }))
+    // Whole microseconds of simulated time (f64 seconds times 1e9 can round below
+    // the last message), and never before what is already written.
+    let t_ns = (((report.sim_time_s * 1e6).round() as u64) * 1000).max(rec.last_time_ns());
+    rec.write(Topic::Events, t_ns, &topics::Log::line(t_ns, if report.end == HilEnd::DurationReached { 2 } else { 4 }, "rig hil", report.detail.as_str()))?;
+    let end = RunEnd {
+        time_s: report.sim_time_s,
+        cause: report.end.into(),
+        detail: report.detail.clone(),
+        agent_exit_code: None,
+        frames_sent: 0,
+        frames_dropped: 0,
+        lockstep_timeouts: 0,
+        flight_wall_s: Some(report.wall_s),
+        backend: None,
+        hil: serde_json::to_value(report).ok(),
+    };
+    rec.write(Topic::RunEnd, t_ns, &end)
+}
+
+impl From<HilEnd> for EndCause {
+    fn from(end: HilEnd) -> Self {
+        match end {
+            HilEnd::DurationReached => EndCause::DurationReached,
+            HilEnd::Px4Disconnected => EndCause::Px4Disconnected,
+            HilEnd::Px4Unresponsive => EndCause::Px4Unresponsive,
+            HilEnd::Px4NeverConnected => EndCause::Px4NeverConnected,
+            HilEnd::NotInHitlMode => EndCause::NotInHitlMode,
+            HilEnd::LinkError => EndCause::LinkError,
+            HilEnd::Interrupted => EndCause::Interrupted,
+        }
+    }
 }

@@ -7,13 +7,11 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-use serde::Serialize;
-
 use crate::error::{Error, Result};
 
 pub mod topics;
 
-pub use topics::Topic;
+pub use topics::{Payload, Topic};
 
 pub struct Recorder {
     writer: mcap::Writer<BufWriter<File>>,
@@ -22,6 +20,8 @@ pub struct Recorder {
     path: PathBuf,
     buf: Vec<u8>,
     last_flush_ns: u64,
+    /// The latest log time written, so that the run's end never comes before it.
+    last_time_ns: u64,
     /// Recording off: nothing is written (for the cost-of-recording benchmark).
     enabled: bool,
     /// Where a live view listens (`rig serve`): every message written, as written.
@@ -42,11 +42,6 @@ fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> Error + '_ {
     move |e| Error::Record { path: path.to_path_buf(), message: e.to_string() }
 }
 
-/// Nanoseconds of simulated time as Foxglove's `{sec, nsec}`.
-pub fn stamp(time_ns: u64) -> serde_json::Value {
-    serde_json::json!({ "sec": time_ns / 1_000_000_000, "nsec": time_ns % 1_000_000_000 })
-}
-
 impl Recorder {
     pub fn create(path: &Path, metadata: BTreeMap<String, String>) -> Result<Self> {
         if let Some(dir) = path.parent() {
@@ -60,7 +55,7 @@ impl Recorder {
             .library(format!("landing-rig {}", env!("CARGO_PKG_VERSION")));
         let mut writer = options.create(BufWriter::new(file)).map_err(mcap_err(path))?;
         writer.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata }).map_err(mcap_err(path))?;
-        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, enabled: true, tap: None })
+        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, last_time_ns: 0, enabled: true, tap: None })
     }
 
     /// Sends every message written to `tap` too (slow listeners miss messages; the
@@ -78,6 +73,11 @@ impl Recorder {
         &self.path
     }
 
+    /// The latest log time written so far (0 before any message).
+    pub fn last_time_ns(&self) -> u64 {
+        self.last_time_ns
+    }
+
     pub fn attach(&mut self, name: &str, media_type: &str, data: &[u8]) -> Result<()> {
         let attachment = mcap::Attachment { log_time: 0, create_time: 0, name: name.into(), media_type: media_type.into(), data: data.into() };
         self.writer.attach(&attachment).map_err(mcap_err(&self.path))
@@ -88,18 +88,24 @@ impl Recorder {
             return Ok(id);
         }
         let path = self.path.clone();
-        let schema = self.writer.add_schema(topic.schema_name(), "jsonschema", topic.schema_json().as_bytes()).map_err(mcap_err(&path))?;
+        let schema_json = serde_json::to_vec(&topic.schema()).map_err(|e| Error::Record { path: path.clone(), message: e.to_string() })?;
+        let schema = self.writer.add_schema(topic.schema_name(), "jsonschema", &schema_json).map_err(mcap_err(&path))?;
         let id = self.writer.add_channel(schema, topic.name(), "json", &BTreeMap::new()).map_err(mcap_err(&path))?;
         self.channels.insert(topic, id);
         Ok(id)
     }
 
-    /// Writes one message at `time_ns` of simulated time.
-    pub fn write(&mut self, topic: Topic, time_ns: u64, message: &impl Serialize) -> Result<()> {
+    /// Writes one message at `time_ns` of simulated time; `message` is the topic's
+    /// payload type (another type is refused, so a topic's messages all fit its schema).
+    pub fn write<P: Payload>(&mut self, topic: Topic, time_ns: u64, message: &P) -> Result<()> {
+        if P::SCHEMA != topic.schema_name() {
+            return Err(Error::Record { path: self.path.clone(), message: format!("a {} message written to {} (whose schema is {})", P::SCHEMA, topic.name(), topic.schema_name()) });
+        }
         // Disabled, only the run's end is kept (so that the run can still be judged).
         if !self.enabled && topic != Topic::RunEnd {
             return Ok(());
         }
+        self.last_time_ns = self.last_time_ns.max(time_ns);
         let channel_id = self.channel(topic)?;
         self.buf.clear();
         serde_json::to_writer(&mut self.buf, message).map_err(|e| Error::Record { path: self.path.clone(), message: e.to_string() })?;
@@ -127,58 +133,7 @@ impl Recorder {
     }
 }
 
-#[derive(Serialize)]
-struct MavRecord<'a> {
-    source: &'a str,
-    destination: &'a str,
-    system_id: u32,
-    component_id: u8,
-    sequence: u8,
-    message_id: u32,
-    name: &'a str,
-    fields: serde_json::Value,
-    raw: String,
-}
-
 /// One MAVLink message on `/mavlink`: who sent it to whom, its fields and raw frame.
-pub fn record_mavlink(rec: &mut Recorder, t_ns: u64, source: &str, destination: &str, decoded: &crate::link::codec::Decoded, raw: &[u8]) -> Result<()> {
-    use base64::Engine;
-    use mavlink::Message;
-    let (header, id, name, fields) = match decoded {
-        crate::link::codec::Decoded::Message(h, m) => (*h, m.message_id(), m.message_name(), serde_json::to_value(m).unwrap_or_default()),
-        crate::link::codec::Decoded::UnknownCommand { header, command_id, .. } => (*header, 76, "COMMAND_LONG", serde_json::json!({ "command": command_id, "unknown_command": true })),
-    };
-    let record = MavRecord {
-        source,
-        destination,
-        system_id: header.system_id,
-        component_id: header.component_id,
-        sequence: header.sequence,
-        message_id: id,
-        name,
-        fields,
-        raw: base64::engine::general_purpose::STANDARD.encode(raw),
-    };
-    rec.write(Topic::Mavlink, t_ns, &record)
-}
-
-/// The `/truth/state` message of the world now (`rig.TruthState`).
-pub fn truth_state(world: &crate::world::World, t_ns: u64, armed: bool, mode: &str) -> serde_json::Value {
-    let s = &world.vehicle.state;
-    let p = &world.platform.state;
-    let q = s.ned_from_body;
-    let c = &world.last_contact;
-    serde_json::json!({
-        "time_s": t_ns as f64 * 1e-9,
-        "drone_pos_ned": [s.pos_in_ned.x, s.pos_in_ned.y, s.pos_in_ned.z],
-        "drone_vel_ned": [s.vel_in_ned.x, s.vel_in_ned.y, s.vel_in_ned.z],
-        "drone_quat_wxyz": [q.w, q.i, q.j, q.k],
-        "platform_pos_ned": [p.pad_centre_in_ned.x, p.pad_centre_in_ned.y, p.pad_centre_in_ned.z],
-        "platform_vel_ned": [p.vel_in_ned.x, p.vel_in_ned.y, p.vel_in_ned.z],
-        "platform_heading": p.heading,
-        "feet_in_contact": c.feet_in_contact,
-        "feet_on_pad": c.on_pad_feet,
-        "armed": armed,
-        "mode": mode,
-    })
+pub fn record_mavlink(rec: &mut Recorder, t_ns: u64, source: topics::Party, destination: topics::Party, decoded: &crate::link::codec::Decoded, raw: &[u8]) -> Result<()> {
+    rec.write(Topic::Mavlink, t_ns, &topics::MavlinkMessage::of(source, destination, decoded, raw))
 }

@@ -5,9 +5,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use serde_json::Value;
-
 use crate::error::{Error, Result};
+use crate::record::topics::{decode, CameraFrame, CompressedImage, Contact, MavlinkMessage, Party, RunEnd, Surface, Topic, TruthState, Wind};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TruthSample {
@@ -31,32 +30,21 @@ pub struct RunData {
     /// (time, JPEG) of the recorded camera images.
     pub images: Vec<(f64, Vec<u8>)>,
     pub end_time_s: f64,
-    pub run_end: Option<Value>,
-}
-
-fn vec3(v: &Value, key: &str) -> Option<[f64; 3]> {
-    let a = v.get(key)?.as_array()?;
-    Some([a.first()?.as_f64()?, a.get(1)?.as_f64()?, a.get(2)?.as_f64()?])
-}
-
-fn num(v: &Value, key: &str) -> Option<f64> {
-    v.get(key).and_then(Value::as_f64)
+    pub run_end: Option<RunEnd>,
 }
 
 /// The agent's stage from a recorded MAVLink message, when it is one.
-fn stage_of(data: &[u8]) -> Option<f64> {
+fn stage_of(data: &[u8]) -> std::result::Result<Option<f64>, String> {
     // Most of /mavlink is telemetry: look before parsing.
     let marker = b"NAMED_VALUE_FLOAT";
     if !data.windows(marker.len()).any(|w| w == marker) {
-        return None;
+        return Ok(None);
     }
-    let v: Value = serde_json::from_slice(data).ok()?;
-    if v.get("source").and_then(Value::as_str) != Some("agent") {
-        return None;
+    let message: MavlinkMessage = decode(Topic::Mavlink.name(), data)?;
+    if message.source != Party::Agent {
+        return Ok(None);
     }
-    let fields = v.get("fields")?;
-    let name = fields.get("name")?.as_str()?.trim_end_matches('\0');
-    (name == vision_contract::telemetry::STAGE_VALUE).then(|| num(fields, "value")).flatten()
+    Ok(message.named_value(vision_contract::telemetry::STAGE_VALUE))
 }
 
 /// The record's `run` metadata (scenario, seed, start time ...), written before any
@@ -90,48 +78,45 @@ pub fn read(path: &Path) -> Result<RunData> {
         last_ns = last_ns.max(message.log_time);
         let t = message.log_time as f64 * 1e-9;
         let topic = message.channel.topic.as_str();
-        if topic == "/mavlink" {
-            if let Some(code) = stage_of(&message.data) {
-                if data.stages.last().is_none_or(|(_, c)| *c != code) {
-                    data.stages.push((t, code));
+        match Topic::from_name(topic) {
+            Some(Topic::Mavlink) => {
+                if let Some(code) = stage_of(&message.data).map_err(bad)? {
+                    if data.stages.last().is_none_or(|(_, c)| *c != code) {
+                        data.stages.push((t, code));
+                    }
                 }
             }
-            continue;
-        }
-        if !matches!(topic, "/truth/state" | "/camera/frames" | "/wind" | "/truth/contact" | "/camera/image" | "/run/end") {
-            continue;
-        }
-        let Ok(v) = serde_json::from_slice::<Value>(&message.data) else { continue };
-        match topic {
-            "/truth/state" => {
-                if let (Some(d), Some(p)) = (vec3(&v, "drone_pos_ned"), vec3(&v, "platform_pos_ned")) {
-                    data.truth.push(TruthSample { t: num(&v, "time_s").unwrap_or(t), drone_ned: d, platform_ned: p });
-                }
+            Some(Topic::TruthState) => {
+                let s: TruthState = decode(topic, &message.data).map_err(bad)?;
+                data.truth.push(TruthSample { t: s.time_s, drone_ned: s.drone_pos_ned, platform_ned: s.platform_pos_ned });
             }
-            "/camera/frames" => {
-                let detected = v.get("detected") == Some(&Value::Bool(true));
-                data.frames.push((num(&v, "capture_time_s").unwrap_or(t), detected));
+            Some(Topic::CameraFrames) => {
+                let f: CameraFrame = decode(topic, &message.data).map_err(bad)?;
+                data.frames.push((f.capture_time_s, f.detected));
             }
-            "/wind" => {
-                if let Some(w) = vec3(&v, "air_vel_ned") {
-                    data.wind.push((num(&v, "time_s").unwrap_or(t), w));
-                }
+            Some(Topic::Wind) => {
+                let w: Wind = decode(topic, &message.data).map_err(bad)?;
+                data.wind.push((w.time_s, w.air_vel_ned));
             }
-            "/truth/contact" => {
-                let at = (num(&v, "time_s").unwrap_or(t), vec3(&v, "pos_ned").unwrap_or_default());
-                match (v.get("kind").and_then(Value::as_str), v.get("surface").and_then(Value::as_str)) {
-                    (Some("touchdown"), Some("pad")) => data.touchdowns.push(at),
-                    (Some("crash"), _) => data.crash = data.crash.or(Some(at)),
-                    _ => {}
-                }
-            }
-            "/camera/image" => {
+            Some(Topic::TruthContact) => match decode(topic, &message.data).map_err(bad)? {
+                Contact::Touchdown { time_s, surface: Surface::Pad, pos_ned, .. } => data.touchdowns.push((time_s, pos_ned)),
+                // A crash has no point of its own: it is placed on the drone's track below.
+                Contact::Crash { time_s, .. } => data.crash = data.crash.or(Some((time_s, [0.0; 3]))),
+                Contact::Touchdown { .. } => {}
+            },
+            Some(Topic::CameraImage) => {
                 use base64::Engine;
-                if let Some(jpeg) = v.get("data").and_then(Value::as_str).and_then(|d| base64::engine::general_purpose::STANDARD.decode(d).ok()) {
-                    data.images.push((t, jpeg));
-                }
+                let image: CompressedImage = decode(topic, &message.data).map_err(bad)?;
+                let jpeg = base64::engine::general_purpose::STANDARD.decode(&image.data).map_err(|e| bad(format!("a {topic} message's data is not base64: {e}")))?;
+                data.images.push((t, jpeg));
             }
-            _ => data.run_end = Some(v),
+            Some(Topic::RunEnd) => data.run_end = Some(decode(topic, &message.data).map_err(bad)?),
+            _ => {}
+        }
+    }
+    if let Some((time_s, at)) = &mut data.crash {
+        if let Some(sample) = data.truth.iter().rev().find(|s| s.t <= *time_s).or(data.truth.first()) {
+            *at = sample.drone_ned;
         }
     }
     data.end_time_s = last_ns as f64 * 1e-9;

@@ -17,6 +17,7 @@ use super::lockstep::{fly, EndCause, FlightReport, FlightSetup, Log, Wires, API_
 use super::side::{Frames, SideEnd, SideSummary, VehicleClock, VehicleSide};
 use crate::error::{Error, Result};
 use crate::link::codec::{Decoded, Encoder};
+use crate::record::topics::Party;
 use crate::record::Recorder;
 use crate::vehicle::autopilot::Outgoing;
 use crate::vehicle::modes::FlightMode;
@@ -152,8 +153,8 @@ impl VehicleSide for AttachSide {
         "attach"
     }
 
-    fn speaker(&self) -> &'static str {
-        "vehicle"
+    fn speaker(&self) -> Party {
+        Party::Vehicle
     }
 
     fn time_us(&self) -> u64 {
@@ -195,9 +196,9 @@ impl VehicleSide for AttachSide {
                 if let Decoded::Message(h, m) = d {
                     self.absorb(h, m);
                 }
-                wires.send(API_LINK, t_ns, "vehicle", d, raw, log)?;
+                wires.send(API_LINK, t_ns, Party::Vehicle, d, raw, log)?;
                 if wires.has_gcs() {
-                    wires.send(GCS_LINK, t_ns, "vehicle", d, raw, log)?;
+                    wires.send(GCS_LINK, t_ns, Party::Vehicle, d, raw, log)?;
                 }
                 Ok(())
             });

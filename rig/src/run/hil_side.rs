@@ -24,6 +24,7 @@ use crate::hil::px4::{localhost, Px4Process, Started, GCS_LOCAL_PORT, OFFBOARD_L
 use crate::hil::stream::{record_console, HilEnd, HilLink, HilOptions, LinkEnd};
 use crate::hil::HilSimulator;
 use crate::link::codec::Decoded;
+use crate::record::topics::Party;
 use crate::record::Recorder;
 use crate::sensors::SensorConfig;
 use crate::vehicle::modes::FlightMode;
@@ -143,9 +144,9 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
                 }
             }
         }
-        wires.send(API_LINK, t_ns, "px4", d, raw, log)?;
+        wires.send(API_LINK, t_ns, Party::Px4, d, raw, log)?;
         if wires.has_gcs() {
-            wires.send(GCS_LINK, t_ns, "px4", d, raw, log)?;
+            wires.send(GCS_LINK, t_ns, Party::Px4, d, raw, log)?;
         }
         Ok(())
     }
@@ -161,15 +162,7 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
 }
 
 fn end_cause(end: HilEnd) -> EndCause {
-    match end {
-        HilEnd::DurationReached => EndCause::DurationReached,
-        HilEnd::Px4Disconnected => EndCause::Px4Disconnected,
-        HilEnd::Px4Unresponsive => EndCause::Px4Unresponsive,
-        HilEnd::Px4NeverConnected => EndCause::Px4NeverConnected,
-        HilEnd::NotInHitlMode => EndCause::NotInHitlMode,
-        HilEnd::LinkError => EndCause::LinkError,
-        HilEnd::Interrupted => EndCause::Interrupted,
-    }
+    end.into()
 }
 
 impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
@@ -177,8 +170,8 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
         self.name
     }
 
-    fn speaker(&self) -> &'static str {
-        "px4"
+    fn speaker(&self) -> Party {
+        Party::Px4
     }
 
     fn time_us(&self) -> u64 {

@@ -18,7 +18,6 @@ use std::time::{Duration, Instant};
 use base64::Engine as _;
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use serde::Serialize;
-use serde_json::json;
 use tokio::net::UdpSocket;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
@@ -32,7 +31,8 @@ use crate::camera::render::{PadPose, RenderSettings, Renderer};
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
 use crate::link::codec::Decoded;
-use crate::record::{stamp, Recorder, Topic};
+use crate::record::topics::{self, CameraCalibration, CameraFrame, CompressedImage, Contact, FrameTransform, FrameTransforms, Party, Pose, PoseInFrame, Quaternion, RunEnd, Time, TruthState, Vector3 as Vec3, Wind};
+use crate::record::{Recorder, Topic};
 use crate::world::contact::{Surface, Touchdown};
 use crate::world::World;
 
@@ -81,7 +81,7 @@ pub struct FlightSetup {
 }
 
 /// How a flight ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum EndCause {
     /// The scenario's duration was reached.
@@ -112,6 +112,8 @@ pub enum EndCause {
     LinkError,
     /// The attached vehicle's telemetry stopped.
     VehicleLost,
+    /// The rig itself failed (the record says how in `/events`).
+    RigError,
 }
 
 impl EndCause {
@@ -123,6 +125,10 @@ impl EndCause {
 #[derive(Debug, Clone, Serialize)]
 pub struct FlightReport {
     pub sim_time_s: f64,
+    /// The same end in whole nanoseconds, for the record's log times (f64 seconds
+    /// turned back into nanoseconds can round below an earlier message).
+    #[serde(skip)]
+    pub end_time_ns: u64,
     pub cause: EndCause,
     pub detail: String,
     pub agent_exit_code: Option<i32>,
@@ -156,10 +162,10 @@ pub(crate) struct Log<'a> {
 impl Log<'_> {
     pub(crate) fn event(&mut self, t_ns: u64, level: u8, message: &str) -> Result<()> {
         tracing::info!(target: "run", "{message}");
-        self.rec.write(Topic::Events, t_ns, &json!({ "timestamp": stamp(t_ns), "level": level, "message": message, "name": "rig", "file": "", "line": 0 }))
+        self.rec.write(Topic::Events, t_ns, &topics::Log::line(t_ns, level, "rig", message))
     }
 
-    pub(crate) fn mavlink(&mut self, t_ns: u64, source: &str, destination: &str, decoded: &Decoded, raw: &[u8]) -> Result<()> {
+    pub(crate) fn mavlink(&mut self, t_ns: u64, source: Party, destination: Party, decoded: &Decoded, raw: &[u8]) -> Result<()> {
         crate::record::record_mavlink(self.rec, t_ns, source, destination, decoded, raw)
     }
 
@@ -169,29 +175,32 @@ impl Log<'_> {
         let p = &world.platform.state;
         let q = s.ned_from_body;
         let pad_q = UnitQuaternion::from_euler_angles(0.0, 0.0, p.heading);
-        let pose = |pos: &Vector3<f64>, q: &UnitQuaternion<f64>| {
-            json!({ "position": { "x": pos.x, "y": pos.y, "z": pos.z }, "orientation": { "x": q.i, "y": q.j, "z": q.k, "w": q.w } })
-        };
-        self.rec.write(Topic::TruthDrone, t_ns, &json!({ "timestamp": stamp(t_ns), "frame_id": "ned", "pose": pose(&s.pos_in_ned, &q) }))?;
-        self.rec.write(Topic::TruthPlatform, t_ns, &json!({ "timestamp": stamp(t_ns), "frame_id": "ned", "pose": pose(&p.pad_centre_in_ned, &pad_q) }))?;
+        let pose = |pos: &Vector3<f64>, q: &UnitQuaternion<f64>| PoseInFrame { timestamp: Time::from_ns(t_ns), frame_id: "ned".into(), pose: Pose { position: Vec3::of(pos), orientation: Quaternion::of(q) } };
+        self.rec.write(Topic::TruthDrone, t_ns, &pose(&s.pos_in_ned, &q))?;
+        self.rec.write(Topic::TruthPlatform, t_ns, &pose(&p.pad_centre_in_ned, &pad_q))?;
         let cam = camera.body_from_camera();
-        let tf = |parent: &str, child: &str, pos: &Vector3<f64>, q: &UnitQuaternion<f64>| {
-            json!({ "timestamp": stamp(t_ns), "parent_frame_id": parent, "child_frame_id": child,
-                    "translation": { "x": pos.x, "y": pos.y, "z": pos.z }, "rotation": { "x": q.i, "y": q.j, "z": q.k, "w": q.w } })
+        let tf = |parent: &str, child: &str, pos: &Vector3<f64>, q: &UnitQuaternion<f64>| FrameTransform {
+            timestamp: Time::from_ns(t_ns),
+            parent_frame_id: parent.into(),
+            child_frame_id: child.into(),
+            translation: Vec3::of(pos),
+            rotation: Quaternion::of(q),
         };
         // ENU map -> NED: swap x and y, flip z (a half turn about the NE diagonal).
         let enu_from_ned = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(0.0, std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2, 0.0));
         self.rec.write(
             Topic::Tf,
             t_ns,
-            &json!({ "transforms": [
-                tf("map", "ned", &Vector3::zeros(), &enu_from_ned),
-                tf("ned", "drone", &s.pos_in_ned, &q),
-                tf("drone", "camera", &cam.translation.vector, &cam.rotation),
-                tf("ned", "platform", &p.pad_centre_in_ned, &pad_q),
-            ] }),
+            &FrameTransforms {
+                transforms: vec![
+                    tf("map", "ned", &Vector3::zeros(), &enu_from_ned),
+                    tf("ned", "drone", &s.pos_in_ned, &q),
+                    tf("drone", "camera", &cam.translation.vector, &cam.rotation),
+                    tf("ned", "platform", &p.pad_centre_in_ned, &pad_q),
+                ],
+            },
         )?;
-        self.rec.write(Topic::TruthState, t_ns, &crate::record::truth_state(world, t_ns, side.armed(), &side.mode_name()))
+        self.rec.write(Topic::TruthState, t_ns, &TruthState::of(world, t_ns, side.armed(), &side.mode_name()))
     }
 
     fn calibration(&mut self, t_ns: u64, camera: &CameraModel) -> Result<()> {
@@ -199,13 +208,17 @@ impl Log<'_> {
         self.rec.write(
             Topic::CameraCalibration,
             t_ns,
-            &json!({
-                "timestamp": stamp(t_ns), "frame_id": "camera", "width": camera.width, "height": camera.height,
-                "distortion_model": "plumb_bob", "D": camera.distortion_coefficients(),
-                "K": [k[(0, 0)], 0.0, k[(0, 2)], 0.0, k[(1, 1)], k[(1, 2)], 0.0, 0.0, 1.0],
-                "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                "P": [k[(0, 0)], 0.0, k[(0, 2)], 0.0, 0.0, k[(1, 1)], k[(1, 2)], 0.0, 0.0, 0.0, 1.0, 0.0],
-            }),
+            &CameraCalibration {
+                timestamp: Time::from_ns(t_ns),
+                frame_id: "camera".into(),
+                width: camera.width,
+                height: camera.height,
+                distortion_model: "plumb_bob".into(),
+                d: camera.distortion_coefficients().to_vec(),
+                k: [k[(0, 0)], 0.0, k[(0, 2)], 0.0, k[(1, 1)], k[(1, 2)], 0.0, 0.0, 1.0],
+                r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                p: [k[(0, 0)], 0.0, k[(0, 2)], 0.0, 0.0, k[(1, 1)], k[(1, 2)], 0.0, 0.0, 0.0, 1.0, 0.0],
+            },
         )
     }
 }
@@ -272,8 +285,8 @@ impl Wires {
 
     /// One MAVLink frame from the vehicle side for the agent (`API_LINK`) or the GCS,
     /// recorded as sent by `source`.
-    pub(crate) fn send(&mut self, link: usize, t_ns: u64, source: &str, decoded: &Decoded, raw: &[u8], log: &mut Log) -> Result<()> {
-        let destination = if link == API_LINK { "agent" } else { "gcs" };
+    pub(crate) fn send(&mut self, link: usize, t_ns: u64, source: Party, decoded: &Decoded, raw: &[u8], log: &mut Log) -> Result<()> {
+        let destination = if link == API_LINK { Party::Agent } else { Party::Gcs };
         log.mavlink(t_ns, source, destination, decoded, raw)?;
         let h = decoded.header();
         if link == API_LINK && h.system_id == VEHICLE_SYSTEM && h.component_id == VEHICLE_COMPONENT {
@@ -315,7 +328,7 @@ impl Wires {
     /// Feeds a datagram from the agent (API socket) or the GCS to the vehicle side.
     fn deliver(&mut self, side: &mut impl VehicleSide, log: &mut Log, n: usize, from_gcs: bool) -> Result<()> {
         let t_ns = side.time_us() * 1000;
-        let (source, destination) = (if from_gcs { "gcs" } else { "agent" }, side.speaker());
+        let (source, destination) = (if from_gcs { Party::Gcs } else { Party::Agent }, side.speaker());
         let mut records = Vec::new();
         let last = side.receive(from_gcs, &self.buf[..n], &mut |d, raw| records.push((d.clone(), raw.to_vec())));
         for (d, raw) in &records {
@@ -355,7 +368,7 @@ impl Wires {
 /// recording everything, the run's end last; the MCAP is finished by the caller.
 pub(crate) async fn fly(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
     let mut report = fly_recorded(setup, side, rec, cancel).await?;
-    let t_ns = (report.sim_time_s * 1e9) as u64;
+    let t_ns = report.end_time_ns;
     let mut log = Log { rec };
     let summary = side.finish(t_ns, &mut log).await?;
     if let Some(note) = summary.note {
@@ -368,12 +381,24 @@ pub(crate) async fn fly(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &
 
 /// The run's end, the record's last messages.
 pub fn record_run_end(rec: &mut Recorder, report: &FlightReport) -> Result<()> {
-    let t_ns = (report.sim_time_s * 1e9) as u64;
+    // Never before what is already written (a vehicle side may record past the
+    // report's time while it finishes).
+    let t_ns = report.end_time_ns.max(rec.last_time_ns());
     let mut log = Log { rec };
     log.event(t_ns, if report.cause.is_failure() { 4 } else { 2 }, &format!("the run ended: {}", report.detail))?;
-    log.rec.write(Topic::RunEnd, t_ns, &json!({ "time_s": report.sim_time_s, "cause": report.cause, "detail": report.detail, "agent_exit_code": report.agent_exit_code,
-        "frames_sent": report.frames_sent, "frames_dropped": report.frames_dropped, "lockstep_timeouts": report.lockstep_timeouts,
-        "flight_wall_s": report.flight_wall_s, "backend": report.backend, "hil": report.link }))
+    let end = RunEnd {
+        time_s: report.sim_time_s,
+        cause: report.cause,
+        detail: report.detail.clone(),
+        agent_exit_code: report.agent_exit_code,
+        frames_sent: report.frames_sent,
+        frames_dropped: report.frames_dropped,
+        lockstep_timeouts: report.lockstep_timeouts,
+        flight_wall_s: Some(report.flight_wall_s),
+        backend: Some(report.backend.to_string()),
+        hil: report.link.clone(),
+    };
+    log.rec.write(Topic::RunEnd, t_ns, &end)
 }
 
 async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
@@ -421,7 +446,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     let record_lines = |log: &mut Log, lines: &mut mpsc::UnboundedReceiver<String>, t_ns: u64| -> Result<()> {
         while let Ok(line) = lines.try_recv() {
             let line = strip_ansi(&line);
-            log.rec.write(Topic::AgentLog, t_ns, &json!({ "timestamp": stamp(t_ns), "level": log_level(&line), "message": line, "name": "agent", "file": "", "line": 0 }))?;
+            log.rec.write(Topic::AgentLog, t_ns, &topics::Log::line(t_ns, log_level(&line), "agent", line))?;
         }
         Ok(())
     };
@@ -464,7 +489,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     let mut crash_logged = false;
     let started = Instant::now();
     let mut gone_at_end = false;
-    let mut pending: Option<(FrameHeader, serde_json::Value)> = None;
+    let mut pending: Option<(FrameHeader, CameraFrame)> = None;
 
     let mut platform_stopped = false;
     'flight: while side.time_us() < end_us {
@@ -494,7 +519,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         }
         if crossed(WIND_EVERY_US) {
             let w = side.world().air_vel_in_ned;
-            log.rec.write(Topic::Wind, t_ns, &json!({ "time_s": t_ns as f64 * 1e-9, "air_vel_ned": [w.x, w.y, w.z] }))?;
+            log.rec.write(Topic::Wind, t_ns, &Wind { time_s: t_ns as f64 * 1e-9, air_vel_ned: w.into() })?;
         }
         if crossed(CALIBRATION_EVERY_US) {
             log.calibration(t_ns, &setup.camera)?;
@@ -503,13 +528,12 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         while touchdowns_logged < contact.touchdowns.len() {
             let td = contact.touchdowns[touchdowns_logged];
             touchdowns_logged += 1;
-            log.rec.write(Topic::TruthContact, t_ns, &json!({ "kind": "touchdown", "time_s": td.time_s, "surface": td.surface, "pos_ned": td.pos_in_ned,
-                "offset_in_pad_m": td.offset_in_pad_m, "impact_speed_mps": td.impact_speed_mps, "slip_speed_mps": td.slip_speed_mps }))?;
+            log.rec.write(Topic::TruthContact, t_ns, &Contact::touchdown(&td))?;
             log.event(t_ns, 2, &format!("touchdown on the {:?} at {:.2} s, {:.2} m/s", td.surface, td.time_s, td.impact_speed_mps))?;
         }
         if let (Some((t, cause)), false) = (contact.crash, crash_logged) {
             crash_logged = true;
-            log.rec.write(Topic::TruthContact, t_ns, &json!({ "kind": "crash", "time_s": t, "cause": format!("{cause:?}") }))?;
+            log.rec.write(Topic::TruthContact, t_ns, &Contact::Crash { time_s: t, cause: cause.into() })?;
             log.event(t_ns, 4, &format!("crash: {cause:?} at {t:.2} s"))?;
         }
 
@@ -537,15 +561,23 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             };
             if setup.image_every > 0 && sequence % setup.image_every as u64 == 0 {
                 let data = base64::engine::general_purpose::STANDARD.encode(jpeg(frame)?);
-                log.rec.write(Topic::CameraImage, t_ns, &json!({ "timestamp": stamp(exposure.mid_us * 1000), "frame_id": "camera", "data": data, "format": "jpeg" }))?;
+                log.rec.write(Topic::CameraImage, t_ns, &CompressedImage { timestamp: Time::from_ns(exposure.mid_us * 1000), frame_id: "camera".into(), data, format: "jpeg".into() })?;
             }
             let pixels = {
                 use opencv::prelude::*;
                 frame.data_bytes().map_err(|e| Error::Render(e.to_string()))?
             };
             sequence += 1;
-            let mut record = json!({ "sequence": header.sequence, "capture_time_s": exposure.mid_us as f64 * 1e-6, "delivered_time_s": t_ns as f64 * 1e-9,
-                "tags_in_view": in_view, "answered": false, "detected": false, "dropped": false, "blur_px": [blur.x, blur.y] });
+            let mut record = CameraFrame {
+                sequence: header.sequence,
+                capture_time_s: exposure.mid_us as f64 * 1e-6,
+                delivered_time_s: t_ns as f64 * 1e-9,
+                tags_in_view: in_view,
+                answered: false,
+                detected: false,
+                dropped: false,
+                blur_px: [blur.x, blur.y],
+            };
             // Pipelined: the previous frame's reaction lands now, before this frame goes.
             let pixels = pixels.to_vec();
             if let Some((previous, previous_record)) = pending.take() {
@@ -566,7 +598,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                     gone_at_end = true;
                     break 'flight;
                 }
-                record["dropped"] = json!(true);
+                record.dropped = true;
                 log.rec.write(Topic::CameraFrames, t_ns, &record)?;
                 continue;
             }
@@ -659,7 +691,7 @@ type Ending = (EndCause, Option<(EndCause, String, Option<i32>)>);
 impl<V: VehicleSide> Waiter<'_, '_, V> {
     /// None when the answer came; otherwise how the flight ends (the inner None: the
     /// agent closed its stream, the ordinary end of a finished agent).
-    async fn answer(&mut self, header: &FrameHeader, mut record: serde_json::Value, t_ns: u64, detected: &mut u64) -> Result<Option<Ending>> {
+    async fn answer(&mut self, header: &FrameHeader, mut record: CameraFrame, t_ns: u64, detected: &mut u64) -> Result<Option<Ending>> {
         let deadline = tokio::time::Instant::now() + ANSWER_TIMEOUT;
         let mut wanted: Option<Option<u8>> = None;
         let mut last = false;
@@ -673,8 +705,8 @@ impl<V: VehicleSide> Waiter<'_, '_, V> {
             tokio::select! {
                 answer = self.frames.next_answer(), if wanted.is_none() => match answer {
                     Some(Ok(a)) if a.sequence == header.sequence => {
-                        record["answered"] = json!(true);
-                        record["detected"] = json!(a.detected);
+                        record.answered = true;
+                        record.detected = a.detected;
                         if a.detected {
                             *detected += 1;
                         }
@@ -739,6 +771,7 @@ impl FlightReport {
         let on_pad = touchdowns.iter().rfind(|t| t.surface == Surface::Pad);
         FlightReport {
             sim_time_s: time_us as f64 * 1e-6,
+            end_time_ns: time_us * 1000,
             cause,
             detail,
             agent_exit_code: None,

@@ -11,7 +11,6 @@ use std::ffi::OsString;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-use serde_json::json;
 use tokio_util::sync::CancellationToken;
 use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
@@ -20,7 +19,7 @@ use vision_contract::stream::PixelFormat;
 use crate::camera::render::RenderSettings;
 use crate::error::{Error, Result};
 use crate::eval::{evaluate, Evaluation};
-use crate::record::{stamp, Recorder, Topic};
+use crate::record::{topics, Recorder, Topic};
 use crate::scenario::{Backend, Scenario};
 
 #[derive(Debug, Clone)]
@@ -173,8 +172,10 @@ pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &P
     if let Err(e) = flown {
         // The rig failed, not the agent: say so in the record and keep it readable.
         let message = e.to_string();
-        let _ = rec.write(Topic::Events, 0, &json!({ "timestamp": stamp(0), "level": 5, "message": format!("rig error: {message}"), "name": "rig", "file": "", "line": 0 }));
-        let _ = rec.write(Topic::RunEnd, 0, &json!({ "time_s": 0.0, "cause": "rig_error", "detail": message, "agent_exit_code": null, "frames_sent": 0, "frames_dropped": 0, "lockstep_timeouts": 0 }));
+        // After everything written so far: a record's log times never go back.
+        let t_ns = rec.last_time_ns();
+        let _ = rec.write(Topic::Events, t_ns, &topics::Log::line(t_ns, 5, "rig", format!("rig error: {message}")));
+        let _ = rec.write(Topic::RunEnd, t_ns, &topics::RunEnd::rig_error(t_ns, &message));
     }
     let path = rec.finish()?;
     evaluate(&path, Some(s))
@@ -189,8 +190,7 @@ pub async fn flight_speed(file: &ScenarioFile, options: &RunOptions, record: boo
         .map_err(|e| Error::Record { path: evaluation.file.clone(), message: e.to_string() })?
         .filter_map(|m| m.ok())
         .filter(|m| m.channel.topic == Topic::RunEnd.name())
-        .filter_map(|m| serde_json::from_slice::<serde_json::Value>(&m.data).ok())
-        .find_map(|v| v.get("flight_wall_s").and_then(serde_json::Value::as_f64))
+        .find_map(|m| topics::decode::<topics::RunEnd>(Topic::RunEnd.name(), &m.data).ok()?.flight_wall_s)
         .unwrap_or(f64::NAN);
     Ok((evaluation.metrics.duration_s, wall))
 }

@@ -10,6 +10,7 @@ use super::lockstep::{EndCause, Log, Wires, API_LINK, GCS_LINK};
 use crate::config::SimConfig;
 use crate::error::Result;
 use crate::link::codec::{decode_with_ranges, Decoded, Encoder};
+use crate::record::topics::Party;
 use crate::vehicle::autopilot::{COMPONENT_ID, SYSTEM_ID};
 use crate::vehicle::telemetry::LinkProfile;
 use crate::vehicle::BuiltinVehicle;
@@ -31,7 +32,7 @@ pub(crate) trait VehicleSide {
     /// The backend's name (`builtin`, `px4-sitl`, `pixhawk`, `attach`).
     fn name(&self) -> &'static str;
     /// Who speaks MAVLink on this side, as the record names it (`vehicle`, `px4`).
-    fn speaker(&self) -> &'static str;
+    fn speaker(&self) -> Party;
     /// Simulated time (the flight controller's clock).
     fn time_us(&self) -> u64;
     /// The world the camera sees and the truth is recorded from.
@@ -133,8 +134,8 @@ impl VehicleSide for BuiltinSide {
         "builtin"
     }
 
-    fn speaker(&self) -> &'static str {
-        "vehicle"
+    fn speaker(&self) -> Party {
+        Party::Vehicle
     }
 
     fn time_us(&self) -> u64 {
@@ -171,7 +172,7 @@ impl VehicleSide for BuiltinSide {
                 self.frame.clear();
                 let sequence = self.encoders[link].encode(&out, &mut self.frame);
                 let header = MavHeader { system_id: SYSTEM_ID as u32, component_id: COMPONENT_ID, sequence };
-                wires.send(link, t_ns, "vehicle", &Decoded::Message(header, out.message.clone()), &self.frame, log)?;
+                wires.send(link, t_ns, Party::Vehicle, &Decoded::Message(header, out.message.clone()), &self.frame, log)?;
             }
         }
         Ok(None)

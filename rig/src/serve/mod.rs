@@ -246,7 +246,7 @@ async fn start_run(State(state): State<Shared>, headers: HeaderMap, Json(request
             Ok(e) => format!("run finished: {} ({})", if e.verdict.passed { "PASS" } else { "FAIL" }, e.metrics.cause.as_deref().unwrap_or("cut short")),
             Err(e) => format!("run failed: {e}"),
         };
-        let _ = s.live.send(Tapped { topic: Topic::Events, time_ns: 0, json: serde_json::to_vec(&json!({ "message": message, "name": "rig serve" })).unwrap_or_default().into() });
+        let _ = s.live.send(Tapped { topic: Topic::Events, time_ns: 0, json: serde_json::to_vec(&crate::record::topics::Log::line(0, 2, "rig serve", message)).unwrap_or_default().into() });
         if let Ok(mut running) = s.running.lock() {
             *running = None;
         }
