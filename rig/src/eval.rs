@@ -61,6 +61,21 @@ struct Record {
     last_time_ns: u64,
 }
 
+impl Record {
+    /// One message of the file, decoded into its topic's type when eval uses it.
+    fn take(&mut self, topic: &str, log_time_ns: u64, data: &[u8]) -> std::result::Result<(), String> {
+        self.last_time_ns = self.last_time_ns.max(log_time_ns);
+        match Topic::from_name(topic) {
+            Some(Topic::CameraFrames) => self.frames.push(decode(topic, data)?),
+            Some(Topic::TruthState) => self.truth.push(decode(topic, data)?),
+            Some(Topic::TruthContact) => self.contacts.push(decode(topic, data)?),
+            Some(Topic::RunEnd) => self.run_end = Some(decode(topic, data)?),
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
 fn read(path: &Path) -> Result<Record> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
@@ -73,15 +88,7 @@ fn read(path: &Path) -> Result<Record> {
     for message in stream {
         // A file cut short ends in an incomplete record: stop there.
         let Ok(message) = message else { break };
-        record.last_time_ns = record.last_time_ns.max(message.log_time);
-        let topic = message.channel.topic.as_str();
-        match Topic::from_name(topic) {
-            Some(Topic::CameraFrames) => record.frames.push(decode(topic, &message.data).map_err(bad)?),
-            Some(Topic::TruthState) => record.truth.push(decode(topic, &message.data).map_err(bad)?),
-            Some(Topic::TruthContact) => record.contacts.push(decode(topic, &message.data).map_err(bad)?),
-            Some(Topic::RunEnd) => record.run_end = Some(decode(topic, &message.data).map_err(bad)?),
-            _ => {}
-        }
+        record.take(&message.channel.topic, message.log_time, &message.data).map_err(bad)?;
     }
     // Attachments come after the data; a linear pass over the records finds them.
     if let Ok(reader) = mcap::read::LinearReader::new_with_options(&bytes, options) {

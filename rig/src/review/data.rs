@@ -62,6 +62,49 @@ pub fn metadata(bytes: &[u8]) -> BTreeMap<String, String> {
     BTreeMap::new()
 }
 
+impl RunData {
+    /// One message of the file, decoded into its topic's type when the review uses it.
+    fn take(&mut self, topic: &str, log_time_ns: u64, data: &[u8]) -> std::result::Result<(), String> {
+        let t = log_time_ns as f64 * 1e-9;
+        match Topic::from_name(topic) {
+            Some(Topic::Mavlink) => {
+                if let Some(code) = stage_of(data)? {
+                    if self.stages.last().is_none_or(|(_, c)| *c != code) {
+                        self.stages.push((t, code));
+                    }
+                }
+            }
+            Some(Topic::TruthState) => {
+                let s: TruthState = decode(topic, data)?;
+                self.truth.push(TruthSample { t: s.time_s, drone_ned: s.drone_pos_ned, platform_ned: s.platform_pos_ned });
+            }
+            Some(Topic::CameraFrames) => {
+                let f: CameraFrame = decode(topic, data)?;
+                self.frames.push((f.capture_time_s, f.detected));
+            }
+            Some(Topic::Wind) => {
+                let w: Wind = decode(topic, data)?;
+                self.wind.push((w.time_s, w.air_vel_ned));
+            }
+            Some(Topic::TruthContact) => match decode(topic, data)? {
+                Contact::Touchdown { time_s, surface: Surface::Pad, pos_ned, .. } => self.touchdowns.push((time_s, pos_ned)),
+                // A crash has no point of its own: it is placed on the drone's track below.
+                Contact::Crash { time_s, .. } => self.crash = self.crash.or(Some((time_s, [0.0; 3]))),
+                Contact::Touchdown { .. } => {}
+            },
+            Some(Topic::CameraImage) => {
+                use base64::Engine;
+                let image: CompressedImage = decode(topic, data)?;
+                let jpeg = base64::engine::general_purpose::STANDARD.decode(&image.data).map_err(|e| format!("a {topic} message's data is not base64: {e}"))?;
+                self.images.push((t, jpeg));
+            }
+            Some(Topic::RunEnd) => self.run_end = Some(decode(topic, data)?),
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
 pub fn read(path: &Path) -> Result<RunData> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
@@ -76,43 +119,7 @@ pub fn read(path: &Path) -> Result<RunData> {
         // A file cut short ends in an incomplete record: stop there.
         let Ok(message) = message else { break };
         last_ns = last_ns.max(message.log_time);
-        let t = message.log_time as f64 * 1e-9;
-        let topic = message.channel.topic.as_str();
-        match Topic::from_name(topic) {
-            Some(Topic::Mavlink) => {
-                if let Some(code) = stage_of(&message.data).map_err(bad)? {
-                    if data.stages.last().is_none_or(|(_, c)| *c != code) {
-                        data.stages.push((t, code));
-                    }
-                }
-            }
-            Some(Topic::TruthState) => {
-                let s: TruthState = decode(topic, &message.data).map_err(bad)?;
-                data.truth.push(TruthSample { t: s.time_s, drone_ned: s.drone_pos_ned, platform_ned: s.platform_pos_ned });
-            }
-            Some(Topic::CameraFrames) => {
-                let f: CameraFrame = decode(topic, &message.data).map_err(bad)?;
-                data.frames.push((f.capture_time_s, f.detected));
-            }
-            Some(Topic::Wind) => {
-                let w: Wind = decode(topic, &message.data).map_err(bad)?;
-                data.wind.push((w.time_s, w.air_vel_ned));
-            }
-            Some(Topic::TruthContact) => match decode(topic, &message.data).map_err(bad)? {
-                Contact::Touchdown { time_s, surface: Surface::Pad, pos_ned, .. } => data.touchdowns.push((time_s, pos_ned)),
-                // A crash has no point of its own: it is placed on the drone's track below.
-                Contact::Crash { time_s, .. } => data.crash = data.crash.or(Some((time_s, [0.0; 3]))),
-                Contact::Touchdown { .. } => {}
-            },
-            Some(Topic::CameraImage) => {
-                use base64::Engine;
-                let image: CompressedImage = decode(topic, &message.data).map_err(bad)?;
-                let jpeg = base64::engine::general_purpose::STANDARD.decode(&image.data).map_err(|e| bad(format!("a {topic} message's data is not base64: {e}")))?;
-                data.images.push((t, jpeg));
-            }
-            Some(Topic::RunEnd) => data.run_end = Some(decode(topic, &message.data).map_err(bad)?),
-            _ => {}
-        }
+        data.take(&message.channel.topic, message.log_time, &message.data).map_err(bad)?;
     }
     if let Some((time_s, at)) = &mut data.crash {
         if let Some(sample) = data.truth.iter().rev().find(|s| s.t <= *time_s).or(data.truth.first()) {
