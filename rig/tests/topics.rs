@@ -203,3 +203,24 @@ fn the_run_end_never_comes_before_an_earlier_message() {
     let (topic, time, _) = messages.last().unwrap();
     assert_eq!((topic.as_str(), *time), ("/run/end", 17_039_000_000));
 }
+
+/// A record whose message lacks a field its type requires is refused, naming the
+/// topic and the field, instead of the metric going quietly unmeasured.
+#[test]
+fn eval_refuses_a_message_that_does_not_fit_its_type() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("renamed.mcap");
+    let mut writer = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(&path).unwrap())).unwrap();
+    let schema = serde_json::to_vec(&Topic::CameraFrames.schema()).unwrap();
+    let schema_id = writer.add_schema("rig.CameraFrame", "jsonschema", &schema).unwrap();
+    let channel = writer.add_channel(schema_id, "/camera/frames", "json", &BTreeMap::new()).unwrap();
+    // `detected` renamed to `found`, as a writer's typo would.
+    let data = br#"{"sequence":0,"capture_time_s":0.1,"delivered_time_s":0.12,"tags_in_view":[],"answered":true,"found":true}"#;
+    writer.write_to_known_channel(&mcap::records::MessageHeader { channel_id: channel, sequence: 1, log_time: 1, publish_time: 1 }, data).unwrap();
+    writer.finish().unwrap();
+    drop(writer);
+    let error = rig::eval::metrics(&path).unwrap_err().to_string();
+    assert!(error.contains("renamed.mcap") && error.contains("/camera/frames") && error.contains("detected"), "{error}");
+    let error = rig::review::data::read(&path).unwrap_err().to_string();
+    assert!(error.contains("/camera/frames") && error.contains("detected"), "{error}");
+}
