@@ -69,6 +69,7 @@ pub struct HilStats {
     pub interval_requests: u64,
 }
 
+#[derive(Clone)]
 pub struct HilSimulator {
     pub world: World,
     sensors: Sensors,

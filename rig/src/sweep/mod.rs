@@ -218,7 +218,8 @@ impl Sweep {
             other => other,
         })?;
         let seeds: Vec<u64> = match &spec.seeds {
-            Seeds::Count(n) => (1..=*n).collect(),
+            // Past 1000 the count is refused below; it is not collected first.
+            Seeds::Count(n) => (1..=(*n).min(1001)).collect(),
             Seeds::List(list) => list.clone(),
         };
         if seeds.is_empty() || seeds.len() > 1000 {
@@ -264,12 +265,14 @@ impl Sweep {
             let place = Self::place(path, &text, &base, &format!("set.\"{key}\""), key, std::slice::from_ref(value))?;
             fixed.push(Setting { path: key.clone(), label: key.clone(), places: vec![place], values: vec![value.clone()] });
         }
+        // Counted before the grid is built: three ranges of 10,000 values would not fit.
+        let cell_count = settings.iter().fold(1usize, |n, s| n.saturating_mul(s.values.len()));
+        if cell_count.saturating_mul(seeds.len()) > 100_000 {
+            return Err(bad("vary".into(), "vary", format!("at most 100,000 runs ({} cells x {} seeds)", cell_count, seeds.len())));
+        }
         let mut cells: Vec<Vec<Json>> = vec![Vec::new()];
         for s in &settings {
             cells = cells.into_iter().flat_map(|c| s.values.iter().map(move |v| [c.clone(), vec![v.clone()]].concat())).collect();
-        }
-        if cells.len() * seeds.len() > 100_000 {
-            return Err(bad("vary".into(), "vary", format!("at most 100,000 runs ({} cells x {} seeds)", cells.len(), seeds.len())));
         }
         if let Some(r) = &spec.reference {
             if !known.contains(&r.metric.as_str()) {

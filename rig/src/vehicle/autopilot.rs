@@ -107,6 +107,7 @@ struct OffboardSetpoint {
     received_us: u64,
 }
 
+#[derive(Clone)]
 pub struct Autopilot {
     pub params: ParamStore,
     fp: FlightParams,

@@ -18,6 +18,7 @@ use crate::world::multicopter::Airframe;
 use crate::world::wind::{read_wind_csv, Wind};
 use crate::world::World;
 
+#[derive(Clone)]
 pub struct BuiltinVehicle {
     pub world: World,
     pub autopilot: Autopilot,

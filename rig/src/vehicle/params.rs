@@ -207,6 +207,9 @@ pub struct FlightParams {
 impl FlightParams {
     pub fn from_store(p: &ParamStore) -> Self {
         let r = |n: &str| p.real(n);
+        // Limits are clamp bounds: a negative one (PARAM_SET takes any finite value)
+        // is a limit of 0, not a panic.
+        let limit = |n: &str| p.real(n).max(0.0);
         Self {
             pos_p_xy: r("MPC_XY_P"),
             pos_p_z: r("MPC_Z_P"),
@@ -216,10 +219,10 @@ impl FlightParams {
             vel_p_z: r("MPC_Z_VEL_P_ACC"),
             vel_i_z: r("MPC_Z_VEL_I_ACC"),
             vel_d_z: r("MPC_Z_VEL_D_ACC"),
-            vel_max_xy: r("MPC_XY_VEL_MAX"),
+            vel_max_xy: limit("MPC_XY_VEL_MAX"),
             vel_cruise_xy: r("MPC_XY_CRUISE"),
-            vel_max_up: r("MPC_Z_VEL_MAX_UP"),
-            vel_max_down: r("MPC_Z_VEL_MAX_DN"),
+            vel_max_up: limit("MPC_Z_VEL_MAX_UP"),
+            vel_max_down: limit("MPC_Z_VEL_MAX_DN"),
             hover_thrust: r("MPC_THR_HOVER"),
             thrust_min: r("MPC_THR_MIN"),
             thrust_max: r("MPC_THR_MAX"),
@@ -229,15 +232,15 @@ impl FlightParams {
             rate_i: [r("MC_ROLLRATE_I"), r("MC_PITCHRATE_I"), r("MC_YAWRATE_I")],
             rate_d: [r("MC_ROLLRATE_D"), r("MC_PITCHRATE_D"), r("MC_YAWRATE_D")],
             rate_k: [r("MC_ROLLRATE_K"), r("MC_PITCHRATE_K"), r("MC_YAWRATE_K")],
-            rate_int_lim: [r("MC_RR_INT_LIM"), r("MC_PR_INT_LIM"), r("MC_YR_INT_LIM")],
+            rate_int_lim: [limit("MC_RR_INT_LIM"), limit("MC_PR_INT_LIM"), limit("MC_YR_INT_LIM")],
             rate_max_rad: [
-                r("MC_ROLLRATE_MAX").to_radians(),
-                r("MC_PITCHRATE_MAX").to_radians(),
-                r("MC_YAWRATE_MAX").to_radians(),
+                limit("MC_ROLLRATE_MAX").to_radians(),
+                limit("MC_PITCHRATE_MAX").to_radians(),
+                limit("MC_YAWRATE_MAX").to_radians(),
             ],
             yaw_rate_auto_max_rad: r("MPC_YAWRAUTO_MAX").to_radians(),
-            land_speed: r("MPC_LAND_SPEED"),
-            takeoff_speed: r("MPC_TKO_SPEED"),
+            land_speed: limit("MPC_LAND_SPEED"),
+            takeoff_speed: limit("MPC_TKO_SPEED"),
             takeoff_alt: r("MIS_TAKEOFF_ALT"),
             alt_acceptance: r("NAV_MC_ALT_RAD"),
             offboard_loss_s: r("COM_OF_LOSS_T"),

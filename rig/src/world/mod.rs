@@ -19,6 +19,7 @@ use wind::Wind;
 /// The physics step: 1 kHz.
 pub const PHYSICS_STEP_US: u64 = 1000;
 
+#[derive(Clone)]
 pub struct World {
     time_us: u64,
     pub vehicle: Multicopter,
