@@ -7,8 +7,8 @@ use std::path::Path;
 use std::process::Command;
 
 /// Cases per target: enough to pass the first checks of every format, small enough
-/// for a loaded 2-core machine (about 15 s in all).
-const SHORT_RUNS: &[(&str, u64)] = &[("vehicle", 5_000), ("hil", 20_000), ("frame-stream", 20_000), ("scenario", 20_000), ("world", 20_000), ("pad", 5_000), ("camera", 20_000), ("sweep", 5_000)];
+/// for a loaded 2-core machine (about 8 s in all on an idle one, 25 s at a load of 14).
+const SHORT_RUNS: &[(&str, u64)] = &[("vehicle", 3_000), ("hil", 10_000), ("frame-stream", 20_000), ("scenario", 10_000), ("world", 10_000), ("pad", 3_000), ("camera", 10_000), ("sweep", 3_000)];
 
 fn rig_fuzz(args: &[&str], findings: &Path) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_rig-fuzz")).args(args).arg("--quiet").arg("--findings").arg(findings).output().expect("rig-fuzz runs");

@@ -12,6 +12,9 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
+use rig::record::topics::{CameraFrame, CompressedImage, Contact, EndCause, RunEnd, Surface, Time, TruthState, Wind};
+use rig::record::{Recorder, Topic};
+
 use super::{interesting_u64, mutate_bytes, scratch_dir, Target};
 
 pub struct McapTarget {
@@ -21,23 +24,80 @@ pub struct McapTarget {
 
 const SCENARIO: &str = include_str!("../../../fixtures/scenarios/default.toml");
 
-/// A short run's messages: (topic, time ns, JSON).
-fn run_messages() -> Vec<(&'static str, u64, serde_json::Value)> {
+/// One recorded message, typed as the recorder writes it.
+enum Recorded {
+    Truth(TruthState),
+    Frame(CameraFrame),
+    Wind(Wind),
+    Image(CompressedImage),
+    Contact(Contact),
+    End(RunEnd),
+    /// /mavlink as JSON (the agent's stage, which the review reads).
+    Mavlink(serde_json::Value),
+}
+
+impl Recorded {
+    fn topic(&self) -> Topic {
+        match self {
+            Recorded::Truth(_) => Topic::TruthState,
+            Recorded::Frame(_) => Topic::CameraFrames,
+            Recorded::Wind(_) => Topic::Wind,
+            Recorded::Image(_) => Topic::CameraImage,
+            Recorded::Contact(_) => Topic::TruthContact,
+            Recorded::End(_) => Topic::RunEnd,
+            Recorded::Mavlink(_) => Topic::Mavlink,
+        }
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let v = match self {
+            Recorded::Truth(m) => serde_json::to_value(m),
+            Recorded::Frame(m) => serde_json::to_value(m),
+            Recorded::Wind(m) => serde_json::to_value(m),
+            Recorded::Image(m) => serde_json::to_value(m),
+            Recorded::Contact(m) => serde_json::to_value(m),
+            Recorded::End(m) => serde_json::to_value(m),
+            Recorded::Mavlink(v) => Ok(v.clone()),
+        };
+        v.unwrap_or_default()
+    }
+
+    fn write(&self, rec: &mut Recorder, t: u64) -> rig::Result<()> {
+        let topic = self.topic();
+        match self {
+            Recorded::Truth(m) => rec.write(topic, t, m),
+            Recorded::Frame(m) => rec.write(topic, t, m),
+            Recorded::Wind(m) => rec.write(topic, t, m),
+            Recorded::Image(m) => rec.write(topic, t, m),
+            Recorded::Contact(m) => rec.write(topic, t, m),
+            Recorded::End(m) => rec.write(topic, t, m),
+            // The recorder takes /mavlink as decoded frames only; the other writer has it.
+            Recorded::Mavlink(_) => Ok(()),
+        }
+    }
+}
+
+/// A short run's messages: (time ns, message).
+fn run_messages() -> Vec<(u64, Recorded)> {
     let mut out = Vec::new();
     for i in 0..60u64 {
         let t = i * 50_000_000;
         let ts = t as f64 * 1e-9;
-        let z = -3.0 + ts * 0.9;
-        out.push(("/truth/state", t, json!({ "time_s": ts, "drone_pos_ned": [0.1 * ts, 0.0, z.min(-0.1)], "drone_vel_ned": [0.1, 0.0, 0.9], "drone_quat_wxyz": [1.0, 0.0, 0.0, 0.0], "platform_pos_ned": [0.1 * ts, 0.05, -0.3], "platform_vel_ned": [0.5, 0.0, 0.0], "platform_heading": 0.0, "feet_in_contact": if i > 55 { 4 } else { 0 }, "feet_on_pad": if i > 55 { 4 } else { 0 }, "armed": true, "mode": "OFFBOARD" })));
-        out.push(("/camera/frames", t, json!({ "sequence": i, "capture_time_s": ts, "detected": i % 7 != 3, "dropped": i % 11 == 5 })));
+        let z = (-3.0 + ts * 0.9_f64).min(-0.1);
+        let feet = if i > 55 { 4 } else { 0 };
+        out.push((t, Recorded::Truth(TruthState { time_s: ts, drone_pos_ned: [0.1 * ts, 0.0, z], drone_vel_ned: [0.1, 0.0, 0.9], drone_quat_wxyz: [1.0, 0.0, 0.0, 0.0], platform_pos_ned: [0.1 * ts, 0.05, -0.3], platform_vel_ned: [0.5, 0.0, 0.0], platform_heading: 0.0, feet_in_contact: feet, feet_on_pad: feet, armed: true, mode: "OFFBOARD".into() })));
+        out.push((t, Recorded::Frame(CameraFrame { sequence: i, capture_time_s: ts, delivered_time_s: ts + 0.03, tags_in_view: vec![0, 1, 2], answered: true, detected: i % 7 != 3, dropped: i % 11 == 5, blur_px: [0.5, 0.1] })));
         if i % 5 == 0 {
-            out.push(("/wind", t, json!({ "time_s": ts, "air_vel_ned": [1.0, 0.5, 0.0] })));
-            out.push(("/mavlink", t, json!({ "source": "agent", "destination": "vehicle", "system_id": 255, "component_id": 190, "sequence": i, "message_id": 251, "name": "NAMED_VALUE_FLOAT", "fields": { "type": "NAMED_VALUE_FLOAT", "time_boot_ms": i, "name": vision_contract::telemetry::STAGE_VALUE, "value": (i / 10) as f64 }, "raw": "/Q==" })));
+            out.push((t, Recorded::Wind(Wind { time_s: ts, air_vel_ned: [1.0, 0.5, 0.0] })));
+            out.push((t, Recorded::Mavlink(json!({ "source": "agent", "destination": "vehicle", "system_id": 255, "component_id": 190, "sequence": i, "message_id": 251, "name": "NAMED_VALUE_FLOAT", "fields": { "type": "NAMED_VALUE_FLOAT", "time_boot_ms": i, "name": vision_contract::telemetry::STAGE_VALUE, "value": (i / 10) as f64 }, "raw": "/Q==" }))));
         }
     }
-    out.push(("/camera/image", 1_000_000_000, json!({ "timestamp": { "sec": 1, "nsec": 0 }, "frame_id": "camera", "format": "jpeg", "data": "/9j/4AAQSkZJRgABAQ==" })));
-    out.push(("/truth/contact", 2_900_000_000, json!({ "time_s": 2.9, "kind": "touchdown", "surface": "pad", "impact_speed_mps": 0.4, "offset_in_pad_m": [0.05, -0.02], "pos_ned": [0.3, 0.0, -0.3] })));
-    out.push(("/run/end", 3_000_000_000, json!({ "cause": "landed", "detail": "on the pad", "agent_exit_code": 0 })));
+    out.push((1_000_000_000, Recorded::Image(CompressedImage { timestamp: Time { sec: 1, nsec: 0 }, frame_id: "camera".into(), data: "/9j/4AAQSkZJRgABAQ==".into(), format: "jpeg".into() })));
+    out.push((2_900_000_000, Recorded::Contact(Contact::Touchdown { time_s: 2.9, surface: Surface::Pad, pos_ned: [0.3, 0.0, -0.3], offset_in_pad_m: Some([0.05, -0.02]), impact_speed_mps: 0.4, slip_speed_mps: 0.1 })));
+    let mut end = RunEnd::rig_error(3_000_000_000, "");
+    end.cause = EndCause::AgentFinished;
+    end.agent_exit_code = Some(0);
+    out.push((3_000_000_000, Recorded::End(end)));
     out
 }
 
@@ -52,18 +112,19 @@ fn write_with_mcap(compression: Option<mcap::Compression>, chunk_size: Option<u6
         let mut w = mcap::WriteOptions::new().compression(compression).chunk_size(chunk_size).use_chunks(chunk_size.is_some()).profile("").create(&mut out)?;
         w.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata: metadata() })?;
         let mut channels = BTreeMap::new();
-        for (seq, (topic, t, v)) in run_messages().into_iter().enumerate() {
-            let id = match channels.get(topic) {
+        for (seq, (t, m)) in run_messages().into_iter().enumerate() {
+            let topic = m.topic();
+            let id = match channels.get(topic.name()) {
                 Some(&id) => id,
                 None => {
-                    let schema = w.add_schema(topic, "jsonschema", b"{}")?;
-                    let id = w.add_channel(schema, topic, "json", &BTreeMap::new())?;
-                    channels.insert(topic, id);
+                    let schema = w.add_schema(topic.schema_name(), "jsonschema", b"{}")?;
+                    let id = w.add_channel(schema, topic.name(), "json", &BTreeMap::new())?;
+                    channels.insert(topic.name(), id);
                     id
                 }
             };
             let header = mcap::records::MessageHeader { channel_id: id, sequence: seq as u32, log_time: t, publish_time: t };
-            w.write_to_known_channel(&header, &serde_json::to_vec(&v)?)?;
+            w.write_to_known_channel(&header, &serde_json::to_vec(&m.json())?)?;
         }
         w.attach(&mcap::Attachment { log_time: 0, create_time: 0, name: "scenario.toml".into(), media_type: "application/toml".into(), data: SCENARIO.as_bytes().into() })?;
         w.finish()?;
@@ -73,13 +134,11 @@ fn write_with_mcap(compression: Option<mcap::Compression>, chunk_size: Option<u6
 
 /// With the rig's own recorder, as a run writes.
 fn write_with_recorder(dir: &std::path::Path) -> anyhow::Result<Vec<u8>> {
-    use rig::record::{Recorder, Topic};
     let path = dir.join("recorded.mcap");
     let mut rec = Recorder::create(&path, metadata())?;
     rec.attach("scenario.toml", "application/toml", SCENARIO.as_bytes())?;
-    for (topic, t, v) in run_messages() {
-        let topic = Topic::from_name(topic).ok_or_else(|| anyhow::anyhow!("the recorder has no topic {topic}"))?;
-        rec.write(topic, t, &v)?;
+    for (t, m) in run_messages() {
+        m.write(&mut rec, t)?;
     }
     rec.finish()?;
     Ok(std::fs::read(&path)?)
@@ -235,5 +294,25 @@ impl Target for McapTarget {
         }
         let _ = rig::review::data::metadata(input);
         let _ = rig::serve::index::entry_of(self.scratch.path(), rel, input.len() as u64, 0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_undamaged_records_are_read_whole_by_every_reader() {
+        let target = McapTarget::new().unwrap();
+        for (i, seed) in target.seeds.iter().enumerate() {
+            let path = target.scratch.path().join(format!("seed{i}.mcap"));
+            std::fs::write(&path, seed).unwrap();
+            let e = rig::eval::evaluate(&path, None).unwrap_or_else(|e| panic!("seed {i}: {e}"));
+            assert_eq!(e.metrics.frames, 60, "seed {i}: {:?}", e.metrics);
+            assert!(e.metrics.completed && e.metrics.time_to_land_s.is_some(), "seed {i}: {:?}", e.metrics);
+            let data = rig::review::data::read(&path).unwrap();
+            assert_eq!(data.frames.len(), 60, "seed {i}");
+            assert_eq!(rig::review::data::metadata(seed).get("seed").map(String::as_str), Some("1"), "seed {i}");
+        }
     }
 }

@@ -1,0 +1,3 @@
+fn main() {
+    afl::fuzz!(|data: &[u8]| rig_fuzz_afl::frame_stream(data));
+}
