@@ -61,20 +61,14 @@ struct Record {
     last_time_ns: u64,
 }
 
+/// The record's contents through the one safe reader: a damaged record is an error
+/// (it is not judged on part of its data); one cut short is read up to its last
+/// complete chunk.
 fn read(path: &Path) -> Result<Record> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
-    if bytes.len() < 8 || &bytes[..8] != mcap::MAGIC {
-        return Err(bad("not an MCAP file (no magic at its start)".into()));
-    }
-    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: 0 };
-    let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-    let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| bad(e.to_string()))?;
-    for message in stream {
-        // A file cut short ends in an incomplete record: stop there.
-        let Ok(message) = message else { break };
-        record.last_time_ns = record.last_time_ns.max(message.log_time);
-        let list = match message.channel.topic.as_str() {
+    let contents = crate::record::read::read_file_where(path, |topic| matches!(topic, "/camera/frames" | "/truth/state" | "/truth/contact" | "/run/end"))?.undamaged(path)?;
+    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: contents.last_log_time };
+    for message in &contents.messages {
+        let list = match &*message.topic {
             "/camera/frames" => &mut record.frames,
             "/truth/state" => &mut record.truth,
             "/truth/contact" => &mut record.contacts,
@@ -88,18 +82,7 @@ fn read(path: &Path) -> Result<Record> {
             list.push(v);
         }
     }
-    // Attachments come after the data; a linear pass over the records finds them.
-    if let Ok(reader) = mcap::read::LinearReader::new_with_options(&bytes, options) {
-        for r in reader {
-            match r {
-                Ok(mcap::records::Record::Attachment { header, data, .. }) if header.name == "scenario.toml" => {
-                    record.scenario_text = Some(String::from_utf8_lossy(&data).into_owned());
-                }
-                Ok(_) => {}
-                Err(_) => break,
-            }
-        }
-    }
+    record.scenario_text = contents.attachment("scenario.toml").map(|data| String::from_utf8_lossy(data).into_owned());
     Ok(record)
 }
 

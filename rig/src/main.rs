@@ -766,11 +766,25 @@ fn run_eval(args: EvalArgs) -> Result<ExitCode, BadInput> {
         Some(p) => Some(rig::scenario::Scenario::load(p).map_err(|e| BadInput(e.into()))?),
         None => None,
     };
+    // Each file on its own: a damaged or unreadable one is named on stderr and the
+    // others are still judged; any bad file makes the status 2.
     let mut evaluations = Vec::new();
+    let mut bad = 0;
     for f in &args.files {
-        evaluations.push(rig::eval::evaluate(f, scenario.as_ref()).map_err(|e| BadInput(e.into()))?);
+        match rig::eval::evaluate(f, scenario.as_ref()) {
+            Ok(e) => evaluations.push(e),
+            Err(e) => {
+                eprintln!("rig: error: {e}");
+                bad += 1;
+            }
+        }
     }
-    report_evaluations(&evaluations, args.json, args.junit.as_ref())
+    let judged = report_evaluations(&evaluations, args.json, args.junit.as_ref())?;
+    if bad > 0 {
+        eprintln!("rig: {bad} of {} files could not be evaluated", args.files.len());
+        return Ok(ExitCode::from(2));
+    }
+    Ok(judged)
 }
 
 /// Ctrl-C and SIGTERM both cancel the one token every task watches.

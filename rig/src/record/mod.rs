@@ -11,6 +11,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 
+pub mod read;
 pub mod topics;
 
 pub use topics::Topic;
@@ -48,11 +49,23 @@ pub fn stamp(time_ns: u64) -> serde_json::Value {
 }
 
 impl Recorder {
+    /// A record with its `run` metadata and nothing else yet (see `create_with`).
     pub fn create(path: &Path, metadata: BTreeMap<String, String>) -> Result<Self> {
+        Self::create_with(path, metadata, &[])
+    }
+
+    /// A record that says what it is from its first moment: the `run` metadata and the
+    /// attachments (name, media type, bytes) are written to a hidden file beside `path`
+    /// (`.NAME.partial`, which listings skip), flushed, and only then renamed to `path`.
+    /// So a record that exists holds them, however early the rig is killed; messages
+    /// follow in chunks closed every simulated second.
+    pub fn create_with(path: &Path, metadata: BTreeMap<String, String>, attachments: &[(&str, &str, &[u8])]) -> Result<Self> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
-        let file = File::create(path).map_err(|e| Error::io(path, e))?;
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let partial = path.with_file_name(format!(".{name}.partial"));
+        let file = File::create(&partial).map_err(|e| Error::io(&partial, e))?;
         let options = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(4 << 20))
@@ -60,6 +73,12 @@ impl Recorder {
             .library(format!("landing-rig {}", env!("CARGO_PKG_VERSION")));
         let mut writer = options.create(BufWriter::new(file)).map_err(mcap_err(path))?;
         writer.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata }).map_err(mcap_err(path))?;
+        for (name, media_type, data) in attachments {
+            let attachment = mcap::Attachment { log_time: 0, create_time: 0, name: (*name).into(), media_type: (*media_type).into(), data: (*data).into() };
+            writer.attach(&attachment).map_err(mcap_err(path))?;
+        }
+        writer.flush().map_err(mcap_err(path))?;
+        std::fs::rename(&partial, path).map_err(|e| Error::io(path, e))?;
         Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, enabled: true, tap: None })
     }
 

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TruthSample {
@@ -60,36 +60,18 @@ fn stage_of(data: &[u8]) -> Option<f64> {
 }
 
 /// The record's `run` metadata (scenario, seed, start time ...), written before any
-/// message; empty when there is none.
+/// message; empty when there is none or it cannot be read.
 pub fn metadata(bytes: &[u8]) -> BTreeMap<String, String> {
-    let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-    let Ok(reader) = mcap::read::LinearReader::new_with_options(bytes, options) else { return BTreeMap::new() };
-    for r in reader {
-        match r {
-            Ok(mcap::records::Record::Metadata(m)) if m.name == "run" => return m.metadata,
-            Ok(_) => {}
-            Err(_) => break,
-        }
-    }
-    BTreeMap::new()
+    crate::record::read::read_bytes_where(bytes, |_| false).metadata("run").cloned().unwrap_or_default()
 }
 
+/// What a review shows, through the one safe reader: a damaged record is an error.
 pub fn read(path: &Path) -> Result<RunData> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
-    if bytes.len() < 8 || &bytes[..8] != mcap::MAGIC {
-        return Err(bad("not an MCAP file (no magic at its start)".into()));
-    }
-    let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-    let mut data = RunData { metadata: metadata(&bytes), ..Default::default() };
-    let mut last_ns = 0u64;
-    let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| bad(e.to_string()))?;
-    for message in stream {
-        // A file cut short ends in an incomplete record: stop there.
-        let Ok(message) = message else { break };
-        last_ns = last_ns.max(message.log_time);
+    let contents = crate::record::read::read_file_where(path, |topic| matches!(topic, "/mavlink" | "/truth/state" | "/camera/frames" | "/wind" | "/truth/contact" | "/camera/image" | "/run/end"))?.undamaged(path)?;
+    let mut data = RunData { metadata: contents.metadata("run").cloned().unwrap_or_default(), ..Default::default() };
+    for message in &contents.messages {
         let t = message.log_time as f64 * 1e-9;
-        let topic = message.channel.topic.as_str();
+        let topic = &*message.topic;
         if topic == "/mavlink" {
             if let Some(code) = stage_of(&message.data) {
                 if data.stages.last().is_none_or(|(_, c)| *c != code) {
@@ -134,7 +116,7 @@ pub fn read(path: &Path) -> Result<RunData> {
             _ => data.run_end = Some(v),
         }
     }
-    data.end_time_s = last_ns as f64 * 1e-9;
+    data.end_time_s = contents.last_log_time as f64 * 1e-9;
     Ok(data)
 }
 

@@ -124,16 +124,18 @@ pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &P
     metadata.insert("rig_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
     metadata.insert("agent_command".to_string(), agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" "));
     metadata.insert("lockstep".to_string(), (!options.realtime).to_string());
-    let mut rec = Recorder::create(path, metadata)?;
-    if let Some(tap) = &options.tap {
-        rec.set_tap(tap.clone());
-    }
-    rec.attach("scenario.toml", "application/toml", file.text.as_bytes())?;
+    // Everything the record needs to say what it was goes in before the flight, and
+    // the file appears only with all of it (Recorder::create_with).
+    let mut named = vec![("scenario.toml", file.text.as_bytes().to_vec())];
     for (name, p) in [("pad.toml", Some(&s.camera.pad)), ("camera.toml", Some(&s.camera.model)), ("agent.toml", s.agent.config.as_ref())] {
         if let Some(p) = p {
-            let data = std::fs::read(p).map_err(|e| Error::io(p, e))?;
-            rec.attach(name, "application/toml", &data)?;
+            named.push((name, std::fs::read(p).map_err(|e| Error::io(p, e))?));
         }
+    }
+    let attachments: Vec<(&str, &str, &[u8])> = named.iter().map(|(name, data)| (*name, "application/toml", data.as_slice())).collect();
+    let mut rec = Recorder::create_with(path, metadata, &attachments)?;
+    if let Some(tap) = &options.tap {
+        rec.set_tap(tap.clone());
     }
     if !record {
         rec.disable();
@@ -184,11 +186,10 @@ pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &P
 /// or not (the benchmark).
 pub async fn flight_speed(file: &ScenarioFile, options: &RunOptions, record: bool) -> Result<(f64, f64)> {
     let evaluation = run_scenario_with(file, options, CancellationToken::new(), record).await?;
-    let bytes = std::fs::read(&evaluation.file).map_err(|e| Error::io(&evaluation.file, e))?;
-    let wall = mcap::MessageStream::new(&bytes)
-        .map_err(|e| Error::Record { path: evaluation.file.clone(), message: e.to_string() })?
-        .filter_map(|m| m.ok())
-        .filter(|m| m.channel.topic == Topic::RunEnd.name())
+    let contents = crate::record::read::read_file_where(&evaluation.file, |topic| topic == Topic::RunEnd.name())?.undamaged(&evaluation.file)?;
+    let wall = contents
+        .messages
+        .iter()
         .filter_map(|m| serde_json::from_slice::<serde_json::Value>(&m.data).ok())
         .find_map(|v| v.get("flight_wall_s").and_then(serde_json::Value::as_f64))
         .unwrap_or(f64::NAN);

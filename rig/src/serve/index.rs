@@ -19,7 +19,8 @@ pub struct Entry {
     pub size: u64,
     pub modified_ns: u64,
     pub scenario: String,
-    /// pass, fail, cut_short, running or unreadable.
+    /// pass, fail, cut_short, running, damaged (the reason in `failures`) or
+    /// unreadable (no scenario to judge it by, or the file cannot be read).
     pub verdict: String,
     pub cause: Option<String>,
     pub started_utc: Option<String>,
@@ -93,7 +94,10 @@ impl Entry {
 
 pub fn entry_of(root: &Path, rel: &str, size: u64, modified_ns: u64) -> Entry {
     let path = root.join(rel);
-    let metadata = std::fs::read(&path).map(|b| crate::review::data::metadata(&b)).unwrap_or_default();
+    // What the record says of itself (the metadata comes first, so a damaged record
+    // still names its run), and whether it is damaged.
+    let contents = crate::record::read::read_file_where(&path, |_| false);
+    let metadata = contents.as_ref().ok().and_then(|c| c.metadata("run").cloned()).unwrap_or_default();
     let mut entry = Entry {
         scenario: metadata.get("scenario").cloned().unwrap_or_default(),
         started_utc: metadata.get("start_time_utc").cloned(),
@@ -101,6 +105,18 @@ pub fn entry_of(root: &Path, rel: &str, size: u64, modified_ns: u64) -> Entry {
         backend: metadata.get("backend").cloned(),
         ..Entry::bare(rel, size, modified_ns, "unreadable")
     };
+    match &contents {
+        Ok(c) if matches!(c.status, crate::record::read::Status::Damaged { .. }) => {
+            entry.verdict = "damaged".into();
+            entry.failures = vec![format!("the record is {}", c.status)];
+            return entry;
+        }
+        Ok(_) => {}
+        Err(e) => {
+            entry.failures = vec![e.to_string()];
+            return entry;
+        }
+    }
     match crate::eval::evaluate(&path, None) {
         Ok(e) => {
             let m = &e.metrics;
