@@ -146,9 +146,9 @@ def test_the_dashboard_lists_damaged_records_as_damaged_and_stays_up(good_record
 
 
 def read_python(path):
-    """Metadata and attachments of a record, read with the independent reader up to
-    where the file stops."""
-    metadata, attachments, error = {}, {}, None
+    """Metadata, attachments and (topic, data) of the messages of a record, read with
+    the independent reader up to where the file stops."""
+    metadata, attachments, messages, topics = {}, {}, [], {}
     try:
         with open(path, "rb") as f:
             for record in StreamReader(f, skip_magic=False).records:
@@ -157,9 +157,13 @@ def read_python(path):
                     metadata[record.name] = dict(record.metadata)
                 elif kind == "Attachment":
                     attachments[record.name] = bytes(record.data)
-    except Exception as e:  # the open chunk of a killed rig ends the stream
-        error = e
-    return metadata, attachments, error
+                elif kind == "Channel":
+                    topics[record.id] = record.topic
+                elif kind == "Message":
+                    messages.append((topics.get(record.channel_id), bytes(record.data)))
+    except Exception:  # the open chunk of a killed rig ends the stream
+        pass
+    return metadata, attachments, messages
 
 
 def start_rig_run(logs):
@@ -175,26 +179,60 @@ def kill_group(p):
     p.wait(timeout=30)
 
 
-@pytest.mark.parametrize("moment", ["as-the-file-appears", "after-0.3s", "after-0.5s"])
+def test_a_record_says_what_it_was_from_the_moment_it_appears(tmp_path):
+    """What the file holds at any instant is what a SIGKILL at that instant leaves:
+    read it from the first moment it exists, many times over, while the run goes on."""
+    logs = tmp_path / "logs"
+    scenario = (SCENARIOS / "default.toml").read_text()
+    p = start_rig_run(logs)
+    snapshots = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(snapshots) < 200:
+            files = list(logs.glob("*.mcap")) if logs.exists() else []
+            if files:
+                snapshots.append(files[0].read_bytes())
+    finally:
+        kill_group(p)
+    assert len(snapshots) == 200, "the record never appeared"
+    for i, data in enumerate(snapshots):
+        path = tmp_path / f"snapshot-{i}.mcap"
+        path.write_bytes(data)
+        metadata, attachments, _ = read_python(path)
+        assert metadata.get("run", {}).get("scenario") == "default-landing", f"snapshot {i} ({len(data)} bytes): {metadata}"
+        assert attachments.get("scenario.toml", b"").decode() == scenario, f"snapshot {i} ({len(data)} bytes)"
+        assert {"pad.toml", "camera.toml"} <= set(attachments), f"snapshot {i}: {sorted(attachments)}"
+
+
+@pytest.mark.parametrize("moment", ["as-the-file-appears", "as-its-first-chunk-closes", "after-0.3s", "after-0.5s"])
 def test_a_rig_killed_at_any_early_moment_leaves_a_record_that_says_what_it_was(tmp_path, moment):
     logs = tmp_path / "logs"
     scenario = (SCENARIOS / "default.toml").read_text()
     p = start_rig_run(logs)
     try:
+        deadline = time.monotonic() + 120
         if moment == "as-the-file-appears":
-            deadline = time.monotonic() + 120
             while time.monotonic() < deadline and not list(logs.glob("*.mcap")):
                 time.sleep(0.001)
+        elif moment == "as-its-first-chunk-closes":
+            while time.monotonic() < deadline and not any(read_python(f)[2] for f in logs.glob("*.mcap")):
+                time.sleep(0.005)
         else:
             time.sleep(float(moment.removeprefix("after-").removesuffix("s")))
     finally:
         kill_group(p)
     files = list(logs.glob("*.mcap"))
-    if moment == "as-the-file-appears":
+    if not moment.startswith("after-"):
         assert files, "the record never appeared"
     # Whenever the kill came, a record that exists holds its scenario and metadata.
     for path in files:
-        metadata, attachments, _ = read_python(path)
+        metadata, attachments, messages = read_python(path)
+        if moment == "as-its-first-chunk-closes":
+            # The first chunk: what came before the flight's first step.
+            events = [json.loads(data)["message"] for topic, data in messages if topic == "/events"]
+            assert any(e.startswith("starting the agent") for e in events), events
+            assert "the agent connected to the frame stream" in events, events
+            assert "/camera/calibration" in {topic for topic, _ in messages}
         assert metadata["run"]["scenario"] == "default-landing", metadata
         assert metadata["run"]["seed"] == "1"
         assert attachments["scenario.toml"].decode() == scenario

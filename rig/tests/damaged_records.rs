@@ -111,20 +111,28 @@ fn the_good_record_reads_whole_and_evaluates() {
 }
 
 #[test]
-fn a_bit_flipped_at_any_record_header_or_across_the_file_is_damage() {
+fn a_bit_flipped_anywhere_is_damage() {
     let f = fixture();
-    let mut offsets: Vec<usize> = Vec::new();
+    // Every bit of every record's opcode, length and first fields (a chunk's times,
+    // sizes, CRC and compression), and of the end: footer and magic.
+    let mut every_bit: Vec<usize> = Vec::new();
     for (op, at, len) in records(&f.good) {
-        // Opcode, length, and a chunk's header fields (times, sizes, CRC, compression).
         let head = if op == 0x06 { 9 + 8 + 8 + 8 + 4 + 4 + 4 + 8 } else { 9 + len.min(24) };
-        offsets.extend(at..(at + head).min(f.good.len()));
+        every_bit.extend(at..(at + head).min(f.good.len()));
     }
-    offsets.extend((0..f.good.len()).step_by(61));
-    offsets.extend(f.good.len() - 40..f.good.len());
-    offsets.sort_unstable();
-    offsets.dedup();
-    assert!(offsets.len() > 1000);
-    for &at in &offsets {
+    every_bit.extend(0..8);
+    every_bit.extend(f.good.len() - 40..f.good.len());
+    every_bit.sort_unstable();
+    every_bit.dedup();
+    for &at in &every_bit {
+        for bit in 0..8 {
+            let mut bytes = f.good.clone();
+            bytes[at] ^= 1 << bit;
+            assert_damaged(&f, &bytes, &format!("bit {bit} of byte {at} flipped"));
+        }
+    }
+    // And one bit of every other byte of the file.
+    for at in 0..f.good.len() {
         let mut bytes = f.good.clone();
         bytes[at] ^= 1 << (at % 8);
         assert_damaged(&f, &bytes, &format!("bit {} of byte {at} flipped", at % 8));
@@ -231,4 +239,23 @@ fn a_record_still_being_written_is_cut_short_and_says_what_it_is() {
     let last_s = c.messages.last().unwrap().log_time / 1_000_000_000;
     assert!((1..3).contains(&last_s), "messages up to the last closed chunk, read to {last_s} s");
     assert!(std::fs::read_dir(dir.path()).unwrap().flatten().all(|e| !e.file_name().to_string_lossy().ends_with(".partial")));
+}
+
+#[test]
+fn the_first_chunk_closes_as_soon_as_the_flight_moves_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("first.mcap");
+    let mut rec = Recorder::create_with(&path, BTreeMap::new(), &[("scenario.toml", "application/toml", b"name = \"x\"\n")]).unwrap();
+    for message in ["starting the agent", "the agent connected to the frame stream"] {
+        rec.write(Topic::Events, 0, &json!({ "message": message })).unwrap();
+    }
+    // Still in the open chunk: what a kill now leaves has the attachment only.
+    let c = read_bytes(&std::fs::read(&path).unwrap());
+    assert!(c.messages.is_empty() && c.attachment("scenario.toml").is_some(), "{c:?}");
+    rec.write(Topic::TruthState, 4_000_000, &json!({ "time_s": 0.004 })).unwrap();
+    let c = read_bytes(&std::fs::read(&path).unwrap());
+    assert!(matches!(c.status, Status::CutShort { .. }), "{:?}", c.status);
+    let topics: Vec<&str> = c.messages.iter().map(|m| &*m.topic).collect();
+    assert_eq!(topics, ["/events", "/events"]);
+    rec.finish().unwrap();
 }

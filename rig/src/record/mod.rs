@@ -1,6 +1,7 @@
 //! The recorder: one MCAP file per run, with the topics `schemas/topics.md` lists.
 //! Chunks are zstd and closed every simulated second, so a killed run stays readable
-//! up to its last chunk.
+//! up to its last chunk; the metadata and attachments are on disk before the file
+//! appears under its name, and the first chunk closes when the flight's time moves on.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -23,6 +24,7 @@ pub struct Recorder {
     path: PathBuf,
     buf: Vec<u8>,
     last_flush_ns: u64,
+    first_chunk_closed: bool,
     /// Recording off: nothing is written (for the cost-of-recording benchmark).
     enabled: bool,
     /// Where a live view listens (`rig serve`): every message written, as written.
@@ -79,7 +81,7 @@ impl Recorder {
         }
         writer.flush().map_err(mcap_err(path))?;
         std::fs::rename(&partial, path).map_err(|e| Error::io(path, e))?;
-        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, enabled: true, tap: None })
+        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, first_chunk_closed: false, enabled: true, tap: None })
     }
 
     /// Sends every message written to `tap` too (slow listeners miss messages; the
@@ -130,6 +132,14 @@ impl Recorder {
         self.sequence += 1;
         let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: time_ns, publish_time: time_ns };
         let path = self.path.clone();
+        // The first chunk holds what is written before the flight's first step (at
+        // t = 0: the agent's start, its connection, the camera's calibration); it is
+        // closed as soon as time moves on, so a record killed in its first simulated
+        // second still has them.
+        if time_ns > 0 && !self.first_chunk_closed {
+            self.first_chunk_closed = true;
+            self.writer.flush().map_err(mcap_err(&path))?;
+        }
         self.writer.write_to_known_channel(&header, &self.buf).map_err(mcap_err(&path))?;
         if time_ns >= self.last_flush_ns + 1_000_000_000 {
             self.last_flush_ns = time_ns;
