@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 
 use rand::{Rng, SeedableRng};
 use rig::record::read::{read_bytes, Contents, Status, MAGIC};
+use rig::record::topics::{CameraFrame, EndCause, Log, RunEnd, TruthState};
 use rig::record::{Recorder, Topic};
-use serde_json::json;
 
 const SECONDS: u64 = 6;
 
@@ -38,17 +38,32 @@ fn write_record(path: &Path, open_after_s: Option<u64>) -> Vec<u8> {
         let ns = ms * 1_000_000;
         if ms % 20 == 0 {
             let noise: f64 = rng.random_range(-0.01..0.01);
-            rec.write(Topic::TruthState, ns, &json!({ "time_s": t, "armed": t > 1.0, "drone_pos_ned": [t * 0.1 + noise, 0.0, -2.0], "platform_pos_ned": [t * 0.1, 0.0, 0.0], "feet_on_pad": 0 })).unwrap();
+            let state = TruthState {
+                time_s: t,
+                drone_pos_ned: [t * 0.1 + noise, 0.0, -2.0],
+                drone_vel_ned: [0.1, 0.0, 0.0],
+                drone_quat_wxyz: [1.0, 0.0, 0.0, 0.0],
+                platform_pos_ned: [t * 0.1, 0.0, 0.0],
+                platform_vel_ned: [0.1, 0.0, 0.0],
+                platform_heading: 0.0,
+                feet_in_contact: 0,
+                feet_on_pad: 0,
+                armed: t > 1.0,
+                mode: "OFFBOARD".into(),
+            };
+            rec.write(Topic::TruthState, ns, &state).unwrap();
         }
         if ms % 30 == 0 {
-            rec.write(Topic::CameraFrames, ns, &json!({ "capture_time_s": t, "detected": rng.random_bool(0.9), "dropped": false })).unwrap();
+            let frame = CameraFrame { sequence: ms / 30, capture_time_s: t, delivered_time_s: t + 0.03, tags_in_view: vec![0, 1], answered: true, detected: rng.random_bool(0.9), dropped: false, blur_px: [0.5, 0.5] };
+            rec.write(Topic::CameraFrames, ns, &frame).unwrap();
         }
         if ms % 1000 == 0 {
-            rec.write(Topic::Events, ns, &json!({ "message": format!("second {}", ms / 1000), "level": 2 })).unwrap();
+            rec.write(Topic::Events, ns, &Log::line(ns, 2, "rig", format!("second {}", ms / 1000))).unwrap();
         }
     }
     let end_ns = SECONDS * 1_000_000_000;
-    rec.write(Topic::RunEnd, end_ns, &json!({ "time_s": SECONDS as f64, "cause": "duration_reached", "detail": "", "agent_exit_code": null })).unwrap();
+    let end = RunEnd { cause: EndCause::DurationReached, ..RunEnd::rig_error(end_ns, "") };
+    rec.write(Topic::RunEnd, end_ns, &end).unwrap();
     if open_after_s.is_some() {
         return std::fs::read(path).unwrap();
     }
@@ -247,12 +262,12 @@ fn the_first_chunk_closes_as_soon_as_the_flight_moves_on() {
     let path = dir.path().join("first.mcap");
     let mut rec = Recorder::create_with(&path, BTreeMap::new(), &[("scenario.toml", "application/toml", b"name = \"x\"\n")]).unwrap();
     for message in ["starting the agent", "the agent connected to the frame stream"] {
-        rec.write(Topic::Events, 0, &json!({ "message": message })).unwrap();
+        rec.write(Topic::Events, 0, &Log::line(0, 2, "rig", message)).unwrap();
     }
     // Still in the open chunk: what a kill now leaves has the attachment only.
     let c = read_bytes(&std::fs::read(&path).unwrap());
     assert!(c.messages.is_empty() && c.attachment("scenario.toml").is_some(), "{c:?}");
-    rec.write(Topic::TruthState, 4_000_000, &json!({ "time_s": 0.004 })).unwrap();
+    rec.write(Topic::Events, 4_000_000, &Log::line(4_000_000, 2, "rig", "the flight's first step")).unwrap();
     let c = read_bytes(&std::fs::read(&path).unwrap());
     assert!(matches!(c.status, Status::CutShort { .. }), "{:?}", c.status);
     let topics: Vec<&str> = c.messages.iter().map(|m| &*m.topic).collect();

@@ -590,7 +590,7 @@ mod tests {
         let mut rec = crate::record::Recorder::create(path, metadata).unwrap();
         rec.attach("scenario.toml", "application/toml", b"name = \"unit\"\n").unwrap();
         for i in 0..3000u64 {
-            rec.write(crate::record::Topic::Events, i * 1_000_000, &serde_json::json!({ "i": i, "message": "some text that repeats" })).unwrap();
+            rec.write(crate::record::Topic::Events, i * 1_000_000, &crate::record::topics::Log::line(i * 1_000_000, 2, "rig", format!("line {i}, some text that repeats"))).unwrap();
         }
         if finish {
             rec.finish().unwrap();
