@@ -76,32 +76,18 @@ impl Record {
     }
 }
 
+/// The record's contents through the one safe reader: a damaged record is an error
+/// (it is not judged on part of its data); one cut short is read up to its last
+/// complete chunk.
 fn read(path: &Path) -> Result<Record> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::CameraFrames | Topic::TruthState | Topic::TruthContact | Topic::RunEnd));
+    let contents = crate::record::read::read_file_where(path, used)?.undamaged(path)?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
-    if bytes.len() < 8 || &bytes[..8] != mcap::MAGIC {
-        return Err(bad("not an MCAP file (no magic at its start)".into()));
+    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: contents.last_log_time };
+    for message in &contents.messages {
+        record.take(&message.topic, message.log_time, &message.data).map_err(bad)?;
     }
-    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: 0 };
-    let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-    let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| bad(e.to_string()))?;
-    for message in stream {
-        // A file cut short ends in an incomplete record: stop there.
-        let Ok(message) = message else { break };
-        record.take(&message.channel.topic, message.log_time, &message.data).map_err(bad)?;
-    }
-    // Attachments come after the data; a linear pass over the records finds them.
-    if let Ok(reader) = mcap::read::LinearReader::new_with_options(&bytes, options) {
-        for r in reader {
-            match r {
-                Ok(mcap::records::Record::Attachment { header, data, .. }) if header.name == "scenario.toml" => {
-                    record.scenario_text = Some(String::from_utf8_lossy(&data).into_owned());
-                }
-                Ok(_) => {}
-                Err(_) => break,
-            }
-        }
-    }
+    record.scenario_text = contents.attachment("scenario.toml").map(|data| String::from_utf8_lossy(data).into_owned());
     Ok(record)
 }
 

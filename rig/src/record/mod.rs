@@ -1,6 +1,7 @@
 //! The recorder: one MCAP file per run, with the topics `schemas/topics.md` lists.
 //! Chunks are zstd and closed every simulated second, so a killed run stays readable
-//! up to its last chunk.
+//! up to its last chunk; the metadata and attachments are on disk before the file
+//! appears under its name, and the first chunk closes when the flight's time moves on.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -9,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 
+pub mod read;
 pub mod topics;
 
 pub use topics::{Payload, Topic};
@@ -20,6 +22,7 @@ pub struct Recorder {
     path: PathBuf,
     buf: Vec<u8>,
     last_flush_ns: u64,
+    first_chunk_closed: bool,
     /// The latest log time written, so that the run's end never comes before it.
     last_time_ns: u64,
     /// Recording off: nothing is written (for the cost-of-recording benchmark).
@@ -43,11 +46,23 @@ fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> Error + '_ {
 }
 
 impl Recorder {
+    /// A record with its `run` metadata and nothing else yet (see `create_with`).
     pub fn create(path: &Path, metadata: BTreeMap<String, String>) -> Result<Self> {
+        Self::create_with(path, metadata, &[])
+    }
+
+    /// A record that says what it is from its first moment: the `run` metadata and the
+    /// attachments (name, media type, bytes) are written to a hidden file beside `path`
+    /// (`.NAME.partial`, which listings skip), flushed, and only then renamed to `path`.
+    /// So a record that exists holds them, however early the rig is killed; messages
+    /// follow in chunks closed every simulated second.
+    pub fn create_with(path: &Path, metadata: BTreeMap<String, String>, attachments: &[(&str, &str, &[u8])]) -> Result<Self> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
-        let file = File::create(path).map_err(|e| Error::io(path, e))?;
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let partial = path.with_file_name(format!(".{name}.partial"));
+        let file = File::create(&partial).map_err(|e| Error::io(&partial, e))?;
         let options = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(4 << 20))
@@ -55,7 +70,13 @@ impl Recorder {
             .library(format!("landing-rig {}", env!("CARGO_PKG_VERSION")));
         let mut writer = options.create(BufWriter::new(file)).map_err(mcap_err(path))?;
         writer.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata }).map_err(mcap_err(path))?;
-        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, last_time_ns: 0, enabled: true, tap: None })
+        for (name, media_type, data) in attachments {
+            let attachment = mcap::Attachment { log_time: 0, create_time: 0, name: (*name).into(), media_type: (*media_type).into(), data: (*data).into() };
+            writer.attach(&attachment).map_err(mcap_err(path))?;
+        }
+        writer.flush().map_err(mcap_err(path))?;
+        std::fs::rename(&partial, path).map_err(|e| Error::io(path, e))?;
+        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, first_chunk_closed: false, last_time_ns: 0, enabled: true, tap: None })
     }
 
     /// Sends every message written to `tap` too (slow listeners miss messages; the
@@ -117,6 +138,14 @@ impl Recorder {
         self.sequence += 1;
         let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: time_ns, publish_time: time_ns };
         let path = self.path.clone();
+        // The first chunk holds what is written before the flight's first step (at
+        // t = 0: the agent's start, its connection, the camera's calibration); it is
+        // closed as soon as time moves on, so a record killed in its first simulated
+        // second still has them.
+        if time_ns > 0 && !self.first_chunk_closed {
+            self.first_chunk_closed = true;
+            self.writer.flush().map_err(mcap_err(&path))?;
+        }
         self.writer.write_to_known_channel(&header, &self.buf).map_err(mcap_err(&path))?;
         if time_ns >= self.last_flush_ns + 1_000_000_000 {
             self.last_flush_ns = time_ns;

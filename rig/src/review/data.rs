@@ -48,18 +48,9 @@ fn stage_of(data: &[u8]) -> std::result::Result<Option<f64>, String> {
 }
 
 /// The record's `run` metadata (scenario, seed, start time ...), written before any
-/// message; empty when there is none.
+/// message; empty when there is none or it cannot be read.
 pub fn metadata(bytes: &[u8]) -> BTreeMap<String, String> {
-    let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-    let Ok(reader) = mcap::read::LinearReader::new_with_options(bytes, options) else { return BTreeMap::new() };
-    for r in reader {
-        match r {
-            Ok(mcap::records::Record::Metadata(m)) if m.name == "run" => return m.metadata,
-            Ok(_) => {}
-            Err(_) => break,
-        }
-    }
-    BTreeMap::new()
+    crate::record::read::read_bytes_where(bytes, |_| false).metadata("run").cloned().unwrap_or_default()
 }
 
 impl RunData {
@@ -105,28 +96,21 @@ impl RunData {
     }
 }
 
+/// What a review shows, through the one safe reader: a damaged record is an error.
 pub fn read(path: &Path) -> Result<RunData> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::Mavlink | Topic::TruthState | Topic::CameraFrames | Topic::Wind | Topic::TruthContact | Topic::CameraImage | Topic::RunEnd));
+    let contents = crate::record::read::read_file_where(path, used)?.undamaged(path)?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
-    if bytes.len() < 8 || &bytes[..8] != mcap::MAGIC {
-        return Err(bad("not an MCAP file (no magic at its start)".into()));
-    }
-    let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-    let mut data = RunData { metadata: metadata(&bytes), ..Default::default() };
-    let mut last_ns = 0u64;
-    let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| bad(e.to_string()))?;
-    for message in stream {
-        // A file cut short ends in an incomplete record: stop there.
-        let Ok(message) = message else { break };
-        last_ns = last_ns.max(message.log_time);
-        data.take(&message.channel.topic, message.log_time, &message.data).map_err(bad)?;
+    let mut data = RunData { metadata: contents.metadata("run").cloned().unwrap_or_default(), ..Default::default() };
+    for message in &contents.messages {
+        data.take(&message.topic, message.log_time, &message.data).map_err(bad)?;
     }
     if let Some((time_s, at)) = &mut data.crash {
         if let Some(sample) = data.truth.iter().rev().find(|s| s.t <= *time_s).or(data.truth.first()) {
             *at = sample.drone_ned;
         }
     }
-    data.end_time_s = last_ns as f64 * 1e-9;
+    data.end_time_s = contents.last_log_time as f64 * 1e-9;
     Ok(data)
 }
 

@@ -153,13 +153,15 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
     metadata.insert("rig_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
     metadata.insert("agent_command".to_string(), agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" "));
     metadata.insert("lockstep".to_string(), (!options.realtime).to_string());
-    let mut rec = Recorder::create(path, metadata)?;
+    // Everything the record needs to say what it was goes in before the flight, and
+    // the file appears only with all of it (Recorder::create_with).
+    let mut named: Vec<(&str, &str, &[u8])> = vec![("scenario.toml", "application/toml", file.text.as_bytes())];
+    for a in &run.attachments {
+        named.push((a.name, "application/toml", &a.data));
+    }
+    let mut rec = Recorder::create_with(path, metadata, &named)?;
     if let Some(tap) = &options.tap {
         rec.set_tap(tap.clone());
-    }
-    rec.attach("scenario.toml", "application/toml", file.text.as_bytes())?;
-    for a in &run.attachments {
-        rec.attach(a.name, "application/toml", &a.data)?;
     }
     if !record {
         rec.disable();
@@ -213,11 +215,10 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
 /// or not (the benchmark).
 pub async fn flight_speed(file: &PreparedRun, options: &RunOptions, record: bool) -> Result<(f64, f64)> {
     let evaluation = run_scenario_with(file, options, CancellationToken::new(), record).await?;
-    let bytes = std::fs::read(&evaluation.file).map_err(|e| Error::io(&evaluation.file, e))?;
-    let wall = mcap::MessageStream::new(&bytes)
-        .map_err(|e| Error::Record { path: evaluation.file.clone(), message: e.to_string() })?
-        .filter_map(|m| m.ok())
-        .filter(|m| m.channel.topic == Topic::RunEnd.name())
+    let contents = crate::record::read::read_file_where(&evaluation.file, |topic| topic == Topic::RunEnd.name())?.undamaged(&evaluation.file)?;
+    let wall = contents
+        .messages
+        .iter()
         .find_map(|m| topics::decode::<topics::RunEnd>(Topic::RunEnd.name(), &m.data).ok()?.flight_wall_s)
         .unwrap_or(f64::NAN);
     Ok((evaluation.metrics.duration_s, wall))
