@@ -840,23 +840,27 @@ fn run_eval(args: EvalArgs) -> Result<ExitCode, Failure> {
     // Each file on its own: a damaged or unreadable one is named on stderr and the
     // others are still judged; any bad file makes the status 2.
     let mut evaluations = Vec::new();
-    let mut bad = 0;
+    let (mut bad, mut runtime_failures) = (0, 0);
     for f in &args.files {
         match rig::eval::evaluate(f, scenario.as_ref()) {
             Ok(e) => evaluations.push(e),
+            // A record that cannot be read is named and the others still judged.
             Err(e) => match record_input(f, e) {
                 BadInput(e) => {
                     eprintln!("rig: error: {e:#}");
                     bad += 1;
                 }
-                runtime => return Err(runtime),
+                Runtime(e) => {
+                    eprintln!("rig: error: {e:#}");
+                    runtime_failures += 1;
+                }
             },
         }
     }
     let judged = report_evaluations(&evaluations, args.json, args.junit.as_ref())?;
-    if bad > 0 {
-        eprintln!("rig: {bad} of {} files could not be evaluated", args.files.len());
-        return Ok(ExitCode::from(2));
+    if bad + runtime_failures > 0 {
+        eprintln!("rig: {} of {} files could not be evaluated", bad + runtime_failures, args.files.len());
+        return Ok(ExitCode::from(if bad > 0 { 2 } else { 1 }));
     }
     Ok(judged)
 }

@@ -155,11 +155,9 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
     metadata.insert("lockstep".to_string(), (!options.realtime).to_string());
     // Everything the record needs to say what it was goes in before the flight, and
     // the file appears only with all of it (Recorder::create_with).
-    let mut named: Vec<(&str, &str, &[u8])> = vec![("scenario.toml", "application/toml", file.text.as_bytes())];
-    for a in &run.attachments {
-        named.push((a.name, "application/toml", &a.data));
-    }
-    let mut rec = Recorder::create_with(path, metadata, &named)?;
+    let mut attachments: Vec<(&str, &str, &[u8])> = vec![("scenario.toml", "application/toml", file.text.as_bytes())];
+    attachments.extend(run.attachments.iter().map(|a| (a.name, "application/toml", a.data.as_slice())));
+    let mut rec = Recorder::create_with(path, metadata, &attachments)?;
     if let Some(tap) = &options.tap {
         rec.set_tap(tap.clone());
     }
