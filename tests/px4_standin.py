@@ -28,6 +28,7 @@ def main():
     p.add_argument("--sensors", type=int, default=500, help="answer this many HIL_SENSOR, then close")
     p.add_argument("--hold-ms", type=float, default=0.0, help="wait this long before answering one in 50, checking nothing new arrives")
     p.add_argument("--die-after", type=int, default=0, help="exit abruptly after this many sensors (PX4 crashing)")
+    p.add_argument("--close-before-death-s", type=float, default=0.0, help="with --die-after: close the link first, and exit this long after (the close reaching the rig before the exit)")
     p.add_argument("--silent-after", type=int, default=0, help="stop answering after this many sensors (PX4 frozen)")
     p.add_argument("--hitl", action=argparse.BooleanOptionalAction, default=True, help="heartbeat says HIL_ENABLED")
     p.add_argument("--throttle", type=float, default=0.5, help="motor command once armed")
@@ -117,6 +118,9 @@ def main():
                     sample["accel"] = [m.xacc, m.yacc, m.zacc]
                     sample["gyro"] = [m.xgyro, m.ygyro, m.zgyro]
                 if args.die_after and seen["sensors"] >= args.die_after:
+                    if args.close_before_death_s:
+                        sock.close() if args.kind == "tcp" else os.close(fd)
+                        time.sleep(args.close_before_death_s)
                     os._exit(3)
                 if args.silent_after and seen["sensors"] >= args.silent_after:
                     continue

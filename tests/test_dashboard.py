@@ -227,3 +227,81 @@ def test_starting_a_run_needs_the_token(server):
     # With the token, a scenario outside the scenarios folder is still refused.
     status, _, _ = http(server + "/api/runs", "POST", {"scenario": "../../etc/passwd"}, {"Authorization": f"Bearer {TOKEN}"})
     assert status == 403
+
+
+@pytest.fixture(scope="module")
+def bare_server(tmp_path_factory):
+    """A server over a small logs folder of plain files: no runs needed to test paths."""
+    root = tmp_path_factory.mktemp("paths")
+    logs = root / "logs"
+    (logs / "a").mkdir(parents=True)
+    (logs / "a" / "b.mcap").write_bytes(b"inside")
+    (root / "secret.txt").write_text("not for the web")
+    # Symlinks out of the folder, to something that exists and to nothing.
+    (logs / "out-exists.mcap").symlink_to(root / "secret.txt")
+    (logs / "out-missing.mcap").symlink_to(root / "no-such-file.txt")
+    (logs / "out-dir").symlink_to(root)
+    (logs / "in-link.mcap").symlink_to(logs / "a" / "b.mcap")
+    p = RigProcess(["serve", "--logs", str(logs), "--addr", "127.0.0.1:0", "--token", TOKEN, "--scenarios", str(SCENARIOS)], ROOT)
+    base = p.wait_for_line("listening ", timeout=20).split()[1]
+    yield base
+    p.stop()
+
+
+def raw_get(base, path):
+    """GET exactly `path` (http.client sends the path as written, no normalising)."""
+    import http.client
+
+    host, port = base.removeprefix("http://").rsplit(":", 1)
+    conn = http.client.HTTPConnection(host, int(port), timeout=60)
+    try:
+        conn.request("GET", path)
+        r = conn.getresponse()
+        return r.status, r.read()
+    finally:
+        conn.close()
+
+
+def test_only_plain_paths_are_served_whatever_their_encoding(bare_server):
+    assert raw_get(bare_server, "/files/a/b.mcap") == (200, b"inside")
+    assert raw_get(bare_server, "/files/in-link.mcap") == (200, b"inside")
+    for path in ["/files/a/./b.mcap", "/files/a/%2e/b.mcap", "/files/a/%2E/b.mcap", "/files/./a/b.mcap", "/files/a//b.mcap", "/files/a%2F%2Fb.mcap", "/files/a/%2F/b.mcap", "/files//a/b.mcap", "/files/%2Fa/b.mcap", "/files/a/b.mcap/", "/files/a/b.mcap%2F", "/runs/a/./b.mcap/", "/runs/a//b.mcap/"]:
+        status, body = raw_get(bare_server, path)
+        assert status == 403, (path, status, body)
+    # A plain path to nothing inside is simply not there.
+    assert raw_get(bare_server, "/files/a/none.mcap")[0] == 404
+
+
+def test_a_symlink_out_of_the_folder_says_nothing_of_what_exists_there(bare_server):
+    answers = {path: raw_get(bare_server, path) for path in ["/files/out-exists.mcap", "/files/out-missing.mcap", "/files/out-dir/secret.txt", "/files/out-dir/no-such-file.txt", "/files/out-dir/logs/a/b.mcap"]}
+    assert {status for status, _ in answers.values()} == {403}, answers
+    assert len({body for _, body in answers.values()}) == 1, answers
+    assert all(b"not for the web" not in body for _, body in answers.values())
+
+
+def test_sigterm_of_the_server_finishes_the_live_runs_record(tmp_path):
+    from mcap.reader import make_reader
+
+    scenarios = tmp_path / "scenarios"
+    scenarios.mkdir()
+    text = (SCENARIOS / "still-pad.toml").read_text().replace("../cameras", str(ROOT / "fixtures/cameras")).replace("../pads", str(ROOT / "fixtures/pads"))
+    (scenarios / "long.toml").write_text(text.replace("duration_s = 60", "duration_s = 600"))
+    logs = tmp_path / "logs"
+    p = RigProcess(["serve", "--logs", str(logs), "--addr", "127.0.0.1:0", "--token", TOKEN, "--scenarios", str(scenarios)], ROOT)
+    try:
+        base = p.wait_for_line("listening ", timeout=20).split()[1]
+        status, _, body = http(base + "/api/runs", "POST", {"scenario": "long.toml"}, {"Authorization": f"Bearer {TOKEN}"})
+        assert status == 200, body
+        record = logs / json.loads(body)["file"]
+        # Well into the flight: more than the first chunk written.
+        wait_for(lambda: record.exists() and record.stat().st_size > 300_000, timeout=120, what="the live run's record to grow")
+        p.proc.send_signal(signal.SIGTERM)
+        assert p.proc.wait(timeout=60) == 0, p.report()
+    finally:
+        p.stop()
+    with open(record, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        ends = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/run/end"])]
+    assert summary is not None and summary.statistics.message_count > 0
+    assert [e["cause"] for e in ends] == ["interrupted"], ends

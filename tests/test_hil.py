@@ -184,6 +184,8 @@ def test_rig_starts_px4_in_its_own_folder_and_records_its_console(tmp_path):
 
     for name, env, cause, words in [
         ("dies", {"FAKE_PX4_ARGS": "--die-after 100"}, "px4_disconnected", "PX4 exit status: 3"),
+        # The link's close reaching the rig well before PX4's exit: the end still says how PX4 exited.
+        ("closes-then-dies", {"FAKE_PX4_ARGS": "--die-after 100 --close-before-death-s 1.5"}, "px4_disconnected", "PX4 exit status: 3"),
         ("exits", {"FAKE_PX4_EXIT": "4"}, "px4_never_connected", "exited before it connected"),
     ]:
         d = tmp_path / name

@@ -182,7 +182,8 @@ def test_agents_that_crash_hang_or_never_arm_fail_their_runs_only(tmp_path):
     with open(results["agent-crash"]["file"], "rb") as f:
         lines = [json.loads(m.data)["message"] for _, _, m in make_reader(f).iter_messages(topics=["/agent/log"])]
     assert "agent: boom" in lines
-    cases = {c.get("name"): c for c in ET.parse(junit).getroot().iter("testcase")}
+    # Test cases are named by scenario and seed; the classname carries the scenario.
+    cases = {c.get("classname").removeprefix("landing-rig."): c for c in ET.parse(junit).getroot().iter("testcase")}
     assert cases["agent-hang"].find("failure") is not None and "agent_hung" in cases["agent-hang"].find("failure").get("message")
     assert cases["still-pad-landing"].find("failure") is None
 

@@ -5,8 +5,9 @@
 //! ADDR is a rust-mavlink address (`udpin:0.0.0.0:14540` as on the drone, or
 //! `udpout:HOST:PORT`); URI is the rig's frame stream (`tcp://HOST:PORT`,
 //! `unix:///PATH`), a V4L2 device (`v4l2:///dev/video0`), a GStreamer pipeline
-//! (`gst:...`) or a video file. Exit status: see `agent::runtime`.
+//! (`gst:...`) or a video file. Exit status: `EXIT_STATUS` (from `agent::runtime`).
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -21,8 +22,24 @@ use tokio_util::sync::CancellationToken;
 use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
 
+/// The agent's exit statuses (`agent::runtime` and `agent::mission::SafeEndReason`).
+const EXIT_STATUS: &str = "Exit status:
+  0  landed and disarmed (or a follow mission that ran to the end of the stream)
+  1  an internal failure
+  2  bad input or usage
+  3  the pad was lost, or never found (safe end)
+  4  the vehicle is gone: no telemetry (safe end)
+  5  the camera is gone or broken (safe end)
+  6  the frame stream ended before landing";
+
+/// Colour only for a person at a terminal, and never with NO_COLOR set (no-color.org):
+/// the rig and CI read the agent's stderr through pipes.
+fn use_colour() -> bool {
+    std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty())
+}
+
 #[derive(Parser)]
-#[command(name = "agent", version, about = "The precision-landing agent under test", args_conflicts_with_subcommands = true)]
+#[command(name = "agent", version, about = "The precision-landing agent under test", args_conflicts_with_subcommands = true, after_help = EXIT_STATUS)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
@@ -77,6 +94,7 @@ fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
+        .with_ansi(use_colour())
         .init();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,

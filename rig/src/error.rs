@@ -40,6 +40,9 @@ pub enum Error {
     /// A contract file (pad layout, camera model) or the frame stream failed.
     #[error(transparent)]
     Contract(#[from] vision_contract::Error),
+    /// The JUnit report could not be written out.
+    #[error("JUnit report: {0}")]
+    Junit(String),
     /// A network address could not be used.
     #[error("address {address}: {message}")]
     Address { address: String, message: String },

@@ -43,6 +43,13 @@ pub struct Metrics {
     pub frames: u64,
     pub frames_dropped: u64,
     pub duration_s: f64,
+    /// The seed the run flew with (the record's metadata).
+    pub seed: Option<u64>,
+    /// When the run started, UTC (RFC 3339, the record's metadata).
+    pub started_utc: Option<String>,
+    /// The run's wall-clock seconds, record opened to run ended (`/run/end` `wall_s`;
+    /// records from before it was written: the flight's, `flight_wall_s`).
+    pub wall_s: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -59,6 +66,7 @@ struct Record {
     contacts: Vec<Value>,
     run_end: Option<Value>,
     last_time_ns: u64,
+    metadata: std::collections::BTreeMap<String, String>,
 }
 
 fn read(path: &Path) -> Result<Record> {
@@ -67,7 +75,7 @@ fn read(path: &Path) -> Result<Record> {
     if bytes.len() < 8 || &bytes[..8] != mcap::MAGIC {
         return Err(bad("not an MCAP file (no magic at its start)".into()));
     }
-    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: 0 };
+    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: 0, metadata: Default::default() };
     let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
     let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| bad(e.to_string()))?;
     for message in stream {
@@ -95,6 +103,7 @@ fn read(path: &Path) -> Result<Record> {
                 Ok(mcap::records::Record::Attachment { header, data, .. }) if header.name == "scenario.toml" => {
                     record.scenario_text = Some(String::from_utf8_lossy(&data).into_owned());
                 }
+                Ok(mcap::records::Record::Metadata(m)) => record.metadata.extend(m.metadata),
                 Ok(_) => {}
                 Err(_) => break,
             }
@@ -123,7 +132,10 @@ pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
         m.cause = end.get("cause").and_then(Value::as_str).map(str::to_string);
         m.detail = end.get("detail").and_then(Value::as_str).map(str::to_string);
         m.agent_exit_code = end.get("agent_exit_code").and_then(Value::as_i64);
+        m.wall_s = f(end, "wall_s").or_else(|| f(end, "flight_wall_s"));
     }
+    m.seed = r.metadata.get("seed").and_then(|s| s.parse().ok());
+    m.started_utc = r.metadata.get("start_time_utc").cloned();
     m.armed = r.truth.iter().any(|t| t.get("armed") == Some(&Value::Bool(true)));
     m.crashed = r.contacts.iter().any(|c| c.get("kind").and_then(Value::as_str) == Some("crash"));
 
@@ -273,22 +285,6 @@ pub fn evaluate(path: &Path, scenario: Option<&Scenario>) -> Result<Evaluation> 
 /// Text made safe inside XML and HTML (elements and quoted attributes).
 pub fn xml_escape(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;").replace('\'', "&#39;")
-}
-
-/// A JUnit XML report of evaluated runs: one test case per run.
-pub fn junit(evaluations: &[Evaluation]) -> String {
-    let failures = evaluations.iter().filter(|e| !e.verdict.passed).count();
-    let mut out = format!("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<testsuites tests=\"{}\" failures=\"{failures}\">\n<testsuite name=\"landing-rig\" tests=\"{}\" failures=\"{failures}\">\n", evaluations.len(), evaluations.len());
-    for e in evaluations {
-        out += &format!("  <testcase classname=\"rig.scenario\" name=\"{}\" time=\"{:.3}\">\n", xml_escape(&e.scenario), e.metrics.duration_s);
-        if !e.verdict.passed {
-            let message = e.verdict.failures.join("; ");
-            out += &format!("    <failure message=\"{}\">{}</failure>\n", xml_escape(&message), xml_escape(&e.verdict.failures.join("\n")));
-        }
-        out += &format!("    <system-out>{}</system-out>\n  </testcase>\n", xml_escape(&format!("{}\n{}", e.file.display(), serde_json::to_string(&e.metrics).unwrap_or_default())));
-    }
-    out += "</testsuite>\n</testsuites>\n";
-    out
 }
 
 /// The human table of evaluated runs.

@@ -7,6 +7,8 @@ pub mod console;
 pub mod error;
 pub mod eval;
 pub mod hil;
+pub mod junit;
+pub mod process_group;
 pub mod link;
 pub mod record;
 pub mod review;

@@ -411,7 +411,10 @@ fn report_evaluations(evaluations: &[rig::eval::Evaluation], json: bool, junit: 
         println!("{passed} passed, {} failed", evaluations.len() - passed);
     }
     if let Some(path) = junit {
-        std::fs::write(path, rig::eval::junit(evaluations)).map_err(|e| BadInput(anyhow::anyhow!("{}: {e}", path.display())))?;
+        let xml = rig::junit::report(evaluations, std::time::SystemTime::now()).map_err(|e| BadInput(e.into()))?;
+        // Whole or not at all: a CI step never reads a half-written report.
+        let partial = path.with_extension("xml.partial");
+        std::fs::write(&partial, xml).and_then(|()| std::fs::rename(&partial, path)).map_err(|e| BadInput(anyhow::anyhow!("{}: {e}", path.display())))?;
     }
     Ok(if evaluations.iter().all(|e| e.verdict.passed) { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
@@ -664,7 +667,11 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
         let mut report = rig::hil::stream::run_with_console(&mut sim, stream, &options, &mut rec, Some(&mut console), cancel).await?;
         if let Some(p) = px4.as_mut() {
             // PX4 gone by itself says how; otherwise it is stopped now, the run over.
-            if let Ok(Some(status)) = p.child.try_wait() {
+            // The link is closed now, by PX4 or by the rig: PX4 is given time to exit
+            // by itself (the close can reach the rig before PX4's exit does) and to say
+            // its last words, before it is stopped.
+            let grace = if report.end == HilEnd::Px4Disconnected { rig::hil::px4::EXIT_AFTER_CLOSE_GRACE } else { rig::hil::px4::EXIT_AFTER_RIG_CLOSE_GRACE };
+            if let Some(status) = p.exit_status_within(grace).await {
                 report.detail = format!("{} (PX4 {status})", report.detail);
             }
             p.stop().await;

@@ -24,6 +24,8 @@ pub fn localhost(port: u16) -> std::net::SocketAddr {
 
 pub struct Px4Process {
     pub child: tokio::process::Child,
+    group: crate::process_group::ProcessGroup,
+    console: Option<crate::console::Console>,
     pub working_dir: PathBuf,
 }
 
@@ -54,23 +56,38 @@ pub fn start(bin: &Path, instance: u16, working_dir: &Path, console: UnboundedSe
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
+        // Its own process group, so that stopping it ends what it started too.
+        .process_group(0)
         .kill_on_drop(true);
     let mut child = command.spawn().map_err(|e| Error::io(bin, e))?;
-    crate::console::forward_lines(&mut child, console);
-    Ok(Px4Process { child, working_dir: working_dir.to_path_buf() })
+    let console = Some(crate::console::forward_lines(&mut child, console));
+    let group = crate::process_group::ProcessGroup::of(&child);
+    Ok(Px4Process { child, group, console, working_dir: working_dir.to_path_buf() })
 }
 
+/// How long PX4 that closed the link has to exit before the run's end is written
+/// without its exit status: the socket's close and the process's exit race.
+pub const EXIT_AFTER_CLOSE_GRACE: Duration = Duration::from_secs(5);
+/// How long PX4 has to exit by itself once the rig closed the link (`rig hil` at its
+/// duration) before it is stopped: a stand-in that ends with the link says its last
+/// words; real PX4 SITL keeps running and is stopped after this.
+pub const EXIT_AFTER_RIG_CLOSE_GRACE: Duration = Duration::from_secs(2);
+
 impl Px4Process {
-    /// SIGTERM, then SIGKILL after 3 s.
+    /// Its exit status if it has exited, waiting up to `grace` for it to.
+    pub async fn exit_status_within(&mut self, grace: Duration) -> Option<std::process::ExitStatus> {
+        match self.child.try_wait() {
+            Ok(Some(status)) => Some(status),
+            Ok(None) if !grace.is_zero() => tokio::time::timeout(grace, self.child.wait()).await.ok().and_then(std::result::Result::ok),
+            _ => None,
+        }
+    }
+
+    /// Its process group: SIGTERM, then SIGKILL after 3 s; its console read to the end.
     pub async fn stop(&mut self) {
-        if let Ok(Some(_)) = self.child.try_wait() {
-            return;
-        }
-        if let Some(pid) = self.child.id() {
-            let _ = std::process::Command::new("kill").arg("-TERM").arg(pid.to_string()).status();
-        }
-        if tokio::time::timeout(Duration::from_secs(3), self.child.wait()).await.is_err() {
-            let _ = self.child.kill().await;
+        self.group.stop(&mut self.child, Duration::from_secs(3)).await;
+        if let Some(console) = self.console.take() {
+            console.drained(Duration::from_secs(2)).await;
         }
     }
 }

@@ -336,5 +336,5 @@ pub fn record_end(rec: &mut Recorder, report: &HilReport) -> Result<()> {
     let t_ns = (report.sim_time_s * 1e9) as u64;
     rec.write(Topic::Events, t_ns, &json!({ "timestamp": crate::record::stamp(t_ns), "level": if report.end == HilEnd::DurationReached { 2 } else { 4 }, "message": report.detail, "name": "rig hil", "file": "", "line": 0 }))?;
     let cause = serde_json::to_value(report.end).unwrap_or_default();
-    rec.write(Topic::RunEnd, t_ns, &json!({ "time_s": report.sim_time_s, "cause": cause, "detail": report.detail, "agent_exit_code": null, "frames_sent": 0, "frames_dropped": 0, "lockstep_timeouts": 0, "flight_wall_s": report.wall_s, "hil": report }))
+    rec.write(Topic::RunEnd, t_ns, &json!({ "time_s": report.sim_time_s, "cause": cause, "detail": report.detail, "agent_exit_code": null, "frames_sent": 0, "frames_dropped": 0, "lockstep_timeouts": 0, "flight_wall_s": report.wall_s, "wall_s": rec.wall_s(), "hil": report }))
 }

@@ -26,6 +26,8 @@ pub struct Recorder {
     enabled: bool,
     /// Where a live view listens (`rig serve`): every message written, as written.
     tap: Option<Tap>,
+    /// When the record was opened: the run's wall-clock start (`/run/end` `wall_s`).
+    opened: std::time::Instant,
 }
 
 /// One recorded message, for live views.
@@ -60,7 +62,12 @@ impl Recorder {
             .library(format!("landing-rig {}", env!("CARGO_PKG_VERSION")));
         let mut writer = options.create(BufWriter::new(file)).map_err(mcap_err(path))?;
         writer.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata }).map_err(mcap_err(path))?;
-        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, enabled: true, tap: None })
+        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, enabled: true, tap: None, opened: std::time::Instant::now() })
+    }
+
+    /// Wall-clock seconds since the record was opened.
+    pub fn wall_s(&self) -> f64 {
+        self.opened.elapsed().as_secs_f64()
     }
 
     /// Sends every message written to `tap` too (slow listeners miss messages; the

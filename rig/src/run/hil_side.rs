@@ -240,7 +240,9 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
         let mut note = None;
         if let Some(px4) = self.px4.as_mut() {
             // PX4 gone by itself says how; otherwise it is stopped now, the run over.
-            if let Ok(Some(status)) = px4.child.try_wait() {
+            // PX4 that closed the link is given time to exit: the close can come first.
+            let grace = if matches!(self.ended, Some((HilEnd::Px4Disconnected, _))) { crate::hil::px4::EXIT_AFTER_CLOSE_GRACE } else { std::time::Duration::ZERO };
+            if let Some(status) = px4.exit_status_within(grace).await {
                 note = Some(format!("PX4 {status}"));
             }
             px4.stop().await;

@@ -32,6 +32,7 @@ use crate::camera::render::{PadPose, RenderSettings, Renderer};
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
 use crate::link::codec::Decoded;
+use crate::process_group::ProcessGroup;
 use crate::record::{stamp, Recorder, Topic};
 use crate::world::contact::{Surface, Touchdown};
 use crate::world::World;
@@ -44,6 +45,11 @@ const AGENT_COMPONENT: u8 = 191;
 /// How long the world waits for an answer, or for the messages it names, before the
 /// agent counts as hung.
 pub const ANSWER_TIMEOUT: Duration = Duration::from_secs(5);
+/// An agent being ended gets this long after SIGTERM before its group is killed.
+const AGENT_STOP_GRACE: Duration = Duration::from_secs(2);
+/// How long the agent's pipes may stay open after its group ended (a helper that left
+/// the group) before its console is no longer read.
+const CONSOLE_DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
 /// How often the truth, the wind and the camera's calibration go into the record.
 const TRUTH_EVERY_US: u64 = 20_000;
 const WIND_EVERY_US: u64 = 100_000;
@@ -112,6 +118,9 @@ pub enum EndCause {
     LinkError,
     /// The attached vehicle's telemetry stopped.
     VehicleLost,
+    /// The agent's side of the frame stream broke its protocol (a bad magic, a bad
+    /// answer); the agent is stopped.
+    FrameStreamError,
 }
 
 impl EndCause {
@@ -373,7 +382,7 @@ pub fn record_run_end(rec: &mut Recorder, report: &FlightReport) -> Result<()> {
     log.event(t_ns, if report.cause.is_failure() { 4 } else { 2 }, &format!("the run ended: {}", report.detail))?;
     log.rec.write(Topic::RunEnd, t_ns, &json!({ "time_s": report.sim_time_s, "cause": report.cause, "detail": report.detail, "agent_exit_code": report.agent_exit_code,
         "frames_sent": report.frames_sent, "frames_dropped": report.frames_dropped, "lockstep_timeouts": report.lockstep_timeouts,
-        "flight_wall_s": report.flight_wall_s, "backend": report.backend, "hil": report.link }))
+        "flight_wall_s": report.flight_wall_s, "wall_s": log.rec.wall_s(), "backend": report.backend, "hil": report.link }))
 }
 
 async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
@@ -403,6 +412,8 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         .stdin(std::process::Stdio::null())
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
+        // Its own process group: ending the agent ends the helpers it started too.
+        .process_group(0)
         .kill_on_drop(true);
     if let Some(config) = &setup.agent_config {
         command.arg("--config").arg(config);
@@ -416,8 +427,9 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             return Ok(report(side, EndCause::AgentCrashed, detail, None, 0, 0, 0, 0));
         }
     };
+    let group = ProcessGroup::of(&child);
     let (lines_tx, mut lines) = mpsc::unbounded_channel::<String>();
-    crate::console::forward_lines(&mut child, lines_tx);
+    let console = crate::console::forward_lines(&mut child, lines_tx);
     let record_lines = |log: &mut Log, lines: &mut mpsc::UnboundedReceiver<String>, t_ns: u64| -> Result<()> {
         while let Ok(line) = lines.try_recv() {
             let line = strip_ansi(&line);
@@ -431,7 +443,8 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             Ok(Ok(link)) => link,
             Ok(Err(e)) => return Err(e.into()),
             Err(_) => {
-                let _ = child.kill().await;
+                group.stop(&mut child, AGENT_STOP_GRACE).await;
+                console.drained(CONSOLE_DRAIN_TIMEOUT).await;
                 record_lines(&mut log, &mut lines, 0)?;
                 let detail = "the agent never connected to the frame stream within 10 s".to_string();
                 log.event(0, 4, &detail)?;
@@ -439,7 +452,8 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             }
         },
         status = child.wait() => {
-            tokio::time::sleep(Duration::from_millis(50)).await;
+            group.stop(&mut child, AGENT_STOP_GRACE).await;
+            console.drained(CONSOLE_DRAIN_TIMEOUT).await;
             record_lines(&mut log, &mut lines, 0)?;
             let code = status.ok().and_then(|s| s.code());
             let detail = format!("the agent exited before connecting (status {code:?})");
@@ -549,7 +563,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             // Pipelined: the previous frame's reaction lands now, before this frame goes.
             let pixels = pixels.to_vec();
             if let Some((previous, previous_record)) = pending.take() {
-                let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, cancel: &cancel };
+                let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
                 let outcome = waiter.answer(&previous, previous_record, t_ns, &mut detected_count).await?;
                 if let Some(end) = outcome {
                     if end.0 == EndCause::AgentHung {
@@ -575,7 +589,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                 pending = Some((header, record));
                 continue;
             }
-            let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, cancel: &cancel };
+            let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
             if let Some(end) = waiter.answer(&header, record, t_ns, &mut detected_count).await? {
                 if end.0 == EndCause::AgentHung {
                     timeouts += 1;
@@ -595,7 +609,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     if let (Some((previous, record)), None) = (pending.take(), &ended) {
         let t_ns = side.time_us() * 1000;
         if !frames.is_gone() {
-            let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, cancel: &cancel };
+            let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
             if let Some(end) = waiter.answer(&previous, record, t_ns, &mut detected_count).await? {
                 if end.0 == EndCause::AgentHung {
                     timeouts += 1;
@@ -617,11 +631,11 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                 Ok(Ok(status)) if side.time_us() < end_us => agent_exit(status.code()),
                 Ok(Ok(status)) => (EndCause::DurationReached, format!("the duration of {} s was reached", setup.duration_s), status.code()),
                 _ if platform_stopped => {
-                    let _ = child.kill().await;
+                    group.stop(&mut child, AGENT_STOP_GRACE).await;
                     (EndCause::PlatformStopped, "the platform drove its whole path; the agent was stopped".into(), None)
                 }
                 _ => {
-                    let _ = child.kill().await;
+                    group.stop(&mut child, AGENT_STOP_GRACE).await;
                     (EndCause::DurationReached, format!("the duration of {} s was reached; the agent was stopped", setup.duration_s), None)
                 }
             }
@@ -636,7 +650,10 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         (cause, detail)
     };
     let flight_wall_s = started.elapsed().as_secs_f64();
-    tokio::time::sleep(Duration::from_millis(20)).await;
+    // The agent's whole group is ended (a hung or crashed agent's helpers too, and an
+    // agent still running after the run's own end), and its console read to the end.
+    group.stop(&mut child, AGENT_STOP_GRACE).await;
+    console.drained(CONSOLE_DRAIN_TIMEOUT).await;
     record_lines(&mut log, &mut lines, t_ns)?;
     let mut report = report(side, cause, detail, code, sent, dropped, detected_count, timeouts);
     report.flight_wall_s = flight_wall_s;
@@ -651,6 +668,7 @@ struct Waiter<'a, 'b, V> {
     side: &'a mut V,
     log: &'a mut Log<'b>,
     child: &'a mut tokio::process::Child,
+    group: ProcessGroup,
     cancel: &'a CancellationToken,
 }
 
@@ -683,8 +701,9 @@ impl<V: VehicleSide> Waiter<'_, '_, V> {
                     }
                     Some(Ok(_)) => {}
                     Some(Err(e)) => {
-                        self.log.event(t_ns, 4, &format!("frame stream: {e}"))?;
-                        return Ok(Some((EndCause::AgentFinished, None)));
+                        let detail = format!("frame stream: {e}");
+                        self.log.event(t_ns, 4, &detail)?;
+                        break Some((EndCause::FrameStreamError, Some((EndCause::FrameStreamError, detail, None))));
                     }
                     // The agent closed its stream without a last answer: this frame
                     // never reached it.
@@ -697,7 +716,7 @@ impl<V: VehicleSide> Waiter<'_, '_, V> {
                 _ = tokio::time::sleep_until(deadline) => {
                     let detail = format!("the agent did not answer frame {} within {:?}", header.sequence, ANSWER_TIMEOUT);
                     self.log.event(t_ns, 4, &detail)?;
-                    let _ = self.child.kill().await;
+                    self.group.stop(self.child, AGENT_STOP_GRACE).await;
                     break Some((EndCause::AgentHung, Some((EndCause::AgentHung, detail, None))));
                 }
                 _ = self.cancel.cancelled() => {

@@ -174,7 +174,7 @@ pub async fn run_scenario_to(file: &ScenarioFile, options: &RunOptions, path: &P
         // The rig failed, not the agent: say so in the record and keep it readable.
         let message = e.to_string();
         let _ = rec.write(Topic::Events, 0, &json!({ "timestamp": stamp(0), "level": 5, "message": format!("rig error: {message}"), "name": "rig", "file": "", "line": 0 }));
-        let _ = rec.write(Topic::RunEnd, 0, &json!({ "time_s": 0.0, "cause": "rig_error", "detail": message, "agent_exit_code": null, "frames_sent": 0, "frames_dropped": 0, "lockstep_timeouts": 0 }));
+        let _ = rec.write(Topic::RunEnd, 0, &json!({ "time_s": 0.0, "cause": "rig_error", "detail": message, "agent_exit_code": null, "frames_sent": 0, "frames_dropped": 0, "lockstep_timeouts": 0, "wall_s": rec.wall_s() }));
     }
     let path = rec.finish()?;
     evaluate(&path, Some(s))

@@ -5,7 +5,9 @@
 //!
 //! It binds 127.0.0.1 by default, serves files only from inside the logs folder
 //! (no absolute paths, no `..`, no symlinks out), and starting or stopping a run needs
-//! the token given at start-up (`Authorization: Bearer TOKEN`).
+//! the token given at start-up (`Authorization: Bearer TOKEN`). A live run is tracked:
+//! at shutdown (Ctrl-C, SIGTERM) it is interrupted and its record finished before the
+//! server returns.
 
 pub mod index;
 
@@ -26,6 +28,7 @@ use serde_json::json;
 use tokio::sync::broadcast;
 use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
 
 use crate::error::{Error, Result};
 use crate::record::{Tapped, Topic};
@@ -59,6 +62,8 @@ struct AppState {
     live: broadcast::Sender<Tapped>,
     running: Mutex<Option<Running>>,
     cancel: CancellationToken,
+    /// The live runs, awaited at shutdown so that their records are finished.
+    runs: TaskTracker,
 }
 
 type Shared = Arc<AppState>;
@@ -66,14 +71,22 @@ type Shared = Arc<AppState>;
 /// Why a path was refused.
 #[derive(Debug, PartialEq, Eq)]
 pub enum Refused {
-    /// Absolute, `..`, or out of the folder by a symlink.
+    /// Not a plain relative path (absolute, `.`, `..`, an empty segment), or through a
+    /// symlink that does not lead to something inside the folder.
     Outside,
     NotFound,
 }
 
-/// `requested` inside `root` (both as given by the URL), or why not.
+/// `requested` inside `root` (as the URL gave it, percent-decoded), or why not.
+///
+/// Only plain paths are taken: segments that are not empty, `.` or `..`, whatever
+/// their encoding (the router decodes `%2e` and `%2F` before this sees them). A path
+/// through a symlink is refused (403) unless it resolves to something inside the
+/// folder, whether or not its target exists, so the answer says nothing about what
+/// exists outside; a plain path that does not exist is not found (404).
 pub fn resolve_in(root: &Path, requested: &str) -> std::result::Result<PathBuf, Refused> {
-    if requested.is_empty() || requested.starts_with('/') || requested.contains('\\') || requested.contains('\0') {
+    let plain = |segment: &str| !segment.is_empty() && segment != "." && segment != ".." && !segment.contains(['\\', '\0']);
+    if !requested.split('/').all(plain) {
         return Err(Refused::Outside);
     }
     let rel = Path::new(requested);
@@ -81,11 +94,22 @@ pub fn resolve_in(root: &Path, requested: &str) -> std::result::Result<PathBuf, 
         return Err(Refused::Outside);
     }
     let canonical_root = root.canonicalize().map_err(|_| Refused::NotFound)?;
-    let canonical = root.join(rel).canonicalize().map_err(|_| Refused::NotFound)?;
-    if !canonical.starts_with(&canonical_root) {
-        return Err(Refused::Outside);
+    let mut walked = canonical_root.clone();
+    for component in rel.components() {
+        walked.push(component);
+        match std::fs::symlink_metadata(&walked) {
+            Ok(m) if m.file_type().is_symlink() => {
+                // From here on the path is the link's: inside, or refused either way.
+                return match canonical_root.join(rel).canonicalize() {
+                    Ok(canonical) if canonical.starts_with(&canonical_root) => Ok(canonical),
+                    _ => Err(Refused::Outside),
+                };
+            }
+            Ok(_) => {}
+            Err(_) => return Err(Refused::NotFound),
+        }
     }
-    Ok(canonical)
+    Ok(walked)
 }
 
 fn refused(r: Refused) -> Response {
@@ -240,7 +264,7 @@ async fn start_run(State(state): State<Shared>, headers: HeaderMap, Json(request
     let options = crate::run::RunOptions { logs_dir: state.root.clone(), realtime: request.realtime, gcs: None, default_agent: state.agent.clone(), tap: Some(state.live.clone()) };
     let s = state.clone();
     let name = file.scenario.name.clone();
-    tokio::spawn(async move {
+    state.runs.spawn(async move {
         let result = crate::run::run_scenario_to(&file, &options, &mcap, cancel, true).await;
         let message = match &result {
             Ok(e) => format!("run finished: {} ({})", if e.verdict.passed { "PASS" } else { "FAIL" }, e.metrics.cause.as_deref().unwrap_or("cut short")),
@@ -357,10 +381,18 @@ pub async fn serve_on(listener: tokio::net::TcpListener, config: ServeConfig, ca
         live,
         running: Mutex::new(None),
         cancel: cancel.clone(),
+        runs: TaskTracker::new(),
     });
+    let runs = state.runs.clone();
     let local = listener.local_addr().map(|a| a.to_string()).unwrap_or_default();
     let shutdown = cancel.clone();
-    axum::serve(listener, router(state)).with_graceful_shutdown(async move { shutdown.cancelled().await }).await.map_err(|e| Error::Address { address: local, message: e.to_string() })
+    let served = axum::serve(listener, router(state)).with_graceful_shutdown(async move { shutdown.cancelled().await }).await;
+    // The live run (its token a child of `cancel`) ends as interrupted and finishes its
+    // record; the server returns only then.
+    cancel.cancel();
+    runs.close();
+    runs.wait().await;
+    served.map_err(|e| Error::Address { address: local, message: e.to_string() })
 }
 
 #[cfg(test)]
