@@ -250,10 +250,10 @@ def bare_server(tmp_path_factory):
 
 def raw_get(base, path):
     """GET exactly `path` (http.client sends the path as written, no normalising)."""
-    import http.client
+    from http.client import HTTPConnection
 
     host, port = base.removeprefix("http://").rsplit(":", 1)
-    conn = http.client.HTTPConnection(host, int(port), timeout=60)
+    conn = HTTPConnection(host, int(port), timeout=60)
     try:
         conn.request("GET", path)
         r = conn.getresponse()
@@ -273,10 +273,12 @@ def test_only_plain_paths_are_served_whatever_their_encoding(bare_server):
 
 
 def test_a_symlink_out_of_the_folder_says_nothing_of_what_exists_there(bare_server):
-    answers = {path: raw_get(bare_server, path) for path in ["/files/out-exists.mcap", "/files/out-missing.mcap", "/files/out-dir/secret.txt", "/files/out-dir/no-such-file.txt", "/files/out-dir/logs/a/b.mcap"]}
+    answers = {path: raw_get(bare_server, path) for path in ["/files/out-exists.mcap", "/files/out-missing.mcap", "/files/out-dir/secret.txt", "/files/out-dir/no-such-file.txt"]}
     assert {status for status, _ in answers.values()} == {403}, answers
     assert len({body for _, body in answers.values()}) == 1, answers
     assert all(b"not for the web" not in body for _, body in answers.values())
+    # Through a symlink back into the folder, it is the folder's own file.
+    assert raw_get(bare_server, "/files/out-dir/logs/a/b.mcap") == (200, b"inside")
 
 
 def test_sigterm_of_the_server_finishes_the_live_runs_record(tmp_path):
@@ -295,8 +297,16 @@ def test_sigterm_of_the_server_finishes_the_live_runs_record(tmp_path):
         record = logs / json.loads(body)["file"]
         # Well into the flight: more than the first chunk written.
         wait_for(lambda: record.exists() and record.stat().st_size > 300_000, timeout=120, what="the live run's record to grow")
+        # A live page watching: its event stream must not hold the server up.
+        from http.client import HTTPConnection
+
+        host, port = base.removeprefix("http://").rsplit(":", 1)
+        watcher = HTTPConnection(host, int(port), timeout=60)
+        watcher.request("GET", "/api/live/events")
+        assert watcher.getresponse().status == 200
         p.proc.send_signal(signal.SIGTERM)
         assert p.proc.wait(timeout=60) == 0, p.report()
+        watcher.close()
     finally:
         p.stop()
     with open(record, "rb") as f:

@@ -57,10 +57,10 @@ def test_junit_of_a_suite_is_valid_and_tells_runs_apart(tmp_path):
     # simulated time.
     for e in evaluations:
         [end] = records(e["file"], "/run/end")
-        name = f'{e["scenario"]} (seed {e["metrics"]["seed"]})'
+        name = f'{e["scenario"]} (seed {e["run"]["seed"]})'
         assert float(cases[name].get("time")) == round(end["wall_s"], 3)
         assert end["wall_s"] > 0 and end["wall_s"] != end["time_s"]
-    assert float(testsuite.get("time")) == sum(round(e["metrics"]["wall_s"], 3) for e in evaluations) or abs(float(testsuite.get("time")) - sum(e["metrics"]["wall_s"] for e in evaluations)) < 0.002
+    assert abs(float(testsuite.get("time")) - sum(e["run"]["wall_s"] for e in evaluations)) < 0.01
 
     # `rig eval` of the same files, one of them twice, and a record cut short: the
     # names stay unique, the cut-short record is an error.

@@ -43,6 +43,12 @@ pub struct Metrics {
     pub frames: u64,
     pub frames_dropped: u64,
     pub duration_s: f64,
+}
+
+/// What a record says of the run itself rather than of the flight: not metrics, since
+/// two runs of one scenario and seed differ in them.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct RunFacts {
     /// The seed the run flew with (the record's metadata).
     pub seed: Option<u64>,
     /// When the run started, UTC (RFC 3339, the record's metadata).
@@ -123,7 +129,17 @@ fn vec3(v: &Value, key: &str) -> Option<[f64; 3]> {
 
 /// Reads a run's MCAP and computes its metrics.
 pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
+    metrics_and_facts(path).map(|(m, text, _)| (m, text))
+}
+
+/// A run's metrics, its scenario text and the facts of the run.
+fn metrics_and_facts(path: &Path) -> Result<(Metrics, Option<String>, RunFacts)> {
     let r = read(path)?;
+    let facts = RunFacts {
+        seed: r.metadata.get("seed").and_then(|s| s.parse().ok()),
+        started_utc: r.metadata.get("start_time_utc").cloned(),
+        wall_s: r.run_end.as_ref().and_then(|end| f(end, "wall_s").or_else(|| f(end, "flight_wall_s"))),
+    };
     let mut m = Metrics { duration_s: r.last_time_ns as f64 * 1e-9, ..Default::default() };
     m.frames = r.frames.len() as u64;
     m.frames_dropped = r.frames.iter().filter(|f| f.get("dropped") == Some(&Value::Bool(true))).count() as u64;
@@ -132,10 +148,7 @@ pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
         m.cause = end.get("cause").and_then(Value::as_str).map(str::to_string);
         m.detail = end.get("detail").and_then(Value::as_str).map(str::to_string);
         m.agent_exit_code = end.get("agent_exit_code").and_then(Value::as_i64);
-        m.wall_s = f(end, "wall_s").or_else(|| f(end, "flight_wall_s"));
     }
-    m.seed = r.metadata.get("seed").and_then(|s| s.parse().ok());
-    m.started_utc = r.metadata.get("start_time_utc").cloned();
     m.armed = r.truth.iter().any(|t| t.get("armed") == Some(&Value::Bool(true)));
     m.crashed = r.contacts.iter().any(|c| c.get("kind").and_then(Value::as_str) == Some("crash"));
 
@@ -192,7 +205,7 @@ pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
         }
     }
     m.scenario = r.scenario_text.as_deref().and_then(|t| toml::from_str::<toml::Value>(t).ok()).and_then(|v| v.get("name").and_then(|n| n.as_str()).map(str::to_string));
-    Ok((m, r.scenario_text))
+    Ok((m, r.scenario_text, facts))
 }
 
 impl Metrics {
@@ -263,11 +276,12 @@ pub struct Evaluation {
     pub scenario: String,
     pub metrics: Metrics,
     pub verdict: Verdict,
+    pub run: RunFacts,
 }
 
 /// Evaluates a run's file with the scenario it carries (or the one given).
 pub fn evaluate(path: &Path, scenario: Option<&Scenario>) -> Result<Evaluation> {
-    let (metrics, text) = metrics(path)?;
+    let (metrics, text, run) = metrics_and_facts(path)?;
     let attached;
     let scenario = match scenario {
         Some(s) => s,
@@ -279,7 +293,7 @@ pub fn evaluate(path: &Path, scenario: Option<&Scenario>) -> Result<Evaluation> 
         }
     };
     let verdict = verdict(&metrics, scenario);
-    Ok(Evaluation { file: path.to_path_buf(), scenario: scenario.name.clone(), metrics, verdict })
+    Ok(Evaluation { file: path.to_path_buf(), scenario: scenario.name.clone(), metrics, verdict, run })
 }
 
 /// Text made safe inside XML and HTML (elements and quoted attributes).

@@ -4,7 +4,7 @@
 //! - name: the scenario and its seed, `landing (seed 7)`; the record's file name is
 //!   added where that is not unique (the same scenario and seed twice, or no seed);
 //! - classname: `landing-rig.SCENARIO`, so a dashboard groups a scenario's seeds;
-//! - time: the run's wall-clock seconds (`Metrics::wall_s`), absent when the record
+//! - time: the run's wall-clock seconds (`RunFacts::wall_s`), absent when the record
 //!   has none (cut short before its end); timestamp: when the run started;
 //! - the suite: hostname, timestamp (the first run's start, else the report's time)
 //!   and the total time;
@@ -48,7 +48,7 @@ pub fn outcome(e: &Evaluation) -> Outcome {
 fn names(evaluations: &[Evaluation]) -> Vec<String> {
     let base: Vec<String> = evaluations
         .iter()
-        .map(|e| match e.metrics.seed {
+        .map(|e| match e.run.seed {
             Some(seed) => format!("{} (seed {seed})", e.scenario),
             None => e.scenario.clone(),
         })
@@ -61,10 +61,10 @@ fn names(evaluations: &[Evaluation]) -> Vec<String> {
         .iter()
         .zip(&base)
         .map(|(e, name)| {
-            let repeated = count[name.as_str()] > 1 || e.metrics.seed.is_none();
+            let repeated = count[name.as_str()] > 1 || e.run.seed.is_none();
             let file = e.file.file_name().map_or_else(|| e.file.display().to_string(), |f| f.to_string_lossy().into_owned());
             if repeated {
-                match e.metrics.seed {
+                match e.run.seed {
                     Some(seed) => format!("{} (seed {seed}, {file})", e.scenario),
                     None => format!("{} ({file})", e.scenario),
                 }
@@ -86,7 +86,7 @@ fn names(evaluations: &[Evaluation]) -> Vec<String> {
 }
 
 fn started(e: &Evaluation) -> Option<DateTime<FixedOffset>> {
-    e.metrics.started_utc.as_deref().and_then(|t| DateTime::parse_from_rfc3339(t).ok())
+    e.run.started_utc.as_deref().and_then(|t| DateTime::parse_from_rfc3339(t).ok())
 }
 
 fn seconds(s: f64) -> Option<Duration> {
@@ -122,7 +122,7 @@ pub fn report(evaluations: &[Evaluation], now: SystemTime) -> Result<String> {
         };
         let mut case = TestCase::new(name, status);
         case.set_classname(format!("{SUITE}.{}", e.scenario));
-        if let Some(time) = e.metrics.wall_s.and_then(seconds) {
+        if let Some(time) = e.run.wall_s.and_then(seconds) {
             case.set_time(time);
             total += time;
         }
@@ -144,11 +144,12 @@ mod tests {
     use std::path::PathBuf;
 
     use super::*;
-    use crate::eval::{Metrics, Verdict};
+    use crate::eval::{Metrics, RunFacts, Verdict};
 
     fn run(scenario: &str, seed: Option<u64>, file: &str, completed: bool, cause: &str, failures: &[&str]) -> Evaluation {
-        let metrics = Metrics { completed, cause: completed.then(|| cause.to_string()), seed, started_utc: Some("2026-01-02T03:04:05Z".into()), wall_s: Some(1.25), ..Default::default() };
-        Evaluation { file: PathBuf::from(file), scenario: scenario.into(), metrics, verdict: Verdict { passed: failures.is_empty(), failures: failures.iter().map(|f| f.to_string()).collect() } }
+        let metrics = Metrics { completed, cause: completed.then(|| cause.to_string()), ..Default::default() };
+        let run = RunFacts { seed, started_utc: Some("2026-01-02T03:04:05Z".into()), wall_s: Some(1.25) };
+        Evaluation { file: PathBuf::from(file), scenario: scenario.into(), metrics, verdict: Verdict { passed: failures.is_empty(), failures: failures.iter().map(|f| f.to_string()).collect() }, run }
     }
 
     #[test]

@@ -190,7 +190,7 @@ pub fn review(mcap: &Path, out: Option<&Path>, record_link: Option<&str>) -> Res
     let evaluation = evaluate(mcap, None).or_else(|_| {
         // Cut short before its scenario attachment: judge what there is, by nothing.
         let (metrics, _) = crate::eval::metrics(mcap)?;
-        Ok::<_, Error>(Evaluation { file: mcap.to_path_buf(), scenario: d.metadata.get("scenario").cloned().unwrap_or_else(|| "unknown".into()), verdict: crate::eval::Verdict { passed: false, failures: vec!["the run was cut short: its record has no /run/end".into()] }, metrics })
+        Ok::<_, Error>(Evaluation { file: mcap.to_path_buf(), scenario: d.metadata.get("scenario").cloned().unwrap_or_else(|| "unknown".into()), verdict: crate::eval::Verdict { passed: false, failures: vec!["the run was cut short: its record has no /run/end".into()] }, metrics, run: Default::default() })
     })?;
     let dir = match out {
         Some(o) => o.to_path_buf(),

@@ -216,6 +216,7 @@ pub async fn run_many(runs: Vec<(ScenarioFile, Option<PathBuf>)>, options: &RunO
                 scenario: file.scenario.name.clone(),
                 metrics: crate::eval::Metrics::default(),
                 verdict: crate::eval::Verdict { passed: false, failures: vec![format!("rig error: {e}")] },
+                run: crate::eval::RunFacts { seed: Some(file.scenario.seed), ..Default::default() },
             });
             (index, evaluation)
         });

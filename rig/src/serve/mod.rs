@@ -324,6 +324,8 @@ async fn live_events(State(state): State<Shared>) -> Sse<impl tokio_stream::Stre
         }
         Some(Ok(Event::default().event(event).data(String::from_utf8_lossy(&m.json))))
     });
+    // Ends at shutdown: an open live page would otherwise hold the server up forever.
+    let stream = futures_util::StreamExt::take_until(stream, state.cancel.clone().cancelled_owned());
     Sse::new(stream).keep_alive(KeepAlive::default())
 }
 
