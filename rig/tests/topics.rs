@@ -93,6 +93,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
         frames_dropped: 1,
         lockstep_timeouts: 0,
         flight_wall_s: Some(4.5),
+        wall_s: Some(5.25),
         backend: Some("px4-sitl".into()),
         hil: Some(serde_json::json!({ "overruns": 0, "link_load": null })),
     };
