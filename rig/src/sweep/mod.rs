@@ -160,7 +160,7 @@ pub struct RunId {
 }
 
 /// FNV-1a: stable across builds and machines (std's hasher is not promised to be).
-fn fnv1a(parts: &[&[u8]]) -> String {
+pub(crate) fn fnv1a(parts: &[&[u8]]) -> String {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for part in parts {
         for b in part.iter().chain(&[0xff]) {
@@ -202,7 +202,7 @@ fn json_to_toml(v: &Json) -> Option<toml::Value> {
 
 impl Sweep {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| Error::input(path, e))?;
         let spec: SweepSpec = toml::from_str(&text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })?;
         let at = |field: String, needle: &str| match line_with(&text, needle) {
             Some(line) => format!("{field} (line {line})"),
@@ -214,10 +214,12 @@ impl Sweep {
         }
         let base_path = path.parent().unwrap_or(Path::new(".")).join(&spec.base);
         let base = ScenarioFile::load(&base_path).map_err(|e| match e {
-            Error::Io { source, .. } => bad("base".into(), "base", format!("a scenario file ({}: {source})", base_path.display())),
+            Error::Input { source, .. } => bad("base".into(), "base", format!("a scenario file ({}: {source})", base_path.display())),
             other => other,
         })?;
         let seeds: Vec<u64> = match &spec.seeds {
+            // Checked before it is counted out: `seeds = 1e18` must not fill memory.
+            Seeds::Count(n) if *n > 1000 => return Err(bad("seeds".into(), "seeds", "1 to 1000 seeds: a count or a list".into())),
             Seeds::Count(n) => (1..=*n).collect(),
             Seeds::List(list) => list.clone(),
         };
@@ -264,12 +266,14 @@ impl Sweep {
             let place = Self::place(path, &text, &base, &format!("set.\"{key}\""), key, std::slice::from_ref(value))?;
             fixed.push(Setting { path: key.clone(), label: key.clone(), places: vec![place], values: vec![value.clone()] });
         }
+        // Counted before the grid is built: three ranges of 10,000 values would not fit.
+        let cell_count = settings.iter().fold(1usize, |n, s| n.saturating_mul(s.values.len()));
+        if cell_count.saturating_mul(seeds.len()) > 100_000 {
+            return Err(bad("vary".into(), "vary", format!("at most 100,000 runs ({} cells x {} seeds)", cell_count, seeds.len())));
+        }
         let mut cells: Vec<Vec<Json>> = vec![Vec::new()];
         for s in &settings {
             cells = cells.into_iter().flat_map(|c| s.values.iter().map(move |v| [c.clone(), vec![v.clone()]].concat())).collect();
-        }
-        if cells.len() * seeds.len() > 100_000 {
-            return Err(bad("vary".into(), "vary", format!("at most 100,000 runs ({} cells x {} seeds)", cells.len(), seeds.len())));
         }
         if let Some(r) = &spec.reference {
             if !known.contains(&r.metric.as_str()) {
@@ -285,7 +289,7 @@ impl Sweep {
         let mut parts: Vec<Vec<u8>> = vec![text.clone().into_bytes(), base.text.clone().into_bytes()];
         for target in [Target::Agent, Target::Camera, Target::Pad] {
             if let Some(p) = Self::referenced(&base.scenario, target) {
-                parts.push(std::fs::read(&p).map_err(|e| Error::io(&p, e))?);
+                parts.push(std::fs::read(&p).map_err(|e| Error::input(&p, e))?);
             }
         }
         let digest = fnv1a(&parts.iter().map(Vec::as_slice).collect::<Vec<_>>());
@@ -345,7 +349,7 @@ impl Sweep {
     /// file it names (an empty one where it names no agent configuration).
     fn base_document(base: &ScenarioFile, target: Target) -> Result<toml::Table> {
         let (text, file) = match Self::referenced(&base.scenario, target) {
-            Some(p) => (std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?, p),
+            Some(p) => (std::fs::read_to_string(&p).map_err(|e| Error::input(&p, e))?, p),
             None if target == Target::Scenario => (base.text.clone(), base.path.clone()),
             None => (String::new(), base.path.clone()),
         };
