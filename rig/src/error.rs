@@ -48,6 +48,9 @@ pub enum Error {
     /// A contract file (pad layout, camera model) or the frame stream failed.
     #[error(transparent)]
     Contract(#[from] vision_contract::Error),
+    /// The JUnit report could not be written out.
+    #[error("JUnit report: {0}")]
+    Junit(String),
     /// A network address could not be used.
     #[error("address {address}: {message}")]
     Address { address: String, message: String },
@@ -63,7 +66,7 @@ impl Error {
         match self {
             Error::Input { .. } | Error::Toml { .. } | Error::Invalid { .. } | Error::Csv { .. } => true,
             Error::Contract(e) => matches!(e, vision_contract::Error::Toml { .. } | vision_contract::Error::Invalid { .. } | vision_contract::Error::Io { .. }),
-            Error::Io { .. } | Error::Record { .. } | Error::Render(_) | Error::Address { .. } => false,
+            Error::Io { .. } | Error::Record { .. } | Error::Render(_) | Error::Junit(_) | Error::Address { .. } => false,
         }
     }
 

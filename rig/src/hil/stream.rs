@@ -346,6 +346,7 @@ pub fn record_end(rec: &mut Recorder, report: &HilReport) -> Result<()> {
         frames_dropped: 0,
         lockstep_timeouts: 0,
         flight_wall_s: Some(report.wall_s),
+        wall_s: Some(rec.wall_s()),
         backend: None,
         hil: serde_json::to_value(report).ok(),
     };

@@ -29,6 +29,10 @@ pub struct RunEnd {
     /// Wall-clock seconds of the flight (information only, not a metric).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flight_wall_s: Option<f64>,
+    /// Wall-clock seconds of the whole run, record opened to run ended (the JUnit
+    /// time; absent in records from before it was written).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall_s: Option<f64>,
     /// Which vehicle side flew: builtin, px4-sitl, pixhawk, attach.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub backend: Option<String>,
@@ -55,6 +59,7 @@ impl RunEnd {
             frames_dropped: 0,
             lockstep_timeouts: 0,
             flight_wall_s: None,
+            wall_s: None,
             backend: None,
             hil: None,
         }
