@@ -107,17 +107,56 @@ def test_px4_sitl_backend_lands_the_agent_through_the_simulator_api(tmp_path):
 
 
 def test_two_px4_sitl_runs_at_once_take_different_instances(tmp_path):
+    """Two runs at once: one of them is on instance 1 or higher, where PX4 (and the
+    stand-in, which follows PX4's rule) is MAVLink system instance + 1. Both land: the
+    agent flies the autopilot it hears, and the rig's barrier follows that system."""
     a = scenario(tmp_path, "sitl-a", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"')
     b = scenario(tmp_path, "sitl-b", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"')
     r, logs = rig_run(tmp_path, a, b, "--jobs", "2")
     assert r.returncode == 0, r.stdout + r.stderr
     instances = set()
     for name in ["sitl-a", "sitl-b"]:
-        events = [e["message"] for e in records(the_record(logs, name), "/events")]
+        path = the_record(logs, name)
+        events = [e["message"] for e in records(path, "/events")]
         started = [e for e in events if e.startswith("starting PX4 SITL")]
         assert started, events
-        instances.add(started[0].split(" as instance ")[1].split()[0])
-    assert len(instances) == 2, instances
+        instance = int(started[0].split(" as instance ")[1].split()[0])
+        instances.add(instance)
+        system = instance + 1
+        heartbeats = {(m["system_id"], m["component_id"]) for m in records(path, "/mavlink") if m["source"] == "px4" and m["destination"] == "agent" and m["name"] == "HEARTBEAT"}
+        assert heartbeats == {(system, 1)}, (instance, heartbeats)
+        assert f"the vehicle is MAVLink system {system} component 1 (MAV_AUTOPILOT_PX4)" in events, events
+        assert run_end(path)["cause"] == "agent_finished"
+        agent = "\n".join(m["message"] for m in records(path, "/agent/log"))
+        assert f"flying system {system} (component 1)" in agent, agent[-2000:]
+    assert len(instances) == 2 and max(instances) >= 1, instances
+    for result in json.loads(r.stdout):
+        assert result["verdict"]["passed"] and result["metrics"]["landed_on_pad"], result
+
+
+def test_the_agent_flies_a_vehicle_whose_system_id_is_not_1(tmp_path):
+    """The built-in vehicle as system 3 (MAV_SYS_ID, as PX4 SITL instance 2 or a
+    Pixhawk configured so): the agent finds it by its heartbeat and lands it; with
+    --vehicle-system 3 too; with --vehicle-system 2 it waits for a system that never
+    speaks, and the vehicle never arms."""
+    agent = ROOT / "target" / "release" / "agent"
+    cases = [("sysid3", [], "agent_finished"), ("sysid3-given", ["--vehicle-system", "3"], "agent_finished"), ("sysid3-other", ["--vehicle-system", "2"], "never_armed")]
+    for name, agent_args, cause in cases:
+        command = json.dumps([str(agent), *agent_args])
+        extra = f"[vehicle.params]\nMAV_SYS_ID = 3\n[agent]\ncommand = {command}\n"
+        (tmp_path / name).mkdir()
+        r, logs = rig_run(tmp_path / name, scenario(tmp_path, name, 'kind = "builtin"', duration_s=30, extra=extra))
+        path = the_record(logs, name)
+        end = run_end(path)
+        assert end["cause"] == cause, (name, end, r.stderr[-2000:])
+        heartbeats = {m["system_id"] for m in records(path, "/mavlink") if m["source"] == "vehicle" and m["name"] == "HEARTBEAT"}
+        assert heartbeats == {3}, heartbeats
+        commands = [m["fields"] for m in records(path, "/mavlink") if m["source"] == "agent" and m["name"] == "COMMAND_LONG"]
+        if cause == "agent_finished":
+            assert r.returncode == 0, r.stdout + r.stderr
+            assert commands and all(c["target_system"] == 3 for c in commands), commands
+        else:
+            assert r.returncode == 1 and not commands, commands
 
 
 def test_px4_that_dies_or_never_connects_ends_the_run_with_that_cause(tmp_path):
@@ -373,3 +412,28 @@ def test_real_px4_sitl_lands_the_agent_on_a_moving_pad_in_wind(tmp_path):
         assert bad not in console, (bad, console[-3000:])
     [result] = json.loads(r.stdout)
     assert result["verdict"]["passed"] and result["metrics"]["landed_on_pad"], result
+
+
+def test_a_platform_that_starts_on_arming_gives_the_same_encounter_on_every_backend(tmp_path):
+    """`platform.start = { on = "armed", delay_s = 1.0 }`: the rover drives off 1 s after
+    the vehicle arms, on the built-in vehicle (ready at once) and on px4-sitl (the
+    stand-in, which boots first as PX4 does); the record says when."""
+    extra_platform = '\nstart = { on = "armed", delay_s = 1.0 }\npath = [{ kind = "straight", length_m = 30.0, speed_mps = 0.3 }]\n'
+    offsets = {}
+    for name, backend in [("on-arm-builtin", 'kind = "builtin"'), ("on-arm-sitl", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"')]:
+        path_scenario = scenario(tmp_path, name, backend)
+        text = path_scenario.read_text().replace("deck_height_m = 0.3\n", "deck_height_m = 0.3" + extra_platform)
+        path_scenario.write_text(text)
+        (tmp_path / name).mkdir()
+        r, logs = rig_run(tmp_path / name, path_scenario)
+        assert r.returncode == 0, r.stdout + r.stderr
+        path = the_record(logs, name)
+        armed_at = next(s["time_s"] for s in records(path, "/truth/state") if s["armed"])
+        [event] = [e["message"] for e in records(path, "/events") if e["message"].startswith("platform start:")]
+        assert "the vehicle armed" in event, event
+        departs = float(event.split("drives off at ")[1].split()[0])
+        poses = [(p["timestamp"]["sec"] + p["timestamp"]["nsec"] * 1e-9, p["pose"]["position"]["x"]) for p in records(path, "/truth/platform")]
+        moved_at = next(t for t, x in poses if x - poses[0][1] > 1e-4)
+        assert departs - 0.05 <= moved_at <= departs + 0.2, (departs, moved_at)
+        offsets[name] = departs - armed_at
+    assert all(abs(o - 1.0) < 0.1 for o in offsets.values()), offsets

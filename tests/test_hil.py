@@ -175,9 +175,22 @@ def test_rig_starts_px4_in_its_own_folder_and_records_its_console(tmp_path):
     assert rig.proc.wait(timeout=60) == 0, rig.report()
     started = (tmp_path / "hil-px4" / "started").read_text()
     assert started.split() == ["model=none_iris", "autostart=10016", f"instance={instance}"], started
+    # Daemon mode (no pxh> shell), the rig's px4-rc.mavlink first in PATH (only PX4's API
+    # link), the DDS client pointed at a port the rig holds.
+    command = dict(line.split("=", 1) for line in (tmp_path / "hil-px4" / "command").read_text().splitlines())
+    assert command["args"].split()[:3] == ["-d", "-i", str(instance)], command
+    assert command["path_first"] == str(tmp_path / "hil-px4" / "rig-rc") and command["rc_mavlink"] == "yes", command
+    assert 0 < int(command["dds_port"]) != 8888, command
     path = tmp_path / "hil.mcap"
-    console = [m["message"] for m in records(path, "/px4/log")]
+    logs = records(path, "/px4/log")
+    console = [m["message"] for m in logs]
     assert any("fake PX4 instance" in line for line in console), console
+    # PX4's levels as foxglove.Log levels; no terminal escapes, no prompts.
+    levels = {m["message"]: m["level"] for m in logs}
+    assert levels["WARN  [fake] a warning in colour"] == 3, levels
+    assert levels["ERROR [fake] an error after a prompt"] == 4, levels
+    assert levels[next(line for line in console if "fake PX4 instance" in line)] == 2, levels
+    assert not any("\x1b" in line or "pxh>" in line or not line.strip() for line in console), console
     summary = json.loads(next(line for line in console if line.startswith("{")))
     assert summary["problems"] == [] and summary["sensors"] == 500
     assert run_end(path)["cause"] == "duration_reached"

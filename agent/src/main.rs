@@ -47,6 +47,10 @@ struct RunArgs {
     /// Agent configuration (TOML); the paper's defaults without one.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// The vehicle's MAVLink system id (default: the first autopilot whose HEARTBEAT
+    /// comes, as MAVSDK does; PX4 SITL instance N is system N + 1).
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=254))]
+    vehicle_system: Option<u8>,
 }
 
 #[derive(Subcommand)]
@@ -105,6 +109,7 @@ fn main() -> ExitCode {
 
 fn fly(args: RunArgs) -> anyhow::Result<u8> {
     let missing = |flag: &str| anyhow::anyhow!("{flag} is required (see agent --help)");
+    let vehicle_system = args.vehicle_system;
     let mavlink = args.mavlink.ok_or_else(|| missing("--mavlink"))?;
     let camera = args.camera.ok_or_else(|| missing("--camera"))?;
     let layout = PadLayout::load(&args.pad.ok_or_else(|| missing("--pad"))?)?;
@@ -125,7 +130,7 @@ fn fly(args: RunArgs) -> anyhow::Result<u8> {
             }
             signal.cancel();
         });
-        agent::runtime::run(agent::runtime::Options { mavlink, camera, layout, camera_model, config }, cancel).await
+        agent::runtime::run(agent::runtime::Options { mavlink, camera, layout, camera_model, config, vehicle_system }, cancel).await
     });
     match code {
         Ok(code) => Ok(code),

@@ -20,6 +20,7 @@ use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
 use vision_contract::stream::{Answer, EndReason, Message, PixelFormat};
 use vision_contract::stream_io::{Endpoint, FrameClient};
+use vision_contract::vehicle::VehiclePick;
 
 use crate::config::{AgentConfig, MissionKind};
 use crate::estimate::VehicleTrack;
@@ -30,8 +31,6 @@ use crate::{Error, Result};
 pub const SYSTEM_ID: u8 = 1;
 /// MAV_COMP_ID_ONBOARD_COMPUTER.
 pub const COMPONENT_ID: u8 = 191;
-const VEHICLE_SYSTEM: u32 = 1;
-const VEHICLE_COMPONENT: u8 = 1;
 /// How long a frame waits for the MAVLink message its barrier names.
 const BARRIER_TIMEOUT: Duration = Duration::from_secs(2);
 /// Consecutive unusable frames before the camera counts as broken.
@@ -43,6 +42,8 @@ pub struct Options {
     pub layout: PadLayout,
     pub camera_model: CameraModel,
     pub config: AgentConfig,
+    /// The vehicle's system (None: the first autopilot heard, as MAVSDK does).
+    pub vehicle_system: Option<u8>,
 }
 
 /// One image, whatever the source.
@@ -192,6 +193,8 @@ struct Link {
     incoming: mpsc::Receiver<(MavHeader, MavMessage)>,
     /// Sequence of the last message from the vehicle's autopilot.
     last_vehicle_sequence: Option<u8>,
+    /// Which autopilot is the vehicle.
+    vehicle: VehiclePick,
 }
 
 impl Link {
@@ -205,10 +208,26 @@ impl Link {
     /// One incoming message: the vehicle's sequence number noted (the barrier), the
     /// vehicle's state updated.
     fn take(&mut self, vehicle: &mut VehicleState, header: &MavHeader, message: &MavMessage, now_us: u64) {
-        if header.system_id == VEHICLE_SYSTEM && header.component_id == VEHICLE_COMPONENT {
+        if let MavMessage::HEARTBEAT(h) = message {
+            if self.vehicle.heartbeat(header.system_id as u8, header.component_id, h.autopilot as u8) {
+                tracing::info!("agent: flying system {} (component {})", header.system_id, header.component_id);
+            }
+        }
+        let is_vehicle = self.vehicle.is_vehicle(header.system_id, header.component_id);
+        // The rig's barriers name its vehicle's messages; until the agent has found its
+        // own, any message counts (one never heard must not stall every frame).
+        if is_vehicle || self.vehicle.picked().is_none() {
             self.last_vehicle_sequence = Some(header.sequence);
         }
-        vehicle.absorb(header, message, now_us);
+        if is_vehicle {
+            vehicle.absorb(message, now_us);
+        }
+    }
+
+    /// Where commands and setpoints go: the vehicle's autopilot (component 1 until a
+    /// heartbeat names it).
+    fn target(&self) -> (u8, u8) {
+        self.vehicle.picked().unwrap_or((self.vehicle.target_system(), 1))
     }
 
     /// The sequence number of the last message sent (the connection numbers them
@@ -229,10 +248,8 @@ struct VehicleState {
 }
 
 impl VehicleState {
-    fn absorb(&mut self, header: &MavHeader, message: &MavMessage, now_us: u64) {
-        if header.system_id != VEHICLE_SYSTEM || header.component_id != VEHICLE_COMPONENT {
-            return;
-        }
+    /// A message from the vehicle's autopilot.
+    fn absorb(&mut self, message: &MavMessage, now_us: u64) {
         match message {
             MavMessage::HEARTBEAT(h) => {
                 self.status.last_heartbeat_us = Some(now_us);
@@ -253,7 +270,7 @@ impl VehicleState {
     }
 }
 
-fn command(command: MavCmd, p: [f32; 7]) -> MavMessage {
+fn command(command: MavCmd, p: [f32; 7], target: (u8, u8)) -> MavMessage {
     MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
         param1: p[0],
         param2: p[1],
@@ -263,13 +280,14 @@ fn command(command: MavCmd, p: [f32; 7]) -> MavMessage {
         param6: p[5],
         param7: p[6],
         command,
-        target_system: 1,
-        target_component: 1,
+        target_system: target.0,
+        target_component: target.1,
         confirmation: 0,
     })
 }
 
-fn to_mavlink(action: &Action, time_us: u64) -> Option<MavMessage> {
+/// The MAVLink message of an action, for the vehicle at `target` (system, component).
+fn to_mavlink(action: &Action, time_us: u64, target: (u8, u8)) -> Option<MavMessage> {
     let time_boot_ms = (time_us / 1000) as u32;
     Some(match action {
         Action::VelocityBody { forward, right, down } => {
@@ -282,16 +300,15 @@ fn to_mavlink(action: &Action, time_us: u64) -> Option<MavMessage> {
             sp.vy = *right as f32;
             sp.vz = *down as f32;
             sp.yaw_rate = 0.0;
-            sp.target_system = 1;
-            sp.target_component = 1;
+            (sp.target_system, sp.target_component) = target;
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp)
         }
-        Action::Arm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
-        Action::Disarm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0; 7]),
+        Action::Arm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], target),
+        Action::Disarm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0; 7], target),
         // 21196: PX4's magic number that forces it.
-        Action::ForceDisarm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0, 21196.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
-        Action::SetOffboard => command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
-        Action::Land => command(MavCmd::MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN]),
+        Action::ForceDisarm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0, 21196.0, 0.0, 0.0, 0.0, 0.0, 0.0], target),
+        Action::SetOffboard => command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0], target),
+        Action::Land => command(MavCmd::MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN], target),
         Action::LandingTarget { pos_in_ned, angle_x, angle_y, distance } => {
             let mut t = LANDING_TARGET_DATA::DEFAULT;
             t.time_usec = time_us;
@@ -358,7 +375,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
             }
         }
     });
-    let mut link = Link { conn, sent: 0, incoming, last_vehicle_sequence: None };
+    let mut link = Link { conn, sent: 0, incoming, last_vehicle_sequence: None, vehicle: VehiclePick::new(options.vehicle_system) };
     let mut source = Source::open(&options.camera, &cancel).await?;
     let c = &options.config;
     let mut pipeline = FramePipeline::new(&options.layout, &options.camera_model, &c.detector)?;
@@ -447,7 +464,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
             if let Action::Status(_, text) = action {
                 tracing::info!("{text}");
             }
-            if let Some(m) = to_mavlink(action, now_us) {
+            if let Some(m) = to_mavlink(action, now_us, link.target()) {
                 link.send(&m).await?;
             }
         }
@@ -480,7 +497,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
 
 async fn finish_camera_lost(mission: &mut Mission, link: &mut Link, now_us: u64) -> Result<u8> {
     for action in mission.camera_lost(now_us) {
-        if let Some(m) = to_mavlink(&action, now_us) {
+        if let Some(m) = to_mavlink(&action, now_us, link.target()) {
             let _ = link.send(&m).await;
         }
     }

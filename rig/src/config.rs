@@ -71,6 +71,10 @@ impl VehicleConfig {
                 Error::invalid("<vehicle config>", format!("vehicle.params.{name}"), expected)
             })?;
         }
+        // PX4 takes 1-250 (MAVLink reserves 0 for broadcast and 251-255).
+        if !(1.0..=250.0).contains(&store.real("MAV_SYS_ID")) {
+            return Err(Error::invalid("<vehicle config>", "vehicle.params.MAV_SYS_ID", "a MAVLink system id from 1 to 250"));
+        }
         Ok(store)
     }
 }
@@ -152,6 +156,21 @@ impl SimConfig {
         }
         if !finite_nonneg(p.start_delay_s) {
             return bad("platform.start_delay_s", "a delay of 0 s or more");
+        }
+        if let Some(start) = &p.start {
+            use crate::world::platform::StartEvent;
+            if p.start_delay_s != 0.0 {
+                return bad("platform.start_delay_s", "0 (or left out) with platform.start: the delay is platform.start.delay_s, after the event");
+            }
+            if !finite_nonneg(start.delay_s) || start.delay_s > 3600.0 {
+                return bad("platform.start.delay_s", "a delay from 0 to 3600 s after the event");
+            }
+            match (start.on, &start.stage) {
+                (StartEvent::AgentStage, Some(stage)) if vision_contract::telemetry::STAGES.contains(&stage.as_str()) => {}
+                (StartEvent::AgentStage, _) => return bad("platform.start.stage", &format!("one of the agent's stages: {}", vision_contract::telemetry::STAGES.join(", "))),
+                (_, Some(_)) => return bad("platform.start.stage", "nothing unless platform.start.on = \"agent_stage\""),
+                (_, None) => {}
+            }
         }
         for (i, seg) in p.path.iter().enumerate() {
             let at = |f: &str| format!("platform.path[{i}].{f}");

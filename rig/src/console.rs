@@ -20,3 +20,22 @@ pub fn forward_lines(child: &mut tokio::process::Child, lines: UnboundedSender<S
         });
     }
 }
+
+/// Drops terminal escape sequences (colours, `ESC[2K` line erases) and carriage
+/// returns from a console line.
+pub fn strip_ansi(line: &str) -> String {
+    let mut out = String::with_capacity(line.len());
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else if c != '\r' {
+            out.push(c);
+        }
+    }
+    out
+}

@@ -95,6 +95,9 @@ struct VehicleArgs {
     /// Print the vehicle's parameters and their defaults, and exit.
     #[arg(long)]
     list_params: bool,
+    /// Its MAVLink system id (MAV_SYS_ID; overrides the world file).
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=250))]
+    system_id: Option<u8>,
 }
 
 use rig::camera::cli::RenderArgs;
@@ -224,6 +227,10 @@ struct HilClientArgs {
     /// Pixhawk powered on before the run does (PX4 in HITL keeps its own clock).
     #[arg(long, default_value_t = 0.0)]
     clock_ahead_s: f64,
+    /// Its MAVLink system id (MAV_SYS_ID; default: the world file's, or instance + 1
+    /// with --instance, as PX4 SITL sets it).
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=250))]
+    system_id: Option<u8>,
 }
 
 #[derive(Args)]
@@ -366,6 +373,9 @@ fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, BadInput> {
     }
     if let Some(seed) = args.seed {
         config.seed = seed;
+    }
+    if let Some(system) = args.system_id {
+        config.vehicle.params.insert("MAV_SYS_ID".into(), f64::from(system));
     }
     if !(args.speed.is_finite() && args.speed > 0.0) {
         return Err(BadInput(anyhow::anyhow!("--speed {}: expected a positive factor", args.speed)));
@@ -705,10 +715,14 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, BadInput> {
 }
 
 fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, BadInput> {
-    let config = match &args.world {
+    let mut config = match &args.world {
         Some(path) => SimConfig::load(path).map_err(|e| BadInput(e.into()))?,
         None => SimConfig::default(),
     };
+    // PX4 SITL's rcS sets MAV_SYS_ID to instance + 1 over any saved value.
+    if let Some(system) = args.system_id.map(u16::from).or(args.instance.map(|i| i + 1)) {
+        config.vehicle.params.insert("MAV_SYS_ID".into(), f64::from(system));
+    }
     let params = config.vehicle.param_store().map_err(|e| BadInput(e.into()))?;
     let autopilot = rig::vehicle::autopilot::Autopilot::new(&rig::world::multicopter::Airframe::iris(), params, config.vehicle.home, &[LinkProfile::Onboard]);
     let mut client = rig::hil::client::HilClient::new(autopilot, config.vehicle.home);

@@ -212,3 +212,25 @@ fn same_seed_same_trajectory_bit_for_bit() {
     assert_eq!(a, trajectory(11));
     assert_ne!(a, trajectory(12));
 }
+
+#[test]
+fn a_vehicle_with_its_own_system_id_answers_only_to_it() {
+    // PX4 SITL instance 2 is system 3 (MAV_SYS_ID = instance + 1).
+    let mut config = SimConfig::default();
+    config.vehicle.params.insert("MAV_SYS_ID".into(), 3.0);
+    let mut v = vehicle(&config);
+    assert_eq!(v.autopilot.system_id(), 3);
+    let mut log = Vec::new();
+    run(&mut v, 2.5, &mut log, |_| {});
+    let arm_system = |target_system: u8| {
+        MavMessage::COMMAND_LONG(COMMAND_LONG_DATA { command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, param1: 1.0, target_system, target_component: 1, ..Default::default() })
+    };
+    v.autopilot.handle_message(0, &script::GCS_HEADER, &arm_system(1));
+    run(&mut v, 0.1, &mut log, |_| {});
+    assert_eq!(last_ack(&log, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM), None, "a command for system 1 is not for system 3");
+    assert!(!v.autopilot.armed);
+    v.autopilot.handle_message(0, &script::GCS_HEADER, &arm_system(3));
+    run(&mut v, 0.1, &mut log, |_| {});
+    assert_eq!(last_ack(&log, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM), Some(MavResult::MAV_RESULT_ACCEPTED));
+    assert!(v.autopilot.armed);
+}

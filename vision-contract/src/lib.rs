@@ -8,5 +8,6 @@ pub mod pad;
 pub mod stream;
 pub mod stream_io;
 pub mod telemetry;
+pub mod vehicle;
 
 pub use error::{Error, Result};

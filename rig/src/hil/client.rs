@@ -91,7 +91,9 @@ impl HilClient {
 /// and whom to send to before anyone speaks) or, with none, on `sim` itself.
 pub async fn run<S: AsyncRead + AsyncWrite>(client: &mut HilClient, sim: S, api: Option<(UdpSocket, Option<SocketAddr>)>, hitl: bool, cancel: CancellationToken) -> Result<()> {
     let (mut reader, mut writer) = tokio::io::split(sim);
-    let (mut sim_encoder, mut api_encoder) = (Encoder::new(1, 1), Encoder::new(1, 1));
+    // PX4 speaks as MAV_SYS_ID on every link (instance N of PX4 SITL: N + 1).
+    let system = client.autopilot.system_id();
+    let (mut sim_encoder, mut api_encoder) = (Encoder::new(system, 1), Encoder::new(system, 1));
     let mut out = Vec::new();
     for m in HilClient::hello(hitl) {
         sim_encoder.encode(&Outgoing { link: None, message: m, command_id_override: None }, &mut out);

@@ -2,6 +2,15 @@
 //! `none_iris` model (PX4_SIM_MODEL, autostart 10016), its own working folder beside
 //! the run's record, an instance number so that several run at once (PX4 connects to
 //! the simulator port 4560 + instance), its console captured line by line.
+//!
+//! PX4 runs without its `pxh>` shell (`-d`), and with the rig's own `px4-rc.mavlink`
+//! first in its PATH (rcS sources that file by name, and PX4 documents the PATH as the
+//! place for an instance's own MAVLink links): only the API link starts. PX4's GCS
+//! link (sending to 14550), payload link (14030 + i) and gimbal link (13280 + i) would
+//! reach programs and other runs on this machine; nobody in a run reads them (the rig
+//! forwards the API link to a GCS itself). The uXRCE-DDS client is pointed at a port
+//! the rig holds (PX4_UXRCE_DDS_PORT) and stopped: it would talk to any DDS agent on
+//! 8888, shared by every instance.
 
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -25,12 +34,51 @@ pub fn localhost(port: u16) -> std::net::SocketAddr {
 pub struct Px4Process {
     pub child: tokio::process::Child,
     pub working_dir: PathBuf,
+    /// Where PX4's uXRCE-DDS client was told to send, held for PX4's lifetime so that
+    /// no other program listens there.
+    _dds_sink: std::net::UdpSocket,
+}
+
+/// The folder in PX4's working folder that goes first in its PATH.
+const RC_OVERLAY_DIR: &str = "rig-rc";
+
+/// The rig's `px4-rc.mavlink`: PX4 v1.16's API link, as PX4's own file starts it (for
+/// every instance, where PX4's own sends to 14549 from instance 10 on), and nothing
+/// else.
+const RC_MAVLINK: &str = "#!/bin/sh
+# Written by landing-rig for this run, in place of PX4's px4-rc.mavlink: the API link
+# only. No GCS, payload or gimbal link (they send to ports shared with other runs and
+# programs), and no uXRCE-DDS client.
+# shellcheck disable=SC2154
+mavlink start -x -u $((14580+px4_instance)) -r 4000000 -f -m onboard -o $((14540+px4_instance))
+uxrce_dds_client stop
+";
+
+/// Writes the rig's rc overlay into `working_dir`; the folder to put first in PATH.
+fn write_rc_overlay(working_dir: &Path) -> Result<PathBuf> {
+    let dir = working_dir.join(RC_OVERLAY_DIR);
+    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    let file = dir.join("px4-rc.mavlink");
+    std::fs::write(&file, RC_MAVLINK).map_err(|e| Error::io(&file, e))?;
+    Ok(dir)
 }
 
 /// PX4's working folder for a run recorded at `record`: `NAME-px4/` beside it.
 pub fn working_dir(record: &Path) -> PathBuf {
     let stem = record.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
     record.with_file_name(format!("{stem}-px4"))
+}
+
+/// The ULog PX4's logger wrote in `working_dir` (`log/DATE/TIME.ulg`), the newest
+/// when there are several (a folder reused by a rerun keeps its earlier logs).
+pub fn find_ulog(working_dir: &Path) -> Option<PathBuf> {
+    let days = std::fs::read_dir(working_dir.join("log")).ok()?;
+    days.flatten()
+        .filter_map(|day| std::fs::read_dir(day.path()).ok())
+        .flat_map(|files| files.flatten().map(|f| f.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "ulg"))
+        // DATE/TIME names sort as the times they name.
+        .max_by(|a, b| a.parent().cmp(&b.parent()).then(a.file_name().cmp(&b.file_name())))
 }
 
 /// The `etc` folder of a PX4 build tree (`build/px4_sitl_default/bin/px4` next to
@@ -42,8 +90,14 @@ fn etc_of(bin: &Path) -> Option<PathBuf> {
 
 pub fn start(bin: &Path, instance: u16, working_dir: &Path, console: UnboundedSender<String>) -> Result<Px4Process> {
     std::fs::create_dir_all(working_dir).map_err(|e| Error::io(working_dir, e))?;
+    let overlay = write_rc_overlay(working_dir)?;
+    let path = std::env::join_paths(std::iter::once(overlay).chain(std::env::var_os("PATH").map(|p| std::env::split_paths(&p).collect::<Vec<_>>()).unwrap_or_default()))
+        .map_err(|e| Error::io(working_dir, std::io::Error::other(e)))?;
+    let dds_sink = std::net::UdpSocket::bind(localhost(0)).map_err(|e| Error::io(working_dir, e))?;
+    let dds_port = dds_sink.local_addr().map_err(|e| Error::io(working_dir, e))?.port();
     let mut command = tokio::process::Command::new(bin);
-    command.arg("-i").arg(instance.to_string());
+    // Daemon mode: no pxh> shell on the console.
+    command.arg("-d").arg("-i").arg(instance.to_string());
     if let Some(etc) = etc_of(bin) {
         command.arg(etc);
     }
@@ -51,13 +105,15 @@ pub fn start(bin: &Path, instance: u16, working_dir: &Path, console: UnboundedSe
         .current_dir(working_dir)
         .env("PX4_SIM_MODEL", "none_iris")
         .env("PX4_SYS_AUTOSTART", "10016")
+        .env("PATH", path)
+        .env("PX4_UXRCE_DDS_PORT", dds_port.to_string())
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .kill_on_drop(true);
     let mut child = command.spawn().map_err(|e| Error::io(bin, e))?;
     crate::console::forward_lines(&mut child, console);
-    Ok(Px4Process { child, working_dir: working_dir.to_path_buf() })
+    Ok(Px4Process { child, working_dir: working_dir.to_path_buf(), _dds_sink: dds_sink })
 }
 
 impl Px4Process {
@@ -105,4 +161,86 @@ pub async fn start_connected(bin: &Path, instance: u16, working_dir: &Path, list
     // Its last words reach the console channel.
     tokio::time::sleep(Duration::from_millis(50)).await;
     Started::Failed { detail: failed, interrupted: cancel.is_cancelled() }
+}
+
+/// A line of PX4's console as the record keeps it: the foxglove.Log level of PX4's
+/// prefix (DEBUG 1, INFO 2, WARN 3, ERROR 4, PANIC 5; a line without one is INFO) and
+/// the text without terminal escapes or `pxh>` prompts; None for a line with nothing
+/// left.
+pub fn console_line(raw: &str) -> Option<(u8, String)> {
+    let clean = crate::console::strip_ansi(raw);
+    let mut text = clean.trim_end();
+    while let Some(rest) = text.trim_start().strip_prefix("pxh>") {
+        text = rest;
+    }
+    let text = text.trim_start();
+    if text.is_empty() {
+        return None;
+    }
+    let word = text.split_whitespace().next().unwrap_or("");
+    let level = match word {
+        "DEBUG" => 1,
+        "WARN" => 3,
+        "ERROR" => 4,
+        "PANIC" => 5,
+        // rcS's own complaints ("Error: no autostart file found").
+        _ if word.eq_ignore_ascii_case("error:") => 4,
+        _ => 2,
+    };
+    Some((level, text.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn console_lines_keep_px4s_levels_and_lose_the_terminal() {
+        // As PX4 v1.16.2 SITL writes them (colours, the prompt's line erase).
+        let cases = [
+            ("INFO  [commander] Ready for takeoff!", Some((2, "INFO  [commander] Ready for takeoff!"))),
+            ("\u{1b}[0mINFO  [px4] startup script: /bin/sh etc/init.d-posix/rcS 1\u{1b}[0m", Some((2, "INFO  [px4] startup script: /bin/sh etc/init.d-posix/rcS 1"))),
+            ("\u{1b}[33mWARN  [health_and_arming_checks] Preflight Fail: ekf2 missing data\u{1b}[0m", Some((3, "WARN  [health_and_arming_checks] Preflight Fail: ekf2 missing data"))),
+            ("\u{1b}[31mERROR [simulator_mavlink] poll timeout 0, 111\u{1b}[0m", Some((4, "ERROR [simulator_mavlink] poll timeout 0, 111"))),
+            ("\u{1b}[2K\u{1b}[0mpxh> \u{1b}[2K\u{1b}[0mINFO  [commander] Disarmed by landing", Some((2, "INFO  [commander] Disarmed by landing"))),
+            ("PANIC [px4] out of memory", Some((5, "PANIC [px4] out of memory"))),
+            ("DEBUG [mavlink] partner IP: 127.0.0.1", Some((1, "DEBUG [mavlink] partner IP: 127.0.0.1"))),
+            ("Error: no autostart file found (etc/init.d-posix/airframes/1_*)", Some((4, "Error: no autostart file found (etc/init.d-posix/airframes/1_*)"))),
+            ("env SYS_AUTOSTART: 10016\r", Some((2, "env SYS_AUTOSTART: 10016"))),
+            ("pxh> ", None),
+            ("\u{1b}[2K", None),
+            ("", None),
+        ];
+        for (raw, want) in cases {
+            let got = console_line(raw);
+            assert_eq!(got.as_ref().map(|(l, t)| (*l, t.as_str())), want, "{raw:?}");
+            if let Some((_, text)) = got {
+                assert!(!text.contains('\u{1b}') && !text.contains("pxh>"), "{text:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_newest_ulog_of_the_working_folder_is_found() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        assert_eq!(find_ulog(dir.path()), None, "no log folder");
+        for file in ["log/2026-12-14/23_59_01.ulg", "log/2026-12-15/09_00_00.ulg", "log/2026-12-15/10_30_00.ulg", "log/2026-12-15/11_00_00.txt"] {
+            let path = dir.path().join(file);
+            std::fs::create_dir_all(path.parent().expect("parent")).expect("mkdir");
+            std::fs::write(&path, b"ULog").expect("write");
+        }
+        assert_eq!(find_ulog(dir.path()), Some(dir.path().join("log/2026-12-15/10_30_00.ulg")));
+    }
+
+    #[test]
+    fn the_rc_overlay_starts_only_the_api_link() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let overlay = write_rc_overlay(dir.path()).expect("written");
+        let rc = std::fs::read_to_string(overlay.join("px4-rc.mavlink")).expect("read back");
+        let starts: Vec<&str> = rc.lines().filter(|l| l.starts_with("mavlink start")).collect();
+        assert_eq!(starts.len(), 1, "{rc}");
+        assert!(starts[0].contains("-u $((14580+px4_instance))") && starts[0].contains("-o $((14540+px4_instance))") && starts[0].contains("-m onboard"), "{rc}");
+        assert!(!rc.contains("18570") && !rc.contains("14280") && !rc.contains("13030"), "{rc}");
+        assert!(rc.contains("uxrce_dds_client stop"), "{rc}");
+    }
 }

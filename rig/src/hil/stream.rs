@@ -325,10 +325,11 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite>(
     }
 }
 
-/// One line of PX4's console on `/px4/log`.
+/// One line of PX4's console on `/px4/log`, at PX4's level, without terminal escapes
+/// (an empty line or a bare prompt is not recorded).
 pub fn record_console(rec: &mut Recorder, t_ns: u64, line: &str) -> Result<()> {
-    let level = if line.contains("ERROR") { 4 } else if line.contains("WARN") { 3 } else { 2 };
-    rec.write(Topic::Px4Log, t_ns, &json!({ "timestamp": crate::record::stamp(t_ns), "level": level, "message": line, "name": "px4", "file": "", "line": 0 }))
+    let Some((level, text)) = super::px4::console_line(line) else { return Ok(()) };
+    rec.write(Topic::Px4Log, t_ns, &json!({ "timestamp": crate::record::stamp(t_ns), "level": level, "message": text, "name": "px4", "file": "", "line": 0 }))
 }
 
 /// The run's end as the record's last message.

@@ -11,7 +11,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::codec::Encoder;
 use crate::error::{Error, Result};
-use crate::vehicle::autopilot::{COMPONENT_ID, SYSTEM_ID};
+use crate::vehicle::autopilot::COMPONENT_ID;
 use crate::vehicle::telemetry::LinkProfile;
 use crate::vehicle::BuiltinVehicle;
 
@@ -91,13 +91,14 @@ pub async fn serve(
     options: &ServeOptions,
     cancel: CancellationToken,
 ) -> Result<ServeSummary> {
+    let system = vehicle.autopilot.system_id();
     let mut links: Vec<Link> = sockets
         .into_iter()
         .zip(configs)
         .map(|((socket, _), c)| Link {
             socket,
             peers: c.peer.into_iter().collect(),
-            encoder: Encoder::new(SYSTEM_ID, COMPONENT_ID),
+            encoder: Encoder::new(system, COMPONENT_ID),
             pending: Vec::with_capacity(DATAGRAM_BYTES + 300),
         })
         .collect();

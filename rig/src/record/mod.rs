@@ -78,6 +78,12 @@ impl Recorder {
         &self.path
     }
 
+    /// A metadata record besides the `run` one written at the start (MCAP allows
+    /// several; the `px4` one is written at the end, when PX4's log is known).
+    pub fn write_metadata(&mut self, name: &str, metadata: BTreeMap<String, String>) -> Result<()> {
+        self.writer.write_metadata(&mcap::records::Metadata { name: name.into(), metadata }).map_err(mcap_err(&self.path))
+    }
+
     pub fn attach(&mut self, name: &str, media_type: &str, data: &[u8]) -> Result<()> {
         let attachment = mcap::Attachment { log_time: 0, create_time: 0, name: name.into(), media_type: media_type.into(), data: data.into() };
         self.writer.attach(&attachment).map_err(mcap_err(&self.path))

@@ -19,6 +19,8 @@ pub struct TruthSample {
 #[derive(Debug, Clone, Default)]
 pub struct RunData {
     pub metadata: BTreeMap<String, String>,
+    /// The `px4` metadata of a run that started PX4 (its ULog, instance, system id).
+    pub px4: BTreeMap<String, String>,
     pub truth: Vec<TruthSample>,
     /// (capture time, detected) of every frame.
     pub frames: Vec<(f64, bool)>,
@@ -62,11 +64,17 @@ fn stage_of(data: &[u8]) -> Option<f64> {
 /// The record's `run` metadata (scenario, seed, start time ...), written before any
 /// message; empty when there is none.
 pub fn metadata(bytes: &[u8]) -> BTreeMap<String, String> {
+    named_metadata(bytes, "run")
+}
+
+/// The record's metadata named `name` (`run` first, `px4` at the end of a PX4 run);
+/// empty when there is none.
+pub fn named_metadata(bytes: &[u8], name: &str) -> BTreeMap<String, String> {
     let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
     let Ok(reader) = mcap::read::LinearReader::new_with_options(bytes, options) else { return BTreeMap::new() };
     for r in reader {
         match r {
-            Ok(mcap::records::Record::Metadata(m)) if m.name == "run" => return m.metadata,
+            Ok(mcap::records::Record::Metadata(m)) if m.name == name => return m.metadata,
             Ok(_) => {}
             Err(_) => break,
         }
@@ -81,7 +89,7 @@ pub fn read(path: &Path) -> Result<RunData> {
         return Err(bad("not an MCAP file (no magic at its start)".into()));
     }
     let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-    let mut data = RunData { metadata: metadata(&bytes), ..Default::default() };
+    let mut data = RunData { metadata: metadata(&bytes), px4: named_metadata(&bytes, "px4"), ..Default::default() };
     let mut last_ns = 0u64;
     let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(|e| bad(e.to_string()))?;
     for message in stream {

@@ -112,7 +112,7 @@ fn number(v: Option<f64>, unit: &str) -> String {
     v.map_or("-".into(), |v| format!("{v:.3}{unit}"))
 }
 
-fn page(d: &RunData, e: &Evaluation, moments: &[(data::Moment, Option<String>)], mcap_name: &str) -> String {
+fn page(d: &RunData, e: &Evaluation, moments: &[(data::Moment, Option<String>)], mcap_name: &str, ulog_link: Option<&str>) -> String {
     let m = &e.metrics;
     let cut_short = !m.completed;
     let (badge, class) = match (cut_short, e.verdict.passed) {
@@ -146,7 +146,12 @@ fn page(d: &RunData, e: &Evaluation, moments: &[(data::Moment, Option<String>)],
             html += &format!("<tr><th>{key}</th><td>{}</td></tr>", xml_escape(v));
         }
     }
-    html += &format!("<tr><th>record</th><td><a href=\"{0}\">{0}</a></td></tr></table>\n", xml_escape(mcap_name));
+    html += &format!("<tr><th>record</th><td><a href=\"{0}\">{0}</a></td></tr>", xml_escape(mcap_name));
+    if let Some(ulog) = ulog_link {
+        // PX4's own log, for Flight Review or pyulog.
+        html += &format!("<tr><th>PX4 log (ULog)</th><td><a id=\"px4-ulog\" href=\"{0}\">{0}</a></td></tr>", xml_escape(ulog));
+    }
+    html += "</table>\n";
     html += "<h2>Metrics</h2>\n<table id=\"metrics\">";
     let rows: Vec<(&str, String)> = vec![
         ("landed on pad", m.landed_on_pad.to_string()),
@@ -223,8 +228,13 @@ pub fn review(mcap: &Path, out: Option<&Path>, record_link: Option<&str>) -> Res
         (None, Ok(m), _) => m.display().to_string(),
         _ => mcap.display().to_string(),
     };
+    // PX4's ULog: named relative to the record's folder in the `px4` metadata.
+    let ulog_link = d.px4.get("ulog").map(|ulog| match (std::path::absolute(mcap), std::path::absolute(&dir)) {
+        (Ok(m), Ok(d)) if m.parent() == d.parent() => format!("../{ulog}"),
+        _ => mcap.parent().unwrap_or(Path::new("")).join(ulog).display().to_string(),
+    });
     let index = dir.join("index.html");
-    let html = page(&d, &evaluation, &moments, &mcap_link);
+    let html = page(&d, &evaluation, &moments, &mcap_link, ulog_link.as_deref());
     std::fs::write(&index, html).map_err(|e| Error::io(&index, e))?;
     let cut_short = !evaluation.metrics.completed;
     Ok(Report { dir, index, evaluation, cut_short })

@@ -111,11 +111,8 @@ impl AttachSide {
         let _ = self.socket.try_send_to(&frame, peer);
     }
 
-    /// What the vehicle's telemetry says about its pose.
-    fn absorb(&mut self, header: &MavHeader, message: &MavMessage) {
-        if header.system_id != 1 || header.component_id != 1 {
-            return;
-        }
+    /// What the vehicle's autopilot's telemetry says about its pose.
+    fn absorb(&mut self, message: &MavMessage) {
         // The pose is used from the coming step on.
         self.clock.observe(message, self.world.time_us() + STEP_US);
         match message {
@@ -164,6 +161,10 @@ impl VehicleSide for AttachSide {
         &self.world
     }
 
+    fn world_mut(&mut self) -> &mut World {
+        &mut self.world
+    }
+
     fn armed(&self) -> bool {
         self.armed
     }
@@ -192,12 +193,15 @@ impl VehicleSide for AttachSide {
             let datagram = self.buf[..n].to_vec();
             let mut frames = std::mem::take(&mut self.frames);
             let forwarded = frames.each(&datagram, |d, raw| {
-                if let Decoded::Message(h, m) = d {
-                    self.absorb(h, m);
-                }
+                // Sent first: a first HEARTBEAT there tells whose this one is.
                 wires.send(API_LINK, t_ns, "vehicle", d, raw, log)?;
                 if wires.has_gcs() {
                     wires.send(GCS_LINK, t_ns, "vehicle", d, raw, log)?;
+                }
+                if let Decoded::Message(h, m) = d {
+                    if wires.is_vehicle(h) {
+                        self.absorb(m);
+                    }
                 }
                 Ok(())
             });

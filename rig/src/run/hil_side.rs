@@ -72,6 +72,12 @@ pub async fn bind_px4_ports(instance: Option<u16>) -> Result<Px4Ports> {
     Err(Error::Address { address: format!("PX4 instance {}", instance.map_or("0-99".into(), |i| i.to_string())), message: last_error })
 }
 
+/// PX4 SITL's MAVLink system id: its rcS sets MAV_SYS_ID to instance + 1 at every
+/// start, over saved parameters and PX4_PARAM_ overrides.
+pub fn px4_system_id(instance: u16) -> u8 {
+    u8::try_from(instance + 1).unwrap_or(u8::MAX)
+}
+
 /// PX4 as the vehicle side, over a simulator link `S`.
 pub(crate) struct HilSide<S> {
     name: &'static str,
@@ -81,6 +87,8 @@ pub(crate) struct HilSide<S> {
     offboard: Option<UdpSocket>,
     /// Where PX4's offboard link sends from (learned; 14580 + instance at first).
     px4_peer: SocketAddr,
+    /// PX4 SITL's system id (instance + 1); None for a Pixhawk (its first heartbeat).
+    system: Option<u8>,
     px4: Option<Px4Process>,
     console: Option<UnboundedReceiver<String>>,
     armed: bool,
@@ -98,6 +106,7 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
         let mut side = Self::new("px4-sitl", sim, HilLink::new(stream, options));
         side.offboard = Some(offboard);
         side.px4_peer = localhost(OFFBOARD_LOCAL_PORT + instance);
+        side.system = Some(px4_system_id(instance));
         side.px4 = px4;
         side.console = Some(console);
         side
@@ -119,6 +128,7 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
             link,
             offboard: None,
             px4_peer: localhost(OFFBOARD_LOCAL_PORT),
+            system: None,
             px4: None,
             console: None,
             armed: false,
@@ -132,8 +142,13 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
 
     /// One frame of PX4's for the agent (and a GCS): noted, recorded, sent on.
     fn forward(&mut self, wires: &mut Wires, log: &mut Log, t_ns: u64, d: &Decoded, raw: &[u8]) -> Result<()> {
+        // Sent first: a first HEARTBEAT there tells whose this one is.
+        wires.send(API_LINK, t_ns, "px4", d, raw, log)?;
+        if wires.has_gcs() {
+            wires.send(GCS_LINK, t_ns, "px4", d, raw, log)?;
+        }
         if let Decoded::Message(h, m) = d {
-            if h.system_id == 1 && h.component_id == 1 {
+            if wires.is_vehicle(h) {
                 if let MavMessage::HEARTBEAT(hb) = m {
                     self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
                     self.mode = FlightMode::from_custom_mode(hb.custom_mode).map_or_else(|| format!("custom {}", hb.custom_mode), |m| m.name().to_string());
@@ -142,10 +157,6 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
                     clock.observe(m, self.sim.time_us());
                 }
             }
-        }
-        wires.send(API_LINK, t_ns, "px4", d, raw, log)?;
-        if wires.has_gcs() {
-            wires.send(GCS_LINK, t_ns, "px4", d, raw, log)?;
         }
         Ok(())
     }
@@ -158,6 +169,25 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
         }
         Ok(())
     }
+}
+
+/// The `px4` metadata record: PX4's working folder and the ULog its logger wrote
+/// there (paths relative to the record's folder), its system id.
+fn record_px4_metadata(log: &mut Log, t_ns: u64, working_dir: &Path, system: Option<u8>) -> Result<()> {
+    let base = log.rec.path().parent().map(Path::to_path_buf).unwrap_or_default();
+    let relative = |p: &Path| p.strip_prefix(&base).unwrap_or(p).to_string_lossy().into_owned();
+    let mut metadata = std::collections::BTreeMap::from([("working_dir".to_string(), relative(working_dir))]);
+    if let Some(system) = system {
+        metadata.insert("system_id".into(), system.to_string());
+    }
+    match crate::hil::px4::find_ulog(working_dir) {
+        Some(ulog) => {
+            log.event(t_ns, 2, &format!("PX4's log: {}", ulog.display()))?;
+            metadata.insert("ulog".into(), relative(&ulog));
+        }
+        None => log.event(t_ns, 3, &format!("PX4 wrote no ULog under {}", working_dir.join("log").display()))?,
+    }
+    log.rec.write_metadata("px4", metadata)
 }
 
 fn end_cause(end: HilEnd) -> EndCause {
@@ -189,6 +219,10 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
         &self.sim.world
     }
 
+    fn world_mut(&mut self) -> &mut World {
+        &mut self.sim.world
+    }
+
     fn armed(&self) -> bool {
         self.armed || self.sim.armed()
     }
@@ -199,6 +233,10 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
 
     fn clock_offset_us(&self) -> i64 {
         self.clock.as_ref().map_or(0, VehicleClock::offset_us)
+    }
+
+    fn vehicle_system(&self) -> Option<u8> {
+        self.system
     }
 
     async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {
@@ -245,6 +283,7 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
             }
             px4.stop().await;
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            record_px4_metadata(log, t_ns, &px4.working_dir, self.system)?;
         }
         self.record_console(log, t_ns)?;
         // The link's figures; how it ended only when the link ended the run.
@@ -331,4 +370,16 @@ pub(crate) async fn fly_pixhawk(setup: &FlightSetup, serial: &Path, baud: u32, h
     let options = hil_options(reply_timeout_s, true, u64::from(baud), hitl_check);
     let mut side = HilSide::pixhawk(sim, port, &options);
     fly(setup, &mut side, rec, cancel).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn px4_sitl_instance_n_is_system_n_plus_1() {
+        assert_eq!(px4_system_id(0), 1);
+        assert_eq!(px4_system_id(1), 2);
+        assert_eq!(px4_system_id(99), 100);
+    }
 }

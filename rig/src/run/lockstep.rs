@@ -26,6 +26,8 @@ use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
 use vision_contract::stream::{End, EndReason, FrameHeader};
 use vision_contract::stream_io::{FrameServer, Offer};
+use vision_contract::vehicle::VehiclePick;
+use mavlink::dialects::common::MavMessage;
 
 use crate::camera::capture::{blur_reference, CameraTimeline, Exposure};
 use crate::camera::render::{PadPose, RenderSettings, Renderer};
@@ -50,9 +52,6 @@ const WIND_EVERY_US: u64 = 100_000;
 const CALIBRATION_EVERY_US: u64 = 1_000_000;
 pub(crate) const API_LINK: usize = 0;
 pub(crate) const GCS_LINK: usize = 1;
-/// The vehicle's MAVLink identity, whose sequence numbers the frames' barriers name.
-const VEHICLE_SYSTEM: u32 = 1;
-const VEHICLE_COMPONENT: u8 = 1;
 
 pub struct FlightSetup {
     pub sim: SimConfig,
@@ -210,24 +209,6 @@ impl Log<'_> {
     }
 }
 
-/// Drops terminal colour codes from a log line.
-fn strip_ansi(line: &str) -> String {
-    let mut out = String::with_capacity(line.len());
-    let mut chars = line.chars();
-    while let Some(c) = chars.next() {
-        if c == '\u{1b}' {
-            for d in chars.by_ref() {
-                if d.is_ascii_alphabetic() {
-                    break;
-                }
-            }
-        } else {
-            out.push(c);
-        }
-    }
-    out
-}
-
 fn log_level(line: &str) -> u8 {
     if line.contains("ERROR") || line.contains("panicked") {
         4
@@ -261,6 +242,10 @@ pub(crate) struct Wires {
     agent_peer: Option<SocketAddr>,
     last_from_agent: Option<u8>,
     last_sent: Option<u8>,
+    /// The vehicle's autopilot, whose sequence numbers the frames' barriers name.
+    vehicle: VehiclePick,
+    /// The agent's last reported stage (its `stage` NAMED_VALUE_FLOAT).
+    agent_stage: Option<f64>,
     datagrams: [Vec<u8>; 2],
     buf: Vec<u8>,
 }
@@ -270,13 +255,24 @@ impl Wires {
         self.gcs.is_some()
     }
 
+    /// Whether a message from `header` is the vehicle's autopilot's (known from its
+    /// first HEARTBEAT through `send`).
+    pub(crate) fn is_vehicle(&self, header: &mavlink::MavHeader) -> bool {
+        self.vehicle.is_vehicle(header.system_id, header.component_id)
+    }
+
     /// One MAVLink frame from the vehicle side for the agent (`API_LINK`) or the GCS,
     /// recorded as sent by `source`.
     pub(crate) fn send(&mut self, link: usize, t_ns: u64, source: &str, decoded: &Decoded, raw: &[u8], log: &mut Log) -> Result<()> {
         let destination = if link == API_LINK { "agent" } else { "gcs" };
         log.mavlink(t_ns, source, destination, decoded, raw)?;
         let h = decoded.header();
-        if link == API_LINK && h.system_id == VEHICLE_SYSTEM && h.component_id == VEHICLE_COMPONENT {
+        if let Decoded::Message(_, MavMessage::HEARTBEAT(hb)) = decoded {
+            if self.vehicle.heartbeat(h.system_id as u8, h.component_id, hb.autopilot as u8) {
+                log.event(t_ns, 2, &format!("the vehicle is MAVLink system {} component {} ({:?})", h.system_id, h.component_id, hb.autopilot))?;
+            }
+        }
+        if link == API_LINK && self.is_vehicle(h) {
             self.last_sent = Some(h.sequence);
         }
         if self.datagrams[link].len() + raw.len() > 1400 {
@@ -320,6 +316,11 @@ impl Wires {
         let last = side.receive(from_gcs, &self.buf[..n], &mut |d, raw| records.push((d.clone(), raw.to_vec())));
         for (d, raw) in &records {
             log.mavlink(t_ns, source, destination, d, raw)?;
+            if let (false, Decoded::Message(_, MavMessage::NAMED_VALUE_FLOAT(v))) = (from_gcs, d) {
+                if v.name.to_str().is_ok_and(|n| n.trim_end_matches('\0') == vision_contract::telemetry::STAGE_VALUE) {
+                    self.agent_stage = Some(f64::from(v.value));
+                }
+            }
         }
         if !from_gcs {
             if let Some(h) = last {
@@ -384,7 +385,8 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         Some(addr) => Some((UdpSocket::bind("127.0.0.1:0").await.map_err(addr_err)?, addr)),
         None => None,
     };
-    let mut wires = Wires { api, gcs, agent_peer: None, last_from_agent: None, last_sent: None, datagrams: [Vec::with_capacity(2048), Vec::with_capacity(2048)], buf: vec![0u8; 65_536] };
+    let vehicle = VehiclePick::new(side.vehicle_system());
+    let mut wires = Wires { api, gcs, agent_peer: None, last_from_agent: None, last_sent: None, vehicle, agent_stage: None, datagrams: [Vec::with_capacity(2048), Vec::with_capacity(2048)], buf: vec![0u8; 65_536] };
     let server = FrameServer::bind(&"tcp://127.0.0.1:0".parse().map_err(Error::Render)?).await?;
 
     let (program, args) = setup.agent_command.split_first().ok_or_else(|| Error::Render("no agent command".into()))?;
@@ -420,7 +422,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     crate::console::forward_lines(&mut child, lines_tx);
     let record_lines = |log: &mut Log, lines: &mut mpsc::UnboundedReceiver<String>, t_ns: u64| -> Result<()> {
         while let Ok(line) = lines.try_recv() {
-            let line = strip_ansi(&line);
+            let line = crate::console::strip_ansi(&line);
             log.rec.write(Topic::AgentLog, t_ns, &json!({ "timestamp": stamp(t_ns), "level": log_level(&line), "message": line, "name": "agent", "file": "", "line": 0 }))?;
         }
         Ok(())
@@ -488,6 +490,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         let t_ns = now_us * 1000;
         let crossed = |every_us: u64| now_us / every_us != before_us / every_us;
         armed_ever |= side.armed();
+        start_platform_on_event(setup, side, &wires, &mut log, t_ns)?;
         if crossed(TRUTH_EVERY_US) {
             log.truth(t_ns, side, &setup.camera)?;
             record_lines(&mut log, &mut lines, t_ns)?;
@@ -641,6 +644,28 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     let mut report = report(side, cause, detail, code, sent, dropped, detected_count, timeouts);
     report.flight_wall_s = flight_wall_s;
     Ok(report)
+}
+
+/// Starts the platform when the scenario's start event has come (`platform.start`),
+/// and says when in the record.
+fn start_platform_on_event(setup: &FlightSetup, side: &mut impl VehicleSide, wires: &Wires, log: &mut Log, t_ns: u64) -> Result<()> {
+    use crate::world::platform::StartEvent;
+    let Some(start) = &setup.sim.platform.start else { return Ok(()) };
+    if side.world().platform.departs_at_s().is_some() {
+        return Ok(());
+    }
+    let (came, what) = match start.on {
+        StartEvent::Armed => (side.armed(), "the vehicle armed".to_string()),
+        StartEvent::Airborne => (side.world().last_contact.feet_in_contact == 0, "the vehicle left the ground".to_string()),
+        StartEvent::AgentStage => {
+            let stage = start.stage.as_deref().unwrap_or("");
+            (wires.agent_stage.is_some_and(|code| vision_contract::telemetry::stage_name(code) == stage), format!("the agent reached {stage}"))
+        }
+    };
+    if let (true, Some(at)) = (came, came.then(|| side.world_mut().platform.start_event()).flatten()) {
+        log.event(t_ns, 2, &format!("platform start: {what} at {:.3} s; the rover drives off at {at:.3} s", t_ns as f64 * 1e-9))?;
+    }
+    Ok(())
 }
 
 /// Waits, in lockstep, for a frame's answer and every MAVLink message it names, while

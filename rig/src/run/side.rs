@@ -10,7 +10,7 @@ use super::lockstep::{EndCause, Log, Wires, API_LINK, GCS_LINK};
 use crate::config::SimConfig;
 use crate::error::Result;
 use crate::link::codec::{decode_with_ranges, Decoded, Encoder};
-use crate::vehicle::autopilot::{COMPONENT_ID, SYSTEM_ID};
+use crate::vehicle::autopilot::COMPONENT_ID;
 use crate::vehicle::telemetry::LinkProfile;
 use crate::vehicle::BuiltinVehicle;
 use crate::world::World;
@@ -36,6 +36,8 @@ pub(crate) trait VehicleSide {
     fn time_us(&self) -> u64;
     /// The world the camera sees and the truth is recorded from.
     fn world(&self) -> &World;
+    /// The same, for the flight loop's events (the platform's start).
+    fn world_mut(&mut self) -> &mut World;
     fn armed(&self) -> bool;
     fn mode_name(&self) -> String;
     /// The vehicle's clock minus the rig's, µs: frames are stamped on the vehicle's
@@ -43,6 +45,12 @@ pub(crate) trait VehicleSide {
     /// that booted before the run).
     fn clock_offset_us(&self) -> i64 {
         0
+    }
+    /// The vehicle's MAVLink system id when the side knows it beforehand (the built-in
+    /// vehicle's MAV_SYS_ID, PX4 SITL's instance + 1); None: the first autopilot whose
+    /// HEARTBEAT comes (a Pixhawk, an attached vehicle).
+    fn vehicle_system(&self) -> Option<u8> {
+        None
     }
     /// Advances the world one step; what the vehicle says goes to `wires`. Some when
     /// the vehicle is gone.
@@ -124,7 +132,9 @@ impl BuiltinSide {
     /// With a GCS link besides the API link when `with_gcs`.
     pub fn new(sim: &SimConfig, with_gcs: bool) -> Result<Self> {
         let links: &[LinkProfile] = if with_gcs { &[LinkProfile::Onboard, LinkProfile::Normal] } else { &[LinkProfile::Onboard] };
-        Ok(Self { vehicle: BuiltinVehicle::new(sim, links)?, encoders: [Encoder::new(SYSTEM_ID, COMPONENT_ID), Encoder::new(SYSTEM_ID, COMPONENT_ID)], frame: Vec::with_capacity(300) })
+        let vehicle = BuiltinVehicle::new(sim, links)?;
+        let system = vehicle.autopilot.system_id();
+        Ok(Self { vehicle, encoders: [Encoder::new(system, COMPONENT_ID), Encoder::new(system, COMPONENT_ID)], frame: Vec::with_capacity(300) })
     }
 }
 
@@ -145,8 +155,16 @@ impl VehicleSide for BuiltinSide {
         &self.vehicle.world
     }
 
+    fn world_mut(&mut self) -> &mut World {
+        &mut self.vehicle.world
+    }
+
     fn armed(&self) -> bool {
         self.vehicle.autopilot.armed
+    }
+
+    fn vehicle_system(&self) -> Option<u8> {
+        Some(self.vehicle.autopilot.system_id())
     }
 
     fn mode_name(&self) -> String {
@@ -157,6 +175,7 @@ impl VehicleSide for BuiltinSide {
         self.vehicle.step();
         let t_ns = self.vehicle.time_us() * 1000;
         let with_gcs = wires.has_gcs();
+        let system = u32::from(self.vehicle.autopilot.system_id());
         for out in self.vehicle.autopilot.drain_outbox() {
             let targets: &[usize] = match out.link {
                 Some(API_LINK) => &[API_LINK],
@@ -170,7 +189,7 @@ impl VehicleSide for BuiltinSide {
                 }
                 self.frame.clear();
                 let sequence = self.encoders[link].encode(&out, &mut self.frame);
-                let header = MavHeader { system_id: SYSTEM_ID as u32, component_id: COMPONENT_ID, sequence };
+                let header = MavHeader { system_id: system, component_id: COMPONENT_ID, sequence };
                 wires.send(link, t_ns, "vehicle", &Decoded::Message(header, out.message.clone()), &self.frame, log)?;
             }
         }

@@ -16,6 +16,7 @@ use super::telemetry::{self, IntervalRequest, LinkProfile, StreamSchedule};
 use crate::world::frames::{yaw_of, GRAVITY_MPS2};
 use crate::world::multicopter::Airframe;
 
+/// PX4's default MAV_SYS_ID; the vehicle's own is its MAV_SYS_ID at start.
 pub const SYSTEM_ID: u8 = 1;
 pub const COMPONENT_ID: u8 = 1;
 /// PX4's magic number that forces arming or disarming.
@@ -109,6 +110,8 @@ struct OffboardSetpoint {
 
 pub struct Autopilot {
     pub params: ParamStore,
+    /// MAV_SYS_ID when the flight stack started (PX4 reads it at boot only).
+    system_id: u8,
     fp: FlightParams,
     pub geo_origin: GeoOrigin,
     links: Vec<StreamSchedule>,
@@ -148,6 +151,7 @@ impl Autopilot {
     pub fn new(airframe: &Airframe, params: ParamStore, geo_origin: GeoOrigin, link_profiles: &[LinkProfile]) -> Self {
         let fp = FlightParams::from_store(&params);
         Self {
+            system_id: params.real("MAV_SYS_ID").clamp(1.0, 250.0) as u8,
             params,
             fp,
             geo_origin,
@@ -241,8 +245,13 @@ impl Autopilot {
         self.offboard.is_some_and(|o| self.now_us.saturating_sub(o.received_us) <= OFFBOARD_STREAM_ALIVE_US)
     }
 
-    fn is_for_us(target_system: u8, target_component: u8) -> bool {
-        (target_system == 0 || target_system == SYSTEM_ID) && (target_component == 0 || target_component == COMPONENT_ID)
+    /// Its MAVLink system id (MAV_SYS_ID at start).
+    pub fn system_id(&self) -> u8 {
+        self.system_id
+    }
+
+    fn is_for_us(&self, target_system: u8, target_component: u8) -> bool {
+        (target_system == 0 || target_system == self.system_id) && (target_component == 0 || target_component == COMPONENT_ID)
     }
 
     // ----- incoming messages -----
@@ -251,31 +260,31 @@ impl Autopilot {
     pub fn handle_message(&mut self, link: LinkId, header: &MavHeader, message: &MavMessage) {
         match message {
             MavMessage::COMMAND_LONG(c) => {
-                if Self::is_for_us(c.target_system, c.target_component) {
+                if self.is_for_us(c.target_system, c.target_component) {
                     let params = [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7];
                     self.handle_command(link, header, c.command, params);
                 }
             }
             MavMessage::COMMAND_INT(c) => {
-                if Self::is_for_us(c.target_system, c.target_component) {
+                if self.is_for_us(c.target_system, c.target_component) {
                     let params = [c.param1, c.param2, c.param3, c.param4, c.x as f32 * 1e-7, c.y as f32 * 1e-7, c.z];
                     self.handle_command(link, header, c.command, params);
                 }
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => {
-                if Self::is_for_us(sp.target_system, sp.target_component) {
+                if self.is_for_us(sp.target_system, sp.target_component) {
                     self.handle_setpoint(sp);
                 }
             }
             MavMessage::PARAM_REQUEST_LIST(r) => {
-                if Self::is_for_us(r.target_system, r.target_component) {
+                if self.is_for_us(r.target_system, r.target_component) {
                     for index in 0..self.params.len() {
                         self.send_param(Some(link), index);
                     }
                 }
             }
             MavMessage::PARAM_REQUEST_READ(r) => {
-                if Self::is_for_us(r.target_system, r.target_component) {
+                if self.is_for_us(r.target_system, r.target_component) {
                     let index = if r.param_index >= 0 {
                         Some(r.param_index as usize).filter(|&i| i < self.params.len())
                     } else {
@@ -288,7 +297,7 @@ impl Autopilot {
                 }
             }
             MavMessage::PARAM_SET(s) => {
-                if Self::is_for_us(s.target_system, s.target_component) {
+                if self.is_for_us(s.target_system, s.target_component) {
                     self.handle_param_set(link, s);
                 }
             }
@@ -314,7 +323,7 @@ impl Autopilot {
 
     /// A COMMAND_LONG or COMMAND_INT whose command number this dialect does not know.
     pub fn handle_unknown_command(&mut self, link: LinkId, header: &MavHeader, command_id: u16, target_system: u8, target_component: u8) {
-        if !Self::is_for_us(target_system, target_component) {
+        if !self.is_for_us(target_system, target_component) {
             return;
         }
         // The ACK must carry the number we could not parse; MavCmd cannot hold it, so

@@ -22,7 +22,7 @@ pub fn command(autopilot: &mut Autopilot, link: LinkId, command: MavCmd, params:
         param6: params[5],
         param7: params[6],
         command,
-        target_system: 1,
+        target_system: autopilot.system_id(),
         target_component: 1,
         confirmation: 0,
     };
@@ -55,7 +55,7 @@ pub fn velocity_body(autopilot: &mut Autopilot, forward: f32, right: f32, down: 
     data.vy = right;
     data.vz = down;
     data.yaw_rate = yaw_rate;
-    data.target_system = 1;
+    data.target_system = autopilot.system_id();
     data.target_component = 1;
     autopilot.handle_message(0, &GCS_HEADER, &MavMessage::SET_POSITION_TARGET_LOCAL_NED(data));
 }

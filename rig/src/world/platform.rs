@@ -23,9 +23,15 @@ pub struct PlatformConfig {
     /// Side of the square pad (the deck is the pad).
     #[serde(default = "default_pad_size")]
     pub pad_size_m: f64,
-    /// The rover waits this long before it starts to drive.
+    /// The rover waits this long before it starts to drive (from the world's start;
+    /// with `start`, 0).
     #[serde(default)]
     pub start_delay_s: f64,
+    /// Start on an event of the flight instead of a fixed time, so that a scenario
+    /// gives the same encounter on every backend (PX4 boots for seconds before it can
+    /// arm; the built-in vehicle does not).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start: Option<PlatformStart>,
     #[serde(default = "default_accel")]
     pub max_accel_mps2: f64,
     #[serde(default = "default_decel")]
@@ -34,6 +40,32 @@ pub struct PlatformConfig {
     pub max_lateral_accel_mps2: f64,
     #[serde(default)]
     pub path: Vec<Segment>,
+}
+
+/// What starts the rover.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PlatformStart {
+    /// The event: the vehicle arms, leaves the ground, or the agent reaches a stage.
+    pub on: StartEvent,
+    /// With `on = "agent_stage"`: the stage's name, as the agent reports it
+    /// (`vision_contract::telemetry::STAGES`, e.g. "SEARCH" or "FOLLOW").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage: Option<String>,
+    /// Seconds after the event.
+    #[serde(default)]
+    pub delay_s: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum StartEvent {
+    /// The vehicle's HEARTBEAT says armed.
+    Armed,
+    /// No foot of the vehicle touches the ground or the deck any more.
+    Airborne,
+    /// The agent's `stage` telemetry (NAMED_VALUE_FLOAT) names the stage.
+    AgentStage,
 }
 
 fn default_deck_height() -> f64 {
@@ -61,6 +93,7 @@ impl Default for PlatformConfig {
             deck_height_m: default_deck_height(),
             pad_size_m: default_pad_size(),
             start_delay_s: 0.0,
+            start: None,
             max_accel_mps2: default_accel(),
             max_decel_mps2: default_decel(),
             max_lateral_accel_mps2: default_lateral(),
@@ -148,6 +181,9 @@ pub struct Platform {
     distance_m: f64,
     speed_mps: f64,
     elapsed_s: f64,
+    /// When the rover drives off (simulated seconds since the world's start): the
+    /// fixed delay, or None until the start event has come.
+    departs_at_s: Option<f64>,
     pub state: PlatformState,
 }
 
@@ -170,6 +206,7 @@ impl Platform {
             distance_m: 0.0,
             speed_mps: 0.0,
             elapsed_s: 0.0,
+            departs_at_s: config.start.is_none().then_some(config.start_delay_s),
             state: PlatformState {
                 pad_centre_in_ned: Vector3::new(start.x, start.y, -config.deck_height_m),
                 heading,
@@ -213,9 +250,25 @@ impl Platform {
         allowed
     }
 
+    /// The start event came now: the rover drives off `start.delay_s` later; the
+    /// departure time, or None when it was already set.
+    pub fn start_event(&mut self) -> Option<f64> {
+        if self.departs_at_s.is_some() {
+            return None;
+        }
+        let at = self.elapsed_s + self.config.start.as_ref().map_or(0.0, |s| s.delay_s);
+        self.departs_at_s = Some(at);
+        Some(at)
+    }
+
+    /// When the rover drives off, once known.
+    pub fn departs_at_s(&self) -> Option<f64> {
+        self.departs_at_s
+    }
+
     pub fn step(&mut self, dt: f64) {
         self.elapsed_s += dt;
-        if self.elapsed_s >= self.config.start_delay_s && !self.pieces.is_empty() {
+        if self.departs_at_s.is_some_and(|at| self.elapsed_s >= at) && !self.pieces.is_empty() {
             let target = self.allowed_speed();
             let dv = (target - self.speed_mps)
                 .clamp(-self.config.max_decel_mps2 * dt, self.config.max_accel_mps2 * dt);
