@@ -426,8 +426,9 @@ def test_a_platform_that_starts_on_arming_gives_the_same_encounter_on_every_back
         path_scenario.write_text(text)
         (tmp_path / name).mkdir()
         r, logs = rig_run(tmp_path / name, path_scenario)
-        assert r.returncode == 0, r.stdout + r.stderr
+        # Whether it lands is not the question here (the pad drives away from the start).
         path = the_record(logs, name)
+        assert run_end(path)["cause"] in ("duration_reached", "agent_finished"), r.stdout + r.stderr
         armed_at = next(s["time_s"] for s in records(path, "/truth/state") if s["armed"])
         [event] = [e["message"] for e in records(path, "/events") if e["message"].startswith("platform start:")]
         assert "the vehicle armed" in event, event
@@ -437,3 +438,47 @@ def test_a_platform_that_starts_on_arming_gives_the_same_encounter_on_every_back
         assert departs - 0.05 <= moved_at <= departs + 0.2, (departs, moved_at)
         offsets[name] = departs - armed_at
     assert all(abs(o - 1.0) < 0.1 for o in offsets.values()), offsets
+
+
+@pytest.mark.skipif(not os.environ.get("PX4_SITL_BIN"), reason="PX4_SITL_BIN is not set: no PX4 SITL binary on this machine, so real PX4 does not fly here (the stand-in tests above cover the backend)")
+def test_real_px4_on_two_instances_at_once_lands_both_and_keeps_its_ulog(tmp_path):
+    """The real-PX4 fixture twice with --jobs 2: one run is on instance 1 or higher,
+    where PX4 is MAVLink system instance + 1; both land. PX4 runs without its shell
+    (no prompts or escapes in /px4/log, its levels kept), starts only its API link,
+    and its ULog, named in the record's `px4` metadata and linked from the review,
+    opens in pyulog."""
+    from mcap.reader import make_reader
+    from pyulog import ULog
+
+    fixture = (FIXTURES / "px4" / "moving-pad-wind.toml").read_text().replace('"../', f'"{FIXTURES}/')
+    paths = []
+    for n in ["a", "b"]:
+        p = tmp_path / f"wind-{n}.toml"
+        p.write_text(fixture.replace('name = "px4-moving-pad-wind"', f'name = "px4-wind-{n}"'))
+        paths.append(p)
+    r, logs = rig_run(tmp_path, *paths, "--jobs", "2", "--review", timeout=1800)
+    assert r.returncode == 0, r.stdout + r.stderr
+    instances = set()
+    for n in ["a", "b"]:
+        path = the_record(logs, f"px4-wind-{n}")
+        events = [e["message"] for e in records(path, "/events")]
+        instance = int(next(e for e in events if e.startswith("starting PX4 SITL")).split(" as instance ")[1].split()[0])
+        instances.add(instance)
+        assert f"the vehicle is MAVLink system {instance + 1} component 1 (MAV_AUTOPILOT_PX4)" in events, events
+        logs_px4 = records(path, "/px4/log")
+        console = [m["message"] for m in logs_px4]
+        assert not any("\x1b" in line or "pxh>" in line for line in console), console
+        assert any(m["level"] == 2 and "Ready for takeoff" in m["message"] for m in logs_px4), console
+        # Only the API link: PX4's GCS, payload and gimbal links are not started.
+        links = [line for line in console if line.startswith("INFO  [mavlink] mode:")]
+        assert len(links) == 1 and f"udp port {14580 + instance}" in links[0], links
+        with open(path, "rb") as f:
+            [px4] = [m.metadata for m in make_reader(f).iter_metadata() if m.name == "px4"]
+        assert px4["system_id"] == str(instance + 1), px4
+        ulog = ULog(str(path.parent / px4["ulog"]))
+        assert "vehicle_local_position" in {d.name for d in ulog.data_list}
+        review = (logs / (path.stem + "-review") / "index.html").read_text()
+        assert f'href="../{px4["ulog"]}"' in review
+    assert len(instances) == 2 and max(instances) >= 1, instances
+    for result in json.loads(r.stdout):
+        assert result["verdict"]["passed"] and result["metrics"]["landed_on_pad"], result
