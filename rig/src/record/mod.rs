@@ -101,6 +101,12 @@ impl Recorder {
         &self.path
     }
 
+    /// A metadata record besides the `run` one written at the start (MCAP allows
+    /// several; the `px4` one is written at the end, when PX4's log is known).
+    pub fn write_metadata(&mut self, name: &str, metadata: BTreeMap<String, String>) -> Result<()> {
+        self.writer.write_metadata(&mcap::records::Metadata { name: name.into(), metadata }).map_err(mcap_err(&self.path))
+    }
+
     /// The latest log time written so far (0 before any message).
     pub fn last_time_ns(&self) -> u64 {
         self.last_time_ns
