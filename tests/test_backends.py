@@ -200,7 +200,7 @@ def test_the_px4_fixture_flies_its_moving_pad_in_wind_through_the_stand_in(tmp_p
 
 
 def test_an_interrupted_px4_sitl_run_stops_px4_and_leaves_a_readable_record(tmp_path):
-    path_scenario = scenario(tmp_path, "stopped", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"\ninstance = {200 + os.getpid() % 100}', duration_s=60)
+    path_scenario = scenario(tmp_path, "stopped", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"\ninstance = {100 + os.getpid() % 100}', duration_s=60)
     proc = subprocess.Popen([str(RIG), "run", str(path_scenario), "--logs", str(tmp_path / "logs"), "--realtime"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(3.0)
     proc.send_signal(signal.SIGTERM)
@@ -208,7 +208,7 @@ def test_an_interrupted_px4_sitl_run_stops_px4_and_leaves_a_readable_record(tmp_
     assert proc.returncode == 1, out + err
     end = run_end(the_record(tmp_path / "logs", "stopped"))
     assert end["cause"] == "interrupted", end
-    instance = 200 + os.getpid() % 100
+    instance = 100 + os.getpid() % 100
     left = subprocess.run(["pgrep", "-f", f"hil-client --instance {instance}$"], capture_output=True, text=True)
     assert left.stdout.strip() == "", "PX4 (the stand-in) is still running: " + left.stdout
 
@@ -222,6 +222,11 @@ def test_a_px4_sitl_scenario_without_a_binary_is_bad_input(tmp_path):
     bad = scenario(tmp_path, "badaddr", 'kind = "attach"\naddress = "serial:/dev/ttyUSB0"')
     r = subprocess.run([str(RIG), "run", str(bad), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "backend.address" in r.stderr and "udpin:HOST:PORT" in r.stderr, r.stderr
+    # PX4 makes instance N system N + 1, and MAV_SYS_ID stops at 250.
+    high = scenario(tmp_path, "highinstance", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"\ninstance = 250')
+    r = subprocess.run([str(RIG), "run", str(high), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "backend.instance" in r.stderr and "0 to 249" in r.stderr, r.stderr
+    assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").glob("highinstance-*")), "a bad scenario left a record"
 
 
 class SerialCable:

@@ -187,8 +187,9 @@ struct HilArgs {
     /// Start PX4 SITL from PX4_SITL_BIN.
     #[arg(long, conflicts_with_all = ["serial", "px4"])]
     px4_from_env: bool,
-    /// PX4's instance: its simulator port is 4560 + instance, so several run at once.
-    #[arg(long, default_value_t = 0)]
+    /// PX4's instance: its simulator port is 4560 + instance, so several run at once
+    /// (0 to 249: PX4 makes it MAVLink system instance + 1).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u16).range(0..=i64::from(rig::hil::px4::MAX_INSTANCE)))]
     instance: u16,
 }
 
@@ -211,7 +212,7 @@ struct HilClientArgs {
     connect_timeout: f64,
     /// Take PX4 SITL's ports for this instance, as `px4 -i INSTANCE` would: connect to
     /// 4560 + INSTANCE, bind 14580 + INSTANCE, send to 14540 + INSTANCE.
-    #[arg(long, conflicts_with_all = ["sim", "api_bind", "api_peer"])]
+    #[arg(long, conflicts_with_all = ["sim", "api_bind", "api_peer"], value_parser = clap::value_parser!(u16).range(0..=i64::from(rig::hil::px4::MAX_INSTANCE)))]
     instance: Option<u16>,
     /// Be a Pixhawk in HITL instead: the simulator API and the MAVLink API on this
     /// serial port.

@@ -61,8 +61,10 @@ pub enum Backend {
         /// The `px4` binary (relative to the scenario); default: PX4_SITL_BIN.
         #[serde(default)]
         px4: Option<PathBuf>,
-        /// PX4's instance; default: the first whose ports are free.
+        /// PX4's instance; default: the first whose ports are free. At most 249: PX4
+        /// makes it system instance + 1, and MAV_SYS_ID stops at 250.
         #[serde(default)]
+        #[schemars(range(max = 249))]
         instance: Option<u16>,
         /// Seconds PX4 has to connect to the simulator port.
         #[serde(default = "default_connect_timeout_s")]
@@ -357,9 +359,12 @@ impl Scenario {
         let timeout_ok = |v: f64| v.is_finite() && v > 0.0 && v <= 3600.0;
         match &self.backend {
             Backend::Builtin => {}
-            Backend::Px4Sitl { px4, connect_timeout_s, reply_timeout_s, .. } => {
+            Backend::Px4Sitl { px4, instance, connect_timeout_s, reply_timeout_s } => {
                 if px4.is_none() && std::env::var_os("PX4_SITL_BIN").is_none() {
                     return bad("backend", "px4", "the path of PX4's `px4` binary (or PX4_SITL_BIN set in the environment)");
+                }
+                if instance.is_some_and(|i| i > crate::hil::px4::MAX_INSTANCE) {
+                    return bad("backend", "instance", "PX4's instance, 0 to 249 (PX4 makes it MAVLink system instance + 1, and MAV_SYS_ID stops at 250)");
                 }
                 if !timeout_ok(*connect_timeout_s) {
                     return bad("backend", "connect_timeout_s", "seconds, above 0 and at most 3600");

@@ -20,6 +20,10 @@ use tokio::sync::mpsc::UnboundedSender;
 
 use crate::error::{Error, Result};
 
+/// The highest PX4 instance: PX4 makes instance N MAVLink system N + 1, and its
+/// MAV_SYS_ID stops at 250.
+pub const MAX_INSTANCE: u16 = 249;
+
 /// PX4 SITL's ports, each plus the instance: the simulator port it connects to, where
 /// its offboard link sends and where it binds, where its GCS link binds.
 pub const SIMULATOR_PORT: u16 = 4560;
