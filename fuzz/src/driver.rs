@@ -248,6 +248,10 @@ pub fn supervise(target_name: &str, source: &Source, how: &Supervision) -> anyho
                 cmd.args(&files[next as usize..]);
             }
         }
+        // The worker's files go in a folder of its own, removed (when `scratch` drops)
+        // after the worker exits, even if it aborted.
+        let scratch = targets::scratch_dir()?;
+        cmd.env(targets::SCRATCH_ENV, scratch.path());
         let mut child = cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn()?;
         let (tx, rx) = mpsc::channel();
         let stdout = child.stdout.take().expect("piped");
@@ -300,6 +304,7 @@ pub fn supervise(target_name: &str, source: &Source, how: &Supervision) -> anyho
             }
         }
         let status = child.wait()?;
+        drop(scratch);
         let _ = reader.join();
         let stderr_text = stderr_reader.join().unwrap_or_default();
         if done && status.success() {

@@ -31,7 +31,6 @@ fn every_target_but_mcap_survives_a_short_run() {
 }
 
 #[test]
-#[ignore = "today's MCAP readers (the mcap crate under eval and review) abort and panic on damaged chunks (issue 18, item 1); un-ignore when rig/src/record/read.rs is their reader"]
 fn the_mcap_readers_survive_a_short_run() {
     short_run("mcap", 20_000);
 }
@@ -47,7 +46,6 @@ fn the_kept_inputs_run_clean() {
 }
 
 #[test]
-#[ignore = "the kept MCAP inputs crash today's readers (issue 18, item 1); un-ignore when rig/src/record/read.rs is their reader"]
 fn the_kept_mcap_inputs_run_clean() {
     let findings = tempfile::tempdir().unwrap();
     let (ok, text) = rig_fuzz(&["corpus", "mcap"], findings.path());
@@ -87,4 +85,26 @@ fn panics_and_aborts_are_found_and_their_inputs_kept() {
     let panic_file = kept.iter().find(|n| n.starts_with("panic-") && !n.ends_with(".txt")).expect("a panic kept");
     let out = Command::new(env!("CARGO_BIN_EXE_rig-fuzz")).args(["replay", "selftest"]).arg(findings.path().join("selftest").join(panic_file)).output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("selftest: a panic"), "{out:?}");
+}
+
+#[test]
+fn an_aborted_workers_scratch_folder_is_removed() {
+    // The selftest target makes a scratch folder before it aborts (no destructor runs),
+    // as a real target's worker does; the parent makes every worker's folder inside
+    // RIG_FUZZ_SCRATCH (here a tempdir of this test's own) and must remove it.
+    let scratch = tempfile::tempdir().unwrap();
+    let findings = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_rig-fuzz"))
+        .args(["selftest", "--cases", "300", "--seed", "5", "--max-aborts", "1000", "--quiet"])
+        .arg("--findings")
+        .arg(findings.path())
+        .env("RIG_FUZZ_SCRATCH", scratch.path())
+        .output()
+        .unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let line = text.lines().find(|l| l.starts_with("selftest ")).unwrap_or_else(|| panic!("no figures:\n{text}"));
+    let aborts: u64 = line.split_whitespace().nth(5).unwrap().parse().unwrap();
+    assert!(aborts > 0, "no worker aborted, so nothing was tested: {line}");
+    let left: Vec<_> = std::fs::read_dir(scratch.path()).unwrap().map(|e| e.unwrap().path()).collect();
+    assert!(left.is_empty(), "{aborts} aborted workers left their scratch folders behind: {left:?}");
 }

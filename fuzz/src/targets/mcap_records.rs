@@ -1,4 +1,5 @@
-//! Records (MCAP) through every reader the rig has: `rig eval` (eval::evaluate),
+//! Records (MCAP) through every reader the rig has: the bounded reader itself
+//! (record::read::read_bytes), `rig eval` (eval::evaluate),
 //! `rig review` (review::data), and the dashboard's index (serve::index::entry_of).
 //! Inputs are valid records, written by the rig's recorder (zstd chunks) and by the mcap
 //! crate's writer (uncompressed, small chunks, no chunks), then damaged where readers
@@ -282,6 +283,16 @@ impl Target for McapTarget {
         let rel = "case.mcap";
         let path: PathBuf = self.scratch.path().join(rel);
         std::fs::write(&path, input).expect("the scratch folder takes a file");
+        // The bounded reader itself, from bytes: its catch_unwind is a safety net the
+        // fuzzer must never see used.
+        let contents = rig::record::read::read_bytes(input);
+        if let rig::record::read::Status::Damaged { what, .. } = &contents.status {
+            assert!(!what.contains("a panic, caught"), "record::read caught a panic of its own: {}", contents.status);
+        }
+        if let Err(e) = contents.undamaged(&path) {
+            let message = e.to_string();
+            assert!(message.contains("case."), "an error that names no file: {message}");
+        }
         if let Err(e) = rig::eval::evaluate(&path, None) {
             let message = e.to_string();
             assert!(message.contains("case."), "an error that names no file: {message}");
@@ -300,6 +311,22 @@ impl Target for McapTarget {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The kept inputs that aborted and panicked the mcap crate's readers (issue 18
+    /// item 1): the bounded reader reads them and names the damage (or where they are
+    /// cut short); eval and review give an error naming the file or a result, never a
+    /// crash.
+    #[test]
+    fn the_kept_inputs_that_crashed_the_old_readers_are_read_and_their_damage_named() {
+        let corpus = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("corpus/mcap");
+        let mut target = McapTarget::new().unwrap();
+        for name in ["chunk-allocates-4gb", "chunk-allocates-2e18-bytes", "linear-reader-slice-panic"] {
+            let input = std::fs::read(corpus.join(name)).unwrap();
+            let contents = rig::record::read::read_bytes(&input);
+            assert_ne!(contents.status, rig::record::read::Status::Complete, "{name}: its damage unseen");
+            target.run(&input);
+        }
+    }
 
     #[test]
     fn the_undamaged_records_are_read_whole_by_every_reader() {

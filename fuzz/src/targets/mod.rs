@@ -58,7 +58,12 @@ impl Target for SelfTest {
     fn run(&mut self, input: &[u8]) {
         match input.first() {
             Some(0) => panic!("selftest: a panic"),
-            Some(1) => std::process::abort(),
+            Some(1) => {
+                // With a scratch folder, as the real targets have, that no destructor removes.
+                let scratch = scratch_dir().expect("a scratch folder");
+                std::hint::black_box(&scratch);
+                std::process::abort()
+            }
             Some(2) => {
                 let v: Vec<u8> = Vec::with_capacity(1 << 44);
                 std::hint::black_box(v);
@@ -195,8 +200,16 @@ pub fn mutate_bytes(rng: &mut ChaCha8Rng, bytes: &mut Vec<u8>, rounds: usize) {
     }
 }
 
-/// A place for a target's files: in memory where the system has one.
+/// The folder the supervising parent made for this worker (and removes after it exits,
+/// whatever way: an aborted worker runs no destructor).
+pub const SCRATCH_ENV: &str = "RIG_FUZZ_SCRATCH";
+
+/// A place for a target's files: inside the folder of `RIG_FUZZ_SCRATCH` when set, else
+/// in memory where the system has one.
 pub fn scratch_dir() -> std::io::Result<tempfile::TempDir> {
+    if let Some(parent) = std::env::var_os(SCRATCH_ENV) {
+        return tempfile::Builder::new().prefix("rig-fuzz-").tempdir_in(parent);
+    }
     let shm = std::path::Path::new("/dev/shm");
     if shm.is_dir() {
         if let Ok(dir) = tempfile::Builder::new().prefix("rig-fuzz-").tempdir_in(shm) {
