@@ -45,6 +45,19 @@ pub struct Metrics {
     pub duration_s: f64,
 }
 
+/// What a record says of the run itself rather than of the flight: not metrics, since
+/// two runs of one scenario and seed differ in them.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct RunFacts {
+    /// The seed the run flew with (the record's metadata).
+    pub seed: Option<u64>,
+    /// When the run started, UTC (RFC 3339, the record's metadata).
+    pub started_utc: Option<String>,
+    /// The run's wall-clock seconds, record opened to run ended (`/run/end` `wall_s`;
+    /// records from before it was written: the flight's, `flight_wall_s`).
+    pub wall_s: Option<f64>,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Verdict {
     pub passed: bool,
@@ -59,6 +72,7 @@ struct Record {
     contacts: Vec<Contact>,
     run_end: Option<RunEnd>,
     last_time_ns: u64,
+    metadata: std::collections::BTreeMap<String, String>,
 }
 
 impl Record {
@@ -83,9 +97,12 @@ fn read(path: &Path) -> Result<Record> {
     let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::CameraFrames | Topic::TruthState | Topic::TruthContact | Topic::RunEnd));
     let contents = crate::record::read::read_file_where(path, used)?.undamaged(path)?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
-    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: contents.last_log_time };
+    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: contents.last_log_time, metadata: Default::default() };
     for message in &contents.messages {
         record.take(&message.topic, message.log_time, &message.data).map_err(bad)?;
+    }
+    for m in &contents.metadata {
+        record.metadata.extend(m.entries.clone());
     }
     record.scenario_text = contents.attachment("scenario.toml").map(|data| String::from_utf8_lossy(data).into_owned());
     Ok(record)
@@ -93,7 +110,17 @@ fn read(path: &Path) -> Result<Record> {
 
 /// Reads a run's MCAP and computes its metrics.
 pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
+    metrics_and_facts(path).map(|(m, text, _)| (m, text))
+}
+
+/// A run's metrics, its scenario text and the facts of the run.
+fn metrics_and_facts(path: &Path) -> Result<(Metrics, Option<String>, RunFacts)> {
     let r = read(path)?;
+    let facts = RunFacts {
+        seed: r.metadata.get("seed").and_then(|s| s.parse().ok()),
+        started_utc: r.metadata.get("start_time_utc").cloned(),
+        wall_s: r.run_end.as_ref().and_then(|end| end.wall_s.or(end.flight_wall_s)),
+    };
     let mut m = Metrics { duration_s: r.last_time_ns as f64 * 1e-9, ..Default::default() };
     m.frames = r.frames.len() as u64;
     m.frames_dropped = r.frames.iter().filter(|f| f.dropped).count() as u64;
@@ -160,7 +187,7 @@ pub fn metrics(path: &Path) -> Result<(Metrics, Option<String>)> {
         }
     }
     m.scenario = r.scenario_text.as_deref().and_then(|t| toml::from_str::<toml::Value>(t).ok()).and_then(|v| v.get("name").and_then(|n| n.as_str()).map(str::to_string));
-    Ok((m, r.scenario_text))
+    Ok((m, r.scenario_text, facts))
 }
 
 impl Metrics {
@@ -231,11 +258,12 @@ pub struct Evaluation {
     pub scenario: String,
     pub metrics: Metrics,
     pub verdict: Verdict,
+    pub run: RunFacts,
 }
 
 /// Evaluates a run's file with the scenario it carries (or the one given).
 pub fn evaluate(path: &Path, scenario: Option<&Scenario>) -> Result<Evaluation> {
-    let (metrics, text) = metrics(path)?;
+    let (metrics, text, run) = metrics_and_facts(path)?;
     let attached;
     let scenario = match scenario {
         Some(s) => s,
@@ -247,28 +275,12 @@ pub fn evaluate(path: &Path, scenario: Option<&Scenario>) -> Result<Evaluation> 
         }
     };
     let verdict = verdict(&metrics, scenario);
-    Ok(Evaluation { file: path.to_path_buf(), scenario: scenario.name.clone(), metrics, verdict })
+    Ok(Evaluation { file: path.to_path_buf(), scenario: scenario.name.clone(), metrics, verdict, run })
 }
 
 /// Text made safe inside XML and HTML (elements and quoted attributes).
 pub fn xml_escape(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;").replace('\'', "&#39;")
-}
-
-/// A JUnit XML report of evaluated runs: one test case per run.
-pub fn junit(evaluations: &[Evaluation]) -> String {
-    let failures = evaluations.iter().filter(|e| !e.verdict.passed).count();
-    let mut out = format!("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<testsuites tests=\"{}\" failures=\"{failures}\">\n<testsuite name=\"landing-rig\" tests=\"{}\" failures=\"{failures}\">\n", evaluations.len(), evaluations.len());
-    for e in evaluations {
-        out += &format!("  <testcase classname=\"rig.scenario\" name=\"{}\" time=\"{:.3}\">\n", xml_escape(&e.scenario), e.metrics.duration_s);
-        if !e.verdict.passed {
-            let message = e.verdict.failures.join("; ");
-            out += &format!("    <failure message=\"{}\">{}</failure>\n", xml_escape(&message), xml_escape(&e.verdict.failures.join("\n")));
-        }
-        out += &format!("    <system-out>{}</system-out>\n  </testcase>\n", xml_escape(&format!("{}\n{}", e.file.display(), serde_json::to_string(&e.metrics).unwrap_or_default())));
-    }
-    out += "</testsuite>\n</testsuites>\n";
-    out
 }
 
 /// The human table of evaluated runs.

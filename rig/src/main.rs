@@ -445,7 +445,10 @@ fn report_evaluations(evaluations: &[rig::eval::Evaluation], json: bool, junit: 
         println!("{passed} passed, {} failed", evaluations.len() - passed);
     }
     if let Some(path) = junit {
-        std::fs::write(path, rig::eval::junit(evaluations)).map_err(|e| Runtime(anyhow::anyhow!("{}: {e}", path.display())))?;
+        let xml = rig::junit::report(evaluations, std::time::SystemTime::now()).map_err(|e| Runtime(e.into()))?;
+        // Whole or not at all: a CI step never reads a half-written report.
+        let partial = path.with_extension("xml.partial");
+        std::fs::write(&partial, xml).and_then(|()| std::fs::rename(&partial, path)).map_err(|e| Runtime(anyhow::anyhow!("{}: {e}", path.display())))?;
     }
     Ok(if evaluations.iter().all(|e| e.verdict.passed) { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
@@ -726,7 +729,11 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, Failure> {
         let mut report = rig::hil::stream::run_with_console(&mut sim, stream, &options, &mut rec, Some(&mut console), cancel).await?;
         if let Some(p) = px4.as_mut() {
             // PX4 gone by itself says how; otherwise it is stopped now, the run over.
-            if let Ok(Some(status)) = p.child.try_wait() {
+            // The link is closed now, by PX4 or by the rig: PX4 is given time to exit
+            // by itself (the close can reach the rig before PX4's exit does) and to say
+            // its last words, before it is stopped.
+            let grace = if report.end == HilEnd::Px4Disconnected { rig::hil::px4::EXIT_AFTER_CLOSE_GRACE } else { rig::hil::px4::EXIT_AFTER_RIG_CLOSE_GRACE };
+            if let Some(status) = p.exit_status_within(grace).await {
                 report.detail = format!("{} (PX4 {status})", report.detail);
             }
             p.stop().await;
@@ -840,23 +847,27 @@ fn run_eval(args: EvalArgs) -> Result<ExitCode, Failure> {
     // Each file on its own: a damaged or unreadable one is named on stderr and the
     // others are still judged; any bad file makes the status 2.
     let mut evaluations = Vec::new();
-    let mut bad = 0;
+    let (mut bad, mut runtime_failures) = (0, 0);
     for f in &args.files {
         match rig::eval::evaluate(f, scenario.as_ref()) {
             Ok(e) => evaluations.push(e),
+            // A record that cannot be read is named and the others still judged.
             Err(e) => match record_input(f, e) {
                 BadInput(e) => {
                     eprintln!("rig: error: {e:#}");
                     bad += 1;
                 }
-                runtime => return Err(runtime),
+                Runtime(e) => {
+                    eprintln!("rig: error: {e:#}");
+                    runtime_failures += 1;
+                }
             },
         }
     }
     let judged = report_evaluations(&evaluations, args.json, args.junit.as_ref())?;
-    if bad > 0 {
-        eprintln!("rig: {bad} of {} files could not be evaluated", args.files.len());
-        return Ok(ExitCode::from(2));
+    if bad + runtime_failures > 0 {
+        eprintln!("rig: {} of {} files could not be evaluated", bad + runtime_failures, args.files.len());
+        return Ok(ExitCode::from(if bad > 0 { 2 } else { 1 }));
     }
     Ok(judged)
 }

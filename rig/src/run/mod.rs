@@ -155,11 +155,9 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
     metadata.insert("lockstep".to_string(), (!options.realtime).to_string());
     // Everything the record needs to say what it was goes in before the flight, and
     // the file appears only with all of it (Recorder::create_with).
-    let mut named: Vec<(&str, &str, &[u8])> = vec![("scenario.toml", "application/toml", file.text.as_bytes())];
-    for a in &run.attachments {
-        named.push((a.name, "application/toml", &a.data));
-    }
-    let mut rec = Recorder::create_with(path, metadata, &named)?;
+    let mut attachments: Vec<(&str, &str, &[u8])> = vec![("scenario.toml", "application/toml", file.text.as_bytes())];
+    attachments.extend(run.attachments.iter().map(|a| (a.name, "application/toml", a.data.as_slice())));
+    let mut rec = Recorder::create_with(path, metadata, &attachments)?;
     if let Some(tap) = &options.tap {
         rec.set_tap(tap.clone());
     }
@@ -205,7 +203,8 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
         // After everything written so far: a record's log times never go back.
         let t_ns = rec.last_time_ns();
         let _ = rec.write(Topic::Events, t_ns, &topics::Log::line(t_ns, 5, "rig", format!("rig error: {message}")));
-        let _ = rec.write(Topic::RunEnd, t_ns, &topics::RunEnd::rig_error(t_ns, &message));
+        let end = topics::RunEnd { wall_s: Some(rec.wall_s()), ..topics::RunEnd::rig_error(t_ns, &message) };
+        let _ = rec.write(Topic::RunEnd, t_ns, &end);
     }
     let path = rec.finish()?;
     evaluate(&path, Some(s))
@@ -288,6 +287,7 @@ fn failed_evaluation(path: &Path, scenario: &str, failure: String) -> Evaluation
         scenario: scenario.to_string(),
         metrics: crate::eval::Metrics::default(),
         verdict: crate::eval::Verdict { passed: false, failures: vec![failure] },
+        run: crate::eval::RunFacts::default(),
     }
 }
 
