@@ -18,6 +18,8 @@ pub struct TruthSample {
 #[derive(Debug, Clone, Default)]
 pub struct RunData {
     pub metadata: BTreeMap<String, String>,
+    /// The `px4` metadata of a run that started PX4 (its ULog, instance, system id).
+    pub px4: BTreeMap<String, String>,
     pub truth: Vec<TruthSample>,
     /// (capture time, detected) of every frame.
     pub frames: Vec<(f64, bool)>,
@@ -50,7 +52,13 @@ fn stage_of(data: &[u8]) -> std::result::Result<Option<f64>, String> {
 /// The record's `run` metadata (scenario, seed, start time ...), written before any
 /// message; empty when there is none or it cannot be read.
 pub fn metadata(bytes: &[u8]) -> BTreeMap<String, String> {
-    crate::record::read::read_bytes_where(bytes, |_| false).metadata("run").cloned().unwrap_or_default()
+    named_metadata(bytes, "run")
+}
+
+/// The record's metadata named `name` (`run` first, `px4` at the end of a PX4 run);
+/// empty when there is none or it cannot be read.
+pub fn named_metadata(bytes: &[u8], name: &str) -> BTreeMap<String, String> {
+    crate::record::read::read_bytes_where(bytes, |_| false).metadata(name).cloned().unwrap_or_default()
 }
 
 impl RunData {
@@ -101,7 +109,7 @@ pub fn read(path: &Path) -> Result<RunData> {
     let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::Mavlink | Topic::TruthState | Topic::CameraFrames | Topic::Wind | Topic::TruthContact | Topic::CameraImage | Topic::RunEnd));
     let contents = crate::record::read::read_file_where(path, used)?.undamaged(path)?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
-    let mut data = RunData { metadata: contents.metadata("run").cloned().unwrap_or_default(), ..Default::default() };
+    let mut data = RunData { metadata: contents.metadata("run").cloned().unwrap_or_default(), px4: contents.metadata("px4").cloned().unwrap_or_default(), ..Default::default() };
     for message in &contents.messages {
         data.take(&message.topic, message.log_time, &message.data).map_err(bad)?;
     }
