@@ -202,6 +202,12 @@ impl VehicleSide for AttachSide {
                 if let Decoded::Message(h, m) = d {
                     if wires.is_vehicle(h) {
                         self.absorb(m);
+                    } else if !wires.vehicle_known() {
+                        // The clock from the first pose on, not from the first
+                        // heartbeat (up to 1 s later): frames stamped on the rig's time
+                        // and then the vehicle's jump by its uptime, and the agent
+                        // takes the jump for a lost vehicle.
+                        self.clock.observe(m, self.world.time_us() + STEP_US);
                     }
                 }
                 Ok(())

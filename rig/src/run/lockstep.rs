@@ -285,6 +285,11 @@ impl Wires {
         self.vehicle.is_vehicle(header.system_id, header.component_id)
     }
 
+    /// Whether the vehicle's autopilot has been heard (or was known beforehand).
+    pub(crate) fn vehicle_known(&self) -> bool {
+        self.vehicle.picked().is_some()
+    }
+
     /// One MAVLink frame from the vehicle side for the agent (`API_LINK`) or the GCS,
     /// recorded as sent by `source`.
     pub(crate) fn send(&mut self, link: usize, t_ns: u64, source: Party, decoded: &Decoded, raw: &[u8], log: &mut Log) -> Result<()> {
