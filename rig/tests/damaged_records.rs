@@ -247,7 +247,7 @@ fn a_record_still_being_written_is_cut_short_and_says_what_it_is() {
     assert_eq!(c.metadata("run").unwrap()["scenario"], "default-landing");
     assert_eq!(c.attachment("scenario.toml").unwrap(), scenario_text().as_bytes());
     assert!(c.messages.is_empty());
-    // Mid-run: the chunks closed so far, then the open chunk with its placeholder length.
+    // Mid-run: the chunks closed so far, then the open chunk whose length is not yet written.
     let open = write_record(&dir.path().join("open.mcap"), Some(3));
     let c = read_bytes(&open);
     assert!(matches!(c.status, Status::CutShort { .. }), "{:?}", c.status);

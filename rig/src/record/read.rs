@@ -14,7 +14,7 @@
 //! metadata records, attachments, and how the file ends:
 //! - complete: data end, summary, footer and end magic, every CRC right;
 //! - cut short: the file stops inside a record or before its footer, as a killed rig
-//!   leaves it (its open chunk has the placeholder length the writer gives it); all
+//!   leaves it (its open chunk still has the stand-in length the writer gives it until it closes); all
 //!   that came before is kept;
 //! - damaged at byte N: something is there and wrong (a length running past the end
 //!   of a file that has its end magic, an unknown record or compression, a chunk over
@@ -216,7 +216,7 @@ fn frame(bytes: &[u8], at: usize) -> Frame<'_> {
     let op = bytes[at];
     let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap_or_default());
     if op == op::CHUNK && len == u64::MAX {
-        return Frame::Short("the chunk being written when the writer stopped (its length still the placeholder)".into());
+        return Frame::Short("the chunk being written when the writer stopped (its length not yet written)".into());
     }
     let room = left as u64 - RECORD_HEAD;
     if len > room {
