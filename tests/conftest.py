@@ -23,6 +23,23 @@ def records(path, topic):
         return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
 
 
+def free_px4_instance(low=100, high=249):
+    """A PX4 instance (at most 249: PX4 makes instance N system N + 1, and MAV_SYS_ID stops
+    at 250) whose simulator port 4560 + N is free now, so that a stand-in or a real PX4 of
+    another test or another run on this machine is not met."""
+    import random
+    import socket
+
+    for instance in random.Random(os.getpid()).sample(range(low, high + 1), high + 1 - low):
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", 4560 + instance))
+            except OSError:
+                continue
+        return instance
+    raise AssertionError(f"no PX4 instance in {low}..={high} has its port free")
+
+
 def run_end(path):
     """The run's end: the one message on /run/end."""
     [end] = records(path, "/run/end")

@@ -22,7 +22,7 @@ import tty
 
 import pytest
 
-from conftest import RIG, ROOT, RigProcess, records, run_end
+from conftest import RIG, ROOT, RigProcess, free_px4_instance, records, run_end
 from record_contract import check_record
 
 FIXTURES = ROOT / "fixtures"
@@ -200,7 +200,8 @@ def test_the_px4_fixture_flies_its_moving_pad_in_wind_through_the_stand_in(tmp_p
 
 
 def test_an_interrupted_px4_sitl_run_stops_px4_and_leaves_a_readable_record(tmp_path):
-    path_scenario = scenario(tmp_path, "stopped", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"\ninstance = {100 + os.getpid() % 100}', duration_s=60)
+    instance = free_px4_instance()
+    path_scenario = scenario(tmp_path, "stopped", f'kind = "px4-sitl"\npx4 = "{PX4_HIL_CLIENT}"\ninstance = {instance}', duration_s=60)
     proc = subprocess.Popen([str(RIG), "run", str(path_scenario), "--logs", str(tmp_path / "logs"), "--realtime"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(3.0)
     proc.send_signal(signal.SIGTERM)
@@ -208,7 +209,6 @@ def test_an_interrupted_px4_sitl_run_stops_px4_and_leaves_a_readable_record(tmp_
     assert proc.returncode == 1, out + err
     end = run_end(the_record(tmp_path / "logs", "stopped"))
     assert end["cause"] == "interrupted", end
-    instance = 100 + os.getpid() % 100
     left = subprocess.run(["pgrep", "-f", f"hil-client --instance {instance}$"], capture_output=True, text=True)
     assert left.stdout.strip() == "", "PX4 (the stand-in) is still running: " + left.stdout
 

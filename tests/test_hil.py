@@ -14,7 +14,7 @@ import tty
 
 import pytest
 
-from conftest import RIG, ROOT, RigProcess, records, run_end
+from conftest import RIG, ROOT, RigProcess, free_px4_instance, records, run_end
 
 STANDIN = ROOT / "tests" / "px4_standin.py"
 
@@ -169,7 +169,7 @@ FAKE_PX4 = ROOT / "tests" / "fake-px4"
 
 def test_rig_starts_px4_in_its_own_folder_and_records_its_console(tmp_path):
     # An instance of its own, so that parallel runs (and a real PX4) do not collide.
-    instance = 100 + os.getpid() % 300
+    instance = free_px4_instance()
     rig = hil(tmp_path, "--px4", FAKE_PX4, "--instance", instance, "--duration", "2")
     assert rig.wait_for_line("listening ").endswith(f":{4560 + instance}")
     assert rig.proc.wait(timeout=60) == 0, rig.report()
