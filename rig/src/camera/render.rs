@@ -344,6 +344,15 @@ impl Renderer {
     }
 }
 
+/// A frame as JPEG (quality 85), as the record keeps its images.
+pub fn jpeg(frame: &Mat) -> Result<Vec<u8>> {
+    let mut buf = core::Vector::<u8>::new();
+    let params = core::Vector::<i32>::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, 85]);
+    opencv::imgcodecs::imencode(".jpg", frame, &mut buf, &params).map_err(cv)?;
+    use opencv::core::VectorToVec;
+    Ok(buf.to_vec())
+}
+
 /// Fills the fixed-point maps inside `roi` from the rays (row length `width`) through
 /// homography `hm`; a ray that misses the plane gets `outside`. Written as two plain
 /// loops per row (projection, then fixed point) so that the compiler vectorises them.

@@ -134,6 +134,11 @@ pub const EXIT_AFTER_CLOSE_GRACE: Duration = Duration::from_secs(5);
 pub const EXIT_AFTER_RIG_CLOSE_GRACE: Duration = Duration::from_secs(2);
 
 impl Px4Process {
+    /// CPU seconds PX4 (all its threads) has used since it started; None once reaped.
+    pub fn cpu_s(&self) -> Option<f64> {
+        self.group.leader_cpu_s()
+    }
+
     /// Its exit status if it has exited, waiting up to `grace` for it to.
     pub async fn exit_status_within(&mut self, grace: Duration) -> Option<std::process::ExitStatus> {
         match self.child.try_wait() {

@@ -350,6 +350,7 @@ pub fn record_end(rec: &mut Recorder, report: &HilReport) -> Result<()> {
         wall_s: Some(rec.wall_s()),
         backend: None,
         hil: serde_json::to_value(report).ok(),
+        flight_profile: None,
     };
     rec.write(Topic::RunEnd, t_ns, &end)
 }

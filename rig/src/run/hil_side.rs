@@ -269,6 +269,7 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
 
     async fn finish(&mut self, t_ns: u64, log: &mut Log<'_>) -> Result<SideSummary> {
         let mut note = None;
+        let vehicle_cpu_s = self.px4.as_ref().and_then(Px4Process::cpu_s);
         if let Some(px4) = self.px4.as_mut() {
             // PX4 gone by itself says how; otherwise it is stopped now, the run over.
             // PX4 that closed the link is given time to exit: the close can come first.
@@ -307,7 +308,7 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
             fields.remove("end");
             fields.remove("detail");
         }
-        Ok(SideSummary { note, link: Some(figures) })
+        Ok(SideSummary { note, link: Some(figures), vehicle_cpu_s })
     }
 }
 

@@ -28,13 +28,14 @@ use vision_contract::stream_io::{FrameServer, Offer};
 use vision_contract::vehicle::VehiclePick;
 use mavlink::dialects::common::MavMessage;
 
-use crate::camera::capture::{blur_reference, CameraTimeline, Exposure};
-use crate::camera::render::{PadPose, RenderSettings, Renderer};
+use crate::camera::capture::CameraTimeline;
+use crate::camera::render::{PadPose, RenderSettings};
+use crate::camera::worker::{CameraWorker, FrameJob, RenderedFrame};
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
 use crate::link::codec::Decoded;
 use crate::process_group::ProcessGroup;
-use crate::record::topics::{self, CameraCalibration, CameraFrame, CompressedImage, Contact, FrameTransform, FrameTransforms, Party, Pose, PoseInFrame, Quaternion, RunEnd, Time, TruthState, Vector3 as Vec3, Wind};
+use crate::record::topics::{self, CameraCalibration, CameraFrame, CompressedImage, Contact, FlightProfile, FrameTransform, FrameTransforms, Party, Pose, PoseInFrame, Quaternion, RunEnd, Time, TruthState, Vector3 as Vec3, Wind};
 use crate::record::{Recorder, Topic};
 use crate::world::contact::{Surface, Touchdown};
 use crate::world::World;
@@ -158,6 +159,8 @@ pub struct FlightReport {
     pub backend: &'static str,
     /// The simulator link's figures (px4-sitl, pixhawk).
     pub link: Option<serde_json::Value>,
+    /// Where the flight's wall-clock time went (not part of any metric).
+    pub profile: FlightProfile,
 }
 
 fn addr_err(e: std::io::Error) -> Error {
@@ -247,14 +250,6 @@ fn log_level(line: &str) -> u8 {
 
 fn seq_reached(seen: Option<u8>, wanted: u8) -> bool {
     seen.is_some_and(|s| (s.wrapping_sub(wanted) as i8) >= 0)
-}
-
-fn jpeg(frame: &opencv::core::Mat) -> Result<Vec<u8>> {
-    let mut buf = opencv::core::Vector::<u8>::new();
-    let params = opencv::core::Vector::<i32>::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, 85]);
-    opencv::imgcodecs::imencode(".jpg", frame, &mut buf, &params).map_err(|e| Error::Render(e.to_string()))?;
-    use opencv::core::VectorToVec;
-    Ok(buf.to_vec())
 }
 
 /// The agent's MAVLink link (and a GCS's): what the vehicle side sends goes out in
@@ -392,6 +387,7 @@ pub(crate) async fn fly(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &
         report.detail = format!("{} ({note})", report.detail);
     }
     report.link = summary.link;
+    report.profile.vehicle_cpu_s = summary.vehicle_cpu_s;
     record_run_end(log.rec, &report)?;
     Ok(report)
 }
@@ -415,6 +411,7 @@ pub fn record_run_end(rec: &mut Recorder, report: &FlightReport) -> Result<()> {
         wall_s: Some(log.rec.wall_s()),
         backend: Some(report.backend.to_string()),
         hil: report.link.clone(),
+        flight_profile: (report.flight_wall_s > 0.0).then(|| report.profile.clone()),
     };
     log.rec.write(Topic::RunEnd, t_ns, &end)
 }
@@ -430,6 +427,8 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     let vehicle = VehiclePick::new(side.vehicle_system());
     let mut wires = Wires { api, gcs, agent_peer: None, last_from_agent: None, last_sent: None, vehicle, agent_stage: None, datagrams: [Vec::with_capacity(2048), Vec::with_capacity(2048)], buf: vec![0u8; 65_536] };
     let server = FrameServer::bind(&"tcp://127.0.0.1:0".parse().map_err(Error::Render)?).await?;
+    // The renderer is built on its thread while the agent starts.
+    let mut camera = CameraWorker::start(&setup.camera, &setup.layout, setup.render)?;
 
     let (program, args) = setup.agent_command.split_first().ok_or_else(|| Error::Render("no agent command".into()))?;
     let mut command = tokio::process::Command::new(program);
@@ -500,10 +499,11 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     log.event(0, 2, "the agent connected to the frame stream")?;
     log.calibration(0, &setup.camera)?;
 
-    let mut renderer = Renderer::new(&setup.camera, &setup.layout, setup.render)?;
+    camera.ready().await?;
     let mut timeline = CameraTimeline::new(&setup.camera);
     let latency_us = (setup.camera.latency_s * 1e6).round() as u64;
-    let mut deliveries: VecDeque<(u64, Exposure)> = VecDeque::new();
+    // When each exposure handed to the camera thread is delivered.
+    let mut deliveries: VecDeque<u64> = VecDeque::new();
     let (mut sent, mut detected_count, mut timeouts) = (0u64, 0u64, 0u64);
     let mut sequence = 0u64;
     let end_us = (setup.duration_s * 1e6) as u64;
@@ -512,6 +512,8 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     let mut touchdowns_logged = 0;
     let mut crash_logged = false;
     let started = Instant::now();
+    let rig_cpu_at_start = crate::process_group::own_cpu_s();
+    let mut profile = FlightProfile::default();
     let mut gone_at_end = false;
     let mut pending: Option<(FrameHeader, CameraFrame)> = None;
 
@@ -527,7 +529,10 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         }
         wires.poll_gcs(side, &mut log)?;
         let before_us = side.time_us();
-        if let Some((cause, detail)) = side.step(&mut wires, &mut log, &cancel).await? {
+        let step_started = Instant::now();
+        let stepped = side.step(&mut wires, &mut log, &cancel).await?;
+        profile.vehicle_s += step_started.elapsed().as_secs_f64();
+        if let Some((cause, detail)) = stepped {
             log.event(side.time_us() * 1000, 4, &detail)?;
             ended = Some((cause, detail, None));
             break;
@@ -548,6 +553,8 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         }
         if crossed(CALIBRATION_EVERY_US) {
             log.calibration(t_ns, &setup.camera)?;
+            // Read while it runs: an agent that exits by itself takes its figure along.
+            profile.agent_cpu_s = group.leader_cpu_s().or(profile.agent_cpu_s);
         }
         let contact = &side.world().contact;
         while touchdowns_logged < contact.touchdowns.len() {
@@ -566,14 +573,17 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         let p = &side.world().platform.state;
         timeline.record(now_us, &Isometry3::from_parts(s.pos_in_ned.into(), s.ned_from_body), PadPose { centre_in_ned: p.pad_centre_in_ned, heading: p.heading });
         if let Some(exposure) = timeline.due(now_us) {
-            deliveries.push_back((exposure.mid_us + latency_us, exposure));
+            // Rendered on the camera thread while the vehicle steps on to its delivery.
+            let at = exposure.mid_us + latency_us;
+            let with_jpeg = setup.image_every > 0 && exposure.index % setup.image_every as u64 == 0;
+            camera.submit(FrameJob { exposure, with_jpeg })?;
+            deliveries.push_back(at);
         }
-        while deliveries.front().is_some_and(|(at, _)| *at <= now_us) {
-            let (_, exposure) = deliveries.pop_front().expect("checked");
-            let reference = blur_reference(&exposure);
-            let blur = renderer.motion_blur_px(&exposure.ned_from_camera_start, &exposure.ned_from_camera_end, &reference);
-            let in_view: Vec<u32> = renderer.tags_in_view(&setup.layout, &exposure.ned_from_camera_mid, &exposure.pad_mid).into_iter().filter(|t| t.in_view).map(|t| t.id).collect();
-            let frame = renderer.render(&exposure.ned_from_camera_mid, &exposure.pad_mid, blur)?;
+        while deliveries.front().is_some_and(|at| *at <= now_us) {
+            deliveries.pop_front();
+            let wait_started = Instant::now();
+            let RenderedFrame { exposure, pixels, tags_in_view: in_view, blur_px: blur, jpeg } = camera.take().await?;
+            profile.camera_wait_s += wait_started.elapsed().as_secs_f64();
             let header = FrameHeader {
                 sequence,
                 capture_time_us: exposure.mid_us.saturating_add_signed(side.clock_offset_us()),
@@ -584,14 +594,10 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                 stride: setup.camera.width * setup.render.format.channels(),
                 dropped_frames: 0,
             };
-            if setup.image_every > 0 && sequence % setup.image_every as u64 == 0 {
-                let data = base64::engine::general_purpose::STANDARD.encode(jpeg(frame)?);
+            if let Some(jpeg) = jpeg {
+                let data = base64::engine::general_purpose::STANDARD.encode(jpeg);
                 log.rec.write(Topic::CameraImage, t_ns, &CompressedImage { timestamp: Time::from_ns(exposure.mid_us * 1000), frame_id: "camera".into(), data, format: "jpeg".into() })?;
             }
-            let pixels = {
-                use opencv::prelude::*;
-                frame.data_bytes().map_err(|e| Error::Render(e.to_string()))?
-            };
             sequence += 1;
             let mut record = CameraFrame {
                 sequence: header.sequence,
@@ -604,10 +610,11 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                 blur_px: [blur.x, blur.y],
             };
             // Pipelined: the previous frame's reaction lands now, before this frame goes.
-            let pixels = pixels.to_vec();
             if let Some((previous, previous_record)) = pending.take() {
                 let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
+                let wait_started = Instant::now();
                 let outcome = waiter.answer(&previous, previous_record, t_ns, &mut detected_count).await?;
+                profile.agent_wait_s += wait_started.elapsed().as_secs_f64();
                 if let Some(end) = outcome {
                     if end.0 == EndCause::AgentHung {
                         timeouts += 1;
@@ -633,7 +640,10 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                 continue;
             }
             let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
-            if let Some(end) = waiter.answer(&header, record, t_ns, &mut detected_count).await? {
+            let wait_started = Instant::now();
+            let outcome = waiter.answer(&header, record, t_ns, &mut detected_count).await?;
+            profile.agent_wait_s += wait_started.elapsed().as_secs_f64();
+            if let Some(end) = outcome {
                 if end.0 == EndCause::AgentHung {
                     timeouts += 1;
                 }
@@ -645,6 +655,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             let ahead = Duration::from_micros(side.time_us()).saturating_sub(started.elapsed());
             if ahead > Duration::from_millis(2) {
                 tokio::time::sleep(ahead).await;
+                profile.paced_s += ahead.as_secs_f64();
             }
         }
     }
@@ -693,6 +704,9 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         (cause, detail)
     };
     let flight_wall_s = started.elapsed().as_secs_f64();
+    profile.loop_s = (flight_wall_s - profile.vehicle_s - profile.agent_wait_s - profile.camera_wait_s - profile.paced_s).max(0.0);
+    profile.rig_cpu_s = crate::process_group::own_cpu_s().zip(rig_cpu_at_start).map(|(end, start)| end - start);
+    profile.agent_cpu_s = group.leader_cpu_s().or(profile.agent_cpu_s);
     // The agent's whole group is ended (a hung or crashed agent's helpers too, and an
     // agent still running after the run's own end), and its console read to the end.
     group.stop(&mut child, AGENT_STOP_GRACE).await;
@@ -700,6 +714,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     record_lines(&mut log, &mut lines, t_ns)?;
     let mut report = report(side, cause, detail, code, sent, dropped, detected_count, timeouts);
     report.flight_wall_s = flight_wall_s;
+    report.profile = profile;
     Ok(report)
 }
 
@@ -839,6 +854,7 @@ impl FlightReport {
             flight_wall_s: 0.0,
             backend,
             link: None,
+            profile: FlightProfile::default(),
         }
     }
 }

@@ -26,6 +26,8 @@ pub struct SideSummary {
     pub note: Option<String>,
     /// The flight controller link's figures, for the run's end.
     pub link: Option<serde_json::Value>,
+    /// CPU seconds of the flight controller process the side started (PX4 SITL).
+    pub vehicle_cpu_s: Option<f64>,
 }
 
 pub(crate) trait VehicleSide {

@@ -41,6 +41,33 @@ pub struct RunEnd {
     #[serde(default)]
     #[schemars(with = "Option<serde_json::Map<String, serde_json::Value>>")]
     pub hil: Option<serde_json::Value>,
+    /// Where the flight's wall-clock time went and the CPU each process used
+    /// (information only, not a metric: it depends on the machine).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flight_profile: Option<FlightProfile>,
+}
+
+/// Where a flight's wall-clock time went, and the CPU each process used.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct FlightProfile {
+    /// Wall seconds in the vehicle side's steps: the built-in vehicle's physics and
+    /// flight stack, or the rig's simulator-link work with PX4's own turn in lockstep.
+    pub vehicle_s: f64,
+    /// Wall seconds waiting for the agent's answers and the MAVLink they name.
+    pub agent_wait_s: f64,
+    /// Wall seconds waiting for the camera thread's frames.
+    pub camera_wait_s: f64,
+    /// Wall seconds asleep to keep to the wall clock (`--realtime`).
+    pub paced_s: f64,
+    /// The rest of the flight: the loop's own work (recording, truth, frames out).
+    pub loop_s: f64,
+    /// CPU seconds of the rig (all its threads) during the flight.
+    pub rig_cpu_s: Option<f64>,
+    /// CPU seconds of the agent process from its start to the flight's end (an agent
+    /// that exited by itself: to its last whole simulated second).
+    pub agent_cpu_s: Option<f64>,
+    /// CPU seconds of PX4 SITL from its start to the flight's end (px4-sitl only).
+    pub vehicle_cpu_s: Option<f64>,
 }
 
 impl Payload for RunEnd {
@@ -62,6 +89,7 @@ impl RunEnd {
             wall_s: None,
             backend: None,
             hil: None,
+            flight_profile: None,
         }
     }
 }
