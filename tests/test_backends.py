@@ -450,25 +450,30 @@ def test_a_platform_that_starts_on_arming_gives_the_same_encounter_on_every_back
 
 @pytest.mark.skipif(not os.environ.get("PX4_SITL_BIN"), reason="PX4_SITL_BIN is not set: no PX4 SITL binary on this machine, so real PX4 does not fly here (the stand-in tests above cover the backend)")
 def test_real_px4_on_two_instances_at_once_lands_both_and_keeps_its_ulog(tmp_path):
-    """The real-PX4 fixture twice with --jobs 2: one run is on instance 1 or higher,
-    where PX4 is MAVLink system instance + 1; both land. PX4 runs without its shell
-    (no prompts or escapes in /px4/log, its levels kept), starts only its API link,
-    and its ULog, named in the record's `px4` metadata and linked from the review,
-    opens in pyulog."""
+    """`rig run fixtures/px4 --jobs 2`, the folder itself: every scenario passes its
+    criteria, two at once, one of them on instance 1 or higher, where PX4 is MAVLink
+    system instance + 1. PX4 runs without its shell (no prompts or escapes in /px4/log,
+    its levels kept), starts only its API link, and its ULog, named in the record's
+    `px4` metadata and linked from the review, opens in pyulog."""
+    import tomllib
+
     from mcap.reader import make_reader
     from pyulog import ULog
 
-    fixture = (FIXTURES / "px4" / "moving-pad-wind.toml").read_text().replace('"../', f'"{FIXTURES}/')
-    paths = []
-    for n in ["a", "b"]:
-        p = tmp_path / f"wind-{n}.toml"
-        p.write_text(fixture.replace('name = "px4-moving-pad-wind"', f'name = "px4-wind-{n}"'))
-        paths.append(p)
-    r, logs = rig_run(tmp_path, *paths, "--jobs", "2", "--review", timeout=1800)
+    fixtures = sorted((FIXTURES / "px4").glob("*.toml"))
+    names = {tomllib.loads(p.read_text())["name"]: tomllib.loads(p.read_text()) for p in fixtures}
+    assert len(names) >= 2, names
+    r, logs = rig_run(tmp_path, FIXTURES / "px4", "--jobs", "2", "--review", timeout=3600)
     assert r.returncode == 0, r.stdout + r.stderr
+    by_scenario = {}
+    for path in logs.glob("*.mcap"):
+        with open(path, "rb") as f:
+            [run] = [m.metadata for m in make_reader(f).iter_metadata() if m.name == "run"]
+        by_scenario[run["scenario"]] = path
+    assert set(by_scenario) == set(names), (by_scenario, names.keys())
     instances = set()
-    for n in ["a", "b"]:
-        path = the_record(logs, f"px4-wind-{n}")
+    spans = []
+    for name, path in by_scenario.items():
         events = [e["message"] for e in records(path, "/events")]
         instance = int(next(e for e in events if e.startswith("starting PX4 SITL")).split(" as instance ")[1].split()[0])
         instances.add(instance)
@@ -481,12 +486,71 @@ def test_real_px4_on_two_instances_at_once_lands_both_and_keeps_its_ulog(tmp_pat
         links = [line for line in console if line.startswith("INFO  [mavlink] mode:")]
         assert len(links) == 1 and f"udp port {14580 + instance}" in links[0], links
         with open(path, "rb") as f:
-            [px4] = [m.metadata for m in make_reader(f).iter_metadata() if m.name == "px4"]
+            metadata = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+        px4 = metadata["px4"]
         assert px4["system_id"] == str(instance + 1), px4
         ulog = ULog(str(path.parent / px4["ulog"]))
         assert "vehicle_local_position" in {d.name for d in ulog.data_list}
         review = (logs / (path.stem + "-review") / "index.html").read_text()
         assert f'href="../{px4["ulog"]}"' in review
+        # When the run flew on the wall clock: its start (UTC) and its length.
+        started = metadata["run"]["start_time_utc"]
+        spans.append((started, run_end(path)["wall_s"], name))
+    # Two instances at once: distinct instances, one of them past 0 ...
     assert len(instances) == 2 and max(instances) >= 1, instances
-    for result in json.loads(r.stdout):
-        assert result["verdict"]["passed"] and result["metrics"]["landed_on_pad"], result
+    # ... and the first two runs overlapped on the wall clock.
+    from datetime import datetime
+
+    (a_start, a_wall, _), (b_start, _, _) = sorted(spans)[:2]
+    a_t, b_t = (datetime.fromisoformat(s.replace("Z", "+00:00")).timestamp() for s in (a_start, b_start))
+    assert b_t < a_t + a_wall + 1.0, spans  # the starts are whole seconds
+    results = {result["scenario"]: result for result in json.loads(r.stdout)}
+    assert set(results) == set(names), (results.keys(), names.keys())
+    for name, result in results.items():
+        assert result["verdict"]["passed"], result
+        if names[name].get("criteria", {}).get("landed_on_pad"):
+            assert result["metrics"]["landed_on_pad"], result
+
+
+@pytest.mark.skipif(not os.environ.get("PX4_SITL_BIN"), reason="PX4_SITL_BIN is not set: no PX4 SITL binary on this machine, so real PX4 does not fly here (the stand-in tests above cover the backend)")
+def test_real_px4_follows_the_papers_platform_at_one_metre(tmp_path):
+    """The paper's follow test on real PX4 (fixtures/px4/paper-follow-0.50.toml): the
+    rover drives off 0.79 s after the agent reaches SEARCH (the built-in twin's fixed
+    6 s start), with the drone at its follow height; the drone follows it along its
+    20 m, about speed/kp = 1 m behind (the paper's pure PID), and the tracking
+    efficiency recomputed from the record's frames is the rig's and passes."""
+    r, logs = rig_run(tmp_path, FIXTURES / "px4" / "paper-follow-0.50.toml", timeout=1200)
+    assert r.returncode == 0, r.stdout + r.stderr
+    [result] = json.loads(r.stdout)
+    assert result["verdict"]["passed"], result
+    path = the_record(logs, "px4-paper-follow-0-50")
+    assert run_end(path)["cause"] == "platform_stopped", run_end(path)
+
+    # The encounter: the rover starts on SEARCH, with the drone at about 1 m over its
+    # take-off point and the rover 2.5 m behind.
+    [event] = [e["message"] for e in records(path, "/events") if e["message"].startswith("platform start:")]
+    assert "the agent reached SEARCH" in event, event
+    departs = float(event.split("drives off at ")[1].split()[0])
+    truth = records(path, "/truth/state")
+    at_start = next(s for s in truth if s["time_s"] >= departs)
+    assert 0.7 < -at_start["drone_pos_ned"][2] < 1.3, at_start
+    assert abs(at_start["drone_pos_ned"][0]) < 0.3 and abs(at_start["platform_pos_ned"][0] + 2.5) < 0.05, at_start
+
+    # It followed: once the rover has driven 5 m, the drone stays within 1.5 m of it
+    # along track and 0.5 m across, and it travelled most of the 20 m itself.
+    driving = [s for s in truth if s["platform_pos_ned"][0] > -2.5 + 5.0]
+    assert len(driving) > 100, len(driving)
+    along = [s["drone_pos_ned"][0] - s["platform_pos_ned"][0] for s in driving]
+    across = [s["drone_pos_ned"][1] - s["platform_pos_ned"][1] for s in driving]
+    assert max(abs(a) for a in along) < 1.5 and max(abs(c) for c in across) < 0.5, (min(along), max(along), max(map(abs, across)))
+    travelled = truth[-1]["drone_pos_ned"][0] - at_start["drone_pos_ned"][0]
+    assert travelled > 15.0, travelled
+    assert not any(s["feet_in_contact"] for s in driving), "the drone touched the ground while following"
+
+    # Tracking efficiency: from the first detection to the end, the share of frames
+    # the agent saw the marker in, from the frames' own record.
+    frames = records(path, "/camera/frames")
+    first = next(i for i, f in enumerate(frames) if f["detected"])
+    efficiency = sum(f["detected"] for f in frames[first:]) / len(frames[first:])
+    assert efficiency == pytest.approx(result["metrics"]["tracking_efficiency"], abs=1e-9), (efficiency, result["metrics"])
+    assert efficiency > 0.15, efficiency
