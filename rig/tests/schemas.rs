@@ -72,7 +72,14 @@ fn sweep_schema_is_current_and_the_paper_table_plans_whole() {
     let halves: Vec<_> = [sweep.shard(1, 2), sweep.shard(2, 2)].concat();
     assert_eq!(halves.len(), 90);
     for entry in std::fs::read_dir(&root).unwrap() {
-        rig::sweep::Sweep::load(&entry.unwrap().path()).unwrap_or_else(|e| panic!("{e}"));
+        let path = entry.unwrap().path();
+        // A sweep on PX4 loads only with a `px4` binary named: tests/sweep_px4.rs loads
+        // it with PX4's stand-in as PX4_SITL_BIN (in a test binary of its own, since
+        // setting the environment beside other test threads is unsound).
+        if path.file_stem().is_some_and(|s| s.to_string_lossy().ends_with("-px4")) {
+            continue;
+        }
+        rig::sweep::Sweep::load(&path).unwrap_or_else(|e| panic!("{e}"));
     }
 }
 
