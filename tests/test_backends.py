@@ -16,6 +16,7 @@ import select
 import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
 import tty
@@ -518,7 +519,8 @@ def test_real_px4_follows_the_papers_platform_at_one_metre(tmp_path):
     rover drives off 0.79 s after the agent reaches SEARCH (the built-in twin's fixed
     6 s start), with the drone at its follow height; the drone follows it along its
     20 m, about speed/kp = 1 m behind (the paper's pure PID), and the tracking
-    efficiency recomputed from the record's frames is the rig's and passes."""
+    efficiency recomputed from the record's frames is the rig's and passes. PX4's
+    ULog, read by scripts/follow_loop_latency.py, shows its side of the loop."""
     r, logs = rig_run(tmp_path, FIXTURES / "px4" / "paper-follow-0.50.toml", timeout=1200)
     assert r.returncode == 0, r.stdout + r.stderr
     [result] = json.loads(r.stdout)
@@ -554,3 +556,14 @@ def test_real_px4_follows_the_papers_platform_at_one_metre(tmp_path):
     efficiency = sum(f["detected"] for f in frames[first:]) / len(frames[first:])
     assert efficiency == pytest.approx(result["metrics"]["tracking_efficiency"], abs=1e-9), (efficiency, result["metrics"])
     assert efficiency > 0.15, efficiency
+
+    # PX4's side of the loop from its own ULog (scripts/follow_loop_latency.py): EKF2's
+    # velocity within a few cm/s of the truth, no GPS measurement rejected, the agent's
+    # setpoint taken at once, and flown with a lag of a few tenths of a second.
+    loop = subprocess.run([sys.executable, str(ROOT / "scripts" / "follow_loop_latency.py"), str(path), "--json"], capture_output=True, text=True, timeout=300)
+    assert loop.returncode == 0, loop.stderr
+    [figures] = json.loads(loop.stdout)
+    assert figures["backend"] == "px4-sitl", figures
+    assert figures["estimator_velocity_error_rms_mps"] < 0.1 and figures["gps_velocity_test_ratio_max"] < 1.0, figures
+    assert figures["setpoint_to_trajectory_setpoint_lag_s"] < 0.2, figures
+    assert 0.2 < figures["setpoint_to_velocity_lag_s"] < 1.0, figures
