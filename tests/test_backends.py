@@ -163,6 +163,31 @@ def test_the_agent_flies_a_vehicle_whose_system_id_is_not_1(tmp_path):
             assert r.returncode == 1 and not commands, commands
 
 
+def test_the_px4_follow_fixture_meets_the_platform_as_its_built_in_twin_does(tmp_path):
+    """`fixtures/px4/paper-follow-0.50.toml` through the stand-in (the built-in flight
+    stack behind PX4's command line): its rover, started 0.79 s after the agent reaches
+    SEARCH, drives off when the built-in twin's fixed 6 s start does, with the drone at
+    the same height, and the follow test's figures are the twin's."""
+    runs = {}
+    for name, scenario_path, env in [
+        ("twin", FIXTURES / "scenarios" / "paper" / "follow-0.50.toml", {}),
+        ("px4", FIXTURES / "px4" / "paper-follow-0.50.toml", {"PX4_SITL_BIN": str(PX4_HIL_CLIENT)}),
+    ]:
+        (tmp_path / name).mkdir()
+        r, logs = rig_run(tmp_path / name, scenario_path, env=env, timeout=300)
+        assert r.returncode == 0, r.stdout + r.stderr
+        [result] = json.loads(r.stdout)
+        [path] = list(logs.glob("*.mcap"))
+        truth = records(path, "/truth/state")
+        moved = next(s for s in truth if abs(s["platform_vel_ned"][0]) > 1e-6)
+        runs[name] = (result["metrics"], moved)
+    (twin, twin_moved), (px4, px4_moved) = runs["twin"], runs["px4"]
+    assert abs(px4_moved["time_s"] - twin_moved["time_s"]) < 0.1, (twin_moved, px4_moved)
+    assert abs(px4_moved["drone_pos_ned"][2] - twin_moved["drone_pos_ned"][2]) < 0.1, (twin_moved, px4_moved)
+    assert abs(px4["tracking_efficiency"] - twin["tracking_efficiency"]) < 0.05, (twin, px4)
+    assert abs(px4["tracking_rmse_m"] - twin["tracking_rmse_m"]) < 0.1, (twin, px4)
+
+
 def test_px4_that_dies_or_never_connects_ends_the_run_with_that_cause(tmp_path):
     silent = tmp_path / "silent-px4"
     silent.write_text("#!/bin/sh\n# A px4 that starts and never connects.\nexec sleep 600\n")
