@@ -206,7 +206,10 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
         }
         match self.writer.write_all(&self.outbuf).await {
             Ok(()) => self.counts.bytes_out += self.outbuf.len() as u64,
-            Err(e) => return Ok(Some((HilEnd::Px4Disconnected, format!("the link to PX4 closed: {e}")))),
+            // PX4 gone shows up here or in the next read, whichever comes first: the
+            // same end either way.
+            Err(e) if is_closed(&e) => return Ok(Some((HilEnd::Px4Disconnected, format!("PX4 closed the link: {e}")))),
+            Err(e) => return Ok(Some((HilEnd::LinkError, format!("the link to PX4 failed: {e}")))),
         }
         // Read what PX4 sent: in lockstep wait for the answer; otherwise take what is
         // there (paced: until the next period is due).
@@ -245,7 +248,7 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
             }
             None => return Ok(None),
             Some(Ok(0)) => return Ok(Some((HilEnd::Px4Disconnected, "PX4 closed the link".into()))),
-            Some(Err(e)) if matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionAborted) => {
+            Some(Err(e)) if is_closed(&e) => {
                 return Ok(Some((HilEnd::Px4Disconnected, format!("PX4 closed the link: {e}"))));
             }
             Some(Err(e)) => return Ok(Some((HilEnd::LinkError, format!("the link to PX4 failed: {e}")))),
@@ -277,7 +280,7 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
         encode_recorded(&mut self.encoder, rec, t_ns, replies, &mut self.outbuf)?;
         if !self.outbuf.is_empty() {
             if self.writer.write_all(&self.outbuf).await.is_err() {
-                return Ok(Some((HilEnd::Px4Disconnected, "the link to PX4 closed".into())));
+                return Ok(Some((HilEnd::Px4Disconnected, "PX4 closed the link".into())));
             }
             self.counts.bytes_out += self.outbuf.len() as u64;
         }
@@ -291,6 +294,11 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
         let link_load = (self.options.link_bits_per_s > 0 && wall_s > 0.0).then(|| (c.bytes_out + c.bytes_in) as f64 * 10.0 / wall_s / self.options.link_bits_per_s as f64);
         HilReport { end, detail, sim_time_s: sim.time_us() as f64 * 1e-6, wall_s, stats: sim.stats, bytes_out: c.bytes_out, bytes_in: c.bytes_in, overruns: c.overruns, max_overrun_us: c.max_overrun_us, link_load }
     }
+}
+
+/// A read or write error that means PX4 closed its end.
+fn is_closed(e: &std::io::Error) -> bool {
+    matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::ConnectionAborted)
 }
 
 /// As `run`, recording the lines of PX4's console (`/px4/log`) as they come.
