@@ -1,5 +1,6 @@
 //! Frame in to setpoint out: detection, bundle pose, estimation and the mission, on
-//! the rendered frames in fixtures/frames, one core.
+//! the rendered frames in fixtures/frames, one core, with the whole frame searched and
+//! with the region of interest.
 
 use std::path::{Path, PathBuf};
 
@@ -18,13 +19,17 @@ fn bench(c: &mut Criterion) {
     let layout = PadLayout::load(&root.join("pads/paper-pad.toml")).unwrap();
     let camera = CameraModel::load(&root.join("cameras/logitech-640x480.toml")).unwrap();
     let config = AgentConfig::default();
-    for h in ["4m", "2m", "1m", "0.5m"] {
+    for (h, roi) in ["4m", "2m", "1m", "0.5m"].into_iter().flat_map(|h| [(h, false), (h, true)]) {
         let path: PathBuf = root.join(format!("frames/paper-pad-{h}.png"));
         let frame = agent::bench::load_frames(&[path.as_path()]).unwrap().remove(0);
-        let mut pipeline = FramePipeline::new(&layout, &camera, &config.detector).unwrap();
+        // The same frame again and again: with the region of interest on, every frame
+        // after the first is searched in the window around the last one's tags.
+        let detector = agent::config::DetectorConfig { roi, ..config.detector };
+        let mut pipeline = FramePipeline::new(&layout, &camera, &detector).unwrap();
         let mut mission = Mission::new(&config);
         let mut t = 0u64;
-        c.bench_function(&format!("frame_to_setpoint_{h}"), |b| {
+        let name = if roi { format!("frame_to_setpoint_{h}_roi") } else { format!("frame_to_setpoint_{h}_full_frame") };
+        c.bench_function(&name, |b| {
             b.iter(|| {
                 t += 33_333;
                 let vehicle = VehicleSample { time_us: t, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::new(0.0, 0.0, -2.0), vel_in_ned: Vector3::zeros() };

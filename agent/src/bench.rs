@@ -1,18 +1,24 @@
-//! The agent's own benchmark: frame in to setpoint out, on one core.
+//! The agent's own benchmark: frame in to setpoint out, on one core, with the whole
+//! frame searched and with the region-of-interest detector, measured in one run.
 
 use std::path::Path;
 use std::time::Instant;
 
 use nalgebra::{UnitQuaternion, Vector3};
 use opencv::prelude::*;
+use serde::Serialize;
 use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
 
 use crate::config::AgentConfig;
+use crate::detect::SearchCounts;
 use crate::estimate::VehicleSample;
 use crate::mission::{Action, FrameInput, Mission, VehicleStatus};
 use crate::pipeline::FramePipeline;
 use crate::{Error, Result};
+
+/// Frames of the drifting sequence made of each still frame (about a second at 30 fps).
+pub const DRIFT_FRAMES: usize = 32;
 
 /// Loads mono8 frames from image files.
 pub fn load_frames(paths: &[&Path]) -> Result<Vec<Vec<u8>>> {
@@ -28,31 +34,106 @@ pub fn load_frames(paths: &[&Path]) -> Result<Vec<Vec<u8>>> {
         .collect()
 }
 
-/// Per-frame latency, in milliseconds, of detection, pose, estimation and the mission
-/// update, over `rounds` passes of `frames`. Returns (median, p99).
-pub fn frame_to_setpoint(layout: &PadLayout, camera: &CameraModel, frames: &[Vec<u8>], rounds: usize) -> Result<(f64, f64)> {
+/// A mono8 frame moved by whole pixels (`dx` right, `dy` down); the pixels that come in
+/// at the edges repeat the edge.
+pub fn shifted(frame: &[u8], width: usize, height: usize, dx: isize, dy: isize) -> Vec<u8> {
+    let clamp = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
+    let mut out = Vec::with_capacity(width * height);
+    for y in 0..height {
+        let row = clamp(y as isize - dy, height) * width;
+        out.extend((0..width).map(|x| frame[row + clamp(x as isize - dx, width)]));
+    }
+    out
+}
+
+/// Each still frame as `DRIFT_FRAMES` frames drifting to and fro by up to 24 px across
+/// and 16 px down and back (3 and 2 px a frame: the pad's motion in the image while the
+/// vehicle follows it), one still frame after the other: a sequence the region of
+/// interest applies to, with a miss wherever one still frame gives way to the next.
+pub fn drifting_sequence(frames: &[Vec<u8>], width: usize, height: usize) -> Vec<Vec<u8>> {
+    let half = DRIFT_FRAMES as isize / 2;
+    frames
+        .iter()
+        .flat_map(|frame| {
+            (0..DRIFT_FRAMES as isize).map(move |k| {
+                let phase = if k < half { k } else { DRIFT_FRAMES as isize - k } - half / 2;
+                shifted(frame, width, height, 3 * phase, 2 * phase)
+            })
+        })
+        .collect()
+}
+
+/// Per-frame latency of one way of searching, milliseconds.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Latency {
+    pub median_ms: f64,
+    pub p90_ms: f64,
+    pub p99_ms: f64,
+}
+
+impl Latency {
+    fn of(mut times_ms: Vec<f64>) -> Self {
+        times_ms.sort_by(f64::total_cmp);
+        let at = |q: f64| times_ms[((times_ms.len() as f64 * q) as usize).min(times_ms.len() - 1)];
+        Self { median_ms: at(0.5), p90_ms: at(0.9), p99_ms: at(0.99) }
+    }
+}
+
+/// Frame in to setpoint out with the whole frame searched and with the region of
+/// interest, and how the region of interest searched its frames.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Comparison {
+    pub frames: usize,
+    pub full_frame: Latency,
+    pub roi: Latency,
+    pub roi_counts: SearchCounts,
+}
+
+impl Comparison {
+    /// The region of interest's median over the whole frame's: a ratio measured in one
+    /// run, which holds on a busy machine better than either figure.
+    pub fn median_ratio(&self) -> f64 {
+        self.roi.median_ms / self.full_frame.median_ms
+    }
+}
+
+/// One searching agent: its pipeline, its mission and its times.
+struct Lane {
+    pipeline: FramePipeline,
+    mission: Mission,
+    times_ms: Vec<f64>,
+    setpoints: usize,
+}
+
+/// Detection, pose, estimation and the mission update per frame of `frames`, over
+/// `rounds` passes, for the default agent with the region of interest off and on. The
+/// two alternate pass by pass, so both see the same load.
+pub fn frame_to_setpoint(layout: &PadLayout, camera: &CameraModel, frames: &[Vec<u8>], rounds: usize) -> Result<Comparison> {
     let config = AgentConfig::default();
-    let mut pipeline = FramePipeline::new(layout, camera, &config.detector)?;
-    let mut mission = Mission::new(&config);
+    let mut lanes = Vec::new();
+    for roi in [false, true] {
+        let detector = crate::config::DetectorConfig { roi, ..config.detector };
+        lanes.push(Lane { pipeline: FramePipeline::new(layout, camera, &detector)?, mission: Mission::new(&config), times_ms: Vec::with_capacity(frames.len() * rounds), setpoints: 0 });
+    }
     let (w, h) = (camera.width as usize, camera.height as usize);
-    let mut times = Vec::with_capacity(frames.len() * rounds);
     let mut t_us = 0u64;
-    let mut setpoints = 0usize;
-    for _ in 0..rounds {
-        for frame in frames {
-            t_us += 33_333;
-            let vehicle = VehicleSample { time_us: t_us, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::new(0.0, 0.0, -2.0), vel_in_ned: Vector3::zeros() };
-            let status = VehicleStatus { last_heartbeat_us: Some(t_us), armed: true, offboard: true, on_ground: false };
-            let started = Instant::now();
-            let pad = pipeline.process(frame, w, h, Some(&vehicle))?;
-            let actions = mission.update(&FrameInput { time_us: t_us, status, vehicle: Some(vehicle), pad });
-            times.push(started.elapsed().as_secs_f64() * 1e3);
-            setpoints += actions.iter().filter(|a| matches!(a, Action::VelocityBody { .. })).count();
+    for _ in 0..rounds.max(1) {
+        for lane in &mut lanes {
+            for frame in frames {
+                t_us += 33_333;
+                let vehicle = VehicleSample { time_us: t_us, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::new(0.0, 0.0, -2.0), vel_in_ned: Vector3::zeros() };
+                let status = VehicleStatus { last_heartbeat_us: Some(t_us), armed: true, offboard: true, on_ground: false };
+                let started = Instant::now();
+                let pad = lane.pipeline.process(frame, w, h, Some(&vehicle))?;
+                let actions = lane.mission.update(&FrameInput { time_us: t_us, status, vehicle: Some(vehicle), pad });
+                lane.times_ms.push(started.elapsed().as_secs_f64() * 1e3);
+                lane.setpoints += actions.iter().filter(|a| matches!(a, Action::VelocityBody { .. })).count();
+            }
         }
     }
-    std::hint::black_box(setpoints);
-    times.sort_by(f64::total_cmp);
-    let median = times[times.len() / 2];
-    let p99 = times[((times.len() as f64 * 0.99) as usize).min(times.len() - 1)];
-    Ok((median, p99))
+    std::hint::black_box(lanes.iter().map(|l| l.setpoints).sum::<usize>());
+    let roi_counts = lanes[1].pipeline.search_counts();
+    let mut times = lanes.into_iter().map(|l| l.times_ms);
+    let (full, roi) = (times.next().expect("two lanes"), times.next().expect("two lanes"));
+    Ok(Comparison { frames: full.len(), full_frame: Latency::of(full), roi: Latency::of(roi), roi_counts })
 }

@@ -142,11 +142,21 @@ pub struct DetectorConfig {
     /// makes sensor noise cost ten times the detection itself; printed tags under dusk
     /// light still differ by 40 levels.
     pub min_white_black_diff: u8,
+    /// Beyond the paper: search each frame first in a window around the last frame's
+    /// tags, and the whole frame only when that window misses one of them (or nothing
+    /// was seen last). Off, every frame is searched whole, as the paper does.
+    pub roi: bool,
+    /// The window's margin on each side, as a share of the longer side of the box
+    /// around the last frame's tag corners: the motion a frame may bring, which grows
+    /// with the tags' size in the image as the vehicle comes down.
+    pub roi_margin: f64,
+    /// And pixels added to that margin on each side (rotation, blur, a dropped frame).
+    pub roi_margin_px: f64,
 }
 
 impl Default for DetectorConfig {
     fn default() -> Self {
-        Self { decimation: 2.0, threads: 1, max_hamming: 1, min_decision_margin: 20.0, min_white_black_diff: 20 }
+        Self { decimation: 2.0, threads: 1, max_hamming: 1, min_decision_margin: 20.0, min_white_black_diff: 20, roi: true, roi_margin: 0.25, roi_margin_px: 16.0 }
     }
 }
 
@@ -226,6 +236,14 @@ impl AgentConfig {
         if self.detector.threads == 0 {
             return bad("detector.threads", "at least 1");
         }
+        // Up to 10 times the box (a window of 21 boxes across) and 10,000 px: beyond
+        // that the window is the whole frame, and a larger number is a typo.
+        if !(self.detector.roi_margin.is_finite() && (0.0..=10.0).contains(&self.detector.roi_margin)) {
+            return bad("detector.roi_margin", "a share of the tags' box from 0 to 10");
+        }
+        if !(self.detector.roi_margin_px.is_finite() && (0.0..=10_000.0).contains(&self.detector.roi_margin_px)) {
+            return bad("detector.roi_margin_px", "pixels from 0 to 10000");
+        }
         Ok(())
     }
 }
@@ -237,5 +255,30 @@ pub fn schema() -> serde_json::Value {
 impl Default for AgentConfig {
     fn default() -> Self {
         Self { mission: MissionConfig::default(), pid: PidConfig::default(), detector: DetectorConfig::default(), estimator: EstimatorConfig::default() }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn roi_margins_out_of_range_name_the_field() {
+        let file = Path::new("agent.toml");
+        for (text, field) in [
+            ("[detector]\nroi_margin = -0.1\n", "detector.roi_margin"),
+            ("[detector]\nroi_margin = 11.0\n", "detector.roi_margin"),
+            ("[detector]\nroi_margin = nan\n", "detector.roi_margin"),
+            ("[detector]\nroi_margin_px = -1.0\n", "detector.roi_margin_px"),
+            ("[detector]\nroi_margin_px = inf\n", "detector.roi_margin_px"),
+        ] {
+            let config: AgentConfig = toml::from_str(text).unwrap();
+            let message = config.validate(file).unwrap_err().to_string();
+            assert!(message.starts_with("agent.toml: field `") && message.contains(&format!("`{field}`")), "{text}: {message}");
+        }
+        let config: AgentConfig = toml::from_str("[detector]\nroi = false\nroi_margin = 0.0\nroi_margin_px = 0.0\n").unwrap();
+        config.validate(file).unwrap();
+        assert!(!config.detector.roi);
+        assert!(toml::from_str::<AgentConfig>("[detector]\nroi = \"yes\"\n").is_err());
     }
 }

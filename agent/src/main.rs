@@ -86,11 +86,13 @@ enum Command {
     /// Print the JSON Schema of the agent's configuration file.
     Schema,
     /// Print the agent's performance figures, `name: value unit` per line: frame in to
-    /// setpoint out over the rendered frames in fixtures/frames.
+    /// setpoint out, with the whole frame searched and with the region of interest,
+    /// over the rendered frames in fixtures/frames drifting to and fro (one run, the two
+    /// alternating), and the ratio of the two.
     Bench {
-        /// Passes over the frames.
-        #[arg(long, default_value_t = 100)]
-        rounds: usize,
+        /// Passes over the sequence (32 frames of each of the 4 fixture frames).
+        #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
+        rounds: u32,
     },
 }
 
@@ -185,16 +187,25 @@ fn detect(pad: &PathBuf, camera_model: &PathBuf, decimate: f32, images: &[PathBu
     Ok(())
 }
 
-fn bench(rounds: usize) -> anyhow::Result<()> {
+fn bench(rounds: u32) -> anyhow::Result<()> {
     let root = std::env::var_os("RIG_FIXTURES").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures"));
     let layout = PadLayout::load(&root.join("pads/paper-pad.toml"))?;
     let camera = CameraModel::load(&root.join("cameras/logitech-640x480.toml"))?;
     let paths: Vec<PathBuf> = ["4m", "2m", "1m", "0.5m"].iter().map(|h| root.join(format!("frames/paper-pad-{h}.png"))).collect();
     let refs: Vec<&std::path::Path> = paths.iter().map(|p| p.as_path()).collect();
     let frames = agent::bench::load_frames(&refs)?;
+    let sequence = agent::bench::drifting_sequence(&frames, camera.width as usize, camera.height as usize);
     let _ = opencv::core::set_num_threads(1);
-    let (median, p99) = agent::bench::frame_to_setpoint(&layout, &camera, &frames, rounds.max(1))?;
-    println!("frame_to_setpoint_median_ms: {median:.2} ms");
-    println!("frame_to_setpoint_p99_ms: {p99:.2} ms");
+    let c = agent::bench::frame_to_setpoint(&layout, &camera, &sequence, rounds as usize)?;
+    println!("frame_to_setpoint_frames: {} frames each way", c.frames);
+    println!("frame_to_setpoint_full_frame_median_ms: {:.2} ms", c.full_frame.median_ms);
+    println!("frame_to_setpoint_full_frame_p90_ms: {:.2} ms", c.full_frame.p90_ms);
+    println!("frame_to_setpoint_full_frame_p99_ms: {:.2} ms", c.full_frame.p99_ms);
+    println!("frame_to_setpoint_roi_median_ms: {:.2} ms", c.roi.median_ms);
+    println!("frame_to_setpoint_roi_p90_ms: {:.2} ms", c.roi.p90_ms);
+    println!("frame_to_setpoint_roi_p99_ms: {:.2} ms", c.roi.p99_ms);
+    println!("roi_over_full_frame_median_ratio: {:.3}", c.median_ratio());
+    let n = c.roi_counts;
+    println!("roi_frames_in_window: {} of {} (misses, window then whole frame: {}; whole frame only: {})", n.window, c.frames, n.window_then_frame, n.frame);
     Ok(())
 }

@@ -386,113 +386,123 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
     let mut now_us = 0u64;
     let camera_timeout = Duration::from_secs_f64(c.mission.camera_timeout_s);
     tracing::info!("agent: mission {:?}, camera {}, MAVLink {}", c.mission.kind, options.camera, options.mavlink);
-    loop {
-        let next = tokio::select! {
-            _ = cancel.cancelled() => return Ok(1),
-            r = tokio::time::timeout(camera_timeout, source.next()) => r,
-        };
-        let image = match next {
-            Ok(Next::Frame(image)) => image,
-            Ok(Next::End { finished, message }) => {
-                tracing::info!("agent: the frame stream ended ({message})");
-                return Ok(match (finished, c.mission.kind, mission.outcome()) {
-                    (_, _, Some(Outcome::Landed)) => 0,
-                    (_, _, Some(Outcome::SafeEnd(r))) => r.exit_code(),
-                    (true, MissionKind::Follow, None) => 0,
-                    (true, MissionKind::Land, None) => 6,
-                    (false, _, None) => 5,
-                });
-            }
-            Ok(Next::Broken(why)) => {
-                tracing::error!("agent: camera broken: {why}");
-                return finish_camera_lost(&mut mission, &mut link, now_us).await;
-            }
-            Err(_) => {
-                tracing::error!("agent: no frame for {:.1} s: the camera is gone", camera_timeout.as_secs_f64());
-                return finish_camera_lost(&mut mission, &mut link, now_us).await;
-            }
-        };
-        now_us = image.capture_time_us;
-        // Lockstep: first everything the rig forwarded before this frame.
-        if let Some(barrier) = image.barrier {
-            let deadline = tokio::time::Instant::now() + BARRIER_TIMEOUT;
-            while !reached(link.last_vehicle_sequence, barrier) {
-                match tokio::time::timeout_at(deadline, link.incoming.recv()).await {
-                    Ok(Some((h, m))) => link.take(&mut vehicle, &h, &m, now_us),
-                    Ok(None) => break,
-                    Err(_) => {
-                        tracing::warn!("agent: frame {}: MAVLink message {barrier} never came; going on", image.sequence);
-                        break;
+    // The loop in a block of its own, so that every way out passes the summary below.
+    let code = async {
+        loop {
+            let next = tokio::select! {
+                _ = cancel.cancelled() => return Ok(1),
+                r = tokio::time::timeout(camera_timeout, source.next()) => r,
+            };
+            let image = match next {
+                Ok(Next::Frame(image)) => image,
+                Ok(Next::End { finished, message }) => {
+                    tracing::info!("agent: the frame stream ended ({message})");
+                    return Ok(match (finished, c.mission.kind, mission.outcome()) {
+                        (_, _, Some(Outcome::Landed)) => 0,
+                        (_, _, Some(Outcome::SafeEnd(r))) => r.exit_code(),
+                        (true, MissionKind::Follow, None) => 0,
+                        (true, MissionKind::Land, None) => 6,
+                        (false, _, None) => 5,
+                    });
+                }
+                Ok(Next::Broken(why)) => {
+                    tracing::error!("agent: camera broken: {why}");
+                    return finish_camera_lost(&mut mission, &mut link, now_us).await;
+                }
+                Err(_) => {
+                    tracing::error!("agent: no frame for {:.1} s: the camera is gone", camera_timeout.as_secs_f64());
+                    return finish_camera_lost(&mut mission, &mut link, now_us).await;
+                }
+            };
+            now_us = image.capture_time_us;
+            // Lockstep: first everything the rig forwarded before this frame.
+            if let Some(barrier) = image.barrier {
+                let deadline = tokio::time::Instant::now() + BARRIER_TIMEOUT;
+                while !reached(link.last_vehicle_sequence, barrier) {
+                    match tokio::time::timeout_at(deadline, link.incoming.recv()).await {
+                        Ok(Some((h, m))) => link.take(&mut vehicle, &h, &m, now_us),
+                        Ok(None) => break,
+                        Err(_) => {
+                            tracing::warn!("agent: frame {}: MAVLink message {barrier} never came; going on", image.sequence);
+                            break;
+                        }
                     }
                 }
             }
-        }
-        // Without a barrier (a real camera), everything that has come counts; with one,
-        // what came after it belongs to the next frame.
-        if image.barrier.is_none() {
-            while let Ok((h, m)) = link.incoming.try_recv() {
-                link.take(&mut vehicle, &h, &m, now_us);
+            // Without a barrier (a real camera), everything that has come counts; with one,
+            // what came after it belongs to the next frame.
+            if image.barrier.is_none() {
+                while let Ok((h, m)) = link.incoming.try_recv() {
+                    link.take(&mut vehicle, &h, &m, now_us);
+                }
             }
-        }
 
-        let sample = vehicle.track.at(now_us);
-        let mut pad = None;
-        let mut detected = false;
-        if let Some((mono, width, height)) = &image.mono {
-            if *width as u32 != options.camera_model.width || *height as u32 != options.camera_model.height {
-                bad_frames += 1;
-                tracing::error!(
-                    "agent: frame {}: {width}x{height} pixels, but the camera model is {}x{}",
-                    image.sequence, options.camera_model.width, options.camera_model.height
-                );
-            } else {
-                bad_frames = 0;
-                pad = pipeline.process(mono, *width, *height, sample.as_ref())?;
-                detected = pad.is_some();
+            let sample = vehicle.track.at(now_us);
+            let mut pad = None;
+            let mut detected = false;
+            if let Some((mono, width, height)) = &image.mono {
+                if *width as u32 != options.camera_model.width || *height as u32 != options.camera_model.height {
+                    bad_frames += 1;
+                    tracing::error!(
+                        "agent: frame {}: {width}x{height} pixels, but the camera model is {}x{}",
+                        image.sequence, options.camera_model.width, options.camera_model.height
+                    );
+                } else {
+                    bad_frames = 0;
+                    pad = pipeline.process(mono, *width, *height, sample.as_ref())?;
+                    detected = pad.is_some();
+                }
+                if bad_frames >= MAX_BAD_FRAMES {
+                    tracing::error!("agent: {bad_frames} unusable frames in a row: the camera is broken");
+                    return finish_camera_lost(&mut mission, &mut link, now_us).await;
+                }
             }
-            if bad_frames >= MAX_BAD_FRAMES {
-                tracing::error!("agent: {bad_frames} unusable frames in a row: the camera is broken");
-                return finish_camera_lost(&mut mission, &mut link, now_us).await;
+            let actions = mission.update(&FrameInput { time_us: now_us, status: vehicle.status, vehicle: sample, pad });
+            if last_heartbeat_sent.is_none_or(|t| now_us >= t + 1_000_000) {
+                link.send(&heartbeat()).await?;
+                last_heartbeat_sent = Some(now_us);
             }
-        }
-        let actions = mission.update(&FrameInput { time_us: now_us, status: vehicle.status, vehicle: sample, pad });
-        if last_heartbeat_sent.is_none_or(|t| now_us >= t + 1_000_000) {
-            link.send(&heartbeat()).await?;
-            last_heartbeat_sent = Some(now_us);
-        }
-        for action in &actions {
-            if let Action::Status(_, text) = action {
-                tracing::info!("{text}");
+            for action in &actions {
+                if let Action::Status(_, text) = action {
+                    tracing::info!("{text}");
+                }
+                if let Some(m) = to_mavlink(action, now_us, link.target()) {
+                    link.send(&m).await?;
+                }
             }
-            if let Some(m) = to_mavlink(action, now_us, link.target()) {
-                link.send(&m).await?;
+            // Whether this frame's answer is the last: the mission is over.
+            let last = match mission.outcome() {
+                Some(Outcome::Landed) => !vehicle.status.armed,
+                Some(Outcome::SafeEnd(_)) => true,
+                None => false,
+            };
+            if image.answer {
+                let answer = Answer { sequence: image.sequence, last_mavlink_sequence: link.last_sequence(), detected, last, processing_us: 0 };
+                if let Err(e) = source.answer(&answer).await {
+                    tracing::error!("agent: answering frame {}: {e}", image.sequence);
+                    return finish_camera_lost(&mut mission, &mut link, now_us).await;
+                }
             }
-        }
-        // Whether this frame's answer is the last: the mission is over.
-        let last = match mission.outcome() {
-            Some(Outcome::Landed) => !vehicle.status.armed,
-            Some(Outcome::SafeEnd(_)) => true,
-            None => false,
-        };
-        if image.answer {
-            let answer = Answer { sequence: image.sequence, last_mavlink_sequence: link.last_sequence(), detected, last, processing_us: 0 };
-            if let Err(e) = source.answer(&answer).await {
-                tracing::error!("agent: answering frame {}: {e}", image.sequence);
-                return finish_camera_lost(&mut mission, &mut link, now_us).await;
+            match mission.outcome() {
+                Some(Outcome::Landed) if !vehicle.status.armed => {
+                    tracing::info!("agent: landed and disarmed");
+                    return Ok(0);
+                }
+                Some(Outcome::SafeEnd(reason)) => {
+                    tracing::error!("agent: mission ended safely: {reason:?}");
+                    return Ok(reason.exit_code());
+                }
+                _ => {}
             }
-        }
-        match mission.outcome() {
-            Some(Outcome::Landed) if !vehicle.status.armed => {
-                tracing::info!("agent: landed and disarmed");
-                return Ok(0);
-            }
-            Some(Outcome::SafeEnd(reason)) => {
-                tracing::error!("agent: mission ended safely: {reason:?}");
-                return Ok(reason.exit_code());
-            }
-            _ => {}
         }
     }
+    .await;
+    let counts = pipeline.search_counts();
+    tracing::info!(
+        "agent: frames searched in the window around the last tags {}, in the window and then whole (a miss) {}, whole only {}",
+        counts.window, counts.window_then_frame, counts.frame
+    );
+    code
 }
 
 async fn finish_camera_lost(mission: &mut Mission, link: &mut Link, now_us: u64) -> Result<u8> {
