@@ -125,3 +125,15 @@ def test_the_agent_writes_no_colour_into_pipes_and_documents_its_exit_statuses(t
     help_text = subprocess.run([str(AGENT), "--help"], capture_output=True, text=True, timeout=60).stdout
     for status, words in [("3", "pad"), ("4", "vehicle"), ("5", "camera"), ("6", "stream ended")]:
         assert any(line.strip().startswith(status + " ") and words in line for line in help_text.splitlines()), help_text
+
+
+def test_a_bad_region_of_interest_margin_exits_2_naming_the_file_and_field(tmp_path):
+    config = tmp_path / "roi.toml"
+    config.write_text("[detector]\nroi = true\nroi_margin = -0.5\n")
+    r = subprocess.run(
+        [str(AGENT), "--mavlink", "udpout:127.0.0.1:9", "--camera", "tcp://127.0.0.1:9", "--pad", ROOT / "fixtures/pads/paper-pad.toml",
+         "--camera-model", ROOT / "fixtures/cameras/logitech-640x480.toml", "--config", config],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert str(config) in r.stderr and "`detector.roi_margin`" in r.stderr and "0 to 10" in r.stderr, r.stderr

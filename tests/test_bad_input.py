@@ -70,6 +70,8 @@ def cases(tmp_path):
     csv = bad_wind_csv(tmp_path)
     agent = tmp_path / "agent.toml"
     agent.write_text("[pid]\nmax_speed_mps = -3\n")
+    roi = tmp_path / "roi.toml"
+    roi.write_text("[detector]\nroi = true\nroi_margin_px = -8\n")
     return {
         "missing-pad": (still_pad(**{PAD: f'pad = "{tmp_path}/no-such-pad.toml"'}), ["no-such-pad.toml", "camera.pad (line"]),
         "camera-is-a-folder": (still_pad(**{CAMERA: f'model = "{folder}"'}), [str(folder), "camera.model (line", "folder"]),
@@ -77,13 +79,14 @@ def cases(tmp_path):
         "camera-fx-0": (still_pad(**{CAMERA: f'model = "{camera}"'}), ["fx0.toml", "camera.model (line", "`fx`"]),
         "bad-wind-row": (still_pad(**{"[camera]": f'[wind]\ncsv = "{csv}"\n\n[camera]'}), ["wind.csv", "wind.csv (line", "line 3", "column 3"]),
         "bad-agent-config": (still_pad(**{"[criteria]": f'[agent]\nconfig = "{agent}"\n\n[criteria]'}), ["agent.toml", "agent.config (line", "pid.max_speed_mps"]),
+        "bad-roi-margin": (still_pad(**{"[criteria]": f'[agent]\nconfig = "{roi}"\n\n[criteria]'}), ["roi.toml", "agent.config (line", "detector.roi_margin_px", "pixels from 0"]),
         "speed-1e9": (still_pad(**{"deck_height_m = 0.3": 'deck_height_m = 0.3\n\n[[platform.path]]\nkind = "straight"\nlength_m = 10\nspeed_mps = 1e9'}), ["platform.path[0].speed_mps", "0 to 50 m/s"]),
         "speed-nan": (still_pad(**{"deck_height_m = 0.3": 'deck_height_m = 0.3\n\n[[platform.path]]\nkind = "straight"\nlength_m = 10\nspeed_mps = nan'}), ["platform.path[0].speed_mps"]),
         "wind-inf": (still_pad(**{"[camera]": "[wind.steady]\nspeed_mps = inf\nfrom_deg = 0\n\n[camera]"}), ["wind.steady.speed_mps"]),
     }
 
 
-@pytest.mark.parametrize("case", ["missing-pad", "camera-is-a-folder", "overlapping-tags", "camera-fx-0", "bad-wind-row", "bad-agent-config", "speed-1e9", "speed-nan", "wind-inf"])
+@pytest.mark.parametrize("case", ["missing-pad", "camera-is-a-folder", "overlapping-tags", "camera-fx-0", "bad-wind-row", "bad-agent-config", "bad-roi-margin", "speed-1e9", "speed-nan", "wind-inf"])
 def test_a_bad_named_file_or_value_exits_2_naming_it_with_nothing_run(tmp_path, case):
     text, named = cases(tmp_path)[case]
     scenario = tmp_path / f"{case}.toml"

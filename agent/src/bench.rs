@@ -69,31 +69,41 @@ pub struct Latency {
     pub median_ms: f64,
     pub p90_ms: f64,
     pub p99_ms: f64,
+    pub mean_ms: f64,
 }
 
 impl Latency {
-    fn of(mut times_ms: Vec<f64>) -> Self {
-        times_ms.sort_by(f64::total_cmp);
-        let at = |q: f64| times_ms[((times_ms.len() as f64 * q) as usize).min(times_ms.len() - 1)];
-        Self { median_ms: at(0.5), p90_ms: at(0.9), p99_ms: at(0.99) }
+    fn of(times_ms: &[f64]) -> Self {
+        let mut sorted = times_ms.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        let at = |q: f64| sorted[((sorted.len() as f64 * q) as usize).min(sorted.len() - 1)];
+        Self { median_ms: at(0.5), p90_ms: at(0.9), p99_ms: at(0.99), mean_ms: sorted.iter().sum::<f64>() / sorted.len() as f64 }
     }
 }
 
 /// Frame in to setpoint out with the whole frame searched and with the region of
-/// interest, and how the region of interest searched its frames.
-#[derive(Debug, Clone, Copy, Serialize)]
+/// interest: over the whole sequence, and per block of `block_len` frames (one still
+/// frame's drift); and how the region of interest searched its frames. Ratios of the
+/// two are measured in one run, so they hold on a busy machine better than either.
+#[derive(Debug, Clone, Serialize)]
 pub struct Comparison {
     pub frames: usize,
     pub full_frame: Latency,
     pub roi: Latency,
+    /// (whole frame, region of interest) per block of the sequence.
+    pub blocks: Vec<(Latency, Latency)>,
     pub roi_counts: SearchCounts,
 }
 
 impl Comparison {
-    /// The region of interest's median over the whole frame's: a ratio measured in one
-    /// run, which holds on a busy machine better than either figure.
+    /// The region of interest's median over the whole frame's.
     pub fn median_ratio(&self) -> f64 {
         self.roi.median_ms / self.full_frame.median_ms
+    }
+
+    /// The region of interest's CPU time over the whole frame's, over the sequence.
+    pub fn mean_ratio(&self) -> f64 {
+        self.roi.mean_ms / self.full_frame.mean_ms
     }
 }
 
@@ -108,7 +118,7 @@ struct Lane {
 /// Detection, pose, estimation and the mission update per frame of `frames`, over
 /// `rounds` passes, for the default agent with the region of interest off and on. The
 /// two alternate pass by pass, so both see the same load.
-pub fn frame_to_setpoint(layout: &PadLayout, camera: &CameraModel, frames: &[Vec<u8>], rounds: usize) -> Result<Comparison> {
+pub fn frame_to_setpoint(layout: &PadLayout, camera: &CameraModel, frames: &[Vec<u8>], block_len: usize, rounds: usize) -> Result<Comparison> {
     let config = AgentConfig::default();
     let mut lanes = Vec::new();
     for roi in [false, true] {
@@ -133,7 +143,10 @@ pub fn frame_to_setpoint(layout: &PadLayout, camera: &CameraModel, frames: &[Vec
     }
     std::hint::black_box(lanes.iter().map(|l| l.setpoints).sum::<usize>());
     let roi_counts = lanes[1].pipeline.search_counts();
-    let mut times = lanes.into_iter().map(|l| l.times_ms);
-    let (full, roi) = (times.next().expect("two lanes"), times.next().expect("two lanes"));
-    Ok(Comparison { frames: full.len(), full_frame: Latency::of(full), roi: Latency::of(roi), roi_counts })
+    let (full, roi) = (&lanes[0].times_ms, &lanes[1].times_ms);
+    // Frame k of every pass belongs to block k / block_len.
+    let block_len = block_len.clamp(1, frames.len().max(1));
+    let block_of = |times: &[f64], b: usize| -> Vec<f64> { times.iter().enumerate().filter(|(i, _)| (i % frames.len()) / block_len == b).map(|(_, t)| *t).collect() };
+    let blocks = (0..frames.len().div_ceil(block_len)).map(|b| (Latency::of(&block_of(full, b)), Latency::of(&block_of(roi, b)))).collect();
+    Ok(Comparison { frames: full.len(), full_frame: Latency::of(full), roi: Latency::of(roi), blocks, roi_counts })
 }

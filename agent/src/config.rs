@@ -156,7 +156,7 @@ pub struct DetectorConfig {
 
 impl Default for DetectorConfig {
     fn default() -> Self {
-        Self { decimation: 2.0, threads: 1, max_hamming: 1, min_decision_margin: 20.0, min_white_black_diff: 20, roi: true, roi_margin: 0.25, roi_margin_px: 16.0 }
+        Self { decimation: 2.0, threads: 1, max_hamming: 1, min_decision_margin: 20.0, min_white_black_diff: 20, roi: true, roi_margin: 0.1, roi_margin_px: 16.0 }
     }
 }
 

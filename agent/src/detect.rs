@@ -165,10 +165,11 @@ struct Prediction {
 /// the decimation's grid the quad search sees the whole frame's pixels, so the window
 /// finds what the whole frame finds (the same tags, the same corners) and a miss can be
 /// told from a tag the whole frame would not show either. At decimation 1 a window
-/// costs 2.5 times as much per pixel and finds tags the whole frame does not (the
-/// medium bundle from 4 m), so its misses could not be judged against the whole frame;
-/// the corners gain little, since AprilTag refines them on the full-resolution image
-/// at any decimation (`refine_edges`).
+/// costs 2.5 to 3.4 times as much per pixel, finds another set of tags than the whole
+/// frame (from 4 m the fixture frame's medium tag 12 is found at 2 and not at 1), and
+/// gains little: AprilTag refines corners on the full-resolution image at any
+/// decimation, and on the fixture frames the corners of the tags both find are 0.086-
+/// 0.188 px RMS from the rendered truth at 1 against 0.090-0.198 px at 2.
 pub struct RoiDetector {
     detector: TagDetector,
     settings: DetectorConfig,

@@ -191,20 +191,25 @@ fn bench(rounds: u32) -> anyhow::Result<()> {
     let root = std::env::var_os("RIG_FIXTURES").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../fixtures"));
     let layout = PadLayout::load(&root.join("pads/paper-pad.toml"))?;
     let camera = CameraModel::load(&root.join("cameras/logitech-640x480.toml"))?;
-    let paths: Vec<PathBuf> = ["4m", "2m", "1m", "0.5m"].iter().map(|h| root.join(format!("frames/paper-pad-{h}.png"))).collect();
+    let heights = ["4m", "2m", "1m", "0.5m"];
+    let paths: Vec<PathBuf> = heights.iter().map(|h| root.join(format!("frames/paper-pad-{h}.png"))).collect();
     let refs: Vec<&std::path::Path> = paths.iter().map(|p| p.as_path()).collect();
     let frames = agent::bench::load_frames(&refs)?;
     let sequence = agent::bench::drifting_sequence(&frames, camera.width as usize, camera.height as usize);
     let _ = opencv::core::set_num_threads(1);
-    let c = agent::bench::frame_to_setpoint(&layout, &camera, &sequence, rounds as usize)?;
+    let c = agent::bench::frame_to_setpoint(&layout, &camera, &sequence, agent::bench::DRIFT_FRAMES, rounds as usize)?;
     println!("frame_to_setpoint_frames: {} frames each way", c.frames);
-    println!("frame_to_setpoint_full_frame_median_ms: {:.2} ms", c.full_frame.median_ms);
-    println!("frame_to_setpoint_full_frame_p90_ms: {:.2} ms", c.full_frame.p90_ms);
-    println!("frame_to_setpoint_full_frame_p99_ms: {:.2} ms", c.full_frame.p99_ms);
-    println!("frame_to_setpoint_roi_median_ms: {:.2} ms", c.roi.median_ms);
-    println!("frame_to_setpoint_roi_p90_ms: {:.2} ms", c.roi.p90_ms);
-    println!("frame_to_setpoint_roi_p99_ms: {:.2} ms", c.roi.p99_ms);
+    for (name, l) in [("full_frame", &c.full_frame), ("roi", &c.roi)] {
+        println!("frame_to_setpoint_{name}_median_ms: {:.2} ms", l.median_ms);
+        println!("frame_to_setpoint_{name}_p90_ms: {:.2} ms", l.p90_ms);
+        println!("frame_to_setpoint_{name}_p99_ms: {:.2} ms", l.p99_ms);
+        println!("frame_to_setpoint_{name}_mean_ms: {:.2} ms", l.mean_ms);
+    }
     println!("roi_over_full_frame_median_ratio: {:.3}", c.median_ratio());
+    println!("roi_over_full_frame_mean_ratio: {:.3}", c.mean_ratio());
+    for (height, (full, roi)) in heights.iter().zip(&c.blocks) {
+        println!("frame_to_setpoint_{height}_median_ms: {:.2} ms full frame, {:.2} ms roi, ratio {:.3}", full.median_ms, roi.median_ms, roi.median_ms / full.median_ms);
+    }
     let n = c.roi_counts;
     println!("roi_frames_in_window: {} of {} (misses, window then whole frame: {}; whole frame only: {})", n.window, c.frames, n.window_then_frame, n.frame);
     Ok(())
