@@ -265,6 +265,35 @@ pub async fn hil_loop_speed(sim_seconds: f64, dir: &std::path::Path) -> Result<f
     Ok(report.sim_time_s / report.wall_s)
 }
 
+/// The real-PX4 fixture's flight on the PX4 SITL that PX4_SITL_BIN names (recording
+/// on): its speed, and per simulated second where the wall time went and the CPU of
+/// the rig, the agent and PX4. None when PX4_SITL_BIN is not set.
+pub async fn px4_sitl_real_figures(scenario: &std::path::Path, agent: &std::path::Path, logs: &std::path::Path) -> Result<Option<Vec<Figure>>> {
+    if std::env::var_os("PX4_SITL_BIN").is_none() {
+        return Ok(None);
+    }
+    std::fs::create_dir_all(logs).map_err(|e| Error::io(logs, e))?;
+    let file = crate::run::PreparedRun::prepare(crate::run::ScenarioFile::load(scenario)?)?;
+    let options = crate::run::RunOptions { logs_dir: logs.to_path_buf(), realtime: false, gcs: None, default_agent: agent.to_path_buf(), tap: None };
+    let (sim_s, end) = crate::run::flight_end(&file, &options, true).await?;
+    let flight_wall_s = end.flight_wall_s.unwrap_or(f64::NAN);
+    let profile = end.flight_profile.unwrap_or_default();
+    let per_sim_s = |seconds: f64| seconds * 1000.0 / sim_s;
+    let mut figures = vec![
+        Figure { name: "px4_sitl_real_flight_realtime_factor", value: sim_s / flight_wall_s, unit: "x" },
+        Figure { name: "px4_sitl_real_vehicle_steps_ms_per_sim_s", value: per_sim_s(profile.vehicle_s), unit: "ms" },
+        Figure { name: "px4_sitl_real_agent_wait_ms_per_sim_s", value: per_sim_s(profile.agent_wait_s), unit: "ms" },
+        Figure { name: "px4_sitl_real_camera_wait_ms_per_sim_s", value: per_sim_s(profile.camera_wait_s), unit: "ms" },
+        Figure { name: "px4_sitl_real_loop_ms_per_sim_s", value: per_sim_s(profile.loop_s), unit: "ms" },
+    ];
+    for (name, cpu) in [("px4_sitl_real_rig_cpu_ms_per_sim_s", profile.rig_cpu_s), ("px4_sitl_real_agent_cpu_ms_per_sim_s", profile.agent_cpu_s), ("px4_sitl_real_px4_cpu_ms_per_sim_s", profile.vehicle_cpu_s)] {
+        if let Some(cpu) = cpu {
+            figures.push(Figure { name, value: per_sim_s(cpu), unit: "ms" });
+        }
+    }
+    Ok(Some(figures))
+}
+
 /// The px4-sitl backend's whole flight (the real-PX4 fixture: moving pad, wind) with
 /// `rig hil-client` in PX4's place, started by a script with PX4's command line;
 /// simulated seconds per wall-clock second of the flight.

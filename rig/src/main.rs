@@ -925,9 +925,14 @@ fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
     let hil = runtime.block_on(rig::bench::hil_loop_speed(args.seconds, &logs))?;
     let rig_exe = std::env::current_exe()?;
     let sitl = runtime.block_on(rig::bench::px4_sitl_standin_speed(&root.join("px4/moving-pad-wind.toml"), &rig_exe, &agent, &logs.join("px4-sitl")))?;
+    let real_px4 = runtime.block_on(rig::bench::px4_sitl_real_figures(&root.join("px4/moving-pad-wind.toml"), &agent, &logs.join("px4-sitl-real")))?;
     let _ = std::fs::remove_dir_all(&logs);
     println!("{}", rig::bench::Figure { name: "hil_loop_250hz_realtime_factor", value: hil, unit: "x" });
     println!("{}", rig::bench::Figure { name: "px4_sitl_standin_flight_realtime_factor", value: sitl, unit: "x" });
+    match real_px4 {
+        Some(figures) => figures.iter().for_each(|f| println!("{f}")),
+        None => println!("px4_sitl_real_flight_realtime_factor: skipped (PX4_SITL_BIN is not set: no PX4 SITL build to fly)"),
+    }
     println!("{}", rig::bench::Figure { name: "review_60s_run_s", value: review_s, unit: "s" });
     println!("{}", rig::bench::Figure { name: "dashboard_list_1000_runs_ms", value: list_ms, unit: "ms" });
     println!("{}", rig::bench::Figure { name: "dashboard_index_one_60s_run_s", value: evaluation_s, unit: "s" });

@@ -213,14 +213,24 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
 /// Flies a scenario and returns its simulated and flight wall-clock seconds, recorded
 /// or not (the benchmark).
 pub async fn flight_speed(file: &PreparedRun, options: &RunOptions, record: bool) -> Result<(f64, f64)> {
+    let (duration_s, end) = flight_end(file, options, record).await?;
+    Ok((duration_s, end.flight_wall_s.unwrap_or(f64::NAN)))
+}
+
+/// Runs a scenario and reads back its simulated duration and its `/run/end` (the
+/// flight's wall time and profile, for benchmarks).
+pub async fn flight_end(file: &PreparedRun, options: &RunOptions, record: bool) -> Result<(f64, topics::RunEnd)> {
     let evaluation = run_scenario_with(file, options, CancellationToken::new(), record).await?;
     let contents = crate::record::read::read_file_where(&evaluation.file, |topic| topic == Topic::RunEnd.name())?.undamaged(&evaluation.file)?;
-    let wall = contents
+    let end = contents
         .messages
         .iter()
-        .find_map(|m| topics::decode::<topics::RunEnd>(Topic::RunEnd.name(), &m.data).ok()?.flight_wall_s)
-        .unwrap_or(f64::NAN);
-    Ok((evaluation.metrics.duration_s, wall))
+        .find_map(|m| topics::decode::<topics::RunEnd>(Topic::RunEnd.name(), &m.data).ok())
+        .ok_or_else(|| Error::Record { path: evaluation.file.clone(), message: "no /run/end".into() })?;
+    if end.cause.is_failure() {
+        return Err(Error::Record { path: evaluation.file.clone(), message: format!("the benchmark's flight failed: {}", end.detail) });
+    }
+    Ok((evaluation.metrics.duration_s, end))
 }
 
 /// Runs scenarios, up to `jobs` at once, with a progress bar; each into the MCAP
