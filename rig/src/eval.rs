@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use crate::error::{Error, Result};
+use crate::landing::{LandingRule, LandingSample, LandingTouchdown};
 use crate::record::topics::{decode, CameraFrame, Contact, RunEnd, Surface, Topic, TruthState};
 use crate::scenario::{parse_comparison, Criterion, Scenario};
 
@@ -28,6 +29,10 @@ pub struct Metrics {
     pub agent_exit_code: Option<i64>,
     pub armed: bool,
     pub landed_on_pad: bool,
+    /// The rule `landed_on_pad` was judged by: the one the record names in `/run/end`
+    /// (`landing_rule`), else its backend's (`/run/end`, else the metadata), else
+    /// `resting_on_pad`; none for a run without a record.
+    pub landing_rule: Option<LandingRule>,
     pub crashed: bool,
     pub tracking_efficiency: Option<f64>,
     pub touchdown_error_m: Option<f64>,
@@ -160,9 +165,19 @@ fn metrics_and_facts(path: &Path) -> Result<(Metrics, Option<String>, RunFacts)>
         m.time_to_land_s = Some(time_s);
         m.touchdown_speed_mps = Some(impact_speed_mps);
         m.touchdown_error_m = offset_in_pad_m.map(|[x, y]| (x.powi(2) + y.powi(2)).sqrt());
-        let resting = r.truth.last().map_or(0, |s| s.feet_on_pad) > 0;
-        m.landed_on_pad = resting && !m.crashed;
     }
+    let rule = landing_rule_of(&r);
+    let touchdowns: Vec<LandingTouchdown> = r
+        .contacts
+        .iter()
+        .filter_map(|c| match c {
+            Contact::Touchdown { time_s, surface, .. } => Some(LandingTouchdown { time_s: *time_s, on_pad: *surface == Surface::Pad }),
+            Contact::Crash { .. } => None,
+        })
+        .collect();
+    let samples: Vec<LandingSample> = r.truth.iter().map(LandingSample::from).collect();
+    m.landed_on_pad = crate::landing::landed_on_pad(rule, &touchdowns, &samples, m.crashed);
+    m.landing_rule = Some(rule);
     m.lost_for_good &= !m.landed_on_pad;
 
     // Horizontal tracking error from the first detection to the touchdown (or the end).
@@ -188,6 +203,16 @@ fn metrics_and_facts(path: &Path) -> Result<(Metrics, Option<String>, RunFacts)>
     }
     m.scenario = r.scenario_text.as_deref().and_then(|t| toml::from_str::<toml::Value>(t).ok()).and_then(|v| v.get("name").and_then(|n| n.as_str()).map(str::to_string));
     Ok((m, r.scenario_text, facts))
+}
+
+/// The rule the record names; a record from before it was written: its backend's.
+fn landing_rule_of(r: &Record) -> LandingRule {
+    let end = r.run_end.as_ref();
+    end.and_then(|e| e.landing_rule)
+        .or_else(|| end.and_then(|e| e.backend.as_deref()).map(LandingRule::of_backend))
+        // A run cut short before its end: the backend it was started on.
+        .or_else(|| r.metadata.get("backend").map(|b| LandingRule::of_backend(b)))
+        .unwrap_or(LandingRule::RestingOnPad)
 }
 
 impl Metrics {
@@ -286,14 +311,15 @@ pub fn xml_escape(s: &str) -> String {
 /// The human table of evaluated runs.
 pub fn table(evaluations: &[Evaluation]) -> String {
     let num = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.3}{unit}"));
-    let mut out = format!("{:<28} {:<6} {:>8} {:>10} {:>10} {:>9} {:>9}  {}\n", "scenario", "result", "landed", "error", "track_eff", "t_land", "rmse", "cause");
+    let mut out = format!("{:<28} {:<6} {:>8} {:<15} {:>10} {:>10} {:>9} {:>9}  {}\n", "scenario", "result", "landed", "landing_rule", "error", "track_eff", "t_land", "rmse", "cause");
     for e in evaluations {
         let m = &e.metrics;
         out += &format!(
-            "{:<28} {:<6} {:>8} {:>10} {:>10} {:>9} {:>9}  {}\n",
+            "{:<28} {:<6} {:>8} {:<15} {:>10} {:>10} {:>9} {:>9}  {}\n",
             e.scenario,
             if e.verdict.passed { "PASS" } else { "FAIL" },
             m.landed_on_pad,
+            m.landing_rule.map_or("-", LandingRule::name),
             num(m.touchdown_error_m, " m"),
             num(m.tracking_efficiency, ""),
             num(m.time_to_land_s, " s"),

@@ -8,6 +8,7 @@ pub mod error;
 pub mod eval;
 pub mod hil;
 pub mod junit;
+pub mod landing;
 pub mod process_group;
 pub mod link;
 pub mod record;

@@ -95,6 +95,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
         flight_wall_s: Some(4.5),
         wall_s: Some(5.25),
         backend: Some("px4-sitl".into()),
+        landing_rule: Some(LandingRule::RestingOnPad),
         hil: Some(serde_json::json!({ "overruns": 0, "link_load": null })),
     };
 
@@ -195,7 +196,7 @@ fn the_run_end_never_comes_before_an_earlier_message() {
     let world = World::new(Airframe::iris(), WorldWind::calm(), &PlatformConfig::default(), 1);
     let end_us = 17_039_000;
     rec.write(Topic::TruthState, end_us * 1000, &TruthState::of(&world, end_us * 1000, false, "MANUAL")).unwrap();
-    let report = FlightReport::from_world(&world, end_us, EndCause::DurationReached, "the duration was reached".into(), "builtin");
+    let report = FlightReport::from_world(&world, &[], end_us, EndCause::DurationReached, "the duration was reached".into(), "builtin");
     record_run_end(&mut rec, &report).unwrap();
     rec.finish().unwrap();
     let (messages, _) = read_back(&path);
@@ -203,6 +204,50 @@ fn the_run_end_never_comes_before_an_earlier_message() {
     assert!(times.windows(2).all(|w| w[0] <= w[1]), "{times:?}");
     let (topic, time, _) = messages.last().unwrap();
     assert_eq!((topic.as_str(), *time), ("/run/end", 17_039_000_000));
+}
+
+/// An attached vehicle that touched down on the pad, disarmed there and was left behind
+/// by the pad: the run's report and `rig eval` of its record both say it landed, by
+/// `disarmed_on_pad`, and the record names the rule; the same truth judged by the
+/// rig's own world's rule (`resting_on_pad`) did not land.
+#[test]
+fn the_report_and_eval_judge_a_landing_by_the_same_rule() {
+    use rig::landing::{LandingRule, LandingSample};
+    use rig::run::lockstep::{record_run_end, EndCause, FlightReport};
+    use rig::world::contact::{Surface as WorldSurface, Touchdown};
+    use rig::world::{multicopter::Airframe, platform::PlatformConfig, wind::Wind as WorldWind, World};
+    let dir = tempfile::tempdir().unwrap();
+    let mut world = World::new(Airframe::iris(), WorldWind::calm(), &PlatformConfig::default(), 1);
+    let touchdown = Touchdown { time_s: 10.0, surface: WorldSurface::Pad, pos_in_ned: [1.0, 0.0, 0.0], offset_in_pad_m: Some([0.03, 0.03]), impact_speed_mps: 0.3, slip_speed_mps: 0.1 };
+    world.contact.touchdowns.push(touchdown);
+    let judged = |backend: &'static str| {
+        let path = dir.path().join(format!("{backend}.mcap"));
+        let mut rec = Recorder::create(&path, BTreeMap::from([("backend".to_string(), backend.to_string())])).unwrap();
+        let mut samples = Vec::new();
+        // Armed until 11 s, feet on the pad from 10 s until the pad left at 13 s.
+        for i in 0..=750u64 {
+            let t_ns = i * 20_000_000;
+            let t_s = t_ns as f64 * 1e-9;
+            let mut state = TruthState::of(&world, t_ns, t_s < 11.0, "OFFBOARD");
+            state.feet_on_pad = if (10.0..13.0).contains(&t_s) { 4 } else { 0 };
+            rec.write(Topic::TruthState, t_ns, &state).unwrap();
+            samples.push(LandingSample::from(&state));
+            if i == 500 {
+                rec.write(Topic::TruthContact, t_ns, &Contact::touchdown(&touchdown)).unwrap();
+            }
+        }
+        let report = FlightReport::from_world(&world, &samples, 15_000_000, EndCause::AgentFinished, "landed".into(), backend);
+        record_run_end(&mut rec, &report).unwrap();
+        rec.finish().unwrap();
+        let (metrics, _) = rig::eval::metrics(&path).unwrap();
+        assert_eq!((metrics.landed_on_pad, metrics.landing_rule), (report.landed_on_pad, Some(report.landing_rule)), "{backend}");
+        let (messages, _) = read_back(&path);
+        let end: RunEnd = serde_json::from_slice(&messages.last().unwrap().2).unwrap();
+        assert_eq!(end.landing_rule, Some(report.landing_rule));
+        (report.landed_on_pad, report.landing_rule)
+    };
+    assert_eq!(judged("attach"), (true, LandingRule::DisarmedOnPad));
+    assert_eq!(judged("builtin"), (false, LandingRule::RestingOnPad));
 }
 
 /// A record whose message lacks a field its type requires is refused, naming the

@@ -349,6 +349,8 @@ pub fn record_end(rec: &mut Recorder, report: &HilReport) -> Result<()> {
         flight_wall_s: Some(report.wall_s),
         wall_s: Some(rec.wall_s()),
         backend: None,
+        // No agent lands here: nothing is judged.
+        landing_rule: None,
         hil: serde_json::to_value(report).ok(),
     };
     rec.write(Topic::RunEnd, t_ns, &end)

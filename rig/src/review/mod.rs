@@ -155,6 +155,7 @@ fn page(d: &RunData, e: &Evaluation, moments: &[(data::Moment, Option<String>)],
     html += "<h2>Metrics</h2>\n<table id=\"metrics\">";
     let rows: Vec<(&str, String)> = vec![
         ("landed on pad", m.landed_on_pad.to_string()),
+        ("landing rule", m.landing_rule.map_or("-", crate::landing::LandingRule::name).to_string()),
         ("touchdown error", number(m.touchdown_error_m, " m")),
         ("touchdown speed", number(m.touchdown_speed_mps, " m/s")),
         ("time to land", number(m.time_to_land_s, " s")),

@@ -257,5 +257,15 @@ pub(crate) async fn fly_attach(setup: &FlightSetup, address: &str, telemetry_tim
         tracing::warn!("{}", wind_note.1);
     }
     Log { rec }.event(0, wind_note.0, wind_note.1)?;
+    let deck_m = setup.sim.platform.deck_height_m;
+    if deck_m != 0.0 {
+        // Warned, not refused: another simulator with the same deck (a Gazebo world
+        // built to match) is fine; SIH's flat ground is not.
+        let deck_note = format!(
+            "attach: the deck is {deck_m} m high in the rig's world only: a vehicle whose own simulator has no deck there (PX4 SIH) descends through it to that simulator's ground; use deck_height_m = 0 unless its simulator has the same deck"
+        );
+        tracing::warn!("{deck_note}");
+        Log { rec }.event(0, 3, &deck_note)?;
+    }
     fly(setup, &mut side, rec, cancel).await
 }

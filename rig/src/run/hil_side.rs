@@ -319,7 +319,7 @@ fn hil_options(reply_timeout_s: f64, paced: bool, link_bits_per_s: u64, require_
 /// A flight that ended before it began (PX4 never connected): its end recorded.
 fn never_flown(setup: &FlightSetup, rec: &mut Recorder, backend: &'static str, cause: EndCause, detail: String) -> Result<FlightReport> {
     let world = HilSimulator::with_wind_series(&setup.sim, setup.wind_series.clone(), &SensorConfig::default())?.world;
-    let report = FlightReport::from_world(&world, 0, cause, detail, backend);
+    let report = FlightReport::from_world(&world, &[], 0, cause, detail, backend);
     Log { rec }.event(0, 4, &report.detail)?;
     record_run_end(rec, &report)?;
     Ok(report)

@@ -32,6 +32,7 @@ use crate::camera::capture::{blur_reference, CameraTimeline, Exposure};
 use crate::camera::render::{PadPose, RenderSettings, Renderer};
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
+use crate::landing::{LandingRule, LandingSample, LandingTouchdown};
 use crate::link::codec::Decoded;
 use crate::process_group::ProcessGroup;
 use crate::record::topics::{self, CameraCalibration, CameraFrame, CompressedImage, Contact, FrameTransform, FrameTransforms, Party, Pose, PoseInFrame, Quaternion, RunEnd, Time, TruthState, Vector3 as Vec3, Wind};
@@ -148,6 +149,8 @@ pub struct FlightReport {
     pub lockstep_timeouts: u64,
     pub touchdowns: Vec<Touchdown>,
     pub landed_on_pad: bool,
+    /// The rule `landed_on_pad` was judged by (the backend's).
+    pub landing_rule: LandingRule,
     pub touchdown_error_m: Option<f64>,
     pub crash: Option<String>,
     pub final_armed: bool,
@@ -179,7 +182,8 @@ impl Log<'_> {
         crate::record::record_mavlink(self.rec, t_ns, source, destination, decoded, raw)
     }
 
-    fn truth(&mut self, t_ns: u64, side: &impl VehicleSide, camera: &CameraModel) -> Result<()> {
+    /// Records the world's truth now; the state recorded.
+    fn truth(&mut self, t_ns: u64, side: &impl VehicleSide, camera: &CameraModel) -> Result<TruthState> {
         let world = side.world();
         let s = &world.vehicle.state;
         let p = &world.platform.state;
@@ -210,7 +214,9 @@ impl Log<'_> {
                 ],
             },
         )?;
-        self.rec.write(Topic::TruthState, t_ns, &TruthState::of(world, t_ns, side.armed(), &side.mode_name()))
+        let state = TruthState::of(world, t_ns, side.armed(), &side.mode_name());
+        self.rec.write(Topic::TruthState, t_ns, &state)?;
+        Ok(state)
     }
 
     fn calibration(&mut self, t_ns: u64, camera: &CameraModel) -> Result<()> {
@@ -414,6 +420,7 @@ pub fn record_run_end(rec: &mut Recorder, report: &FlightReport) -> Result<()> {
         flight_wall_s: Some(report.flight_wall_s),
         wall_s: Some(log.rec.wall_s()),
         backend: Some(report.backend.to_string()),
+        landing_rule: Some(report.landing_rule),
         hil: report.link.clone(),
     };
     log.rec.write(Topic::RunEnd, t_ns, &end)
@@ -459,7 +466,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         Err(e) => {
             let detail = format!("the agent could not start: {}: {e}", program.to_string_lossy());
             log.event(0, 4, &detail)?;
-            return Ok(report(side, EndCause::AgentCrashed, detail, None, 0, 0, 0, 0));
+            return Ok(report(side, &[], EndCause::AgentCrashed, detail, None, 0, 0, 0, 0));
         }
     };
     let group = ProcessGroup::of(&child);
@@ -483,7 +490,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                 record_lines(&mut log, &mut lines, 0)?;
                 let detail = "the agent never connected to the frame stream within 10 s".to_string();
                 log.event(0, 4, &detail)?;
-                return Ok(report(side, EndCause::AgentHung, detail, None, 0, 0, 0, 0));
+                return Ok(report(side, &[], EndCause::AgentHung, detail, None, 0, 0, 0, 0));
             }
         },
         status = child.wait() => {
@@ -494,7 +501,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             let detail = format!("the agent exited before connecting (status {code:?})");
             log.event(0, 4, &detail)?;
             let cause = if code.is_some() { EndCause::AgentFailed } else { EndCause::AgentCrashed };
-            return Ok(report(side, cause, detail, code, 0, 0, 0, 0));
+            return Ok(report(side, &[], cause, detail, code, 0, 0, 0, 0));
         }
     };
     log.event(0, 2, "the agent connected to the frame stream")?;
@@ -514,6 +521,8 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     let started = Instant::now();
     let mut gone_at_end = false;
     let mut pending: Option<(FrameHeader, CameraFrame)> = None;
+    // What the landing rule reads of every truth sample recorded (eval reads the same).
+    let mut landing_samples: Vec<LandingSample> = Vec::new();
 
     let mut platform_stopped = false;
     'flight: while side.time_us() < end_us {
@@ -539,7 +548,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         armed_ever |= side.armed();
         start_platform_on_event(setup, side, &wires, &mut log, t_ns)?;
         if crossed(TRUTH_EVERY_US) {
-            log.truth(t_ns, side, &setup.camera)?;
+            landing_samples.push(LandingSample::from(&log.truth(t_ns, side, &setup.camera)?));
             record_lines(&mut log, &mut lines, t_ns)?;
         }
         if crossed(WIND_EVERY_US) {
@@ -698,7 +707,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     group.stop(&mut child, AGENT_STOP_GRACE).await;
     console.drained(CONSOLE_DRAIN_TIMEOUT).await;
     record_lines(&mut log, &mut lines, t_ns)?;
-    let mut report = report(side, cause, detail, code, sent, dropped, detected_count, timeouts);
+    let mut report = report(side, &landing_samples, cause, detail, code, sent, dropped, detected_count, timeouts);
     report.flight_wall_s = flight_wall_s;
     Ok(report)
 }
@@ -803,9 +812,9 @@ fn agent_exit(code: Option<i32>) -> (EndCause, String, Option<i32>) {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn report(side: &impl VehicleSide, cause: EndCause, detail: String, agent_exit_code: Option<i32>, sent: u64, dropped: u64, detected: u64, timeouts: u64) -> FlightReport {
+fn report(side: &impl VehicleSide, samples: &[LandingSample], cause: EndCause, detail: String, agent_exit_code: Option<i32>, sent: u64, dropped: u64, detected: u64, timeouts: u64) -> FlightReport {
     let world = side.world();
-    let mut report = FlightReport::from_world(world, side.time_us(), cause, detail, side.name());
+    let mut report = FlightReport::from_world(world, samples, side.time_us(), cause, detail, side.name());
     report.agent_exit_code = agent_exit_code;
     report.frames_sent = sent;
     report.frames_dropped = dropped;
@@ -817,10 +826,13 @@ fn report(side: &impl VehicleSide, cause: EndCause, detail: String, agent_exit_c
 
 impl FlightReport {
     /// A report of the world as it is, before any frame (a flight that never began
-    /// has one too).
-    pub fn from_world(world: &World, time_us: u64, cause: EndCause, detail: String, backend: &'static str) -> Self {
+    /// has one too), judged by the backend's landing rule on the truth `samples`
+    /// recorded (the ones `rig eval` reads back).
+    pub fn from_world(world: &World, samples: &[LandingSample], time_us: u64, cause: EndCause, detail: String, backend: &'static str) -> Self {
         let touchdowns = world.contact.touchdowns.clone();
         let on_pad = touchdowns.iter().rfind(|t| t.surface == Surface::Pad);
+        let landing_rule = LandingRule::of_backend(backend);
+        let landing: Vec<LandingTouchdown> = touchdowns.iter().map(|t| LandingTouchdown { time_s: t.time_s, on_pad: t.surface == Surface::Pad }).collect();
         FlightReport {
             sim_time_s: time_us as f64 * 1e-6,
             end_time_ns: time_us * 1000,
@@ -831,7 +843,8 @@ impl FlightReport {
             frames_dropped: 0,
             frames_detected: 0,
             lockstep_timeouts: 0,
-            landed_on_pad: on_pad.is_some() && world.contact.crash.is_none() && world.last_contact.on_pad_feet > 0,
+            landed_on_pad: crate::landing::landed_on_pad(landing_rule, &landing, samples, world.contact.crash.is_some()),
+            landing_rule,
             touchdown_error_m: on_pad.and_then(|t| t.offset_in_pad_m).map(|[x, y]| (x * x + y * y).sqrt()),
             crash: world.contact.crash.map(|(t, c)| format!("{c:?} at {t:.2} s")),
             final_armed: false,

@@ -17,7 +17,7 @@ pub mod truth;
 pub use camera::CameraFrame;
 pub use foxglove::{CameraCalibration, CompressedImage, FrameTransform, FrameTransforms, Log, Pose, PoseInFrame, Quaternion, Time, Vector3};
 pub use mavlink::{MavlinkMessage, Party};
-pub use run_end::{EndCause, RunEnd};
+pub use run_end::{EndCause, LandingRule, RunEnd};
 pub use truth::{Contact, CrashCause, Surface, TruthState, Wind};
 
 /// A recorded message's type, named by its schema (`rig.TruthState`, ...).

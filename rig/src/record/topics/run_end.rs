@@ -4,6 +4,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::Payload;
+pub use crate::landing::LandingRule;
 pub use crate::run::lockstep::EndCause;
 
 /// How the run ended: the last message of a finished run
@@ -36,6 +37,12 @@ pub struct RunEnd {
     /// Which vehicle side flew: builtin, px4-sitl, pixhawk, attach.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub backend: Option<String>,
+    /// The rule `landed_on_pad` is judged by, chosen by the backend: `resting_on_pad`
+    /// (still on the pad at the end, the rig's world) or `disarmed_on_pad` (touched
+    /// down on the pad and disarmed there, a vehicle in another simulator); absent in
+    /// records from before it was written (the backend's rule then).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub landing_rule: Option<LandingRule>,
     /// The simulator link's figures (px4-sitl, pixhawk, `rig hil`): messages each way,
     /// overruns of the wall-clock pacing, serial link load; null for the other sides.
     #[serde(default)]
@@ -61,6 +68,7 @@ impl RunEnd {
             flight_wall_s: None,
             wall_s: None,
             backend: None,
+            landing_rule: None,
             hil: None,
         }
     }
