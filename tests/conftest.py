@@ -25,18 +25,24 @@ def records(path, topic):
 
 def free_px4_instance(low=100, high=249):
     """A PX4 instance (at most 249: PX4 makes instance N system N + 1, and MAV_SYS_ID stops
-    at 250) whose simulator port 4560 + N is free now, so that a stand-in or a real PX4 of
-    another test or another run on this machine is not met."""
+    at 250) whose simulator port 4560 + N and API link ports (UDP 14580 + N, where PX4
+    binds, and 14540 + N, where it sends) are free now, so that a stand-in or a real PX4
+    of another test or another run on this machine is not met (14580 + N is 14540 + M
+    for M = N + 40: another instance's API peer; PX4 then says "bind failed")."""
     import random
     import socket
 
-    for instance in random.Random(os.getpid()).sample(range(low, high + 1), high + 1 - low):
-        with socket.socket() as s:
+    def free(kind, port):
+        with socket.socket(socket.AF_INET, kind) as s:
             try:
-                s.bind(("127.0.0.1", 4560 + instance))
+                s.bind(("127.0.0.1", port))
             except OSError:
-                continue
-        return instance
+                return False
+        return True
+
+    for instance in random.Random(os.getpid()).sample(range(low, high + 1), high + 1 - low):
+        if free(socket.SOCK_STREAM, 4560 + instance) and free(socket.SOCK_DGRAM, 14580 + instance) and free(socket.SOCK_DGRAM, 14540 + instance):
+            return instance
     raise AssertionError(f"no PX4 instance in {low}..={high} has its port free")
 
 

@@ -749,7 +749,9 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, Failure> {
             }
             p.stop().await;
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-            let t_ns = (report.sim_time_s * 1e9) as u64;
+            // PX4's last words never before what is written (f64 seconds times 1e9
+            // rounded 1 ns below the last /mavlink message of an interrupted run).
+            let t_ns = (((report.sim_time_s * 1e6).round() as u64) * 1000).max(rec.last_time_ns());
             while let Ok(line) = console.try_recv() {
                 rig::hil::stream::record_console(&mut rec, t_ns, &line)?;
             }

@@ -7,7 +7,7 @@
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
-use mavlink::dialects::common::{MavAutopilot, MavMessage, MavModeFlag, MavType, HEARTBEAT_DATA};
+use mavlink::dialects::common::{MavAutopilot, MavCmd, MavLandedState, MavMessage, MavModeFlag, MavType, COMMAND_LONG_DATA, HEARTBEAT_DATA};
 use mavlink::MavHeader;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use tokio::net::UdpSocket;
@@ -48,6 +48,10 @@ impl AttachAddress {
 
 /// The rig's step on an attached vehicle: the wall clock, 4 ms at a time.
 const STEP_US: u64 = 4000;
+/// How often the vehicle is asked to send its simulator's truth (50 Hz).
+const TRUTH_INTERVAL_US: f32 = 20_000.0;
+/// The flat-earth radius for the truth's latitude and longitude.
+const EARTH_RADIUS_M: f64 = 6_371_000.0;
 
 /// A vehicle flying elsewhere as the vehicle side: its telemetry places the drone in
 /// the rig's world (the pad and the camera are the rig's), its MAVLink goes to the
@@ -63,6 +67,17 @@ pub(crate) struct AttachSide {
     /// The world's position of the vehicle's local origin (its first position maps to
     /// the world's take-off point).
     offset_in_ned: Option<Vector3<f64>>,
+    /// Where the world's vehicle rests on the ground at the take-off point.
+    rest_in_ned: Vector3<f64>,
+    /// The vehicle says it is on the ground and has not yet flown: its height is held
+    /// at the world's ground (see `absorb`).
+    on_ground_before_flight: bool,
+    flown: bool,
+    /// The other simulator's truth (HIL_STATE_QUATERNION, which PX4 streams from its
+    /// ground-truth topics when asked): asked for once the vehicle is known; its first
+    /// position (lat, lon in radians, alt in m) and where that is in the world.
+    truth_asked: bool,
+    truth_origin: Option<(f64, f64, f64, Vector3<f64>)>,
     clock: VehicleClock,
     state: BodyState,
     armed: bool,
@@ -90,6 +105,11 @@ impl AttachSide {
             started: now,
             last_heard: now,
             offset_in_ned: None,
+            rest_in_ned: state.pos_in_ned,
+            on_ground_before_flight: false,
+            flown: false,
+            truth_asked: false,
+            truth_origin: None,
             clock: VehicleClock::default(),
             state,
             armed: false,
@@ -112,6 +132,25 @@ impl AttachSide {
         let _ = self.socket.try_send_to(&frame, peer);
     }
 
+    /// Asks the vehicle for its simulator's truth at 50 Hz (MAV_CMD_SET_MESSAGE_INTERVAL
+    /// of HIL_STATE_QUATERNION): PX4's estimate of its height wanders by tens of
+    /// centimetres in SIH, enough to land above the rig's deck or below it.
+    fn ask_for_truth(&mut self, system: u8, component: u8) {
+        let Some(peer) = self.peer else { return };
+        self.truth_asked = true;
+        let ask = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            target_system: system,
+            target_component: component,
+            command: MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            param1: crate::hil::HIL_STATE_QUATERNION_ID,
+            param2: TRUTH_INTERVAL_US,
+            ..Default::default()
+        });
+        let mut frame = Vec::new();
+        Encoder::new(RIG_SYSTEM, RIG_COMPONENT).encode(&Outgoing { link: None, message: ask, command_id_override: None }, &mut frame);
+        let _ = self.socket.try_send_to(&frame, peer);
+    }
+
     /// What the vehicle's autopilot's telemetry says about its pose.
     fn absorb(&mut self, message: &MavMessage) {
         // The pose is used from the coming step on.
@@ -121,10 +160,43 @@ impl AttachSide {
                 self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
                 self.mode = FlightMode::from_custom_mode(hb.custom_mode).map_or_else(|| format!("custom {}", hb.custom_mode), |m| m.name().to_string());
             }
+            MavMessage::EXTENDED_SYS_STATE(s) => {
+                // PX4's height estimate settles by tens of centimetres in its first
+                // seconds on the ground (0.3 m seen on SIH, after its first position):
+                // until its first take-off, a vehicle that says it is on the ground is
+                // on the world's ground, or it lands later above or below the deck.
+                match s.landed_state {
+                    MavLandedState::MAV_LANDED_STATE_ON_GROUND => self.on_ground_before_flight = !self.flown,
+                    MavLandedState::MAV_LANDED_STATE_TAKEOFF | MavLandedState::MAV_LANDED_STATE_IN_AIR => {
+                        self.flown = true;
+                        self.on_ground_before_flight = false;
+                    }
+                    _ => {}
+                }
+            }
+            MavMessage::HIL_STATE_QUATERNION(h) => {
+                // The other simulator's truth, from here on the world's pose.
+                let (lat, lon, alt) = ((h.lat as f64 * 1e-7).to_radians(), (h.lon as f64 * 1e-7).to_radians(), h.alt as f64 * 1e-3);
+                let here = self.state.pos_in_ned;
+                let (lat0, lon0, alt0, origin_in_ned) = *self.truth_origin.get_or_insert((lat, lon, alt, here));
+                // Flat earth about the first position: metres over a flight's few hundred.
+                let from_origin = Vector3::new((lat - lat0) * EARTH_RADIUS_M, (lon - lon0) * EARTH_RADIUS_M * lat0.cos(), alt0 - alt);
+                self.state.pos_in_ned = origin_in_ned + from_origin;
+                self.state.vel_in_ned = Vector3::new(h.vx as f64, h.vy as f64, h.vz as f64) * 0.01;
+                let [w, x, y, z] = h.attitude_quaternion;
+                self.state.ned_from_body = UnitQuaternion::from_quaternion(Quaternion::new(w as f64, x as f64, y as f64, z as f64));
+                self.state.rate_in_body = Vector3::new(h.rollspeed as f64, h.pitchspeed as f64, h.yawspeed as f64);
+            }
+            // The estimate places the drone until the truth comes.
+            _ if self.truth_origin.is_some() => {}
             MavMessage::LOCAL_POSITION_NED(p) => {
                 let local = Vector3::new(p.x as f64, p.y as f64, p.z as f64);
-                let start = self.world.vehicle.state.pos_in_ned;
-                let offset = *self.offset_in_ned.get_or_insert(start - local);
+                let rest = self.rest_in_ned;
+                let offset = self.offset_in_ned.get_or_insert(rest - local);
+                if self.on_ground_before_flight {
+                    offset.z = rest.z - local.z;
+                }
+                let offset = *offset;
                 self.state.pos_in_ned = local + offset;
                 self.state.vel_in_ned = Vector3::new(p.vx as f64, p.vy as f64, p.vz as f64);
             }
@@ -201,6 +273,9 @@ impl VehicleSide for AttachSide {
                 }
                 if let Decoded::Message(h, m) = d {
                     if wires.is_vehicle(h) {
+                        if !self.truth_asked {
+                            self.ask_for_truth(h.system_id as u8, h.component_id);
+                        }
                         self.absorb(m);
                     } else if !wires.vehicle_known() {
                         // The clock from the first pose on, not from the first
