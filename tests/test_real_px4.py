@@ -217,7 +217,9 @@ def test_px4_fails_safe_when_the_offboard_setpoints_stop(tmp_path, action, mode,
         if action == 4:
             disarmed = client.recv("HEARTBEAT", timeout=90, condition=lambda m: m.get_srcSystem() == instance + 1 and not m.base_mode & ARMED)
             assert disarmed is not None, "never disarmed after the failsafe landing"
-            assert client.local_position().z > -0.3
+            # Down on the ground, or on the 0.3 m deck the default world's platform has
+            # under the take-off point (the record's truth says which: feet in contact).
+            assert client.local_position().z > -0.6
         else:
             at = client.local_position()
             # Eight seconds of PX4's own clock in Hold: the altitude held, still armed.
