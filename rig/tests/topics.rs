@@ -97,6 +97,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
         backend: Some("px4-sitl".into()),
         landing_rule: Some(LandingRule::RestingOnPad),
         hil: Some(serde_json::json!({ "overruns": 0, "link_load": null })),
+        flight_profile: Some(FlightProfile { vehicle_s: 3.1, agent_wait_s: 0.4, camera_wait_s: 0.2, paced_s: 0.0, loop_s: 0.8, rig_cpu_s: Some(2.5), agent_cpu_s: Some(1.2), vehicle_cpu_s: Some(2.0) }),
     };
 
     rec.write(Topic::Mavlink, 10, &mavlink).unwrap();
