@@ -1,6 +1,7 @@
 """The `rig` command line: bad input exits 2 naming file, line and field; good input
 runs; the bench prints `name: value unit` lines."""
 
+import os
 import re
 import subprocess
 
@@ -53,8 +54,14 @@ def test_bench_prints_name_value_unit():
     assert r.returncode == 0, r.stderr
     lines = [l for l in r.stdout.splitlines() if l.strip()]
     assert lines, r.stdout
+    # A figure, or a figure that could not be taken here, saying why.
     for line in lines:
-        assert re.fullmatch(r"[a-z0-9_]+: -?[0-9.]+ \S+", line), line
+        assert re.fullmatch(r"[a-z0-9_]+: -?[0-9.]+ \S+", line) or re.fullmatch(r"[a-z0-9_]+: skipped \(.+\)", line), line
+    [real_px4] = [l for l in lines if l.startswith("px4_sitl_real_flight_realtime_factor:")]
+    if os.environ.get("PX4_SITL_BIN"):
+        assert float(real_px4.split()[1]) > 0.0, real_px4
+    else:
+        assert real_px4.startswith("px4_sitl_real_flight_realtime_factor: skipped (PX4_SITL_BIN is not set"), real_px4
     factor = float(next(l for l in lines if l.startswith("builtin_vehicle_realtime_factor")).split()[1])
     assert factor > 0.0
     for name in ["review_60s_run_s", "dashboard_list_1000_runs_ms", "dashboard_index_one_60s_run_s", "hil_loop_250hz_realtime_factor"]:
