@@ -19,7 +19,7 @@ use crate::error::{Error, Result};
 use crate::link::codec::{Decoded, Encoder};
 use crate::record::topics::Party;
 use crate::record::Recorder;
-use crate::vehicle::autopilot::Outgoing;
+use crate::vehicle::autopilot::{GeoOrigin, Outgoing};
 use crate::vehicle::modes::FlightMode;
 use crate::world::multicopter::{Airframe, BodyState};
 use crate::world::wind::{Wind, WindConfig};
@@ -50,8 +50,6 @@ impl AttachAddress {
 const STEP_US: u64 = 4000;
 /// How often the vehicle is asked to send its simulator's truth (50 Hz).
 const TRUTH_INTERVAL_US: f32 = 20_000.0;
-/// The flat-earth radius for the truth's latitude and longitude.
-const EARTH_RADIUS_M: f64 = 6_371_000.0;
 
 /// A vehicle flying elsewhere as the vehicle side: its telemetry places the drone in
 /// the rig's world (the pad and the camera are the rig's), its MAVLink goes to the
@@ -75,9 +73,9 @@ pub(crate) struct AttachSide {
     flown: bool,
     /// The other simulator's truth (HIL_STATE_QUATERNION, which PX4 streams from its
     /// ground-truth topics when asked): asked for once the vehicle is known; its first
-    /// position (lat, lon in radians, alt in m) and where that is in the world.
+    /// position and where that is in the world.
     truth_asked: bool,
-    truth_origin: Option<(f64, f64, f64, Vector3<f64>)>,
+    truth_origin: Option<(GeoOrigin, Vector3<f64>)>,
     clock: VehicleClock,
     state: BodyState,
     armed: bool,
@@ -127,8 +125,13 @@ impl AttachSide {
 
     fn send_heartbeat(&self, peer: SocketAddr) {
         let heartbeat = MavMessage::HEARTBEAT(HEARTBEAT_DATA { mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER, autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID, ..Default::default() });
+        self.send_as_rig(heartbeat, peer);
+    }
+
+    /// One message from the rig itself (not the agent) to the vehicle.
+    fn send_as_rig(&self, message: MavMessage, peer: SocketAddr) {
         let mut frame = Vec::new();
-        Encoder::new(RIG_SYSTEM, RIG_COMPONENT).encode(&Outgoing { link: None, message: heartbeat, command_id_override: None }, &mut frame);
+        Encoder::new(RIG_SYSTEM, RIG_COMPONENT).encode(&Outgoing { link: None, message, command_id_override: None }, &mut frame);
         let _ = self.socket.try_send_to(&frame, peer);
     }
 
@@ -146,9 +149,7 @@ impl AttachSide {
             param2: TRUTH_INTERVAL_US,
             ..Default::default()
         });
-        let mut frame = Vec::new();
-        Encoder::new(RIG_SYSTEM, RIG_COMPONENT).encode(&Outgoing { link: None, message: ask, command_id_override: None }, &mut frame);
-        let _ = self.socket.try_send_to(&frame, peer);
+        self.send_as_rig(ask, peer);
     }
 
     /// What the vehicle's autopilot's telemetry says about its pose.
@@ -176,12 +177,12 @@ impl AttachSide {
             }
             MavMessage::HIL_STATE_QUATERNION(h) => {
                 // The other simulator's truth, from here on the world's pose.
-                let (lat, lon, alt) = ((h.lat as f64 * 1e-7).to_radians(), (h.lon as f64 * 1e-7).to_radians(), h.alt as f64 * 1e-3);
-                let here = self.state.pos_in_ned;
-                let (lat0, lon0, alt0, origin_in_ned) = *self.truth_origin.get_or_insert((lat, lon, alt, here));
+                let here = GeoOrigin { lat_deg: h.lat as f64 * 1e-7, lon_deg: h.lon as f64 * 1e-7, alt_amsl_m: h.alt as f64 * 1e-3 };
+                let at = self.state.pos_in_ned;
+                let (origin, origin_in_ned) = *self.truth_origin.get_or_insert((here, at));
                 // Flat earth about the first position: metres over a flight's few hundred.
-                let from_origin = Vector3::new((lat - lat0) * EARTH_RADIUS_M, (lon - lon0) * EARTH_RADIUS_M * lat0.cos(), alt0 - alt);
-                self.state.pos_in_ned = origin_in_ned + from_origin;
+                let (north, east) = origin.north_east_of(here.lat_deg, here.lon_deg);
+                self.state.pos_in_ned = origin_in_ned + Vector3::new(north, east, origin.alt_amsl_m - here.alt_amsl_m);
                 self.state.vel_in_ned = Vector3::new(h.vx as f64, h.vy as f64, h.vz as f64) * 0.01;
                 let [w, x, y, z] = h.attitude_quaternion;
                 self.state.ned_from_body = UnitQuaternion::from_quaternion(Quaternion::new(w as f64, x as f64, y as f64, z as f64));

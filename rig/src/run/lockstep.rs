@@ -538,9 +538,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         }
         wires.poll_gcs(side, &mut log)?;
         let before_us = side.time_us();
-        let step_started = Instant::now();
-        let stepped = side.step(&mut wires, &mut log, &cancel).await?;
-        profile.vehicle_s += step_started.elapsed().as_secs_f64();
+        let stepped = timed(&mut profile.vehicle_s, side.step(&mut wires, &mut log, &cancel)).await?;
         if let Some((cause, detail)) = stepped {
             log.event(side.time_us() * 1000, 4, &detail)?;
             ended = Some((cause, detail, None));
@@ -590,9 +588,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         }
         while deliveries.front().is_some_and(|at| *at <= now_us) {
             deliveries.pop_front();
-            let wait_started = Instant::now();
-            let RenderedFrame { exposure, pixels, tags_in_view: in_view, blur_px: blur, jpeg } = camera.take().await?;
-            profile.camera_wait_s += wait_started.elapsed().as_secs_f64();
+            let RenderedFrame { exposure, pixels, tags_in_view: in_view, blur_px: blur, jpeg } = timed(&mut profile.camera_wait_s, camera.take()).await?;
             let header = FrameHeader {
                 sequence,
                 capture_time_us: exposure.mid_us.saturating_add_signed(side.clock_offset_us()),
@@ -621,9 +617,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             // Pipelined: the previous frame's reaction lands now, before this frame goes.
             if let Some((previous, previous_record)) = pending.take() {
                 let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
-                let wait_started = Instant::now();
-                let outcome = waiter.answer(&previous, previous_record, t_ns, &mut detected_count).await?;
-                profile.agent_wait_s += wait_started.elapsed().as_secs_f64();
+                let outcome = timed(&mut profile.agent_wait_s, waiter.answer(&previous, previous_record, t_ns, &mut detected_count)).await?;
                 if let Some(end) = outcome {
                     if end.0 == EndCause::AgentHung {
                         timeouts += 1;
@@ -649,9 +643,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                 continue;
             }
             let mut waiter = Waiter { frames: &mut frames, wires: &mut wires, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
-            let wait_started = Instant::now();
-            let outcome = waiter.answer(&header, record, t_ns, &mut detected_count).await?;
-            profile.agent_wait_s += wait_started.elapsed().as_secs_f64();
+            let outcome = timed(&mut profile.agent_wait_s, waiter.answer(&header, record, t_ns, &mut detected_count)).await?;
             if let Some(end) = outcome {
                 if end.0 == EndCause::AgentHung {
                     timeouts += 1;
@@ -725,6 +717,14 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     report.flight_wall_s = flight_wall_s;
     report.profile = profile;
     Ok(report)
+}
+
+/// Awaits `work`, adding the wall-clock seconds it took to `total` (the flight's profile).
+async fn timed<T>(total: &mut f64, work: impl std::future::Future<Output = T>) -> T {
+    let started = Instant::now();
+    let out = work.await;
+    *total += started.elapsed().as_secs_f64();
+    out
 }
 
 /// Starts the platform when the scenario's start event has come (`platform.start`),
