@@ -1,6 +1,7 @@
 """The `rig` command line: bad input exits 2 naming file, line and field; good input
 runs; the bench prints `name: value unit` lines."""
 
+import json
 import os
 import re
 import subprocess
@@ -66,3 +67,30 @@ def test_bench_prints_name_value_unit():
     assert factor > 0.0
     for name in ["review_60s_run_s", "dashboard_list_1000_runs_ms", "dashboard_index_one_60s_run_s", "hil_loop_250hz_realtime_factor"]:
         assert float(next(l for l in lines if l.startswith(name + ":")).split()[1]) > 0.0, name
+
+
+def test_bench_only_saves_and_compares_against_a_saved_result(tmp_path):
+    saved = tmp_path / "before.json"
+    r = run("bench", "--only", "builtin_vehicle", "--seconds", "5", "--save", str(saved), timeout=300)
+    assert r.returncode == 0, r.stderr
+    [line] = [l for l in r.stdout.splitlines() if l.strip()]
+    assert re.fullmatch(r"builtin_vehicle_realtime_factor: [0-9.]+ x", line), line
+    before = json.loads(saved.read_text())
+    [figure] = before["figures"]
+    assert figure["name"] == "builtin_vehicle_realtime_factor" and figure["unit"] == "x" and figure["value"] > 0
+    # The same figure again, with its ratio to the saved one.
+    r = run("bench", "--only", "builtin_vehicle", "--seconds", "5", "--against", str(saved), timeout=300)
+    assert r.returncode == 0, r.stderr
+    m = re.fullmatch(r"builtin_vehicle_realtime_factor: ([0-9.]+) x \(against ([0-9.]+): ([0-9.]+)x\)", r.stdout.strip())
+    assert m, r.stdout
+    now, then, ratio = map(float, m.groups())
+    assert abs(then - figure["value"]) < 0.05 and abs(ratio - now / then) < 0.01, r.stdout
+    # Bad input is refused before anything is measured: exit 2, naming what is wrong.
+    r = run("bench", "--only", "no_such_figure")
+    assert r.returncode == 2 and "--only no_such_figure" in r.stderr and "render_640x480_mono8_ms" in r.stderr, r.stderr
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"figures": 3}')
+    r = run("bench", "--only", "builtin_vehicle", "--against", str(bad))
+    assert r.returncode == 2 and str(bad) in r.stderr and r.stdout == "", (r.stdout, r.stderr)
+    r = run("bench", "--only", "builtin_vehicle", "--against", str(tmp_path / "missing.json"))
+    assert r.returncode == 2 and "missing.json" in r.stderr, r.stderr

@@ -294,6 +294,16 @@ struct BenchArgs {
     /// Simulated seconds of flight per figure.
     #[arg(long, default_value_t = 60.0)]
     seconds: f64,
+    /// Only the figures whose names contain one of these (comma-separated); the slow
+    /// ones (`paper_table_1_jobs2_s`, minutes) run only when named.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
+    /// Also write the figures as JSON to this file (for a later `--against`).
+    #[arg(long)]
+    save: Option<PathBuf>,
+    /// Print each figure's ratio to the same figure in this saved result.
+    #[arg(long)]
+    against: Option<PathBuf>,
 }
 
 /// Why a command failed, which its exit status says: 2 for bad input or usage (a file,
@@ -346,7 +356,7 @@ fn main() -> ExitCode {
         .init();
     let result = match cli.command {
         Command::Vehicle(args) => run_vehicle(args),
-        Command::Bench(args) => run_bench(args).map_err(Failure::of),
+        Command::Bench(args) => run_bench(args),
         Command::Run(args) => run_scenarios(args),
         Command::Eval(args) => run_eval(args),
         Command::Sweep(args) => run_sweep(args),
@@ -901,47 +911,29 @@ fn spawn_signal_handler(cancel: CancellationToken) {
     });
 }
 
-fn run_bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
-    println!("{}", rig::bench::builtin_vehicle_speed(args.seconds)?);
-    let root = fixtures_dir();
-    let camera = vision_contract::camera::CameraModel::load(&root.join("cameras/logitech-640x480.toml"))?;
-    let layout = vision_contract::pad::PadLayout::load(&root.join("pads/paper-pad.toml"))?;
-    println!("{}", rig::bench::render_time(&camera, &layout, 1000)?);
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    let fps = runtime.block_on(rig::bench::stream_frames(2000))?;
-    println!("{}", rig::bench::Figure { name: "frame_stream_640x480_mono8_fps", value: fps, unit: "frames/s" });
-    let logs = std::env::temp_dir().join(format!("rig-bench-{}", std::process::id()));
-    let scenario = root.join("scenarios/default.toml");
-    let agent = default_agent();
-    let (recorded, whole) = runtime.block_on(rig::bench::scenario_speed(&scenario, &agent, &logs, true))?;
-    let (bare, _) = runtime.block_on(rig::bench::scenario_speed(&scenario, &agent, &logs, false))?;
-    // A 60 s run (the follow test held to 60 s), reviewed; then the dashboard over 1,000 of it.
-    let mut long = rig::run::ScenarioFile::load(&root.join("scenarios/paper/follow-0.50.toml"))?;
-    long.scenario.duration_s = 60.0;
-    long.scenario.stop_with_platform = false;
-    let options = rig::run::RunOptions { logs_dir: logs.clone(), realtime: false, gcs: None, default_agent: agent.clone(), tap: None };
-    let long = rig::run::PreparedRun::prepare(long)?;
-    let evaluation = runtime.block_on(rig::run::run_scenario(&long, &options, CancellationToken::new()))?;
-    let review_s = rig::bench::review_time(&evaluation.file, &logs.join("review"), 3)?;
-    let (list_ms, evaluation_s) = runtime.block_on(rig::bench::dashboard_list(&evaluation.file, &logs, 1000))?;
-    let hil = runtime.block_on(rig::bench::hil_loop_speed(args.seconds, &logs))?;
-    let rig_exe = std::env::current_exe()?;
-    let sitl = runtime.block_on(rig::bench::px4_sitl_standin_speed(&root.join("px4/moving-pad-wind.toml"), &rig_exe, &agent, &logs.join("px4-sitl")))?;
-    let real_px4 = runtime.block_on(rig::bench::px4_sitl_real_figures(&root.join("px4/moving-pad-wind.toml"), &agent, &logs.join("px4-sitl-real")))?;
-    let _ = std::fs::remove_dir_all(&logs);
-    println!("{}", rig::bench::Figure { name: "hil_loop_250hz_realtime_factor", value: hil, unit: "x" });
-    println!("{}", rig::bench::Figure { name: "px4_sitl_standin_flight_realtime_factor", value: sitl, unit: "x" });
-    match real_px4 {
-        Some(figures) => figures.iter().for_each(|f| println!("{f}")),
-        None => println!("px4_sitl_real_flight_realtime_factor: skipped (PX4_SITL_BIN is not set: no PX4 SITL build to fly)"),
+fn run_bench(args: BenchArgs) -> Result<ExitCode, Failure> {
+    use rig::bench::suite::{BenchContext, Saved};
+    if let Some(pattern) = args.only.iter().find(|p| !rig::bench::suite::figure_names().any(|n| n.contains(p.as_str()))) {
+        let names: Vec<_> = rig::bench::suite::figure_names().collect();
+        return Err(BadInput(anyhow::anyhow!("--only {pattern}: no figure's name contains it; expected part of one of {}", names.join(", "))));
     }
-    println!("{}", rig::bench::Figure { name: "review_60s_run_s", value: review_s, unit: "s" });
-    println!("{}", rig::bench::Figure { name: "dashboard_list_1000_runs_ms", value: list_ms, unit: "ms" });
-    println!("{}", rig::bench::Figure { name: "dashboard_index_one_60s_run_s", value: evaluation_s, unit: "s" });
-    println!("{}", rig::bench::Figure { name: "default_scenario_flight_realtime_factor", value: recorded, unit: "x" });
-    println!("{}", rig::bench::Figure { name: "default_scenario_run_realtime_factor", value: whole, unit: "x" });
-    println!("{}", rig::bench::Figure { name: "default_scenario_flight_realtime_factor_unrecorded", value: bare, unit: "x" });
-    println!("{}", rig::bench::Figure { name: "recording_cost", value: (1.0 - recorded / bare) * 100.0, unit: "%" });
+    // A bad --against file is refused before anything is measured.
+    let against = args.against.as_deref().map(Saved::load).transpose().map_err(|e| Failure::of(e.into()))?;
+    let context = BenchContext {
+        fixtures: fixtures_dir(),
+        agent: default_agent(),
+        rig: std::env::current_exe().map_err(|e| Failure::of(e.into()))?,
+        logs: std::env::temp_dir().join(format!("rig-bench-{}", std::process::id())),
+        seconds: args.seconds,
+    };
+    let lines = rig::bench::suite::run(&context, &args.only, |line| match &against {
+        Some(saved) => println!("{}", saved.compare(line)),
+        None => println!("{line}"),
+    })
+    .map_err(|e| Failure::of(e.into()))?;
+    if let Some(path) = &args.save {
+        Saved::of(&lines).write(path).map_err(|e| Failure::of(e.into()))?;
+    }
     Ok(ExitCode::SUCCESS)
 }
 

@@ -2,6 +2,7 @@
 
 pub mod capture;
 pub mod cli;
+mod maps;
 pub mod render;
 pub mod worker;
 pub mod tags;

@@ -17,6 +17,7 @@ use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
 use vision_contract::stream::PixelFormat;
 
+use super::maps::fill_maps;
 use super::tags;
 use crate::error::{Error, Result};
 
@@ -101,7 +102,7 @@ fn cv(e: opencv::Error) -> Error {
 pub struct Renderer {
     camera: CameraModel,
     /// Undistorted normalised coordinates of every output pixel, row-major.
-    rays: Vec<[f32; 2]>,
+    pub(super) rays: Vec<[f32; 2]>,
     /// The same for the half-resolution grid the ground is rendered on.
     half_rays: Vec<[f32; 2]>,
     pad_levels: Vec<Mat>,
@@ -114,7 +115,8 @@ pub struct Renderer {
     ground_half: Mat,
     frame: Mat,
     scratch: Mat,
-    lut: Mat,
+    /// The lighting as a table of grey levels.
+    lut: [u8; 256],
     noise: Vec<i8>,
     rng: ChaCha8Rng,
 }
@@ -181,7 +183,7 @@ impl Renderer {
             ground_half: Mat::default(),
             frame: Mat::default(),
             scratch: Mat::default(),
-            lut: lighting_lut(&settings.lighting)?,
+            lut: lighting_lut(&settings.lighting),
             noise,
             rng,
         })
@@ -251,19 +253,12 @@ impl Renderer {
             opencv::imgproc::remap(&self.pad_levels[pad_level], &mut dst, &pxy, &pf, opencv::imgproc::INTER_LINEAR, core::BORDER_TRANSPARENT, Scalar::all(0.0))
                 .map_err(cv)?;
         }
-        if blur_px.norm() > 0.5 {
-            motion_blur(&self.frame, &mut self.scratch, blur_px)?;
-            std::mem::swap(&mut self.frame, &mut self.scratch);
-        }
-        core::lut(&self.frame, &self.lut, &mut self.scratch).map_err(cv)?;
+        // Blur, lighting and noise in one pass over the frame.
+        let offset = if self.noise.is_empty() { 0 } else { self.rng.random_range(0..NOISE_SLACK) };
+        let noise = if self.noise.is_empty() { &[][..] } else { &self.noise[offset..] };
+        let blur = (blur_px.norm() > 0.5).then_some(blur_px);
+        expose(&self.frame, &mut self.scratch, blur, &self.lut, noise)?;
         std::mem::swap(&mut self.frame, &mut self.scratch);
-        if !self.noise.is_empty() {
-            let offset = self.rng.random_range(0..NOISE_SLACK);
-            let bytes = self.frame.data_bytes_mut().map_err(cv)?;
-            for (p, n) in bytes.iter_mut().zip(&self.noise[offset..]) {
-                *p = p.saturating_add_signed(*n);
-            }
-        }
         Ok(&self.frame)
     }
 
@@ -353,110 +348,125 @@ pub fn jpeg(frame: &Mat) -> Result<Vec<u8>> {
     Ok(buf.to_vec())
 }
 
-/// Fills the fixed-point maps inside `roi` from the rays (row length `width`) through
-/// homography `hm`; a ray that misses the plane gets `outside`. Written as two plain
-/// loops per row (projection, then fixed point) so that the compiler vectorises them.
-fn fill_maps(rays: &[[f32; 2]], width: usize, roi: core::Rect, hm: &Matrix3<f64>, maps: &mut [Mat; 2], outside: i16) -> Result<()> {
-    let h: [f32; 9] = std::array::from_fn(|i| hm[(i / 3, i % 3)] as f32);
-    let [xy, frac] = maps;
-    let xy = xy.data_typed_mut::<core::Vec2s>().map_err(cv)?;
-    let frac = frac.data_typed_mut::<u16>().map_err(cv)?;
-    let n = roi.width as usize;
-    let (mut us, mut vs, mut ok) = (vec![0f32; n], vec![0f32; n], vec![false; n]);
-    for row in roi.y as usize..(roi.y + roi.height) as usize {
-        let start = row * width + roi.x as usize;
-        let rays_row = &rays[start..start + n];
-        for j in 0..n {
-            let [x, y] = rays_row[j];
-            let w = h[6] * x + h[7] * y + h[8];
-            ok[j] = w > 1e-9;
-            let inv = 32.0 / w.max(1e-9);
-            us[j] = ((h[0] * x + h[1] * y + h[2]) * inv).clamp(-1.0e6, 1.0e6);
-            vs[j] = ((h[3] * x + h[4] * y + h[5]) * inv).clamp(-1.0e6, 1.0e6);
-        }
-        let xy_row = &mut xy[start..start + n];
-        let frac_row = &mut frac[start..start + n];
-        for j in 0..n {
-            let iu = floor_to_i32(us[j] + 0.5);
-            let iv = floor_to_i32(vs[j] + 0.5);
-            let (x, y) = if ok[j] {
-                ((iu >> 5).clamp(-32768, 32767) as i16, (iv >> 5).clamp(-32768, 32767) as i16)
-            } else {
-                (outside, outside)
-            };
-            xy_row[j] = core::Vec2s::from([x, y]);
-            frac_row[j] = if ok[j] { (((iv & 31) << 5) | (iu & 31)) as u16 } else { 0 };
-        }
-    }
-    Ok(())
-}
-
 /// Longest smear rendered, pixels: beyond it a frame is only grey, and the cost grows
 /// with the length.
 pub const MAX_BLUR_PX: f64 = 48.0;
 
-/// Motion blur: the average of the frame shifted to evenly spaced points along `d`
-/// (one per pixel of travel), as a moving camera integrates over its exposure.
-fn motion_blur(src: &Mat, dst: &mut Mat, d: Vector2<f64>) -> Result<()> {
-    let d = if d.norm() > MAX_BLUR_PX { d * (MAX_BLUR_PX / d.norm()) } else { d };
-    let d = if d.iter().all(|v| v.is_finite()) { d } else { Vector2::zeros() };
-    let samples = d.norm().ceil() as i32 + 1;
+/// The sensor's last stages, from the sampled scene `src` into `dst` in one pass, a
+/// row at a time (so the sums stay in the cache): the motion blur, when given (the
+/// average of the frame shifted to evenly spaced points along it, one per pixel of
+/// travel, as a moving camera integrates over its exposure), then the lighting table,
+/// then the noise (`noise[i]` added to byte `i`; empty: none).
+fn expose(src: &Mat, dst: &mut Mat, blur: Option<Vector2<f64>>, lut: &[u8; 256], noise: &[i8]) -> Result<()> {
     let (w, h, ch) = (src.cols() as usize, src.rows() as usize, src.channels() as usize);
+    if dst.rows() != src.rows() || dst.cols() != src.cols() || dst.typ() != src.typ() {
+        *dst = Mat::new_rows_cols_with_default(src.rows(), src.cols(), src.typ(), Scalar::all(0.0)).map_err(cv)?;
+    }
     let data = src.data_bytes().map_err(cv)?;
-    let mut acc = vec![0u16; w * h * ch];
-    for i in 0..samples {
-        let t = i as f64 / (samples - 1) as f64 - 0.5;
-        let (ox, oy) = ((d.x * t).round() as isize, (d.y * t).round() as isize);
+    let out = dst.data_bytes_mut().map_err(cv)?;
+    let blur = blur.map(|d| if d.norm() > MAX_BLUR_PX { d * (MAX_BLUR_PX / d.norm()) } else { d });
+    let blur = blur.map(|d| if d.iter().all(|v| v.is_finite()) { d } else { Vector2::zeros() });
+    // The shifts of the blur's samples (one per pixel of travel), outside the pixel
+    // loops so that their float arithmetic is the same on every path.
+    let shifts: Option<Vec<(isize, isize)>> = blur.map(|d| {
+        let samples = d.norm().ceil() as i32 + 1;
+        (0..samples)
+            .map(|i| {
+                let t = i as f64 / (samples - 1) as f64 - 0.5;
+                ((d.x * t).round() as isize, (d.y * t).round() as isize)
+            })
+            .collect()
+    });
+    let shifts = shifts.as_deref();
+    // Integer loops only, so AVX2's wider lanes (where the CPU has them) give the same bytes.
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        unsafe { expose_pixels_avx2(data, out, (w, h, ch), shifts, lut, noise) };
+        return Ok(());
+    }
+    expose_pixels(data, out, (w, h, ch), shifts, lut, noise);
+    Ok(())
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn expose_pixels_avx2(data: &[u8], out: &mut [u8], size: (usize, usize, usize), shifts: Option<&[(isize, isize)]>, lut: &[u8; 256], noise: &[i8]) {
+    expose_pixels(data, out, size, shifts, lut, noise)
+}
+
+/// `expose`'s loops over the pixels (`size`: width, height, channels).
+#[inline(always)]
+fn expose_pixels(data: &[u8], out: &mut [u8], (w, h, ch): (usize, usize, usize), shifts: Option<&[(isize, isize)]>, lut: &[u8; 256], noise: &[i8]) {
+    let row_len = w * ch;
+    let noise_of = |y: usize| noise.get(y * row_len..(y + 1) * row_len);
+    let Some(shifts) = shifts else {
         for y in 0..h {
+            let (src_row, out_row) = (&data[y * row_len..(y + 1) * row_len], &mut out[y * row_len..(y + 1) * row_len]);
+            for (o, s) in out_row.iter_mut().zip(src_row) {
+                *o = lut[*s as usize];
+            }
+            if let Some(n) = noise_of(y) {
+                add_noise(out_row, n);
+            }
+        }
+        return;
+    };
+    // Divide by the sample count with a fixed-point reciprocal.
+    let n = shifts.len() as u32;
+    let reciprocal = (1u32 << 16).div_ceil(n);
+    let (mut acc, mut blurred) = (vec![0u16; row_len], vec![0u8; row_len]);
+    for y in 0..h {
+        acc.fill(0);
+        for &(ox, oy) in shifts {
             let sy = (y as isize + oy).clamp(0, h as isize - 1) as usize;
-            let src_row = &data[sy * w * ch..(sy + 1) * w * ch];
-            let acc_row = &mut acc[y * w * ch..(y + 1) * w * ch];
+            let src_row = &data[sy * row_len..(sy + 1) * row_len];
             // Interior columns in one run; the edges clamp.
             let lo = (-ox).clamp(0, w as isize) as usize;
             let hi = (w as isize - ox).clamp(0, w as isize) as usize;
             for x in 0..lo {
                 for c in 0..ch {
-                    acc_row[x * ch + c] += src_row[c] as u16;
+                    acc[x * ch + c] += src_row[c] as u16;
                 }
             }
             if hi > lo {
                 let shifted = &src_row[((lo as isize + ox) as usize) * ch..((hi as isize + ox) as usize) * ch];
-                for (a, s) in acc_row[lo * ch..hi * ch].iter_mut().zip(shifted) {
+                for (a, s) in acc[lo * ch..hi * ch].iter_mut().zip(shifted) {
                     *a += *s as u16;
                 }
             }
             for x in hi..w {
                 for c in 0..ch {
-                    acc_row[x * ch + c] += src_row[(w - 1) * ch + c] as u16;
+                    acc[x * ch + c] += src_row[(w - 1) * ch + c] as u16;
                 }
             }
         }
+        // The average first (a loop the compiler vectorises), then the table (one load
+        // a pixel, which no vector does).
+        for (b, a) in blurred.iter_mut().zip(&acc) {
+            *b = (((*a as u32 + n / 2) * reciprocal) >> 16).min(255) as u8;
+        }
+        let out_row = &mut out[y * row_len..(y + 1) * row_len];
+        for (o, b) in out_row.iter_mut().zip(&blurred) {
+            *o = lut[*b as usize];
+        }
+        if let Some(n) = noise_of(y) {
+            add_noise(out_row, n);
+        }
     }
-    if dst.rows() != src.rows() || dst.cols() != src.cols() || dst.typ() != src.typ() {
-        *dst = Mat::new_rows_cols_with_default(src.rows(), src.cols(), src.typ(), Scalar::all(0.0)).map_err(cv)?;
-    }
-    let out = dst.data_bytes_mut().map_err(cv)?;
-    // Divide by the sample count with a fixed-point reciprocal.
-    let n = samples as u32;
-    let reciprocal = (1u32 << 16).div_ceil(n);
-    for (o, a) in out.iter_mut().zip(&acc) {
-        *o = (((*a as u32 + n / 2) * reciprocal) >> 16).min(255) as u8;
-    }
-    Ok(())
 }
 
-/// floor() without libm: the baseline x86-64 target has no rounding instruction, and
-/// this loop runs for every pixel.
-#[inline]
-fn floor_to_i32(x: f32) -> i32 {
-    let t = x as i32;
-    t - ((t as f32) > x) as i32
+#[inline(always)]
+fn add_noise(row: &mut [u8], noise: &[i8]) {
+    for (p, n) in row.iter_mut().zip(noise) {
+        *p = p.saturating_add_signed(*n);
+    }
 }
 
 /// Maps a viewing ray in the camera frame (x, y, 1) to homogeneous world (x, y) on the
 /// plane z = `plane_z`, scaled so that the third component is positive exactly when
 /// the ray meets the plane in front of the camera.
-fn plane_homography(c: &Vector3<f64>, m: &Matrix3<f64>, plane_z: f64) -> Matrix3<f64> {
+pub(super) fn plane_homography(c: &Vector3<f64>, m: &Matrix3<f64>, plane_z: f64) -> Matrix3<f64> {
     let delta = plane_z - c.z;
     let delta = if delta.abs() < 1e-6 { 1e-6_f64.copysign(delta) } else { delta };
     let mz = m.row(2) / delta;
@@ -571,15 +581,12 @@ fn to_channels(mono: Mat, channels: i32, bgr_tint: [f64; 3]) -> Result<Mat> {
     Ok(out)
 }
 
-fn lighting_lut(l: &Lighting) -> Result<Mat> {
-    let table: Vec<u8> = (0..256)
-        .map(|v| {
-            let x = v as f64 / 255.0;
-            let y = ((x - 0.5) * l.contrast + 0.5).clamp(0.0, 1.0).powf(l.gamma) * l.gain;
-            (y * 255.0).round().clamp(0.0, 255.0) as u8
-        })
-        .collect();
-    Mat::new_rows_cols_with_data(1, 256, &table).map_err(cv)?.try_clone().map_err(cv)
+fn lighting_lut(l: &Lighting) -> [u8; 256] {
+    std::array::from_fn(|v| {
+        let x = v as f64 / 255.0;
+        let y = ((x - 0.5) * l.contrast + 0.5).clamp(0.0, 1.0).powf(l.gamma) * l.gain;
+        (y * 255.0).round().clamp(0.0, 255.0) as u8
+    })
 }
 
 #[cfg(test)]

@@ -2,6 +2,8 @@
 
 use std::time::Instant;
 
+pub mod suite;
+
 use crate::config::SimConfig;
 use crate::link::codec::Encoder;
 use crate::vehicle::telemetry::LinkProfile;
@@ -15,7 +17,7 @@ use vision_contract::stream::{Answer, FrameHeader, Message, PixelFormat};
 use vision_contract::stream_io::{FrameClient, FrameServer, Offer};
 
 /// One measured figure.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize)]
 pub struct Figure {
     pub name: &'static str,
     pub value: f64,
