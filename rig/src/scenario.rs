@@ -45,6 +45,10 @@ pub struct Scenario {
     /// Criteria by metric name: `true`/`false`, or a comparison such as "< 0.15".
     #[serde(default)]
     pub criteria: BTreeMap<String, Criterion>,
+    /// Faults to inject: `[[faults]]` entries of kind, target, parameters and when
+    /// (`at_s`/`duration_s`, or a trigger).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub faults: Vec<crate::run::faults::FaultSpec>,
 }
 
 /// Which flight controller the agent flies.
@@ -382,7 +386,7 @@ impl Scenario {
                 }
             }
             Backend::Attach { address, telemetry_timeout_s } => {
-                if crate::run::attach::AttachAddress::parse(address).is_none() {
+                if crate::run::backend::attach::AttachAddress::parse(address).is_none() {
                     return bad("backend", "address", "udpin:HOST:PORT or udpout:HOST:PORT, HOST an IP address");
                 }
                 if !timeout_ok(*telemetry_timeout_s) {
@@ -390,6 +394,7 @@ impl Scenario {
                 }
             }
         }
+        crate::run::faults::validate(&self.faults, self.duration_s, text, file)?;
         // The world's own rules, with this file's name.
         self.sim().validate(file)?;
         Ok(())

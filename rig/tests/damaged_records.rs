@@ -54,7 +54,7 @@ fn write_record(path: &Path, open_after_s: Option<u64>) -> Vec<u8> {
             rec.write(Topic::TruthState, ns, &state).unwrap();
         }
         if ms % 30 == 0 {
-            let frame = CameraFrame { sequence: ms / 30, capture_time_s: t, delivered_time_s: t + 0.03, tags_in_view: vec![0, 1], answered: true, detected: rng.random_bool(0.9), dropped: false, blur_px: [0.5, 0.5] };
+            let frame = CameraFrame { sequence: ms / 30, capture_time_s: t, delivered_time_s: t + 0.03, tags_in_view: vec![0, 1], answered: true, detected: rng.random_bool(0.9), dropped: false, blur_px: [0.5, 0.5], fault: None };
             rec.write(Topic::CameraFrames, ns, &frame).unwrap();
         }
         if ms % 1000 == 0 {

@@ -47,7 +47,9 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
         name: "HEARTBEAT".into(),
         fields: serde_json::json!({ "type": "HEARTBEAT", "custom_mode": 0 }),
         raw: "/QkAAAcBAQAAAAAAAAACAwAAAw==".into(),
+        fault: Some(LinkFate { outcome: LinkOutcome::Delivered, faults: vec![0, 2], delivered_time_s: vec![0.25, 0.25] }),
     };
+    let fault = FaultEvent { time_s: 5.0, index: 1, event: FaultPhase::Start, kind: "loss".into(), target: "agent->vehicle".into(), params: serde_json::json!({ "probability": 0.3 }), reason: "at 5 s".into() };
     let image = CompressedImage { timestamp: stamp(1_000), frame_id: "camera".into(), data: "/9j/".into(), format: "jpeg".into() };
     let calibration = CameraCalibration {
         timestamp: stamp(2_000),
@@ -60,7 +62,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
         r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
         p: [600.0, 0.0, 320.0, 0.0, 0.0, 600.0, 240.0, 0.0, 0.0, 0.0, 1.0, 0.0],
     };
-    let frame = CameraFrame { sequence: 3, capture_time_s: 0.1, delivered_time_s: 0.12, tags_in_view: vec![0, 5], answered: true, detected: true, dropped: false, blur_px: [0.5, 1.25] };
+    let frame = CameraFrame { sequence: 3, capture_time_s: 0.1, delivered_time_s: 0.12, tags_in_view: vec![0, 5], answered: true, detected: true, dropped: false, blur_px: [0.5, 1.25], fault: Some(CameraFrameFault { faults: vec![3], dropped: false, frozen: true, image_crc32: Some(0xdead_beef) }) };
     let pose = Pose { position: Vector3 { x: 1.0, y: 2.0, z: -3.0 }, orientation: Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 } };
     let drone = PoseInFrame { timestamp: stamp(3_000), frame_id: "ned".into(), pose };
     let platform = PoseInFrame { timestamp: stamp(3_000), frame_id: "ned".into(), pose: Pose { position: Vector3 { x: 1.5, y: 0.4, z: -0.3 }, ..pose } };
@@ -98,6 +100,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
         landing_rule: Some(LandingRule::RestingOnPad),
         hil: Some(serde_json::json!({ "overruns": 0, "link_load": null })),
         flight_profile: Some(FlightProfile { vehicle_s: 3.1, agent_wait_s: 0.4, camera_wait_s: 0.2, paced_s: 0.0, loop_s: 0.8, rig_cpu_s: Some(2.5), agent_cpu_s: Some(1.2), vehicle_cpu_s: Some(2.0) }),
+        links: vec![LinkCounts { source: Some(Party::Agent), destination: Some(Party::Px4), sent: 100, delivered: 69, dropped: 31, corrupted: 2, delayed: 69, duplicated: 0, before_peer: 0 }],
     };
 
     rec.write(Topic::Mavlink, 10, &mavlink).unwrap();
@@ -115,6 +118,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
     rec.write(Topic::Events, 80, &log(80, "rig")).unwrap();
     rec.write(Topic::AgentLog, 80, &log(80, "agent")).unwrap();
     rec.write(Topic::Px4Log, 80, &log(80, "px4")).unwrap();
+    rec.write(Topic::Faults, 85, &fault).unwrap();
     rec.write(Topic::RunEnd, 90, &end).unwrap();
     // A payload on a topic of another schema is refused, and nothing is written.
     let wrong = rec.write(Topic::TruthState, 95, &wind).unwrap_err().to_string();
@@ -122,7 +126,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
     rec.finish().unwrap();
 
     let (messages, schemas) = read_back(&path);
-    assert_eq!(messages.len(), 16, "{:?}", messages.iter().map(|m| &m.0).collect::<Vec<_>>());
+    assert_eq!(messages.len(), 17, "{:?}", messages.iter().map(|m| &m.0).collect::<Vec<_>>());
     let mut seen = std::collections::HashSet::new();
     for (topic, _, data) in &messages {
         let t = Topic::from_name(topic).unwrap();
@@ -141,6 +145,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
             Topic::Events => decode::<Log>(topic, data).unwrap() == log(80, "rig"),
             Topic::AgentLog => decode::<Log>(topic, data).unwrap() == log(80, "agent"),
             Topic::Px4Log => decode::<Log>(topic, data).unwrap() == log(80, "px4"),
+            Topic::Faults => decode::<FaultEvent>(topic, data).unwrap() == fault,
             Topic::RunEnd => decode::<RunEnd>(topic, data).unwrap() == end,
         };
         assert!(ok, "{topic} did not come back as written: {}", String::from_utf8_lossy(data));
@@ -189,7 +194,7 @@ fn the_payloads_keep_the_record_field_names() {
 /// the truth written at that moment (f64 seconds times 1e9 gave 17 038 999 999).
 #[test]
 fn the_run_end_never_comes_before_an_earlier_message() {
-    use rig::run::lockstep::{record_run_end, EndCause, FlightReport};
+    use rig::run::end::{record_run_end, EndCause, FlightReport};
     use rig::world::{multicopter::Airframe, platform::PlatformConfig, wind::Wind as WorldWind, World};
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("end.mcap");
@@ -214,7 +219,7 @@ fn the_run_end_never_comes_before_an_earlier_message() {
 #[test]
 fn the_report_and_eval_judge_a_landing_by_the_same_rule() {
     use rig::landing::{LandingRule, LandingSample};
-    use rig::run::lockstep::{record_run_end, EndCause, FlightReport};
+    use rig::run::end::{record_run_end, EndCause, FlightReport};
     use rig::world::contact::{Surface as WorldSurface, Touchdown};
     use rig::world::{multicopter::Airframe, platform::PlatformConfig, wind::Wind as WorldWind, World};
     let dir = tempfile::tempdir().unwrap();

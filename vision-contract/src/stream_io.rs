@@ -230,6 +230,13 @@ impl FrameLink {
         self.answers.recv().await.map(|r| r.map_err(|m| Error::Protocol(ProtocolError::BadFrameHeader(m))))
     }
 
+    /// Closes the stream without an END after the queued frames, as a camera that
+    /// dies does (the receiver sees the stream stop); later frames are dropped.
+    pub async fn close(&self) {
+        let _ = self.tx.send(Outgoing::Close).await;
+        self.gone.store(true, Ordering::Relaxed);
+    }
+
     /// Ends the stream explicitly: sends END after the queued frames, then closes.
     pub async fn end(self, end: &End) {
         let mut bytes = Vec::new();

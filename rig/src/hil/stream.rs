@@ -13,7 +13,7 @@ use tokio_util::sync::CancellationToken;
 use super::{HilSimulator, HilStats, SENSOR_PERIOD_US};
 use crate::error::Result;
 use crate::link::codec::{Decoded, Encoder, StreamDecoder};
-use crate::record::topics::{self, EndCause, Party, RunEnd, TruthState};
+use crate::record::topics::{self, Party, RunEnd, TruthState};
 use crate::record::{record_mavlink, Recorder, Topic};
 use crate::vehicle::autopilot::Outgoing;
 
@@ -361,20 +361,8 @@ pub fn record_end(rec: &mut Recorder, report: &HilReport) -> Result<()> {
         landing_rule: None,
         hil: serde_json::to_value(report).ok(),
         flight_profile: None,
+        links: Vec::new(),
     };
     rec.write(Topic::RunEnd, t_ns, &end)
 }
 
-impl From<HilEnd> for EndCause {
-    fn from(end: HilEnd) -> Self {
-        match end {
-            HilEnd::DurationReached => EndCause::DurationReached,
-            HilEnd::Px4Disconnected => EndCause::Px4Disconnected,
-            HilEnd::Px4Unresponsive => EndCause::Px4Unresponsive,
-            HilEnd::Px4NeverConnected => EndCause::Px4NeverConnected,
-            HilEnd::NotInHitlMode => EndCause::NotInHitlMode,
-            HilEnd::LinkError => EndCause::LinkError,
-            HilEnd::Interrupted => EndCause::Interrupted,
-        }
-    }
-}

@@ -179,3 +179,9 @@ impl Recorder {
 pub fn record_mavlink(rec: &mut Recorder, t_ns: u64, source: topics::Party, destination: topics::Party, decoded: &crate::link::codec::Decoded, raw: &[u8]) -> Result<()> {
     rec.write(Topic::Mavlink, t_ns, &topics::MavlinkMessage::of(source, destination, decoded, raw))
 }
+
+/// As `record_mavlink`, with what the link's faults did to the message.
+pub fn record_mavlink_fate(rec: &mut Recorder, t_ns: u64, source: topics::Party, destination: topics::Party, decoded: &crate::link::codec::Decoded, raw: &[u8], fate: Option<topics::LinkFate>) -> Result<()> {
+    let message = topics::MavlinkMessage { fault: fate, ..topics::MavlinkMessage::of(source, destination, decoded, raw) };
+    rec.write(Topic::Mavlink, t_ns, &message)
+}

@@ -1,11 +1,20 @@
 //! Scenario runs: one scenario flown, recorded to one MCAP file and judged from it;
 //! suites of them, several at once.
 
-pub mod attach;
-pub mod hil_side;
-pub mod lockstep;
+//!
+//! A run's parts: `router` (every MAVLink leg), `backend/` (the vehicle sides, one
+//! trait), `barrier` (lockstep, without I/O), `end` (every way a run ends) and
+//! `flight` (the loop that sequences them), given a `setup`.
+
+pub mod backend;
+pub mod barrier;
+pub mod end;
+pub mod faults;
+pub mod flight;
+pub(crate) mod log;
 pub mod prepare;
-pub mod side;
+pub mod router;
+pub mod setup;
 
 pub use prepare::PreparedRun;
 
@@ -164,7 +173,7 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
     if !record {
         rec.disable();
     }
-    let setup = lockstep::FlightSetup {
+    let setup = setup::FlightSetup {
         sim: s.sim(),
         wind_series: run.wind_series.clone(),
         layout: run.layout.clone(),
@@ -180,20 +189,10 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
         gcs: options.gcs,
         realtime: options.realtime,
         pipelined: s.agent.reaction == crate::scenario::Reaction::NextFrame,
+        faults: s.faults.clone(),
+        seed: s.seed,
     };
-    let flown = match &s.backend {
-        Backend::Builtin => match side::BuiltinSide::new(&setup.sim, setup.wind_series.clone(), setup.gcs.is_some()) {
-            Ok(mut side) => lockstep::fly(&setup, &mut side, &mut rec, cancel).await,
-            Err(e) => Err(e),
-        },
-        Backend::Px4Sitl { px4, instance, connect_timeout_s, reply_timeout_s } => {
-            // Checked when the scenario was read: one of the two is there.
-            let bin = px4.clone().or_else(|| std::env::var_os("PX4_SITL_BIN").map(PathBuf::from)).unwrap_or_default();
-            hil_side::fly_px4_sitl(&setup, &bin, *instance, *connect_timeout_s, *reply_timeout_s, path, &mut rec, cancel).await
-        }
-        Backend::Pixhawk { serial, baud, hitl_check, reply_timeout_s } => hil_side::fly_pixhawk(&setup, serial, *baud, *hitl_check, *reply_timeout_s, &mut rec, cancel).await,
-        Backend::Attach { address, telemetry_timeout_s } => attach::fly_attach(&setup, address, *telemetry_timeout_s, &mut rec, cancel).await,
-    };
+    let flown = fly_backend(&setup, &s.backend, path, &mut rec, cancel).await;
     if let Ok(report) = &flown {
         tracing::info!("{}: {:.1} s simulated in {:.2} s of flight", s.name, report.sim_time_s, report.flight_wall_s);
     }
@@ -208,6 +207,34 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
     }
     let path = rec.finish()?;
     evaluate(&path, Some(s))
+}
+
+/// Makes the scenario's backend ready and flies it (a backend that could not start
+/// has recorded its end already).
+async fn fly_backend(setup: &setup::FlightSetup, backend: &Backend, path: &Path, rec: &mut Recorder, cancel: CancellationToken) -> Result<end::FlightReport> {
+    use backend::Start;
+    match backend {
+        Backend::Builtin => {
+            let mut side = backend::builtin::BuiltinSide::new(&setup.sim, setup.wind_series.clone(), setup.gcs.is_some())?;
+            flight::fly(setup, &mut side, rec, cancel).await
+        }
+        Backend::Px4Sitl { px4, instance, connect_timeout_s, reply_timeout_s } => {
+            // Checked when the scenario was read: one of the two is there.
+            let bin = px4.clone().or_else(|| std::env::var_os("PX4_SITL_BIN").map(PathBuf::from)).unwrap_or_default();
+            match backend::px4_sitl::start(setup, &bin, *instance, *connect_timeout_s, *reply_timeout_s, path, rec, &cancel).await? {
+                Start::Ready(mut side) => flight::fly(setup, &mut side, rec, cancel).await,
+                Start::Ended(report) => Ok(report),
+            }
+        }
+        Backend::Pixhawk { serial, baud, hitl_check, reply_timeout_s } => match backend::pixhawk::start(setup, serial, *baud, *hitl_check, *reply_timeout_s, rec)? {
+            Start::Ready(mut side) => flight::fly(setup, &mut side, rec, cancel).await,
+            Start::Ended(report) => Ok(report),
+        },
+        Backend::Attach { address, telemetry_timeout_s } => {
+            let mut side = backend::attach::start(setup, address, *telemetry_timeout_s, rec).await?;
+            flight::fly(setup, &mut side, rec, cancel).await
+        }
+    }
 }
 
 /// Flies a scenario and returns its simulated and flight wall-clock seconds, recorded

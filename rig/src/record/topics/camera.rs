@@ -26,6 +26,23 @@ pub struct CameraFrame {
     /// The motion blur of the pad's centre over the exposure, pixels (x, y).
     #[serde(default)]
     pub blur_px: [f64; 2],
+    /// What the scenario's camera faults did to the frame; absent when none is
+    /// configured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fault: Option<CameraFrameFault>,
+}
+
+/// A frame under the scenario's camera faults.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct CameraFrameFault {
+    /// The faults (their `[[faults]]` index) that acted on it.
+    pub faults: Vec<usize>,
+    /// Dropped by a fault: an image-less tick went instead.
+    pub dropped: bool,
+    /// A freeze held it: its image is the one from the freeze's start.
+    pub frozen: bool,
+    /// CRC-32 of the pixels the agent got (a frozen frame repeats its image's).
+    pub image_crc32: Option<u32>,
 }
 
 impl Payload for CameraFrame {

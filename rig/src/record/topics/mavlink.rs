@@ -57,6 +57,10 @@ pub struct MavlinkMessage {
     /// The MAVLink 2 frame as it travelled, base64.
     #[schemars(extend("contentEncoding" = "base64"))]
     pub raw: String,
+    /// What the scenario's link faults on this leg and direction did to it; absent
+    /// when none acted (delivered at once, intact).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fault: Option<super::LinkFate>,
 }
 
 impl Payload for MavlinkMessage {
@@ -82,6 +86,7 @@ impl MavlinkMessage {
             name: name.to_string(),
             fields,
             raw: base64::engine::general_purpose::STANDARD.encode(raw),
+            fault: None,
         }
     }
 

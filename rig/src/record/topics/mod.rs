@@ -9,12 +9,14 @@ use serde::Serialize;
 
 pub mod camera;
 pub mod doc;
+pub mod faults;
 pub mod foxglove;
 pub mod mavlink;
 pub mod run_end;
 pub mod truth;
 
-pub use camera::CameraFrame;
+pub use camera::{CameraFrame, CameraFrameFault};
+pub use faults::{FaultEvent, FaultPhase, LinkCounts, LinkFate, LinkOutcome};
 pub use foxglove::{CameraCalibration, CompressedImage, FrameTransform, FrameTransforms, Log, Pose, PoseInFrame, Quaternion, Time, Vector3};
 pub use mavlink::{MavlinkMessage, Party};
 pub use run_end::{EndCause, FlightProfile, LandingRule, RunEnd};
@@ -68,11 +70,13 @@ pub enum Topic {
     AgentLog,
     /// PX4's own console output (the px4-sitl backend).
     Px4Log,
+    /// The scenario's faults starting and ending.
+    Faults,
     RunEnd,
 }
 
 impl Topic {
-    pub const ALL: [Topic; 14] = [
+    pub const ALL: [Topic; 15] = [
         Topic::Mavlink,
         Topic::CameraImage,
         Topic::CameraCalibration,
@@ -86,6 +90,7 @@ impl Topic {
         Topic::Events,
         Topic::AgentLog,
         Topic::Px4Log,
+        Topic::Faults,
         Topic::RunEnd,
     ];
 
@@ -104,6 +109,7 @@ impl Topic {
             Topic::Events => "/events",
             Topic::AgentLog => "/agent/log",
             Topic::Px4Log => "/px4/log",
+            Topic::Faults => "/faults",
             Topic::RunEnd => "/run/end",
         }
     }
@@ -120,6 +126,7 @@ impl Topic {
             Topic::Wind => Wind::SCHEMA,
             Topic::TruthContact => Contact::SCHEMA,
             Topic::Events | Topic::AgentLog | Topic::Px4Log => Log::SCHEMA,
+            Topic::Faults => FaultEvent::SCHEMA,
             Topic::RunEnd => RunEnd::SCHEMA,
         }
     }
@@ -137,6 +144,7 @@ impl Topic {
             Topic::Wind => schema_of::<Wind>(),
             Topic::TruthContact => schema_of::<Contact>(),
             Topic::Events | Topic::AgentLog | Topic::Px4Log => schema_of::<Log>(),
+            Topic::Faults => schema_of::<FaultEvent>(),
             Topic::RunEnd => schema_of::<RunEnd>(),
         }
     }

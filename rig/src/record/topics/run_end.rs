@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use super::Payload;
 pub use crate::landing::LandingRule;
-pub use crate::run::lockstep::EndCause;
+pub use crate::run::end::EndCause;
 
 /// How the run ended: the last message of a finished run
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -52,6 +52,10 @@ pub struct RunEnd {
     /// (information only, not a metric: it depends on the machine).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flight_profile: Option<FlightProfile>,
+    /// Each direction of each MAVLink leg the router carried: sent, delivered,
+    /// dropped, corrupted, delayed (empty in records from before it was written).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub links: Vec<super::LinkCounts>,
 }
 
 /// Where a flight's wall-clock time went, and the CPU each process used.
@@ -98,6 +102,7 @@ impl RunEnd {
             landing_rule: None,
             hil: None,
             flight_profile: None,
+            links: Vec::new(),
         }
     }
 }

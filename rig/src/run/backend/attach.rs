@@ -8,13 +8,15 @@ use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::{MavAutopilot, MavCmd, MavLandedState, MavMessage, MavModeFlag, MavType, COMMAND_LONG_DATA, HEARTBEAT_DATA};
-use mavlink::MavHeader;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
-use super::lockstep::{fly, EndCause, FlightReport, FlightSetup, Log, Wires, API_LINK, GCS_LINK};
-use super::side::{Frames, SideEnd, SideSummary, VehicleClock, VehicleSide};
+use super::{SideEnd, SideSummary, VehicleClock, VehicleSide};
+use crate::run::end::EndCause;
+use crate::run::log::Log;
+use crate::run::router::{Frames, From, Router, API_LINK, GCS_LINK};
+use crate::run::setup::FlightSetup;
 use crate::error::{Error, Result};
 use crate::link::codec::{Decoded, Encoder};
 use crate::record::topics::Party;
@@ -251,7 +253,7 @@ impl VehicleSide for AttachSide {
         self.clock.offset_us()
     }
 
-    async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {
+    async fn step(&mut self, router: &mut Router, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {
         let due = self.started + Duration::from_micros(self.world.time_us() + STEP_US);
         loop {
             let received = tokio::select! {
@@ -268,17 +270,17 @@ impl VehicleSide for AttachSide {
             let mut frames = std::mem::take(&mut self.frames);
             let forwarded = frames.each(&datagram, |d, raw| {
                 // Sent first: a first HEARTBEAT there tells whose this one is.
-                wires.send(API_LINK, t_ns, Party::Vehicle, d, raw, log)?;
-                if wires.has_gcs() {
-                    wires.send(GCS_LINK, t_ns, Party::Vehicle, d, raw, log)?;
+                router.send(API_LINK, t_ns, Party::Vehicle, d, raw, log)?;
+                if router.has_gcs() {
+                    router.send(GCS_LINK, t_ns, Party::Vehicle, d, raw, log)?;
                 }
                 if let Decoded::Message(h, m) = d {
-                    if wires.is_vehicle(h) {
+                    if router.is_vehicle(h) {
                         if !self.truth_asked {
                             self.ask_for_truth(h.system_id as u8, h.component_id);
                         }
                         self.absorb(m);
-                    } else if !wires.vehicle_known() {
+                    } else if !router.vehicle_known() {
                         // The clock from the first pose on, not from the first
                         // heartbeat (up to 1 s later): frames stamped on the rig's time
                         // and then the vehicle's jump by its uptime, and the agent
@@ -306,12 +308,10 @@ impl VehicleSide for AttachSide {
         Ok(None)
     }
 
-    fn receive(&mut self, _from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader> {
-        let last = self.frames.show(bytes, seen);
+    fn receive(&mut self, _from: From, bytes: &[u8]) {
         if let Some(p) = self.peer {
             let _ = self.socket.try_send_to(bytes, p);
         }
-        last
     }
 
     async fn finish(&mut self, _t_ns: u64, _log: &mut Log<'_>) -> Result<SideSummary> {
@@ -319,11 +319,12 @@ impl VehicleSide for AttachSide {
     }
 }
 
-/// The `attach` backend: flies the agent against a vehicle already running.
-pub(crate) async fn fly_attach(setup: &FlightSetup, address: &str, telemetry_timeout_s: f64, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+/// The `attach` backend: connects to a vehicle already running, and says in the record
+/// what of the scenario cannot reach it.
+pub(crate) async fn start(setup: &FlightSetup, address: &str, telemetry_timeout_s: f64, rec: &mut Recorder) -> Result<AttachSide> {
     // Checked when the scenario was read.
     let address = AttachAddress::parse(address).ok_or_else(|| Error::Address { address: address.into(), message: "expected udpin:HOST:PORT or udpout:HOST:PORT".into() })?;
-    let mut side = AttachSide::connect(setup, address, telemetry_timeout_s).await?;
+    let side = AttachSide::connect(setup, address, telemetry_timeout_s).await?;
     let wind_note = if setup.sim.wind == WindConfig::default() {
         (2, "attach: the vehicle flies in its own simulator; the rig renders the camera from its telemetry and cannot set wind")
     } else {
@@ -343,5 +344,5 @@ pub(crate) async fn fly_attach(setup: &FlightSetup, address: &str, telemetry_tim
         tracing::warn!("{deck_note}");
         Log { rec }.event(0, 3, &deck_note)?;
     }
-    fly(setup, &mut side, rec, cancel).await
+    Ok(side)
 }

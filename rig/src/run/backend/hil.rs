@@ -1,6 +1,6 @@
-//! The `px4-sitl` and `pixhawk` backends: PX4 flies the rig's world through the
-//! simulator API (`crate::hil`), one sensor period per step, and the agent talks to
-//! PX4 through the rig, which records both directions.
+//! PX4 over the simulator API (`crate::hil`) as the vehicle side, shared by the
+//! `px4_sitl` and `pixhawk` backends: PX4 flies the rig's world, one sensor period per
+//! step, and the agent talks to PX4 through the router, which records both directions.
 //!
 //! PX4 SITL: the simulator link is TCP (4560 + instance) and PX4's offboard link is
 //! UDP: PX4 sends to 14540 + instance, where the rig listens, and the rig forwards the
@@ -11,76 +11,33 @@ use std::net::SocketAddr;
 use std::path::Path;
 
 use mavlink::dialects::common::{MavMessage, MavModeFlag};
-use mavlink::MavHeader;
 use tokio::io::{AsyncRead, AsyncWrite};
-use tokio::net::{TcpListener, UdpSocket};
+use tokio::net::UdpSocket;
 use tokio::sync::mpsc::UnboundedReceiver;
 use tokio_util::sync::CancellationToken;
 
-use super::lockstep::{fly, record_run_end, EndCause, FlightReport, FlightSetup, Log, Wires, API_LINK, GCS_LINK};
-use super::side::{Frames, SideEnd, SideSummary, VehicleClock, VehicleSide};
-use crate::error::{Error, Result};
-use crate::hil::px4::{localhost, Px4Process, Started, GCS_LOCAL_PORT, OFFBOARD_LOCAL_PORT, OFFBOARD_PEER_PORT, SIMULATOR_PORT};
+use super::{px4_sitl::px4_system_id, SideEnd, SideSummary, VehicleClock, VehicleSide};
+use crate::config::SimConfig;
+use crate::error::Result;
+use crate::hil::px4::{localhost, Px4Process, OFFBOARD_LOCAL_PORT};
 use crate::hil::stream::{record_console, HilEnd, HilLink, HilOptions, LinkEnd};
 use crate::hil::HilSimulator;
 use crate::link::codec::Decoded;
 use crate::record::topics::Party;
 use crate::record::Recorder;
+use crate::run::end::{record_run_end, EndCause, FlightReport};
+use crate::run::log::Log;
+use crate::run::router::{Frames, From, Router, API_LINK, GCS_LINK};
 use crate::sensors::SensorConfig;
 use crate::vehicle::modes::FlightMode;
+use crate::world::wind::WindSample;
 use crate::world::World;
 
 /// A serial link loaded beyond this share of its capacity is warned about.
 const LINK_LOAD_WARNING: f64 = 0.8;
-/// Instances tried when the scenario names none.
-const INSTANCES: u16 = 100;
-
-/// The rig's ends of PX4 SITL's links for one instance, bound before PX4 starts so
-/// that two runs cannot take the same instance.
-pub struct Px4Ports {
-    pub instance: u16,
-    pub simulator: TcpListener,
-    pub offboard: UdpSocket,
-}
-
-/// Binds the rig's ports for `instance`, or for the first instance whose ports (PX4's
-/// own included) are all free.
-pub async fn bind_px4_ports(instance: Option<u16>) -> Result<Px4Ports> {
-    let candidates: Vec<u16> = match instance {
-        Some(i) => vec![i],
-        None => (0..INSTANCES).collect(),
-    };
-    let mut last_error = String::new();
-    for i in candidates {
-        // PX4's own ports must be free too; it binds them once started.
-        let px4_free = [OFFBOARD_LOCAL_PORT, GCS_LOCAL_PORT].iter().all(|p| std::net::UdpSocket::bind(localhost(p + i)).is_ok());
-        if !px4_free {
-            last_error = format!("PX4's UDP ports {} and {} are taken", OFFBOARD_LOCAL_PORT + i, GCS_LOCAL_PORT + i);
-            continue;
-        }
-        let simulator = match TcpListener::bind(localhost(SIMULATOR_PORT + i)).await {
-            Ok(l) => l,
-            Err(e) => {
-                last_error = format!("{}: {e}", localhost(SIMULATOR_PORT + i));
-                continue;
-            }
-        };
-        match UdpSocket::bind(localhost(OFFBOARD_PEER_PORT + i)).await {
-            Ok(offboard) => return Ok(Px4Ports { instance: i, simulator, offboard }),
-            Err(e) => last_error = format!("{}: {e}", localhost(OFFBOARD_PEER_PORT + i)),
-        }
-    }
-    Err(Error::Address { address: format!("PX4 instance {}", instance.map_or("0-99".into(), |i| i.to_string())), message: last_error })
-}
-
-/// PX4 SITL's MAVLink system id: its rcS sets MAV_SYS_ID to instance + 1 at every
-/// start, over saved parameters and PX4_PARAM_ overrides.
-pub fn px4_system_id(instance: u16) -> u8 {
-    u8::try_from(instance + 1).unwrap_or(u8::MAX)
-}
 
 /// PX4 as the vehicle side, over a simulator link `S`.
-pub(crate) struct HilSide<S> {
+pub struct HilSide<S> {
     name: &'static str,
     sim: HilSimulator,
     link: HilLink<S>,
@@ -142,14 +99,14 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
     }
 
     /// One frame of PX4's for the agent (and a GCS): noted, recorded, sent on.
-    fn forward(&mut self, wires: &mut Wires, log: &mut Log, t_ns: u64, d: &Decoded, raw: &[u8]) -> Result<()> {
+    fn forward(&mut self, router: &mut Router, log: &mut Log, t_ns: u64, d: &Decoded, raw: &[u8]) -> Result<()> {
         // Sent first: a first HEARTBEAT there tells whose this one is.
-        wires.send(API_LINK, t_ns, Party::Px4, d, raw, log)?;
-        if wires.has_gcs() {
-            wires.send(GCS_LINK, t_ns, Party::Px4, d, raw, log)?;
+        router.send(API_LINK, t_ns, Party::Px4, d, raw, log)?;
+        if router.has_gcs() {
+            router.send(GCS_LINK, t_ns, Party::Px4, d, raw, log)?;
         }
         if let Decoded::Message(h, m) = d {
-            if wires.is_vehicle(h) {
+            if router.is_vehicle(h) {
                 if let MavMessage::HEARTBEAT(hb) = m {
                     self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
                     self.mode = FlightMode::from_custom_mode(hb.custom_mode).map_or_else(|| format!("custom {}", hb.custom_mode), |m| m.name().to_string());
@@ -191,10 +148,6 @@ fn record_px4_metadata(log: &mut Log, t_ns: u64, working_dir: &Path, system: Opt
     log.rec.write_metadata("px4", metadata)
 }
 
-fn end_cause(end: HilEnd) -> EndCause {
-    end.into()
-}
-
 impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
     fn name(&self) -> &'static str {
         self.name
@@ -232,14 +185,14 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
         self.system
     }
 
-    async fn step(&mut self, wires: &mut Wires, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {
+    async fn step(&mut self, router: &mut Router, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {
         if let Some(end) = self.link.period(&mut self.sim, log.rec, cancel).await? {
             self.ended = Some(end.clone());
-            return Ok(Some((end_cause(end.0), end.1)));
+            return Ok(Some((EndCause::from(end.0), end.1)));
         }
         let t_ns = self.sim.time_us() * 1000;
         for (d, raw) in self.link.take_forwarded() {
-            self.forward(wires, log, t_ns, &d, &raw)?;
+            self.forward(router, log, t_ns, &d, &raw)?;
         }
         if let Some(offboard) = self.offboard.take() {
             // What PX4's offboard link sent while it ran this period.
@@ -247,7 +200,7 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
             while let Ok((n, from)) = offboard.try_recv_from(&mut self.buf) {
                 self.px4_peer = from;
                 let datagram = self.buf[..n].to_vec();
-                frames.each(&datagram, |d, raw| self.forward(wires, log, t_ns, d, raw))?;
+                frames.each(&datagram, |d, raw| self.forward(router, log, t_ns, d, raw))?;
             }
             (self.frames, self.offboard) = (frames, Some(offboard));
         }
@@ -255,8 +208,7 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
         Ok(None)
     }
 
-    fn receive(&mut self, _from_gcs: bool, bytes: &[u8], seen: &mut dyn FnMut(&Decoded, &[u8])) -> Option<MavHeader> {
-        let last = self.frames.show(bytes, seen);
+    fn receive(&mut self, _from: From, bytes: &[u8]) {
         // On to PX4 as they came: its offboard port, or the Pixhawk's serial link.
         match &self.offboard {
             Some(socket) => {
@@ -264,7 +216,6 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
             }
             None => self.link.queue_to_px4(bytes),
         }
-        last
     }
 
     async fn finish(&mut self, t_ns: u64, log: &mut Log<'_>) -> Result<SideSummary> {
@@ -312,70 +263,17 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
     }
 }
 
-fn hil_options(reply_timeout_s: f64, paced: bool, link_bits_per_s: u64, require_hitl: bool) -> HilOptions {
+pub(crate) fn hil_options(reply_timeout_s: f64, paced: bool, link_bits_per_s: u64, require_hitl: bool) -> HilOptions {
     // The flight loop owns the duration; the link only paces and watches PX4.
     HilOptions { duration_s: f64::INFINITY, paced, reply_timeout: std::time::Duration::from_secs_f64(reply_timeout_s), link_bits_per_s, require_hitl }
 }
 
 /// A flight that ended before it began (PX4 never connected): its end recorded.
-fn never_flown(setup: &FlightSetup, rec: &mut Recorder, backend: &'static str, cause: EndCause, detail: String) -> Result<FlightReport> {
-    let world = HilSimulator::with_wind_series(&setup.sim, setup.wind_series.clone(), &SensorConfig::default())?.world;
+pub(crate) fn never_flown(sim: &SimConfig, wind_series: &[WindSample], rec: &mut Recorder, backend: &'static str, cause: EndCause, detail: String) -> Result<FlightReport> {
+    let world = HilSimulator::with_wind_series(sim, wind_series.to_vec(), &SensorConfig::default())?.world;
     let report = FlightReport::from_world(&world, &[], 0, cause, detail, backend);
     Log { rec }.event(0, 4, &report.detail)?;
     record_run_end(rec, &report)?;
     Ok(report)
 }
 
-/// The `px4-sitl` backend: starts PX4 SITL (`bin`) on the first free instance (or the
-/// one given) with its working folder beside the record, waits for it to connect to
-/// the simulator port, flies, and stops it.
-#[allow(clippy::too_many_arguments)]
-pub(crate) async fn fly_px4_sitl(setup: &FlightSetup, bin: &Path, instance: Option<u16>, connect_timeout_s: f64, reply_timeout_s: f64, record: &Path, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
-    let ports = bind_px4_ports(instance).await?;
-    let working_dir = crate::hil::px4::working_dir(record);
-    let (console_tx, mut console) = tokio::sync::mpsc::unbounded_channel::<String>();
-    Log { rec }.event(0, 2, &format!("starting PX4 SITL {} as instance {} in {}", bin.display(), ports.instance, working_dir.display()))?;
-    let timeout = std::time::Duration::from_secs_f64(connect_timeout_s);
-    let (px4, stream) = match crate::hil::px4::start_connected(bin, ports.instance, &working_dir, &ports.simulator, timeout, console_tx, &cancel).await {
-        Started::Connected { process, stream } => (process, stream),
-        Started::Failed { detail, interrupted } => {
-            while let Ok(line) = console.try_recv() {
-                record_console(rec, 0, &line)?;
-            }
-            let cause = if interrupted { EndCause::Interrupted } else { EndCause::Px4NeverConnected };
-            return never_flown(setup, rec, "px4-sitl", cause, detail);
-        }
-    };
-    Log { rec }.event(0, 2, "PX4 connected to the simulator port")?;
-    let sim = HilSimulator::with_wind_series(&setup.sim, setup.wind_series.clone(), &SensorConfig::default())?;
-    let options = hil_options(reply_timeout_s, setup.realtime, 0, false);
-    let mut side = HilSide::sitl(sim, stream, &options, ports.offboard, ports.instance, Some(px4), console);
-    fly(setup, &mut side, rec, cancel).await
-}
-
-/// The `pixhawk` backend: a board in HITL mode on a serial port, paced by the wall
-/// clock.
-pub(crate) async fn fly_pixhawk(setup: &FlightSetup, serial: &Path, baud: u32, hitl_check: bool, reply_timeout_s: f64, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
-    use tokio_serial::SerialPortBuilderExt;
-    let port = match tokio_serial::new(serial.to_string_lossy(), baud).open_native_async() {
-        Ok(p) => p,
-        Err(e) => return never_flown(setup, rec, "pixhawk", EndCause::LinkError, format!("{}: cannot open the serial port: {e}", serial.display())),
-    };
-    Log { rec }.event(0, 2, &format!("serial {} at {baud} baud", serial.display()))?;
-    let sim = HilSimulator::with_wind_series(&setup.sim, setup.wind_series.clone(), &SensorConfig::default())?;
-    let options = hil_options(reply_timeout_s, true, u64::from(baud), hitl_check);
-    let mut side = HilSide::pixhawk(sim, port, &options);
-    fly(setup, &mut side, rec, cancel).await
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn px4_sitl_instance_n_is_system_n_plus_1() {
-        assert_eq!(px4_system_id(0), 1);
-        assert_eq!(px4_system_id(1), 2);
-        assert_eq!(px4_system_id(99), 100);
-    }
-}

@@ -1,0 +1,627 @@
+//! The flight loop: one flight of the agent process against a vehicle side (a
+//! `backend::VehicleSide`), in lockstep. It only sequences the parts: the backend
+//! steps the world, the router carries MAVLink, the camera renders and the frame
+//! stream delivers, the barrier says when the world may step on (the agent has
+//! answered the current frame and the MAVLink messages its answer names have arrived),
+//! so a flight against the built-in vehicle is deterministic for a seed and as fast
+//! as the machine allows (or paced by the wall clock with `realtime`). Everything
+//! that crosses a wire, the true state and the agent's output go to the recorder.
+
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+use base64::Engine as _;
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+use vision_contract::camera::CameraModel;
+use vision_contract::stream::{End, EndReason, FrameHeader, PixelFormat};
+use vision_contract::stream_io::{FrameServer, Offer};
+
+use super::backend::VehicleSide;
+use super::barrier::{self, FrameBarrier, Wait};
+use super::end::{agent_exit, record_run_end, EndCause, Ending, FlightReport};
+use super::faults::camera::CameraFaults;
+use super::faults::{Change, Conditions, Schedule};
+use super::log::Log;
+use super::router::Router;
+use super::setup::FlightSetup;
+use crate::camera::capture::CameraTimeline;
+use crate::camera::render::PadPose;
+use crate::camera::worker::{CameraWorker, FrameJob, RenderedFrame};
+use crate::error::{Error, Result};
+use crate::landing::LandingSample;
+use crate::process_group::ProcessGroup;
+use crate::record::topics::{self, CameraCalibration, CameraFrame, CameraFrameFault, CompressedImage, FaultEvent, FaultPhase, Contact, FlightProfile, FrameTransform, FrameTransforms, Pose, PoseInFrame, Quaternion, Time, TruthState, Vector3 as Vec3, Wind};
+use crate::record::{Recorder, Topic};
+
+/// How long the world waits for an answer, or for the messages it names, before the
+/// agent counts as hung.
+pub const ANSWER_TIMEOUT: Duration = Duration::from_secs(5);
+/// An agent being ended gets this long after SIGTERM before its group is killed.
+const AGENT_STOP_GRACE: Duration = Duration::from_secs(2);
+/// How long the agent's pipes may stay open after its group ended (a helper that left
+/// the group) before its console is no longer read.
+const CONSOLE_DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
+/// How often the truth, the wind and the camera's calibration go into the record.
+const TRUTH_EVERY_US: u64 = 20_000;
+const WIND_EVERY_US: u64 = 100_000;
+const CALIBRATION_EVERY_US: u64 = 1_000_000;
+
+/// Flies the agent until it exits, hangs, the duration is over or `cancel` fires,
+/// recording everything, the run's end last; the MCAP is finished by the caller.
+pub(crate) async fn fly(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+    let mut report = fly_recorded(setup, side, rec, cancel).await?;
+    let t_ns = report.end_time_ns;
+    let mut log = Log { rec };
+    let summary = side.finish(t_ns, &mut log).await?;
+    if let Some(note) = summary.note {
+        report.detail = format!("{} ({note})", report.detail);
+    }
+    report.link = summary.link;
+    report.profile.vehicle_cpu_s = summary.vehicle_cpu_s;
+    record_run_end(log.rec, &report)?;
+    Ok(report)
+}
+
+async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+    let mut log = Log { rec };
+    let mut router = Router::bind(setup.gcs, side.vehicle_system(), side.speaker(), &setup.faults, setup.seed).await?;
+    let mut schedule = Schedule::new(&setup.faults);
+    let mut camera_faults = CameraFaults::new(setup.seed, setup.faults.iter().enumerate());
+    let mavlink_port = router.agent_port()?;
+    let server = FrameServer::bind(&"tcp://127.0.0.1:0".parse().map_err(Error::Render)?).await?;
+    // The renderer is built on its thread while the agent starts.
+    let mut camera = CameraWorker::start(&setup.camera, &setup.layout, setup.render)?;
+
+    let (program, args) = setup.agent_command.split_first().ok_or_else(|| Error::Render("no agent command".into()))?;
+    let mut command = tokio::process::Command::new(program);
+    command
+        .args(args)
+        .arg("--mavlink")
+        .arg(format!("udpout:127.0.0.1:{mavlink_port}"))
+        .arg("--camera")
+        .arg(server.endpoint.to_string())
+        .arg("--pad")
+        .arg(&setup.layout_path)
+        .arg("--camera-model")
+        .arg(&setup.camera_path)
+        .env("NO_COLOR", "1")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        // Its own process group: ending the agent ends the helpers it started too.
+        .process_group(0)
+        .kill_on_drop(true);
+    if let Some(config) = &setup.agent_config {
+        command.arg("--config").arg(config);
+    }
+    log.event(0, 2, &format!("starting the agent: {}", setup.agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" ")))?;
+    let mut child = match command.spawn() {
+        Ok(c) => c,
+        Err(e) => {
+            let detail = format!("the agent could not start: {}: {e}", program.to_string_lossy());
+            log.event(0, 4, &detail)?;
+            return Ok(report(side, &[], EndCause::AgentCrashed, detail, None, 0, 0, 0, 0));
+        }
+    };
+    let group = ProcessGroup::of(&child);
+    let (lines_tx, mut lines) = mpsc::unbounded_channel::<String>();
+    let console = crate::console::forward_lines(&mut child, lines_tx);
+    let record_lines = |log: &mut Log, lines: &mut mpsc::UnboundedReceiver<String>, t_ns: u64| -> Result<()> {
+        while let Ok(line) = lines.try_recv() {
+            let line = crate::console::strip_ansi(&line);
+            log.rec.write(Topic::AgentLog, t_ns, &topics::Log::line(t_ns, log_level(&line), "agent", line))?;
+        }
+        Ok(())
+    };
+
+    let mut frames = tokio::select! {
+        r = tokio::time::timeout(Duration::from_secs(10), server.accept()) => match r {
+            Ok(Ok(link)) => link,
+            Ok(Err(e)) => return Err(e.into()),
+            Err(_) => {
+                group.stop(&mut child, AGENT_STOP_GRACE).await;
+                console.drained(CONSOLE_DRAIN_TIMEOUT).await;
+                record_lines(&mut log, &mut lines, 0)?;
+                let detail = "the agent never connected to the frame stream within 10 s".to_string();
+                log.event(0, 4, &detail)?;
+                return Ok(report(side, &[], EndCause::AgentHung, detail, None, 0, 0, 0, 0));
+            }
+        },
+        status = child.wait() => {
+            group.stop(&mut child, AGENT_STOP_GRACE).await;
+            console.drained(CONSOLE_DRAIN_TIMEOUT).await;
+            record_lines(&mut log, &mut lines, 0)?;
+            let code = status.ok().and_then(|s| s.code());
+            let detail = format!("the agent exited before connecting (status {code:?})");
+            log.event(0, 4, &detail)?;
+            let cause = if code.is_some() { EndCause::AgentFailed } else { EndCause::AgentCrashed };
+            return Ok(report(side, &[], cause, detail, code, 0, 0, 0, 0));
+        }
+    };
+    log.event(0, 2, "the agent connected to the frame stream")?;
+    record_calibration(&mut log, 0, &setup.camera)?;
+
+    camera.ready().await?;
+    let mut timeline = CameraTimeline::new(&setup.camera);
+    let latency_us = (setup.camera.latency_s * 1e6).round() as u64;
+    // When each exposure handed to the camera thread is delivered.
+    let mut deliveries: VecDeque<u64> = VecDeque::new();
+    let (mut sent, mut detected_count, mut timeouts) = (0u64, 0u64, 0u64);
+    let mut sequence = 0u64;
+    let end_us = (setup.duration_s * 1e6) as u64;
+    let mut ended: Option<(EndCause, String, Option<i32>)> = None;
+    let mut armed_ever = false;
+    let mut touchdowns_logged = 0;
+    let mut crash_logged = false;
+    let started = Instant::now();
+    let rig_cpu_at_start = crate::process_group::own_cpu_s();
+    let mut profile = FlightProfile::default();
+    let mut gone_at_end = false;
+    let mut pending: Option<(FrameHeader, CameraFrame)> = None;
+    // What the landing rule reads of every truth sample recorded (eval reads the same).
+    let mut landing_samples: Vec<LandingSample> = Vec::new();
+
+    let mut platform_stopped = false;
+    // A camera fault killed the stream: the world flies on without frames.
+    let mut camera_dead = false;
+    let mut camera_drops = 0u32;
+    'flight: while side.time_us() < end_us {
+        if setup.stop_with_platform && side.world().platform.arrived() {
+            platform_stopped = true;
+            break;
+        }
+        if cancel.is_cancelled() {
+            ended = Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None));
+            break;
+        }
+        router.poll_gcs(side.time_us() * 1000, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
+        let before_us = side.time_us();
+        let stepped = timed(&mut profile.vehicle_s, side.step(&mut router, &mut log, &cancel)).await?;
+        if let Some((cause, detail)) = stepped {
+            log.event(side.time_us() * 1000, 4, &detail)?;
+            ended = Some((cause, detail, None));
+            break;
+        }
+        let now_us = side.time_us();
+        let t_ns = now_us * 1000;
+        for change in schedule.update(now_us, &conditions(side, &router)) {
+            let (index, active) = match change {
+                Change::Started(i) => (i, true),
+                Change::Ended(i) => (i, false),
+            };
+            router.set_fault_active(index, active);
+            camera_faults.set_active(index, active);
+            record_fault(&mut log, t_ns, &schedule, index, active)?;
+        }
+        router.release(now_us, &mut |from, bytes| side.receive(from, bytes));
+        router.flush();
+        if camera_dead {
+            // Nothing waits on frames now: what the agent sends is taken as it comes,
+            // and its exit ends the flight.
+            router.poll_agent(t_ns, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
+            if child.try_wait().ok().flatten().is_some() {
+                break 'flight;
+            }
+        }
+        let crossed = |every_us: u64| now_us / every_us != before_us / every_us;
+        armed_ever |= side.armed();
+        start_platform_on_event(setup, side, &router, &mut log, t_ns)?;
+        if crossed(TRUTH_EVERY_US) {
+            landing_samples.push(LandingSample::from(&record_truth(&mut log, t_ns, side, &setup.camera)?));
+            record_lines(&mut log, &mut lines, t_ns)?;
+        }
+        if crossed(WIND_EVERY_US) {
+            let w = side.world().air_vel_in_ned;
+            log.rec.write(Topic::Wind, t_ns, &Wind { time_s: t_ns as f64 * 1e-9, air_vel_ned: w.into() })?;
+        }
+        if crossed(CALIBRATION_EVERY_US) {
+            record_calibration(&mut log, t_ns, &setup.camera)?;
+            // Read while it runs: an agent that exits by itself takes its figure along.
+            profile.agent_cpu_s = group.leader_cpu_s().or(profile.agent_cpu_s);
+        }
+        let contact = &side.world().contact;
+        while touchdowns_logged < contact.touchdowns.len() {
+            let td = contact.touchdowns[touchdowns_logged];
+            touchdowns_logged += 1;
+            log.rec.write(Topic::TruthContact, t_ns, &Contact::touchdown(&td))?;
+            log.event(t_ns, 2, &format!("touchdown on the {:?} at {:.2} s, {:.2} m/s", td.surface, td.time_s, td.impact_speed_mps))?;
+        }
+        if let (Some((t, cause)), false) = (contact.crash, crash_logged) {
+            crash_logged = true;
+            log.rec.write(Topic::TruthContact, t_ns, &Contact::Crash { time_s: t, cause: cause.into() })?;
+            log.event(t_ns, 4, &format!("crash: {cause:?} at {t:.2} s"))?;
+        }
+
+        let s = &side.world().vehicle.state;
+        let p = &side.world().platform.state;
+        timeline.record(now_us, &Isometry3::from_parts(s.pos_in_ned.into(), s.ned_from_body), PadPose { centre_in_ned: p.pad_centre_in_ned, heading: p.heading });
+        if let (Some(exposure), false) = (timeline.due(now_us), camera_dead) {
+            // Rendered on the camera thread while the vehicle steps on to its delivery.
+            let at = exposure.mid_us + latency_us + camera_faults.extra_latency_us().0;
+            let with_jpeg = setup.image_every > 0 && exposure.index % setup.image_every as u64 == 0;
+            camera.submit(FrameJob { exposure, with_jpeg })?;
+            deliveries.push_back(at);
+        }
+        while deliveries.front().is_some_and(|at| *at <= now_us) {
+            deliveries.pop_front();
+            let RenderedFrame { exposure, mut pixels, tags_in_view: in_view, blur_px: blur, jpeg } = timed(&mut profile.camera_wait_s, camera.take()).await?;
+            let channels = setup.render.format.channels();
+            let stride = setup.camera.width * channels;
+            let fault = (!camera_faults.is_empty()).then(|| camera_faults.apply(&mut pixels, setup.camera.width, setup.camera.height, stride, channels));
+            if fault.as_ref().is_some_and(|f| f.died) {
+                // The previous frame's reaction first, then the stream stops.
+                if let Some((previous, previous_record)) = pending.take() {
+                    let mut waiter = Waiter { frames: &mut frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
+                    if let Some(end) = timed(&mut profile.agent_wait_s, waiter.answer(&previous, previous_record, t_ns, &mut detected_count)).await? {
+                        if end.0 == EndCause::AgentHung {
+                            timeouts += 1;
+                        }
+                        ended = end.1;
+                        break 'flight;
+                    }
+                }
+                frames.close().await;
+                camera_dead = true;
+                deliveries.clear();
+                log.event(t_ns, 3, "camera fault: the camera died; the frame stream is closed")?;
+                break;
+            }
+            let dropped_by_fault = fault.as_ref().is_some_and(|f| f.dropped);
+            camera_drops += u32::from(dropped_by_fault);
+            let header = FrameHeader {
+                sequence,
+                capture_time_us: exposure.mid_us.saturating_add_signed(side.clock_offset_us()),
+                mavlink_barrier: router.frame_barrier(),
+                pixel_format: if dropped_by_fault { PixelFormat::None } else { setup.render.format },
+                width: if dropped_by_fault { 0 } else { setup.camera.width },
+                height: if dropped_by_fault { 0 } else { setup.camera.height },
+                stride: if dropped_by_fault { 0 } else { stride },
+                dropped_frames: camera_drops,
+            };
+            if dropped_by_fault {
+                pixels.clear();
+            }
+            // A frame a fault changed is recorded as the agent got it.
+            let jpeg = match (&fault, jpeg) {
+                (Some(f), Some(_)) if !f.faults.is_empty() => if f.dropped { None } else { Some(jpeg_of(&pixels, setup.camera.height, channels)?) },
+                (_, jpeg) => jpeg,
+            };
+            if let Some(jpeg) = jpeg {
+                let data = base64::engine::general_purpose::STANDARD.encode(jpeg);
+                log.rec.write(Topic::CameraImage, t_ns, &CompressedImage { timestamp: Time::from_ns(exposure.mid_us * 1000), frame_id: "camera".into(), data, format: "jpeg".into() })?;
+            }
+            sequence += 1;
+            let mut record = CameraFrame {
+                sequence: header.sequence,
+                capture_time_s: exposure.mid_us as f64 * 1e-6,
+                delivered_time_s: t_ns as f64 * 1e-9,
+                tags_in_view: in_view,
+                answered: false,
+                detected: false,
+                dropped: false,
+                blur_px: [blur.x, blur.y],
+                fault: fault.map(|f| CameraFrameFault { faults: f.faults, dropped: f.dropped, frozen: f.frozen, image_crc32: (!f.dropped).then(|| crc32fast::hash(&pixels)) }),
+            };
+            // Pipelined: the previous frame's reaction lands now, before this frame goes.
+            if let Some((previous, previous_record)) = pending.take() {
+                let mut waiter = Waiter { frames: &mut frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
+                let outcome = timed(&mut profile.agent_wait_s, waiter.answer(&previous, previous_record, t_ns, &mut detected_count)).await?;
+                if let Some(end) = outcome {
+                    if end.0 == EndCause::AgentHung {
+                        timeouts += 1;
+                    }
+                    ended = end.1;
+                    break 'flight;
+                }
+            }
+            let offered = frames.offer(&header, &pixels)?;
+            if offered != Offer::Queued {
+                if frames.is_gone() {
+                    // The agent has closed its side: this frame never existed for it.
+                    gone_at_end = true;
+                    break 'flight;
+                }
+                record.dropped = true;
+                log.rec.write(Topic::CameraFrames, t_ns, &record)?;
+                continue;
+            }
+            sent += 1;
+            if setup.pipelined {
+                pending = Some((header, record));
+                continue;
+            }
+            let mut waiter = Waiter { frames: &mut frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
+            let outcome = timed(&mut profile.agent_wait_s, waiter.answer(&header, record, t_ns, &mut detected_count)).await?;
+            if let Some(end) = outcome {
+                if end.0 == EndCause::AgentHung {
+                    timeouts += 1;
+                }
+                ended = end.1;
+                break 'flight;
+            }
+        }
+        if setup.realtime {
+            let ahead = Duration::from_micros(side.time_us()).saturating_sub(started.elapsed());
+            if ahead > Duration::from_millis(2) {
+                tokio::time::sleep(ahead).await;
+                profile.paced_s += ahead.as_secs_f64();
+            }
+        }
+    }
+    // The last frame's answer, when the flight ended with one outstanding.
+    if let (Some((previous, record)), None) = (pending.take(), &ended) {
+        let t_ns = side.time_us() * 1000;
+        if !frames.is_gone() {
+            let mut waiter = Waiter { frames: &mut frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
+            if let Some(end) = waiter.answer(&previous, record, t_ns, &mut detected_count).await? {
+                if end.0 == EndCause::AgentHung {
+                    timeouts += 1;
+                }
+                ended = end.1;
+            }
+        }
+    }
+    router.drain(side.time_us() * 1000, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
+    let t_ns = side.time_us() * 1000;
+    let dropped = frames.dropped() - gone_at_end as u64;
+    frames.end(&End { reason: EndReason::Finished, message: "the run is over".into() }).await;
+    let (cause, detail, code) = match ended {
+        Some(e) => e,
+        None => {
+            // The duration is over (or the agent closed its stream): let it exit.
+            match tokio::time::timeout(Duration::from_secs(5), child.wait()).await {
+                Ok(Ok(status)) if platform_stopped => (EndCause::PlatformStopped, "the platform drove its whole path".into(), status.code()),
+                Ok(Ok(status)) if side.time_us() < end_us => agent_exit(status.code()),
+                Ok(Ok(status)) => (EndCause::DurationReached, format!("the duration of {} s was reached", setup.duration_s), status.code()),
+                _ if platform_stopped => {
+                    group.stop(&mut child, AGENT_STOP_GRACE).await;
+                    (EndCause::PlatformStopped, "the platform drove its whole path; the agent was stopped".into(), None)
+                }
+                _ => {
+                    group.stop(&mut child, AGENT_STOP_GRACE).await;
+                    (EndCause::DurationReached, format!("the duration of {} s was reached; the agent was stopped", setup.duration_s), None)
+                }
+            }
+        }
+    };
+    // A flight that ended by itself without ever arming says so; one cut short by the
+    // agent, the vehicle side or a signal keeps its own cause.
+    let ended_by_itself = matches!(cause, EndCause::DurationReached | EndCause::PlatformStopped | EndCause::AgentFinished | EndCause::AgentFailed);
+    let (cause, detail) = if !armed_ever && ended_by_itself {
+        (EndCause::NeverArmed, format!("the vehicle never armed ({detail})"))
+    } else {
+        (cause, detail)
+    };
+    let flight_wall_s = started.elapsed().as_secs_f64();
+    profile.loop_s = (flight_wall_s - profile.vehicle_s - profile.agent_wait_s - profile.camera_wait_s - profile.paced_s).max(0.0);
+    profile.rig_cpu_s = crate::process_group::own_cpu_s().zip(rig_cpu_at_start).map(|(end, start)| end - start);
+    profile.agent_cpu_s = group.leader_cpu_s().or(profile.agent_cpu_s);
+    // The agent's whole group is ended (a hung or crashed agent's helpers too, and an
+    // agent still running after the run's own end), and its console read to the end.
+    group.stop(&mut child, AGENT_STOP_GRACE).await;
+    console.drained(CONSOLE_DRAIN_TIMEOUT).await;
+    record_lines(&mut log, &mut lines, t_ns)?;
+    let mut report = report(side, &landing_samples, cause, detail, code, sent, dropped, detected_count, timeouts);
+    report.links = router.counts();
+    report.flight_wall_s = flight_wall_s;
+    report.profile = profile;
+    Ok(report)
+}
+
+/// The image of a frame a camera fault changed, as JPEG (the record's images show
+/// what the agent got).
+fn jpeg_of(pixels: &[u8], height: u32, channels: u32) -> Result<Vec<u8>> {
+    use opencv::core::{Mat, MatTraitConst};
+    let cv = |e: opencv::Error| Error::Render(e.to_string());
+    let flat = Mat::from_slice(pixels).map_err(cv)?;
+    let image = flat.reshape(channels as i32, height as i32).map_err(cv)?.try_clone().map_err(cv)?;
+    crate::camera::render::jpeg(&image)
+}
+
+/// What the faults' triggers look at now.
+fn conditions<'a>(side: &impl VehicleSide, router: &Router) -> Conditions<'a> {
+    let world = side.world();
+    let drone = &world.vehicle.state.pos_in_ned;
+    let pad = &world.platform.state.pad_centre_in_ned;
+    Conditions {
+        armed: side.armed(),
+        altitude_m: -drone.z,
+        agent_stage: router.agent_stage().map(vision_contract::telemetry::stage_name),
+        platform_distance_m: (drone.xy() - pad.xy()).norm(),
+    }
+}
+
+/// A fault starting or ending, on `/faults` and `/events`.
+fn record_fault(log: &mut Log, t_ns: u64, schedule: &Schedule, index: usize, started: bool) -> Result<()> {
+    let spec = &schedule.specs()[index];
+    let params = serde_json::to_value(&spec.params).unwrap_or_default();
+    let reason = if started { schedule.reason(index).to_string() } else { format!("after {} s", spec.duration_s.unwrap_or(0.0)) };
+    let event = FaultEvent { time_s: t_ns as f64 * 1e-9, index, event: if started { FaultPhase::Start } else { FaultPhase::End }, kind: spec.kind.name(), target: spec.target.clone(), params: params.clone(), reason: reason.clone() };
+    log.rec.write(Topic::Faults, t_ns, &event)?;
+    let what = if started { "starts" } else { "ends" };
+    log.event(t_ns, 3, &format!("fault {index} ({} on {}) {what}: {reason}; {params}", event.kind, event.target))
+}
+
+/// Awaits `work`, adding the wall-clock seconds it took to `total` (the flight's profile).
+async fn timed<T>(total: &mut f64, work: impl std::future::Future<Output = T>) -> T {
+    let started = Instant::now();
+    let out = work.await;
+    *total += started.elapsed().as_secs_f64();
+    out
+}
+
+/// Starts the platform when the scenario's start event has come (`platform.start`),
+/// and says when in the record.
+fn start_platform_on_event(setup: &FlightSetup, side: &mut impl VehicleSide, router: &Router, log: &mut Log, t_ns: u64) -> Result<()> {
+    use crate::world::platform::StartEvent;
+    let Some(start) = &setup.sim.platform.start else { return Ok(()) };
+    if side.world().platform.departs_at_s().is_some() {
+        return Ok(());
+    }
+    let (came, what) = match start.on {
+        StartEvent::Armed => (side.armed(), "the vehicle armed".to_string()),
+        StartEvent::Airborne => (side.world().last_contact.feet_in_contact == 0, "the vehicle left the ground".to_string()),
+        StartEvent::AgentStage => {
+            let stage = start.stage.as_deref().unwrap_or("");
+            (router.agent_stage().is_some_and(|code| vision_contract::telemetry::stage_name(code) == stage), format!("the agent reached {stage}"))
+        }
+    };
+    if let (true, Some(at)) = (came, came.then(|| side.world_mut().platform.start_event()).flatten()) {
+        log.event(t_ns, 2, &format!("platform start: {what} at {:.3} s; the rover drives off at {at:.3} s", t_ns as f64 * 1e-9))?;
+    }
+    Ok(())
+}
+
+/// Waits, in lockstep, for a frame's answer and every MAVLink message it names, while
+/// delivering what the agent sends; records the frame.
+struct Waiter<'a, 'b, V> {
+    frames: &'a mut vision_contract::stream_io::FrameLink,
+    router: &'a mut Router,
+    side: &'a mut V,
+    log: &'a mut Log<'b>,
+    child: &'a mut tokio::process::Child,
+    group: ProcessGroup,
+    cancel: &'a CancellationToken,
+}
+
+/// How a wait ends the flight: its cause and how the flight ends (None: the agent
+/// closed its stream, the ordinary end of a finished agent).
+type WaitEnd = (EndCause, Option<Ending>);
+
+impl<V: VehicleSide> Waiter<'_, '_, V> {
+    /// None when the answer came; otherwise how the flight ends (the inner None: the
+    /// agent closed its stream, the ordinary end of a finished agent).
+    async fn answer(&mut self, header: &FrameHeader, mut record: CameraFrame, t_ns: u64, detected: &mut u64) -> Result<Option<WaitEnd>> {
+        // The barrier's clock is the wall clock from the start of this wait.
+        let started = tokio::time::Instant::now();
+        let mut barrier = FrameBarrier::new(header.sequence, Duration::ZERO, ANSWER_TIMEOUT);
+        let outcome = loop {
+            match barrier.poll(self.router.last_from_agent(), started.elapsed()) {
+                // The agent's last answer ends the flight here, the same in every run.
+                Wait::Released { last } => break last.then_some((EndCause::AgentFinished, None)),
+                Wait::Waiting => {}
+                Wait::TimedOut => {
+                    let detail = format!("the agent did not answer frame {} within {:?}", header.sequence, ANSWER_TIMEOUT);
+                    self.log.event(t_ns, 4, &detail)?;
+                    self.group.stop(self.child, AGENT_STOP_GRACE).await;
+                    break Some((EndCause::AgentHung, Some((EndCause::AgentHung, detail, None))));
+                }
+            }
+            tokio::select! {
+                answer = self.frames.next_answer(), if barrier.answered().is_none() => match answer {
+                    Some(Ok(a)) => {
+                        let answer = barrier::Answer { sequence: a.sequence, last_mavlink_sequence: a.last_mavlink_sequence, detected: a.detected, last: a.last };
+                        if barrier.answer(answer) {
+                            record.answered = true;
+                            record.detected = a.detected;
+                            if a.detected {
+                                *detected += 1;
+                            }
+                        }
+                    }
+                    Some(Err(e)) => {
+                        let detail = format!("frame stream: {e}");
+                        self.log.event(t_ns, 4, &detail)?;
+                        break Some((EndCause::FrameStreamError, Some((EndCause::FrameStreamError, detail, None))));
+                    }
+                    // The agent closed its stream without a last answer: this frame
+                    // never reached it.
+                    None => return Ok(Some((EndCause::AgentFinished, None))),
+                },
+                r = self.router.recv_agent() => if let Ok(n) = r {
+                    let side = &mut *self.side;
+                    self.router.from_agent(n, t_ns, self.log, &mut |from, bytes| side.receive(from, bytes))?;
+                },
+                _ = tokio::time::sleep_until(started + barrier.deadline()) => {}
+                _ = self.cancel.cancelled() => {
+                    break Some((EndCause::Interrupted, Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None))));
+                }
+            }
+        };
+        self.log.rec.write(Topic::CameraFrames, t_ns, &record)?;
+        Ok(outcome)
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn report(side: &impl VehicleSide, samples: &[LandingSample], cause: EndCause, detail: String, agent_exit_code: Option<i32>, sent: u64, dropped: u64, detected: u64, timeouts: u64) -> FlightReport {
+    let world = side.world();
+    let mut report = FlightReport::from_world(world, samples, side.time_us(), cause, detail, side.name());
+    report.agent_exit_code = agent_exit_code;
+    report.frames_sent = sent;
+    report.frames_dropped = dropped;
+    report.frames_detected = detected;
+    report.lockstep_timeouts = timeouts;
+    report.final_armed = side.armed();
+    report
+}
+
+/// Records the world's truth now; the state recorded.
+fn record_truth(log: &mut Log, t_ns: u64, side: &impl VehicleSide, camera: &CameraModel) -> Result<TruthState> {
+    let world = side.world();
+    let s = &world.vehicle.state;
+    let p = &world.platform.state;
+    let q = s.ned_from_body;
+    let pad_q = UnitQuaternion::from_euler_angles(0.0, 0.0, p.heading);
+    let pose = |pos: &Vector3<f64>, q: &UnitQuaternion<f64>| PoseInFrame { timestamp: Time::from_ns(t_ns), frame_id: "ned".into(), pose: Pose { position: Vec3::of(pos), orientation: Quaternion::of(q) } };
+    log.rec.write(Topic::TruthDrone, t_ns, &pose(&s.pos_in_ned, &q))?;
+    log.rec.write(Topic::TruthPlatform, t_ns, &pose(&p.pad_centre_in_ned, &pad_q))?;
+    let cam = camera.body_from_camera();
+    let tf = |parent: &str, child: &str, pos: &Vector3<f64>, q: &UnitQuaternion<f64>| FrameTransform {
+        timestamp: Time::from_ns(t_ns),
+        parent_frame_id: parent.into(),
+        child_frame_id: child.into(),
+        translation: Vec3::of(pos),
+        rotation: Quaternion::of(q),
+    };
+    // ENU map -> NED: swap x and y, flip z (a half turn about the NE diagonal).
+    let enu_from_ned = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(0.0, std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2, 0.0));
+    log.rec.write(
+        Topic::Tf,
+        t_ns,
+        &FrameTransforms {
+            transforms: vec![
+                tf("map", "ned", &Vector3::zeros(), &enu_from_ned),
+                tf("ned", "drone", &s.pos_in_ned, &q),
+                tf("drone", "camera", &cam.translation.vector, &cam.rotation),
+                tf("ned", "platform", &p.pad_centre_in_ned, &pad_q),
+            ],
+        },
+    )?;
+    let state = TruthState::of(world, t_ns, side.armed(), &side.mode_name());
+    log.rec.write(Topic::TruthState, t_ns, &state)?;
+    Ok(state)
+}
+
+fn record_calibration(log: &mut Log, t_ns: u64, camera: &CameraModel) -> Result<()> {
+    let k = camera.k();
+    log.rec.write(
+        Topic::CameraCalibration,
+        t_ns,
+        &CameraCalibration {
+            timestamp: Time::from_ns(t_ns),
+            frame_id: "camera".into(),
+            width: camera.width,
+            height: camera.height,
+            distortion_model: "plumb_bob".into(),
+            d: camera.distortion_coefficients().to_vec(),
+            k: [k[(0, 0)], 0.0, k[(0, 2)], 0.0, k[(1, 1)], k[(1, 2)], 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [k[(0, 0)], 0.0, k[(0, 2)], 0.0, 0.0, k[(1, 1)], k[(1, 2)], 0.0, 0.0, 0.0, 1.0, 0.0],
+        },
+    )
+}
+
+fn log_level(line: &str) -> u8 {
+    if line.contains("ERROR") || line.contains("panicked") {
+        4
+    } else if line.contains("WARN") {
+        3
+    } else if line.contains("DEBUG") || line.contains("TRACE") {
+        1
+    } else {
+        2
+    }
+}
