@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use crate::error::{Error, Result};
-use crate::record::topics::{decode, CameraFrame, CompressedImage, Contact, MavlinkMessage, Party, RunEnd, Surface, Topic, TruthState, Wind};
+use crate::record::topics::{decode, CameraFrame, CompressedImage, Contact, FaultEvent, FaultPhase, MavlinkMessage, Party, RunEnd, Surface, Topic, TruthState, Wind};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TruthSample {
@@ -33,6 +33,20 @@ pub struct RunData {
     pub images: Vec<(f64, Vec<u8>)>,
     pub end_time_s: f64,
     pub run_end: Option<RunEnd>,
+    /// The scenario's faults as `/faults` recorded them, in the order they started.
+    pub faults: Vec<FaultWindow>,
+}
+
+/// When a fault was on (no end: to the end of the run).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FaultWindow {
+    pub index: usize,
+    pub kind: String,
+    pub target: String,
+    pub params: serde_json::Value,
+    pub reason: String,
+    pub start_s: f64,
+    pub end_s: Option<f64>,
 }
 
 /// The agent's stage from a recorded MAVLink message, when it is one.
@@ -98,6 +112,17 @@ impl RunData {
                 self.images.push((t, jpeg));
             }
             Some(Topic::RunEnd) => self.run_end = Some(decode(topic, data)?),
+            Some(Topic::Faults) => {
+                let e: FaultEvent = decode(topic, data)?;
+                match e.event {
+                    FaultPhase::Start => self.faults.push(FaultWindow { index: e.index, kind: e.kind, target: e.target, params: e.params, reason: e.reason, start_s: e.time_s, end_s: None }),
+                    FaultPhase::End => {
+                        if let Some(w) = self.faults.iter_mut().rev().find(|w| w.index == e.index && w.end_s.is_none()) {
+                            w.end_s = Some(e.time_s);
+                        }
+                    }
+                }
+            }
             _ => {}
         }
         Ok(())
@@ -106,7 +131,7 @@ impl RunData {
 
 /// What a review shows, through the one safe reader: a damaged record is an error.
 pub fn read(path: &Path) -> Result<RunData> {
-    let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::Mavlink | Topic::TruthState | Topic::CameraFrames | Topic::Wind | Topic::TruthContact | Topic::CameraImage | Topic::RunEnd));
+    let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::Mavlink | Topic::TruthState | Topic::CameraFrames | Topic::Wind | Topic::TruthContact | Topic::CameraImage | Topic::Faults | Topic::RunEnd));
     let contents = crate::record::read::read_file_where(path, used)?.undamaged(path)?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
     let mut data = RunData { metadata: contents.metadata("run").cloned().unwrap_or_default(), px4: contents.metadata("px4").cloned().unwrap_or_default(), ..Default::default() };

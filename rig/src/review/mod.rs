@@ -46,7 +46,7 @@ fn series(name: &str, color: RGBColor, points: Vec<(f64, f64)>) -> Series {
 
 fn charts(d: &RunData) -> Vec<Chart> {
     let t = |f: &dyn Fn(&data::TruthSample) -> f64| d.truth.iter().map(|s| (s.t, f(s))).collect::<Vec<_>>();
-    let chart = |stem: &str, title: &str, y: &str, series: Vec<Series>| Chart { file_stem: stem.into(), title: title.into(), x_label: "time (s)".into(), y_label: y.into(), series, markers: Vec::new(), equal_axes: false, y_names: None };
+    let chart = |stem: &str, title: &str, y: &str, series: Vec<Series>| Chart { file_stem: stem.into(), title: title.into(), x_label: "time (s)".into(), y_label: y.into(), series, markers: Vec::new(), equal_axes: false, y_names: None, bands: fault_bands(d) };
     let touchdown = d.touchdowns.last();
     let mut altitude = chart("altitude", "Altitude", "altitude above ground (m)", vec![series("drone", DRONE, t(&|s| -s.drone_ned[2])), series("pad deck", PLATFORM, t(&|s| -s.platform_ned[2]))]);
     let mut north = chart("north", "North (x) against time", "north (m)", vec![series("drone", DRONE, t(&|s| s.drone_ned[0])), series("platform", PLATFORM, t(&|s| s.platform_ned[0]))]);
@@ -60,6 +60,7 @@ fn charts(d: &RunData) -> Vec<Chart> {
         markers: Vec::new(),
         equal_axes: true,
         y_names: None,
+        bands: Vec::new(),
     };
     if let Some(&(time, p)) = touchdown {
         track.markers.push(Marker { label: format!("touchdown {time:.1} s"), at: (p[1], p[0]), color: GREEN });
@@ -92,6 +93,7 @@ fn charts(d: &RunData) -> Vec<Chart> {
         markers: Vec::new(),
         equal_axes: false,
         y_names: Some(names),
+        bands: fault_bands(d),
     };
     let w = |i: usize| d.wind.iter().map(|(time, v)| (*time, v[i])).collect::<Vec<_>>();
     let wind = chart(
@@ -106,6 +108,12 @@ fn charts(d: &RunData) -> Vec<Chart> {
         ],
     );
     vec![altitude, north, east, track, error, detection, wind]
+}
+
+/// The faults' windows, shaded on every time plot (a fault without an end lasted to
+/// the end of the run).
+fn fault_bands(d: &RunData) -> Vec<(f64, f64, String)> {
+    d.faults.iter().map(|f| (f.start_s, f.end_s.unwrap_or(d.end_time_s), format!("fault {}: {} on {}", f.index, f.kind, f.target))).collect()
 }
 
 fn number(v: Option<f64>, unit: &str) -> String {
@@ -171,7 +179,26 @@ fn page(d: &RunData, e: &Evaluation, moments: &[(data::Moment, Option<String>)],
     for (k, v) in rows {
         html += &format!("<tr><th>{k}</th><td>{}</td></tr>", xml_escape(&v));
     }
-    html += "</table>\n<h2>Plots</h2>\n<div class=\"plots\">\n";
+    html += "</table>\n";
+    if !d.faults.is_empty() {
+        // What the scenario injected, and when: the shaded windows of the plots.
+        html += "<h2>Faults</h2>\n<table id=\"faults\"><tr><th>#</th><th>kind</th><th>target</th><th>parameters</th><th>from</th><th>to</th><th>why</th></tr>";
+        for f in &d.faults {
+            let to = f.end_s.map_or("the end".to_string(), |t| format!("{t:.3} s"));
+            html += &format!(
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.3} s</td><td>{}</td><td>{}</td></tr>",
+                f.index,
+                xml_escape(&f.kind),
+                xml_escape(&f.target),
+                xml_escape(&f.params.to_string()),
+                f.start_s,
+                to,
+                xml_escape(&f.reason)
+            );
+        }
+        html += "</table>\n";
+    }
+    html += "<h2>Plots</h2>\n<div class=\"plots\">\n";
     for (stem, what) in PLOTS {
         html += &format!("<h3>{what}</h3><a href=\"{stem}.svg\"><img class=\"plot\" id=\"plot-{stem}\" src=\"{stem}.png\" alt=\"{what}\"></a>\n");
     }

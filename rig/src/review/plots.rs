@@ -60,7 +60,13 @@ pub struct Chart {
     pub equal_axes: bool,
     /// Names for integer y values (the agent's stages).
     pub y_names: Option<Vec<(i32, String)>>,
+    /// Spans of x shaded behind the series (the faults' windows on time plots):
+    /// (from, to, label).
+    pub bands: Vec<(f64, f64, String)>,
 }
+
+/// The shade of a fault's window.
+const BAND: RGBColor = RGBColor(255, 170, 60);
 
 fn bounds(chart: &Chart) -> ((f64, f64), (f64, f64)) {
     let points = chart.series.iter().flat_map(|s| s.points.iter()).chain(chart.markers.iter().map(|m| &m.at)).filter(|(x, y)| x.is_finite() && y.is_finite());
@@ -117,6 +123,18 @@ fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, chart: &Chart) -> std:
         mesh.y_labels(n.len() + 1);
     }
     mesh.draw().map_err(err)?;
+    for (i, (from, to, label)) in chart.bands.iter().enumerate() {
+        let (a, b) = (from.max(x0), to.min(x1));
+        if b <= a {
+            continue;
+        }
+        let shade = BAND.mix(0.18 + 0.07 * (i % 3) as f64);
+        let drawn = ctx.draw_series(std::iter::once(Rectangle::new([(a, y0), (b, y1)], shade.filled()))).map_err(err)?;
+        // One legend entry for all the windows.
+        if i == 0 {
+            drawn.label(if chart.bands.len() == 1 { label.clone() } else { format!("faults ({})", chart.bands.len()) }).legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], BAND.mix(0.4).filled()));
+        }
+    }
     for s in &chart.series {
         let color = s.color;
         if s.dots {

@@ -147,7 +147,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     let mut timeline = CameraTimeline::new(&setup.camera);
     let latency_us = (setup.camera.latency_s * 1e6).round() as u64;
     // When each exposure handed to the camera thread is delivered.
-    let mut deliveries: VecDeque<u64> = VecDeque::new();
+    let mut deliveries: VecDeque<(u64, Vec<usize>)> = VecDeque::new();
     let (mut sent, mut detected_count, mut timeouts) = (0u64, 0u64, 0u64);
     let mut sequence = 0u64;
     let end_us = (setup.duration_s * 1e6) as u64;
@@ -239,17 +239,22 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         timeline.record(now_us, &Isometry3::from_parts(s.pos_in_ned.into(), s.ned_from_body), PadPose { centre_in_ned: p.pad_centre_in_ned, heading: p.heading });
         if let (Some(exposure), false) = (timeline.due(now_us), camera_dead) {
             // Rendered on the camera thread while the vehicle steps on to its delivery.
-            let at = exposure.mid_us + latency_us + camera_faults.extra_latency_us().0;
+            let (extra_us, late_by) = camera_faults.extra_latency_us();
+            let at = exposure.mid_us + latency_us + extra_us;
             let with_jpeg = setup.image_every > 0 && exposure.index % setup.image_every as u64 == 0;
             camera.submit(FrameJob { exposure, with_jpeg })?;
-            deliveries.push_back(at);
+            deliveries.push_back((at, late_by));
         }
-        while deliveries.front().is_some_and(|at| *at <= now_us) {
-            deliveries.pop_front();
+        while deliveries.front().is_some_and(|(at, _)| *at <= now_us) {
+            let late_by = deliveries.pop_front().map(|(_, by)| by).unwrap_or_default();
             let RenderedFrame { exposure, mut pixels, tags_in_view: in_view, blur_px: blur, jpeg } = timed(&mut profile.camera_wait_s, camera.take()).await?;
             let channels = setup.render.format.channels();
             let stride = setup.camera.width * channels;
-            let fault = (!camera_faults.is_empty()).then(|| camera_faults.apply(&mut pixels, setup.camera.width, setup.camera.height, stride, channels));
+            let fault = (!camera_faults.is_empty()).then(|| {
+                let mut fate = camera_faults.apply(&mut pixels, setup.camera.width, setup.camera.height, stride, channels);
+                fate.faults.extend(late_by);
+                fate
+            });
             if fault.as_ref().is_some_and(|f| f.died) {
                 // The previous frame's reaction first, then the stream stops.
                 if let Some((previous, previous_record)) = pending.take() {

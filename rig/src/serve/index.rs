@@ -32,6 +32,9 @@ pub struct Entry {
     pub time_to_land_s: Option<f64>,
     pub duration_s: f64,
     pub failures: Vec<String>,
+    /// The faults the run had, as `kind on target` (from its `/faults`).
+    #[serde(default)]
+    pub faults: Vec<String>,
 }
 
 #[derive(Debug, Default)]
@@ -88,6 +91,7 @@ impl Entry {
             time_to_land_s: None,
             duration_s: 0.0,
             failures: Vec::new(),
+            faults: Vec::new(),
         }
     }
 }
@@ -96,7 +100,7 @@ pub fn entry_of(root: &Path, rel: &str, size: u64, modified_ns: u64) -> Entry {
     let path = root.join(rel);
     // What the record says of itself (the metadata comes first, so a damaged record
     // still names its run), and whether it is damaged.
-    let contents = crate::record::read::read_file_where(&path, |_| false);
+    let contents = crate::record::read::read_file_where(&path, |topic| topic == crate::record::Topic::Faults.name());
     let metadata = contents.as_ref().ok().and_then(|c| c.metadata("run").cloned()).unwrap_or_default();
     let mut entry = Entry {
         scenario: metadata.get("scenario").cloned().unwrap_or_default(),
@@ -111,7 +115,16 @@ pub fn entry_of(root: &Path, rel: &str, size: u64, modified_ns: u64) -> Entry {
             entry.failures = vec![format!("the record is {}", c.status)];
             return entry;
         }
-        Ok(_) => {}
+        Ok(c) => {
+            for m in &c.messages {
+                if let Ok(e) = crate::record::topics::decode::<crate::record::topics::FaultEvent>(&m.topic, &m.data) {
+                    let what = format!("{} on {}", e.kind, e.target);
+                    if e.event == crate::record::topics::FaultPhase::Start && !entry.faults.contains(&what) {
+                        entry.faults.push(what);
+                    }
+                }
+            }
+        }
         Err(e) => {
             entry.failures = vec![e.to_string()];
             return entry;

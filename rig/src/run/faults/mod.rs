@@ -200,10 +200,12 @@ impl FaultParams {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Trigger {
-    /// The agent reports this stage (vision_contract's telemetry names, e.g. `DESCEND`).
+    /// The agent comes to this stage (vision_contract's telemetry names, e.g.
+    /// `DESCEND`). Every trigger fires when its condition comes to hold, having not.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub agent_stage: Option<String>,
-    /// The drone's true height above the take-off ground is below this, metres.
+    /// The drone comes below this true height above the take-off ground, metres
+    /// (from above: not while it waits on the ground).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub altitude_below_m: Option<f64>,
     /// The vehicle is armed (true) or disarmed (false).
@@ -446,6 +448,10 @@ struct Window {
     /// Since when it is active.
     active: bool,
     over: bool,
+    /// A trigger's condition has been seen not to hold: it fires when it comes to
+    /// hold (an event, not a state: a drone still on the ground is not "coming below
+    /// 2 m").
+    armed: bool,
 }
 
 /// When each fault is on: by its time, or from its trigger on. Fed the simulated time
@@ -467,6 +473,7 @@ impl Schedule {
                 duration_us: f.duration_s.map(secs_us),
                 active: false,
                 over: false,
+                armed: false,
             })
             .collect();
         Self { specs: specs.to_vec(), windows, reasons: vec![String::new(); specs.len()] }
@@ -493,7 +500,11 @@ impl Schedule {
                 continue;
             }
             if w.start_us.is_none() {
-                if let Some(t) = f.trigger.as_ref().filter(|t| t.holds(conditions)) {
+                let holds = f.trigger.as_ref().is_some_and(|t| t.holds(conditions));
+                if !holds {
+                    w.armed = true;
+                }
+                if let Some(t) = f.trigger.as_ref().filter(|_| holds && w.armed) {
                     let delay = f.at_s.unwrap_or(0.0);
                     w.start_us = Some(now_us + secs_us(delay));
                     self.reasons[i] = if delay > 0.0 { format!("{} s after {} at {:.3} s", delay, t.describe(), now_us as f64 * 1e-6) } else { format!("{} at {:.3} s", t.describe(), now_us as f64 * 1e-6) };
@@ -592,6 +603,8 @@ mod tests {
     fn triggers_start_a_fault_when_their_event_comes() {
         let f = spec("[[faults]]\nkind = \"camera_freeze\"\ntarget = \"camera\"\nduration_s = 2\ntrigger = { agent_stage = \"DESCEND\" }\n\n[[faults]]\nkind = \"outage\"\ntarget = \"agent->vehicle\"\nat_s = 0.5\ntrigger = { altitude_below_m = 1.0 }\n").unwrap();
         let mut s = Schedule::new(&f);
+        let on_the_ground = Conditions { altitude_m: 0.0, agent_stage: Some("ARMING"), ..Default::default() };
+        assert!(s.update(0, &on_the_ground).is_empty(), "below 1 m, but not coming below it");
         let high = Conditions { altitude_m: 4.0, agent_stage: Some("FOLLOW"), ..Default::default() };
         assert!(s.update(3_000_000, &high).is_empty());
         let descending = Conditions { altitude_m: 3.0, agent_stage: Some("DESCEND"), ..Default::default() };
