@@ -82,7 +82,8 @@ def test_the_suite_passes_and_every_fault_starts_where_and_when_it_was_scheduled
     assert [(e["index"], e["event"], round(e["time_s"], 3)) for e in glitches] == [
         (0, "start", 6.0), (0, "end", 6.5), (1, "start", 7.0), (1, "end", 7.5), (2, "start", 8.0), (2, "end", 9.0), (3, "start", 9.5), (3, "end", 10.5),
     ]
-    assert glitches[2]["params"] == {"size": 0.2, "x": 0.3, "y": 0.3}
+    [occlusion] = [e for e in glitches if e["index"] == 2 and e["event"] == "start"]
+    assert occlusion["params"] == {"size": 0.2, "x": 0.3, "y": 0.3} and occlusion["kind"] == "camera_occlusion"
 
 
 def test_loss_drops_messages_and_latency_delays_them_in_simulated_time(suite):
@@ -169,8 +170,14 @@ def test_jitter_reorder_duplicates_and_corruption_are_recorded_and_counted(suite
     assert corrupted and all(3 in m["fault"]["faults"] for m in corrupted)
 
 
-def test_a_bandwidth_cap_paces_and_drops_at_its_rate(suite):
-    path = suite["faults-telemetry-radio"][1]
+def test_a_bandwidth_cap_paces_and_drops_at_its_rate(tmp_path):
+    """The vehicle's telemetry to the agent through a 57600-baud radio (5760 bytes/s,
+    a 2 kB queue): far less than the built-in vehicle's onboard rates, so most of it is
+    dropped, and the default agent, starved of telemetry, ends its mission safely."""
+    text = (FAULTS / "camera-drop-20.toml").read_text().split("[[faults]]")[0] + '[[faults]]\nkind = "bandwidth"\ntarget = "vehicle->agent"\nparams = { bytes_per_s = 5760, queue_bytes = 2048 }\n'
+    r = rig_run(variant(tmp_path, text, "radio"), "--logs", tmp_path / "logs", "--json")
+    [evaluation] = json.loads(r.stdout)
+    path = evaluation["file"]
     messages, counts = check_counts(path, "vehicle", "agent")
     assert counts["dropped"] > 0 and counts["delayed"] > 0
     # What got through left the radio at most 5760 bytes a second.
@@ -180,6 +187,7 @@ def test_a_bandwidth_cap_paces_and_drops_at_its_rate(suite):
         sent = sum(n for t, n in out if second <= t < second + 1)
         assert sent <= 5760 + 280, (second, sent)
     assert sum(n for t, n in out if 5 <= t < 6) > 5000, "the radio is kept busy"
+    assert not evaluation["metrics"]["landed_on_pad"]
 
 
 def test_camera_drops_go_as_ticks_the_agent_cannot_detect_in(suite):
@@ -197,12 +205,14 @@ def test_a_frozen_frame_repeats_with_fresh_timestamps(suite):
     assert start["reason"].startswith("the agent reached DESCEND") and end["time_s"] - start["time_s"] == pytest.approx(2.0)
     frames = records(path, "/camera/frames")
     frozen = [f for f in frames if f["fault"]["frozen"]]
-    inside = [f for f in frames if start["time_s"] <= f["delivered_time_s"] < end["time_s"]]
+    # Faults change before a step: a frame delivered at the very time the trigger was
+    # seen went out before it; one delivered at the end's time, before the end.
+    inside = [f for f in frames if start["time_s"] < f["delivered_time_s"] <= end["time_s"] + 1e-9]
     assert frozen == inside and len(frozen) >= 50
     assert len({f["fault"]["image_crc32"] for f in frozen}) == 1, "the same image again"
     times = [f["capture_time_s"] for f in frozen]
     assert times == sorted(times) and len(set(times)) == len(times), "fresh timestamps"
-    after = [f for f in frames if f["delivered_time_s"] >= end["time_s"]]
+    after = [f for f in frames if f["delivered_time_s"] > end["time_s"] + 1e-9]
     assert after and after[0]["fault"]["image_crc32"] != frozen[0]["fault"]["image_crc32"]
 
 

@@ -176,8 +176,19 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             ended = Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None));
             break;
         }
-        router.poll_gcs(side.time_us() * 1000, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
         let before_us = side.time_us();
+        // Faults start and end before the step, so that one due now acts on what the
+        // step sends.
+        for change in schedule.update(before_us, &conditions(side, &router)) {
+            let (index, active) = match change {
+                Change::Started(i) => (i, true),
+                Change::Ended(i) => (i, false),
+            };
+            router.set_fault_active(index, active);
+            camera_faults.set_active(index, active);
+            record_fault(&mut log, before_us * 1000, &schedule, index, active)?;
+        }
+        router.poll_gcs(before_us * 1000, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
         let stepped = timed(&mut profile.vehicle_s, side.step(&mut router, &mut log, &cancel)).await?;
         if let Some((cause, detail)) = stepped {
             log.event(side.time_us() * 1000, 4, &detail)?;
@@ -186,15 +197,6 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         }
         let now_us = side.time_us();
         let t_ns = now_us * 1000;
-        for change in schedule.update(now_us, &conditions(side, &router)) {
-            let (index, active) = match change {
-                Change::Started(i) => (i, true),
-                Change::Ended(i) => (i, false),
-            };
-            router.set_fault_active(index, active);
-            camera_faults.set_active(index, active);
-            record_fault(&mut log, t_ns, &schedule, index, active)?;
-        }
         router.release(now_us, &mut |from, bytes| side.receive(from, bytes));
         router.flush();
         if camera_dead {

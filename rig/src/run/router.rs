@@ -201,7 +201,9 @@ impl Router {
         if fate.deliveries_us.first().is_some_and(|at| *at > now_us) {
             d.counts.delayed += 1;
         }
-        d.counts.duplicated += fate.deliveries_us.len().saturating_sub(1) as u64;
+        if fate.outcome == LinkOutcome::Delivered {
+            d.counts.duplicated += fate.deliveries_us.len().saturating_sub(1) as u64;
+        }
         let corrupted = fate.flip_bit.is_some();
         let mut sent_at_once = false;
         for at in fate.deliveries_us {

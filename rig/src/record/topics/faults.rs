@@ -77,7 +77,7 @@ pub struct LinkCounts {
     pub corrupted: u64,
     /// Messages delivered later than they were sent (latency, reordering, a queue).
     pub delayed: u64,
-    /// Extra copies delivered.
+    /// Extra copies delivered of messages delivered intact.
     pub duplicated: u64,
     /// Messages sent before the destination was known (the agent not heard yet), so
     /// with nowhere to go.
