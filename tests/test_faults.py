@@ -338,3 +338,17 @@ def test_bad_fault_entries_are_refused_before_anything_runs(tmp_path, entry, fie
     assert r.returncode == 2, r.stderr
     assert scenario.name in r.stderr and field.format(line=line) in r.stderr and expected in r.stderr, r.stderr
     assert not logs.exists() or not any(logs.iterdir()), "nothing written"
+
+
+def test_the_review_lists_the_faults_and_shades_their_windows(suite, tmp_path):
+    path = suite["faults-camera-glitches"][1]
+    out = tmp_path / "review"
+    r = subprocess.run([str(RIG), "review", path, "--out", out], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    page = (out / "index.html").read_text()
+    table = page[page.index('<table id="faults">') : page.index("</table>", page.index('<table id="faults">'))]
+    assert [kind in table for kind in ("camera_blackout", "camera_glare", "camera_occlusion", "camera_latency")] == [True] * 4
+    assert "6.000 s</td><td>6.500 s" in table
+    # Every time plot carries the windows' legend entry.
+    for stem in ("altitude", "north", "east", "error", "detection", "wind"):
+        assert "faults (4)" in (out / f"{stem}.svg").read_text(), stem
