@@ -11,18 +11,8 @@ pub fn seq_reached(seen: Option<u8>, wanted: u8) -> bool {
     seen.is_some_and(|s| (s.wrapping_sub(wanted) as i8) >= 0)
 }
 
-/// What the barrier is told of the agent's answer to a frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Answer {
-    /// The frame answered.
-    pub sequence: u64,
-    /// The sequence of the last MAVLink message the agent sent reacting to it (None:
-    /// it sent none yet).
-    pub last_mavlink_sequence: Option<u8>,
-    pub detected: bool,
-    /// The agent's last answer: its mission is over.
-    pub last: bool,
-}
+/// The agent's answer to a frame, as the frame stream's contract carries it.
+pub use vision_contract::stream::Answer;
 
 /// Where the wait for one frame stands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -92,7 +82,7 @@ mod tests {
     const TIMEOUT: Duration = Duration::from_secs(5);
 
     fn answer(sequence: u64, last_mavlink_sequence: Option<u8>) -> Answer {
-        Answer { sequence, last_mavlink_sequence, detected: false, last: false }
+        Answer { sequence, last_mavlink_sequence, detected: false, last: false, processing_us: 0 }
     }
 
     #[test]

@@ -19,7 +19,7 @@ use vision_contract::stream::{End, EndReason, FrameHeader, PixelFormat};
 use vision_contract::stream_io::{FrameServer, Offer};
 
 use super::backend::VehicleSide;
-use super::barrier::{self, FrameBarrier, Wait};
+use super::barrier::{FrameBarrier, Wait};
 use super::end::{agent_exit, record_run_end, EndCause, Ending, FlightReport};
 use super::faults::camera::CameraFaults;
 use super::faults::{Change, Conditions, Schedule};
@@ -519,8 +519,7 @@ impl<V: VehicleSide> Waiter<'_, '_, V> {
             tokio::select! {
                 answer = self.frames.next_answer(), if barrier.answered().is_none() => match answer {
                     Some(Ok(a)) => {
-                        let answer = barrier::Answer { sequence: a.sequence, last_mavlink_sequence: a.last_mavlink_sequence, detected: a.detected, last: a.last };
-                        if barrier.answer(answer) {
+                        if barrier.answer(a) {
                             record.answered = true;
                             record.detected = a.detected;
                             if a.detected {
