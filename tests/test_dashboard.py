@@ -44,6 +44,9 @@ def logs(tmp_path_factory):
     logs = root / "logs"
     r = subprocess.run([str(RIG), "run", str(SCENARIOS / "default.toml"), "--logs", str(logs / "nightly")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
+    # A run with faults of two kinds: the dashboard's faults column names them.
+    r = subprocess.run([str(RIG), "run", str(ROOT / "fixtures" / "faults" / "motor-weak.toml"), "--logs", str(logs / "faults")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
     killed = killed_run(logs)
     # Something outside the folder, and a symlink in it that points there.
     (root / "secret.txt").write_text("not for the web")
@@ -121,6 +124,18 @@ def test_review_of_a_killed_run_says_it_was_cut_short(logs, tmp_path):
     bad.write_text("hello")
     r = subprocess.run([str(RIG), "review", str(bad)], capture_output=True, text=True)
     assert r.returncode == 2 and "bad.mcap" in r.stderr and "not an MCAP" in r.stderr, r.stderr
+
+
+def test_the_dashboard_shows_which_faults_a_run_had(server, browser, logs):
+    from selenium.webdriver.common.by import By
+
+    browser.get(server + "/")
+    wait_for(lambda: browser.find_element(By.TAG_NAME, "body").get_attribute("data-loaded"), what="the run list")
+    rows = [(r.find_element(By.CSS_SELECTOR, "a.report").text, r) for r in browser.find_elements(By.CSS_SELECTOR, "#runs tbody tr")]
+    [faulted] = [r for name, r in rows if name == "faults-motor-weak"]
+    assert faulted.find_element(By.CSS_SELECTOR, "td.faults").text == "motor_failure on motor"
+    clean = [r for name, r in rows if name == "default-landing"]
+    assert clean and all(r.find_element(By.CSS_SELECTOR, "td.faults").text == "" for r in clean)
 
 
 def test_the_dashboard_lists_sorts_and_filters_the_runs(server, browser, logs):

@@ -320,11 +320,94 @@ params = { probability = 0.1 }
     assert any(m["source"] == "agent" for m in records_timed(path, "agent", "gcs"))
 
 
+def statustexts(path):
+    """The vehicle's STATUSTEXTs with their times, chunks of one text joined."""
+    texts, parts = [], {}
+    for m, t in timed_mavlink(path):
+        if m["name"] != "STATUSTEXT" or m["source"] != "vehicle" or m["destination"] != "agent":
+            continue
+        f = m["fields"]
+        text = f["text"] if isinstance(f["text"], str) else bytes(f["text"]).decode()
+        text = text.rstrip("\x00")
+        if f.get("id", 0) == 0:
+            texts.append((t, text))
+        else:
+            parts.setdefault(f["id"], (t, []))[1].append(text)
+    texts += [(t, "".join(chunks)) for t, chunks in parts.values()]
+    return sorted(texts)
+
+
+def test_gps_loss_on_the_builtin_is_reported_at_once_and_its_failsafe_descends(suite):
+    """The fix goes at FOLLOW: GPS_RAW_INT says fix type 0 with no satellites from
+    then on, SYS_STATUS's GPS health bit clears, EKF2_NOAID_TOUT (5 s) later PX4's
+    failsafe switches to Descend (AUTO.LAND in the heartbeat), the agent's OFFBOARD is
+    refused, and the vehicle comes down level, carried east by the wind from the west."""
+    evaluation, path = suite["faults-gps-loss-follow"]
+    [start] = [e for e in fault_events(path) if e["event"] == "start"]
+    assert start["kind"] == "gps_loss" and "FOLLOW" in start["reason"], start
+    t0 = start["time_s"]
+    fixes = [(t, m["fields"]) for m, t in timed_mavlink(path) if m["name"] == "GPS_RAW_INT" and m["source"] == "vehicle" and m["destination"] == "agent"]
+    before = [f for t, f in fixes if 3 < t < t0]
+    after = [f for t, f in fixes if t >= t0 + 0.01]
+    assert before and after
+    assert all(f["fix_type"]["type"] == "GPS_FIX_TYPE_3D_FIX" and f["satellites_visible"] == 12 for f in before)
+    assert all(f["fix_type"]["type"] == "GPS_FIX_TYPE_NO_FIX" and f["satellites_visible"] == 0 for f in after)
+    health = [(t, m["fields"]["onboard_control_sensors_health"]) for m, t in timed_mavlink(path) if m["name"] == "SYS_STATUS" and m["source"] == "vehicle" and m["destination"] == "agent"]
+    assert all("SENSOR_GPS" in h for t, h in health if 3 < t < t0) and all("SENSOR_GPS" not in h for t, h in health if t > t0 + 0.01)
+    texts = statustexts(path)
+    [(t_lost, _)] = [(t, x) for t, x in texts if x == "GNSS data fusion stopped"]
+    [(t_failsafe, _)] = [(t, x) for t, x in texts if x == "Failsafe activated: Autopilot disengaged, switching to Descend"]
+    assert abs(t_lost - t0) < 0.05 and abs(t_failsafe - (t0 + 5.0)) < 0.05, (t0, t_lost, t_failsafe)
+    truth = records(path, "/truth/state")
+    descend = [s for s in truth if s["time_s"] > t_failsafe + 0.1 and s["feet_in_contact"] == 0]
+    assert descend and all(s["mode"] == "AUTO.LAND" for s in descend)
+    # Level and down, carried by the 2 m/s wind from the west.
+    assert descend[-1]["drone_pos_ned"][1] - descend[0]["drone_pos_ned"][1] > 0.5, (descend[0]["drone_pos_ned"], descend[-1]["drone_pos_ned"])
+    assert all(s["drone_vel_ned"][2] > 0.2 for s in descend[len(descend) // 2 :])
+    refused = [m for m, t in timed_mavlink(path) if t > t_failsafe and m["name"] == "COMMAND_ACK" and m["source"] == "vehicle" and m["fields"]["command"]["type"] == "MAV_CMD_DO_SET_MODE"]
+    assert all(m["fields"]["result"]["type"] == "MAV_RESULT_TEMPORARILY_REJECTED" for m in refused)
+    assert evaluation["metrics"]["crashed"] is False and evaluation["verdict"]["passed"]
+
+
+def test_a_weak_motor_is_driven_harder_from_its_start_and_the_landing_holds(suite):
+    evaluation, path = suite["faults-motor-weak"]
+    [start] = [e for e in fault_events(path) if e["event"] == "start"]
+    assert (start["kind"], round(start["time_s"], 3), start["params"]) == ("motor_failure", 8.0, {"motor": 1, "thrust": 0.75})
+    # The thrusts balance the torques either way; what shows the fault is that the
+    # first motor needs a third more command than its diagonal neighbour for the same
+    # thrust (1 / 0.75), from the fault's start and not before.
+    truth = records(path, "/truth/state")
+    ratio = lambda s: s["motor_commands"][0] / s["motor_commands"][1]
+    flying = lambda s: s["feet_in_contact"] == 0 and s["motor_commands"][1] > 0.2
+    before = [ratio(s) for s in truth if flying(s) and 5 < s["time_s"] < 8]
+    after = [ratio(s) for s in truth if flying(s) and 8.5 < s["time_s"]]
+    assert before and after
+    mean = lambda xs: sum(xs) / len(xs)
+    assert abs(mean(before) - 1.0) < 0.08 and abs(mean(after) - 1 / 0.75) < 0.1, (mean(before), mean(after))
+    assert evaluation["verdict"]["passed"] and evaluation["metrics"]["landed_on_pad"], evaluation
+
+
+def test_a_dead_motor_brings_the_vehicle_down(tmp_path):
+    scenario = variant(tmp_path, (FAULTS / "motor-weak.toml").read_text(), "motor-dead", [("thrust = 0.75", "thrust = 0.0")])
+    r = rig_run(scenario, "--logs", tmp_path / "logs", "--json")
+    [evaluation] = json.loads(r.stdout)
+    assert r.returncode == 1 and not evaluation["verdict"]["passed"], evaluation
+    truth = records(evaluation["file"], "/truth/state")
+    after = [s for s in truth if s["time_s"] > 8.3]
+    assert max(s["rotor_thrust_n"][0] for s in after) < 0.01, "a dead motor gives no thrust"
+    assert max(s["rotor_thrust_n"][0] for s in truth if s["time_s"] < 7.9 and s["armed"]) > 1.0
+    contacts = records(evaluation["file"], "/truth/contact")
+    assert evaluation["metrics"]["crashed"] or any(c.get("impact_speed_mps", 0) > 2.0 for c in contacts), contacts
+
+
 BAD = [
     ('[[faults]]\nkind = "loss"\ntarget = "agent->vehicle"\nparams = { probability = 1.5 }\n', "faults[0].params.probability (line {line})", "a probability from 0 to 1"),
     ('[[faults]]\nkind = "camera_freeze"\ntarget = "vehicle->agent"\n', "faults[0].target (line {line})", "camera"),
     ('[[faults]]\nkind = "latency"\ntarget = "agent->vehicle"\nparams = { latency_ms = 200, gain = 2 }\n', "faults[0].params.gain (line {line})", "only latency_ms, jitter_ms"),
     ('[[faults]]\nkind = "outage"\ntarget = "agent->vehicle"\ntrigger = { agent_stage = "NAPPING" }\n', "faults[0].trigger.agent_stage (line {line})", "DESCEND"),
+    ('[[faults]]\nkind = "motor_failure"\ntarget = "motor"\nparams = { motor = 5 }\n', "faults[0].params.motor (line {line})", "a motor, 1 to 4"),
+    ('[[faults]]\ntarget = "gps"\nparams = { north_m = 20 }\nkind = "gps_glitch"\n', "faults[0].kind (line {line})", "only on px4-sitl, pixhawk"),
+    ('[[faults]]\ntarget = "px4"\nparams = { unit = "SENSOR_GPS", failure = "OFF" }\nkind = "px4_failure"\n', "faults[0].kind (line {line})", "only on px4-sitl"),
 ]
 
 

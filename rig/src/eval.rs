@@ -254,7 +254,8 @@ pub fn verdict(m: &Metrics, scenario: &Scenario) -> Verdict {
         failures.push("the run was cut short: its record has no /run/end".into());
     }
     if let Some(cause) = &m.cause {
-        if !matches!(cause.as_str(), "duration_reached" | "platform_stopped" | "agent_finished") {
+        let passes = scenario.passing_ends.iter().any(|end| serde_json::to_value(end).ok().and_then(|v| v.as_str().map(|s| s == cause)).unwrap_or(false));
+        if !passes {
             failures.push(format!("run ended: {cause}: {}", m.detail.as_deref().unwrap_or("")));
         }
     }

@@ -722,7 +722,7 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, Failure> {
         let (console_tx, mut console) = tokio::sync::mpsc::unbounded_channel::<String>();
         let timeout = std::time::Duration::from_secs_f64(args.connect_timeout);
         let (mut px4, stream) = match &px4_bin {
-            Some(bin) => match rig::hil::px4::start_connected(bin, args.instance, &rig::hil::px4::working_dir(&out), &listener, timeout, console_tx, &cancel).await {
+            Some(bin) => match rig::hil::px4::start_connected(bin, args.instance, &rig::hil::px4::working_dir(&out), &[], &listener, timeout, console_tx, &cancel).await {
                 rig::hil::px4::Started::Connected { process, stream } => (Some(process), stream),
                 rig::hil::px4::Started::Failed { detail, .. } => {
                     while let Ok(line) = console.try_recv() {

@@ -45,6 +45,11 @@ pub struct Scenario {
     /// Criteria by metric name: `true`/`false`, or a comparison such as "< 0.15".
     #[serde(default)]
     pub criteria: BTreeMap<String, Criterion>,
+    /// How the run may end and pass (`/run/end` causes). Default: the flight's own
+    /// ends, duration_reached, platform_stopped and agent_finished. A fault scenario
+    /// whose agent is meant to give up safely adds agent_failed.
+    #[serde(default = "default_passing_ends")]
+    pub passing_ends: Vec<crate::run::end::EndCause>,
     /// Faults to inject: `[[faults]]` entries of kind, target, parameters and when
     /// (`at_s`/`duration_s`, or a trigger).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -116,6 +121,11 @@ impl Backend {
             Backend::Attach { .. } => "attach",
         }
     }
+}
+
+fn default_passing_ends() -> Vec<crate::run::end::EndCause> {
+    use crate::run::end::EndCause;
+    vec![EndCause::DurationReached, EndCause::PlatformStopped, EndCause::AgentFinished]
 }
 
 fn default_connect_timeout_s() -> f64 {
@@ -360,6 +370,12 @@ impl Scenario {
                 }
             }
         }
+        {
+            use crate::run::end::EndCause;
+            if self.passing_ends.is_empty() || self.passing_ends.iter().any(|e| matches!(e, EndCause::Interrupted | EndCause::RigError)) {
+                return bad("", "passing_ends", "run-end causes such as agent_finished or agent_failed (not empty; interrupted and rig_error never pass)");
+            }
+        }
         let timeout_ok = |v: f64| v.is_finite() && v > 0.0 && v <= 3600.0;
         match &self.backend {
             Backend::Builtin => {}
@@ -394,7 +410,7 @@ impl Scenario {
                 }
             }
         }
-        crate::run::faults::validate(&self.faults, self.duration_s, text, file)?;
+        crate::run::faults::validate(&self.faults, self.duration_s, self.backend.name(), text, file)?;
         // The world's own rules, with this file's name.
         self.sim().validate(file)?;
         Ok(())

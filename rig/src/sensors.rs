@@ -3,7 +3,8 @@
 //! World Magnetic Model's field at home, into the body, with noise), barometer (the
 //! standard atmosphere, noise), GPS (a slowly wandering position error, velocity noise,
 //! latency, fix, satellites, eph/epv). Every draw comes from one seeded generator, so
-//! a seed gives the same readings. No I/O.
+//! a seed gives the same readings. `SensorFaults` says what is wrong with them now (a
+//! scenario's sensor faults, `crate::run::faults::vehicle`). No I/O.
 
 use std::collections::VecDeque;
 
@@ -110,6 +111,34 @@ pub struct GpsReading {
     pub epv_m: f64,
 }
 
+/// What is wrong with the sensors now; the default is nothing.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SensorFaults {
+    pub gps: GpsFault,
+    /// Added to every fix's position (a glitch: the fix jumps, and jumps back at its end).
+    pub gps_offset_in_ned: Vector3<f64>,
+    /// Added to the magnetometer's reading (interference, e.g. from a current nearby).
+    pub mag_bias_in_body: Vector3<f64>,
+    /// The barometer's height drifts at this rate, m/s (its error is gone at the end).
+    pub baro_drift_mps: f64,
+    /// The barometer repeats its last reading.
+    pub baro_frozen: bool,
+    /// Added to the IMU's readings on top of its own bias (a step).
+    pub accel_bias_in_body: Vector3<f64>,
+    pub gyro_bias_in_body: Vector3<f64>,
+}
+
+/// The GPS receiver's state under faults.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub enum GpsFault {
+    #[default]
+    Healthy,
+    /// No fix: the receiver reports GPS_FIX_TYPE_NO_FIX (1) and no satellites.
+    Lost,
+    /// A poor fix: this horizontal error (1 sigma, reported as eph) and satellites.
+    Degraded { eph_m: f64, satellites: u8 },
+}
+
 /// The standard atmosphere below 11 km: pressure (hPa) and temperature (deg C) at a
 /// height above sea level.
 pub fn standard_atmosphere(alt_amsl_m: f64, sea_level_temperature_c: f64) -> (f64, f64) {
@@ -161,6 +190,11 @@ pub struct Sensors {
     gps_queue: VecDeque<GpsReading>,
     last_imu_us: Option<u64>,
     last_gps_error_us: Option<u64>,
+    faults: SensorFaults,
+    /// The barometer's drift so far, m, and the time of its last reading.
+    baro_drift_m: f64,
+    last_baro_us: Option<u64>,
+    last_baro: Option<BaroReading>,
 }
 
 impl Sensors {
@@ -172,7 +206,19 @@ impl Sensors {
         let accel_bias = draw(config.accel_bias_mps2);
         let gyro_bias = draw(config.gyro_bias_rads);
         let gps_error = Vector3::new(draw(config.gps_position_error_m).x, draw(config.gps_position_error_m).y, draw(config.gps_position_error_m * 1.5).z);
-        Ok(Self { config: config.clone(), home, field_in_ned, rng, accel_bias, gyro_bias, gps_error, gps_queue: VecDeque::new(), last_imu_us: None, last_gps_error_us: None })
+        Ok(Self { config: config.clone(), home, field_in_ned, rng, accel_bias, gyro_bias, gps_error, gps_queue: VecDeque::new(), last_imu_us: None, last_gps_error_us: None, faults: SensorFaults::default(), baro_drift_m: 0.0, last_baro_us: None, last_baro: None })
+    }
+
+    /// What is wrong with the sensors from now on. A drift that ends is gone.
+    pub fn set_faults(&mut self, faults: SensorFaults) {
+        if faults.baro_drift_mps == 0.0 {
+            self.baro_drift_m = 0.0;
+        }
+        self.faults = faults;
+    }
+
+    pub fn faults(&self) -> &SensorFaults {
+        &self.faults
     }
 
     pub fn field_in_ned(&self) -> Vector3<f64> {
@@ -197,20 +243,30 @@ impl Sensors {
         let (accel_step, gyro_step) = (self.noise(accel_walk), self.noise(gyro_walk));
         self.accel_bias += accel_step;
         self.gyro_bias += gyro_step;
-        let accel = truth.specific_force_in_body + self.accel_bias + self.noise(self.config.accel_noise_mps2);
-        let gyro = truth.rate_in_body + self.gyro_bias + self.noise(self.config.gyro_noise_rads);
+        let accel = truth.specific_force_in_body + self.accel_bias + self.faults.accel_bias_in_body + self.noise(self.config.accel_noise_mps2);
+        let gyro = truth.rate_in_body + self.gyro_bias + self.faults.gyro_bias_in_body + self.noise(self.config.gyro_noise_rads);
         ImuReading { accel_in_body: accel.map(|v| v.clamp(-ACCEL_RANGE_MPS2, ACCEL_RANGE_MPS2)), gyro_in_body: gyro.map(|v| v.clamp(-GYRO_RANGE_RADS, GYRO_RANGE_RADS)) }
     }
 
     /// The field in body FRD, gauss.
     pub fn mag(&mut self, truth: &Truth) -> Vector3<f64> {
-        truth.ned_from_body.inverse() * self.field_in_ned + self.noise(self.config.mag_noise_gauss)
+        truth.ned_from_body.inverse() * self.field_in_ned + self.faults.mag_bias_in_body + self.noise(self.config.mag_noise_gauss)
     }
 
     pub fn baro(&mut self, truth: &Truth) -> BaroReading {
-        let alt = self.home.alt_amsl_m - truth.pos_in_ned.z + self.scalar(self.config.baro_noise_m);
+        let dt = self.last_baro_us.map_or(0.0, |t| truth.time_us.saturating_sub(t) as f64 * 1e-6);
+        self.last_baro_us = Some(truth.time_us);
+        self.baro_drift_m += self.faults.baro_drift_mps * dt;
+        // The noise is drawn frozen or not, so that a freeze does not shift later draws.
+        let noise = self.scalar(self.config.baro_noise_m);
+        if let (true, Some(last)) = (self.faults.baro_frozen, self.last_baro) {
+            return last;
+        }
+        let alt = self.home.alt_amsl_m - truth.pos_in_ned.z + self.baro_drift_m + noise;
         let (pressure_hpa, temperature_c) = standard_atmosphere(alt, self.config.sea_level_temperature_c);
-        BaroReading { pressure_hpa, pressure_alt_m: pressure_altitude(pressure_hpa), temperature_c }
+        let reading = BaroReading { pressure_hpa, pressure_alt_m: pressure_altitude(pressure_hpa), temperature_c };
+        self.last_baro = Some(reading);
+        reading
     }
 
     /// Takes a fix of the truth now; returns the fixes whose latency is over.
@@ -223,11 +279,23 @@ impl Sensors {
         let sigma = self.config.gps_position_error_m * (1.0 - decay * decay).sqrt();
         let step = Vector3::new(self.scalar(sigma), self.scalar(sigma), self.scalar(sigma * 1.5));
         self.gps_error = self.gps_error * decay + step;
-        let p = truth.pos_in_ned + self.gps_error;
-        let (lat_deg, lon_deg) = self.home.lat_lon_of(p.x, p.y);
-        let vel = truth.vel_in_ned + self.noise(self.config.gps_velocity_noise_mps);
+        let mut p = truth.pos_in_ned + self.gps_error + self.faults.gps_offset_in_ned;
+        let mut vel = truth.vel_in_ned + self.noise(self.config.gps_velocity_noise_mps);
         let e = self.config.gps_position_error_m;
-        self.gps_queue.push_back(GpsReading { time_us: truth.time_us, lat_deg, lon_deg, alt_amsl_m: self.home.alt_amsl_m - p.z, vel_in_ned: vel, fix_type: 3, satellites: self.config.gps_satellites, eph_m: (e * 2.0).max(0.5), epv_m: (e * 3.0).max(0.8) });
+        let (mut fix_type, mut satellites, mut eph_m, mut epv_m) = (3, self.config.gps_satellites, (e * 2.0).max(0.5), (e * 3.0).max(0.8));
+        match self.faults.gps {
+            GpsFault::Healthy => {}
+            GpsFault::Lost => (fix_type, satellites, eph_m, epv_m) = (0, 0, 99.99, 99.99),
+            GpsFault::Degraded { eph_m: eph, satellites: sats } => {
+                // White noise of the fix's error on top of the wander, the velocity worse too.
+                let scatter = self.noise(eph);
+                p += Vector3::new(scatter.x, scatter.y, 1.5 * scatter.z);
+                vel += self.noise(eph * 0.2);
+                (satellites, eph_m, epv_m) = (sats, eph, eph * 1.5);
+            }
+        }
+        let (lat_deg, lon_deg) = self.home.lat_lon_of(p.x, p.y);
+        self.gps_queue.push_back(GpsReading { time_us: truth.time_us, lat_deg, lon_deg, alt_amsl_m: self.home.alt_amsl_m - p.z, vel_in_ned: vel, fix_type, satellites, eph_m, epv_m });
         let latency_us = (self.config.gps_latency_s * 1e6) as u64;
         let mut due = Vec::new();
         while self.gps_queue.front().is_some_and(|g| g.time_us + latency_us <= truth.time_us) {

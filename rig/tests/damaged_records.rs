@@ -50,6 +50,7 @@ fn write_record(path: &Path, open_after_s: Option<u64>) -> Vec<u8> {
                 feet_on_pad: 0,
                 armed: t > 1.0,
                 mode: "OFFBOARD".into(),
+                rotor_thrust_n: [4.9; 4], motor_commands: [0.5; 4],
             };
             rec.write(Topic::TruthState, ns, &state).unwrap();
         }

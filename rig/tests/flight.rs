@@ -234,3 +234,78 @@ fn a_vehicle_with_its_own_system_id_answers_only_to_it() {
     assert_eq!(last_ack(&log, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM), Some(MavResult::MAV_RESULT_ACCEPTED));
     assert!(v.autopilot.armed);
 }
+
+/// The GPS fix goes in offboard flight: the telemetry says so at once; after
+/// EKF2_NOAID_TOUT (5 s) the failsafe descends level and the wind carries the vehicle
+/// off; with the fix back it returns to offboard.
+#[test]
+fn a_lost_gps_fix_descends_after_the_no_aid_timeout_and_the_wind_carries_it() {
+    let mut v = vehicle(&windy(3.0));
+    let mut log = Vec::new();
+    let stream = |v: &mut BuiltinVehicle| {
+        if v.time_us() % 50_000 == 0 {
+            script::velocity_body(&mut v.autopilot, 0.0, 0.0, 0.0, 0.0);
+        }
+    };
+    run(&mut v, 2.5, &mut log, |_| {});
+    script::arm_and_take_off(&mut v.autopilot, 8.0);
+    run(&mut v, 12.0, &mut log, stream);
+    script::set_mode(&mut v.autopilot, FlightMode::Offboard);
+    run(&mut v, 3.0, &mut log, stream);
+    assert_eq!(v.autopilot.mode, FlightMode::Offboard);
+    let gps_fix = |v: &BuiltinVehicle| match v.autopilot.build_message(rig::vehicle::telemetry::GPS_RAW_INT) {
+        Some(MavMessage::GPS_RAW_INT(g)) => (g.fix_type, g.satellites_visible),
+        other => panic!("{other:?}"),
+    };
+    assert_eq!(gps_fix(&v), (GpsFixType::GPS_FIX_TYPE_3D_FIX, 12));
+
+    v.autopilot.set_gps_lost(true);
+    let (alt_at_loss, east_at_loss) = (altitude(&v), v.world.vehicle.state.pos_in_ned.y);
+    assert_eq!(gps_fix(&v), (GpsFixType::GPS_FIX_TYPE_NO_FIX, 0));
+    let health = match v.autopilot.build_message(rig::vehicle::telemetry::SYS_STATUS) {
+        Some(MavMessage::SYS_STATUS(s)) => s.onboard_control_sensors_health,
+        other => panic!("{other:?}"),
+    };
+    assert!(!health.contains(MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_GPS));
+    run(&mut v, 4.9, &mut log, stream);
+    assert_eq!(v.autopilot.mode, FlightMode::Offboard, "dead-reckoning for EKF2_NOAID_TOUT");
+    run(&mut v, 0.2, &mut log, stream);
+    assert_eq!(v.autopilot.mode, FlightMode::Descend);
+    // Long texts come in 50-byte chunks: joined, as a ground station shows them.
+    let said = |log: &[MavMessage], text: &str| {
+        let all: String = log.iter().filter_map(|m| if let MavMessage::STATUSTEXT(s) = m { Some(String::from_utf8_lossy(&s.text[..]).trim_end_matches('\0').to_string()) } else { None }).collect();
+        all.contains(text)
+    };
+    assert!(said(&log, "GNSS data fusion stopped") && said(&log, "switching to Descend"));
+    script::set_mode(&mut v.autopilot, FlightMode::Offboard);
+    assert_eq!(last_ack(&log_after(&mut v, &mut log), MavCmd::MAV_CMD_DO_SET_MODE), Some(MavResult::MAV_RESULT_TEMPORARILY_REJECTED));
+    run(&mut v, 4.0, &mut log, stream);
+    assert!(altitude(&v) < alt_at_loss - 1.5, "descends: {} m from {alt_at_loss} m", altitude(&v));
+    let drift = v.world.vehicle.state.pos_in_ned.y - east_at_loss;
+    assert!(drift > 1.0, "the wind from the west carried it only {drift} m east");
+
+    v.autopilot.set_gps_lost(false);
+    run(&mut v, 0.1, &mut log, stream);
+    assert_eq!(v.autopilot.mode, FlightMode::Offboard, "back to the mode the failsafe took over from");
+    assert!(said(&log, "Failsafe cleared"));
+}
+
+/// A motor that loses its thrust: at half thrust the vehicle still holds its height,
+/// with the others working harder; dead, it falls.
+#[test]
+fn a_motor_losing_thrust_is_flown_around_until_it_dies() {
+    let mut v = vehicle(&SimConfig::default());
+    let mut log = Vec::new();
+    run(&mut v, 2.5, &mut log, |_| {});
+    script::arm_and_take_off(&mut v.autopilot, 10.0);
+    run(&mut v, 15.0, &mut log, |_| {});
+    v.world.vehicle.rotor_health[0] = 0.7;
+    run(&mut v, 5.0, &mut log, |_| {});
+    assert!((altitude(&v) - 10.0).abs() < 1.0, "holds at 70%: {} m", altitude(&v));
+    // The same thrust from each (the torques balance), so motor 1 is driven harder.
+    let commands = v.autopilot.motors();
+    assert!(commands[0] > commands[2] * 1.2, "motor 1 is not driven harder than its neighbour: {commands:?}");
+    v.world.vehicle.rotor_health[0] = 0.0;
+    run(&mut v, 3.0, &mut log, |_| {});
+    assert!(altitude(&v) < 5.0 || v.world.contact.crash.is_some(), "a quad with a dead motor falls: {} m", altitude(&v));
+}

@@ -81,6 +81,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
         feet_on_pad: 2,
         armed: true,
         mode: "OFFBOARD".into(),
+        rotor_thrust_n: [4.9; 4], motor_commands: [0.5; 4],
     };
     let wind = Wind { time_s: 0.1, air_vel_ned: [1.0, -0.5, 0.0] };
     let touchdown = Contact::Touchdown { time_s: 9.5, surface: Surface::Pad, pos_ned: [1.5, 0.4, -0.5], offset_in_pad_m: Some([0.03, -0.04]), impact_speed_mps: 0.4, slip_speed_mps: 0.1 };

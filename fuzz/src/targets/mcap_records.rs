@@ -86,7 +86,7 @@ fn run_messages() -> Vec<(u64, Recorded)> {
         let ts = t as f64 * 1e-9;
         let z = (-3.0 + ts * 0.9_f64).min(-0.1);
         let feet = if i > 55 { 4 } else { 0 };
-        out.push((t, Recorded::Truth(TruthState { time_s: ts, drone_pos_ned: [0.1 * ts, 0.0, z], drone_vel_ned: [0.1, 0.0, 0.9], drone_quat_wxyz: [1.0, 0.0, 0.0, 0.0], platform_pos_ned: [0.1 * ts, 0.05, -0.3], platform_vel_ned: [0.5, 0.0, 0.0], platform_heading: 0.0, feet_in_contact: feet, feet_on_pad: feet, armed: true, mode: "OFFBOARD".into() })));
+        out.push((t, Recorded::Truth(TruthState { rotor_thrust_n: [4.9; 4], motor_commands: [0.5; 4], time_s: ts, drone_pos_ned: [0.1 * ts, 0.0, z], drone_vel_ned: [0.1, 0.0, 0.9], drone_quat_wxyz: [1.0, 0.0, 0.0, 0.0], platform_pos_ned: [0.1 * ts, 0.05, -0.3], platform_vel_ned: [0.5, 0.0, 0.0], platform_heading: 0.0, feet_in_contact: feet, feet_on_pad: feet, armed: true, mode: "OFFBOARD".into() })));
         out.push((t, Recorded::Frame(CameraFrame { sequence: i, capture_time_s: ts, delivered_time_s: ts + 0.03, tags_in_view: vec![0, 1, 2], answered: true, detected: i % 7 != 3, dropped: i % 11 == 5, blur_px: [0.5, 0.1], fault: None })));
         if i % 5 == 0 {
             out.push((t, Recorded::Wind(Wind { time_s: ts, air_vel_ned: [1.0, 0.5, 0.0] })));

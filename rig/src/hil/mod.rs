@@ -21,7 +21,7 @@ use serde::Serialize;
 
 use crate::config::SimConfig;
 use crate::error::Result;
-use crate::sensors::{SensorConfig, Sensors, Truth};
+use crate::sensors::{SensorConfig, SensorFaults, Sensors, Truth};
 use crate::vehicle::autopilot::GeoOrigin;
 use crate::world::multicopter::Airframe;
 use crate::world::wind::{read_wind_csv, Wind, WindSample};
@@ -114,6 +114,11 @@ impl HilSimulator {
             periods: 0,
             stats: HilStats::default(),
         })
+    }
+
+    /// What is wrong with the sensors from now on (the scenario's sensor faults).
+    pub fn set_sensor_faults(&mut self, faults: SensorFaults) {
+        self.sensors.set_faults(faults);
     }
 
     pub fn phase(&self) -> Phase {

@@ -60,12 +60,15 @@ mavlink start -x -u $((14580+px4_instance)) -r 4000000 -f -m onboard -o $((14540
 uxrce_dds_client stop
 ";
 
-/// Writes the rig's rc overlay into `working_dir`; the folder to put first in PATH.
-fn write_rc_overlay(working_dir: &Path) -> Result<PathBuf> {
+/// Writes the rig's rc overlay into `working_dir`, setting `params` (name, value)
+/// before the link starts; the folder to put first in PATH.
+fn write_rc_overlay(working_dir: &Path, params: &[(&str, &str)]) -> Result<PathBuf> {
     let dir = working_dir.join(RC_OVERLAY_DIR);
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
     let file = dir.join("px4-rc.mavlink");
-    std::fs::write(&file, RC_MAVLINK).map_err(|e| Error::io(&file, e))?;
+    let sets: String = params.iter().map(|(name, value)| format!("param set {name} {value}\n")).collect();
+    let rc = RC_MAVLINK.replacen("mavlink start", &format!("{sets}mavlink start"), 1);
+    std::fs::write(&file, rc).map_err(|e| Error::io(&file, e))?;
     Ok(dir)
 }
 
@@ -94,9 +97,10 @@ fn etc_of(bin: &Path) -> Option<PathBuf> {
     etc.is_dir().then_some(etc)
 }
 
-pub fn start(bin: &Path, instance: u16, working_dir: &Path, console: UnboundedSender<String>) -> Result<Px4Process> {
+/// Starts PX4 SITL, with `params` (name, value) set for this run.
+pub fn start(bin: &Path, instance: u16, working_dir: &Path, params: &[(&str, &str)], console: UnboundedSender<String>) -> Result<Px4Process> {
     std::fs::create_dir_all(working_dir).map_err(|e| Error::io(working_dir, e))?;
-    let overlay = write_rc_overlay(working_dir)?;
+    let overlay = write_rc_overlay(working_dir, params)?;
     let path = std::env::join_paths(std::iter::once(overlay).chain(std::env::var_os("PATH").map(|p| std::env::split_paths(&p).collect::<Vec<_>>()).unwrap_or_default()))
         .map_err(|e| Error::io(working_dir, std::io::Error::other(e)))?;
     let dds_sink = std::net::UdpSocket::bind(localhost(0)).map_err(|e| Error::io(working_dir, e))?;
@@ -166,8 +170,9 @@ pub enum Started {
 
 /// Starts PX4 and waits for it to connect to `listener` (within `timeout`, while it
 /// runs, until `cancel`). PX4 that does not connect is stopped again.
-pub async fn start_connected(bin: &Path, instance: u16, working_dir: &Path, listener: &tokio::net::TcpListener, timeout: Duration, console: UnboundedSender<String>, cancel: &tokio_util::sync::CancellationToken) -> Started {
-    let mut process = match start(bin, instance, working_dir, console) {
+#[allow(clippy::too_many_arguments)]
+pub async fn start_connected(bin: &Path, instance: u16, working_dir: &Path, params: &[(&str, &str)], listener: &tokio::net::TcpListener, timeout: Duration, console: UnboundedSender<String>, cancel: &tokio_util::sync::CancellationToken) -> Started {
+    let mut process = match start(bin, instance, working_dir, params, console) {
         Ok(p) => p,
         Err(e) => return Started::Failed { detail: format!("PX4 could not start: {e}"), interrupted: false },
     };
@@ -261,8 +266,11 @@ mod tests {
     #[test]
     fn the_rc_overlay_starts_only_the_api_link() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let overlay = write_rc_overlay(dir.path()).expect("written");
+        let overlay = write_rc_overlay(dir.path(), &[]).expect("written");
         let rc = std::fs::read_to_string(overlay.join("px4-rc.mavlink")).expect("read back");
+        assert!(!rc.contains("param set"), "{rc}");
+        let with = std::fs::read_to_string(write_rc_overlay(dir.path(), &[("SYS_FAILURE_EN", "1")]).expect("written").join("px4-rc.mavlink")).expect("read back");
+        assert!(with.contains("param set SYS_FAILURE_EN 1\nmavlink start"), "{with}");
         let starts: Vec<&str> = rc.lines().filter(|l| l.starts_with("mavlink start")).collect();
         assert_eq!(starts.len(), 1, "{rc}");
         assert!(starts[0].contains("-u $((14580+px4_instance))") && starts[0].contains("-o $((14540+px4_instance))") && starts[0].contains("-m onboard"), "{rc}");

@@ -22,7 +22,8 @@ use super::backend::VehicleSide;
 use super::barrier::{FrameBarrier, Wait};
 use super::end::{agent_exit, record_run_end, EndCause, Ending, FlightReport};
 use super::faults::camera::CameraFaults;
-use super::faults::{Change, Conditions, Schedule};
+use super::faults::vehicle::{inject_failure_params, VehicleFaults};
+use super::faults::{Change, Conditions, FaultKind, Part, Schedule};
 use super::log::Log;
 use super::router::Router;
 use super::setup::FlightSetup;
@@ -187,6 +188,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             router.set_fault_active(index, active);
             camera_faults.set_active(index, active);
             record_fault(&mut log, before_us * 1000, &schedule, index, active)?;
+            apply_vehicle_fault(side, &schedule, index, active, before_us * 1000, &mut log)?;
         }
         router.poll_gcs(before_us * 1000, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
         let stepped = timed(&mut profile.vehicle_s, side.step(&mut router, &mut log, &cancel)).await?;
@@ -438,6 +440,24 @@ fn conditions<'a>(side: &impl VehicleSide, router: &Router) -> Conditions<'a> {
         agent_stage: router.agent_stage().map(vision_contract::telemetry::stage_name),
         platform_distance_m: (drone.xy() - pad.xy()).norm(),
     }
+}
+
+/// A sensor or vehicle fault starting or ending: the side gets what all the active
+/// ones add up to now, and PX4's own injection its command.
+fn apply_vehicle_fault(side: &mut impl VehicleSide, schedule: &Schedule, index: usize, active: bool, t_ns: u64, log: &mut Log) -> Result<()> {
+    let spec = &schedule.specs()[index];
+    if spec.kind.part().is_none_or(|p| p == Part::Camera) {
+        return Ok(());
+    }
+    if spec.kind == FaultKind::Px4Failure {
+        if let Some(params) = inject_failure_params(spec, active) {
+            side.inject_px4_failure(params, t_ns, log)?;
+        }
+        return Ok(());
+    }
+    let specs = schedule.specs();
+    side.set_vehicle_faults(&VehicleFaults::of((0..specs.len()).filter(|&i| schedule.is_active(i)).map(|i| &specs[i])));
+    Ok(())
 }
 
 /// A fault starting or ending, on `/faults` and `/events`.

@@ -11,6 +11,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 
 use super::control::{attitude_control, AttitudeSetpoint, Mixer, PositionControl, RateControl, TrajectorySetpoint};
 use super::modes::FlightMode;
+use super::navigation::Navigation;
 use super::params::{FlightParams, ParamSetError, ParamStore};
 use super::telemetry::{self, IntervalRequest, LinkProfile, StreamSchedule};
 use crate::world::frames::{yaw_of, GRAVITY_MPS2};
@@ -146,6 +147,12 @@ pub struct Autopilot {
     due: Vec<u32>,
     /// Counts what was received but could not be used, for the bench and the logs.
     pub rejected_messages: u64,
+    /// The GPS fix and whether the position is valid (a GPS fault takes them away).
+    navigation: Navigation,
+    /// The mode the navigation-loss failsafe took over from, to go back to.
+    intended_mode: Option<FlightMode>,
+    /// The id of the last STATUSTEXT sent in chunks.
+    statustext_id: u16,
 }
 
 impl Autopilot {
@@ -185,7 +192,28 @@ impl Autopilot {
             now_us: 0,
             due: Vec::new(),
             rejected_messages: 0,
+            navigation: Navigation::default(),
+            intended_mode: None,
+            statustext_id: 0,
         }
+    }
+
+    /// The GPS receiver loses its fix, or has it again (a scenario's GPS fault). The
+    /// telemetry says so at once (GPS_RAW_INT, SYS_STATUS); the failsafe acts once the
+    /// estimator has dead-reckoned for EKF2_NOAID_TOUT.
+    pub fn set_gps_lost(&mut self, lost: bool) {
+        let had_fix = self.navigation.has_gps_fix();
+        self.navigation.set_gps_lost(lost, self.now_us);
+        match (had_fix, lost) {
+            (true, true) => self.status_text(MavSeverity::MAV_SEVERITY_WARNING, "GNSS data fusion stopped"),
+            (false, false) => self.status_text(MavSeverity::MAV_SEVERITY_INFO, "GNSS data fusion started"),
+            _ => {}
+        }
+    }
+
+    /// Whether the estimator has a position now.
+    pub fn position_valid(&self) -> bool {
+        self.navigation.position_valid(self.now_us, self.fp.no_aid_timeout_s)
     }
 
     pub fn link_count(&self) -> usize {
@@ -222,12 +250,31 @@ impl Autopilot {
         self.outbox.push(Outgoing { link, message, command_id_override: None });
     }
 
+    /// A STATUSTEXT; one longer than its 50 bytes goes in chunks, as PX4 sends them
+    /// (a shared `id`, `chunk_seq` from 0; the last chunk ends before 50 bytes, or an
+    /// empty one follows).
     pub fn status_text(&mut self, severity: MavSeverity, text: &str) {
         tracing::info!(target: "vehicle", "{text}");
-        let mut data = STATUSTEXT_DATA::DEFAULT;
-        data.severity = severity;
-        data.text = text.into();
-        self.send(None, MavMessage::STATUSTEXT(data));
+        const CHUNK: usize = 50;
+        let bytes = text.as_bytes();
+        let id = if bytes.len() > CHUNK {
+            self.statustext_id = self.statustext_id.wrapping_add(1).max(1);
+            self.statustext_id
+        } else {
+            0
+        };
+        let chunks = if id == 0 { 1 } else { bytes.len() / CHUNK + 1 };
+        for seq in 0..chunks {
+            let part = &bytes[(seq * CHUNK).min(bytes.len())..((seq + 1) * CHUNK).min(bytes.len())];
+            let mut data = STATUSTEXT_DATA::DEFAULT;
+            data.severity = severity;
+            let mut raw = [0u8; CHUNK];
+            raw[..part.len()].copy_from_slice(part);
+            data.text = raw.into();
+            data.id = id;
+            data.chunk_seq = seq as u8;
+            self.send(None, MavMessage::STATUSTEXT(data));
+        }
     }
 
     fn ack(&mut self, link: LinkId, header: &MavHeader, command: MavCmd, result: MavResult) {
@@ -462,8 +509,10 @@ impl Autopilot {
             Some("not landed")
         } else if self.mode == FlightMode::Offboard && !self.offboard_stream_alive() {
             Some("offboard signal lost")
-        } else if matches!(self.mode, FlightMode::Land | FlightMode::Rtl | FlightMode::Precland) {
+        } else if matches!(self.mode, FlightMode::Land | FlightMode::Rtl | FlightMode::Precland | FlightMode::Descend) {
             Some("mode not suitable for arming")
+        } else if self.mode.needs_position() && !self.position_valid() {
+            Some("no position estimate")
         } else {
             None
         };
@@ -509,6 +558,10 @@ impl Autopilot {
             self.status_text(MavSeverity::MAV_SEVERITY_CRITICAL, "Takeoff denied: disarmed");
             return MavResult::MAV_RESULT_TEMPORARILY_REJECTED;
         }
+        if !self.position_valid() {
+            self.status_text(MavSeverity::MAV_SEVERITY_CRITICAL, "Switching to mode 'AUTO.TAKEOFF' is currently not possible");
+            return MavResult::MAV_RESULT_TEMPORARILY_REJECTED;
+        }
         let local = self.local(&truth);
         let relative = if altitude_amsl.is_finite() {
             altitude_amsl as f64 - self.geo_origin.alt_amsl_m
@@ -527,6 +580,11 @@ impl Autopilot {
     }
 
     fn command_mode(&mut self, mode: FlightMode) -> MavResult {
+        if mode.needs_position() && !self.position_valid() {
+            // PX4 keeps the failsafe's mode and says why.
+            self.status_text(MavSeverity::MAV_SEVERITY_CRITICAL, &format!("Switching to mode '{}' is currently not possible", mode.name()));
+            return MavResult::MAV_RESULT_TEMPORARILY_REJECTED;
+        }
         if mode.needs_manual_control() || (mode == FlightMode::Posctl && self.mode != FlightMode::Posctl) {
             // Accepted, but without a stick stream PX4 stays where it is.
             return MavResult::MAV_RESULT_ACCEPTED;
@@ -704,6 +762,20 @@ impl Autopilot {
                 }
             }
         }
+        // Navigation loss: no mode that needs a position can run, and PX4's failsafe
+        // falls back to Descend (RTL and Land need a position too); it goes back to the
+        // mode it took over from once the position is valid again.
+        let position_valid = self.position_valid();
+        if self.armed && !position_valid && self.mode.needs_position() {
+            self.status_text(MavSeverity::MAV_SEVERITY_CRITICAL, "Failsafe activated: Autopilot disengaged, switching to Descend");
+            self.intended_mode = Some(self.mode);
+            self.set_mode(FlightMode::Descend);
+        } else if position_valid && self.mode == FlightMode::Descend {
+            if let Some(mode) = self.intended_mode.take().filter(|_| self.armed) {
+                self.status_text(MavSeverity::MAV_SEVERITY_INFO, &format!("Failsafe cleared, switching to {}", mode.name()));
+                self.set_mode(mode);
+            }
+        }
         // Takeoff finishes in Hold, as PX4 does.
         if self.mode == FlightMode::Takeoff && self.armed {
             let z = self.local(truth).z;
@@ -803,6 +875,14 @@ impl Autopilot {
                     ..TrajectorySetpoint::hold_at(self.hold_pos, self.hold_yaw)
                 }
             }
+            // Level (no horizontal acceleration asked), down at the landing speed: the
+            // wind carries the vehicle where it will.
+            FlightMode::Descend => TrajectorySetpoint {
+                pos_in_ned: Vector3::repeat(f64::NAN),
+                vel_in_ned: Vector3::new(f64::NAN, f64::NAN, fp.land_speed),
+                accel_in_ned: Vector3::new(0.0, 0.0, f64::NAN),
+                ..TrajectorySetpoint::hold_at(self.hold_pos, self.hold_yaw)
+            },
             FlightMode::Rtl => {
                 let return_z = (-fp.rtl_return_alt).min(self.hold_pos.z);
                 match self.rtl_stage {
@@ -850,7 +930,7 @@ impl Autopilot {
         if self.landed == LandedState::OnGround {
             // On the ground PX4 idles until a setpoint asks to climb.
             let wants_up = sp.vel_in_ned.z < -0.1 || sp.pos_in_ned.z < local.z - 0.2 || sp.accel_in_ned.z < -GRAVITY_MPS2 * 0.1;
-            if !wants_up || matches!(self.mode, FlightMode::Land | FlightMode::Precland) {
+            if !wants_up || matches!(self.mode, FlightMode::Land | FlightMode::Precland | FlightMode::Descend) {
                 self.att_sp = None;
                 self.pos_ctrl.reset();
                 self.hold_pos.x = local.x;
@@ -980,6 +1060,12 @@ impl Autopilot {
                 if !self.is_ready() {
                     health.remove(S::MAV_SYS_STATUS_PREARM_CHECK | S::MAV_SYS_STATUS_SENSOR_GPS | S::MAV_SYS_STATUS_AHRS);
                 }
+                if !self.navigation.has_gps_fix() {
+                    health.remove(S::MAV_SYS_STATUS_SENSOR_GPS);
+                }
+                if !self.position_valid() {
+                    health.remove(S::MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL);
+                }
                 let mut data = SYS_STATUS_DATA::DEFAULT;
                 data.onboard_control_sensors_present = sensors;
                 data.onboard_control_sensors_enabled = sensors;
@@ -1001,8 +1087,13 @@ impl Autopilot {
                 data.epv = 100;
                 data.vel = (v.xy().norm() * 100.0) as u16;
                 data.cog = ((v.y.atan2(v.x).to_degrees().rem_euclid(360.0)) * 100.0) as u16;
-                data.fix_type = if self.is_ready() { GpsFixType::GPS_FIX_TYPE_3D_FIX } else { GpsFixType::GPS_FIX_TYPE_NO_FIX };
-                data.satellites_visible = 12;
+                let fix = self.is_ready() && self.navigation.has_gps_fix();
+                data.fix_type = if fix { GpsFixType::GPS_FIX_TYPE_3D_FIX } else { GpsFixType::GPS_FIX_TYPE_NO_FIX };
+                data.satellites_visible = if self.navigation.has_gps_fix() { 12 } else { 0 };
+                if !self.navigation.has_gps_fix() {
+                    // MAVLink's "unknown".
+                    (data.eph, data.epv) = (u16::MAX, u16::MAX);
+                }
                 MavMessage::GPS_RAW_INT(data)
             }
             telemetry::ATTITUDE => MavMessage::ATTITUDE(ATTITUDE_DATA {
@@ -1107,7 +1198,7 @@ impl Autopilot {
                 let landed_state = match (self.landed, self.mode) {
                     (LandedState::OnGround, _) => MavLandedState::MAV_LANDED_STATE_ON_GROUND,
                     (LandedState::InAir, FlightMode::Takeoff) => MavLandedState::MAV_LANDED_STATE_TAKEOFF,
-                    (LandedState::InAir, FlightMode::Land | FlightMode::Precland) => MavLandedState::MAV_LANDED_STATE_LANDING,
+                    (LandedState::InAir, FlightMode::Land | FlightMode::Precland | FlightMode::Descend) => MavLandedState::MAV_LANDED_STATE_LANDING,
                     (LandedState::InAir, _) => MavLandedState::MAV_LANDED_STATE_IN_AIR,
                 };
                 MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA { vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED, landed_state })

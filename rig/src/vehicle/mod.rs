@@ -4,6 +4,7 @@
 pub mod autopilot;
 pub mod control;
 pub mod modes;
+pub mod navigation;
 pub mod params;
 pub mod script;
 pub mod telemetry;

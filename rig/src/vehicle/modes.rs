@@ -12,6 +12,9 @@ pub enum FlightMode {
     Rtl,
     Land,
     Precland,
+    /// PX4's Descend: level, down at the landing speed, no position held (the failsafe
+    /// without a position estimate). PX4 reports it as AUTO.LAND.
+    Descend,
 }
 
 impl FlightMode {
@@ -25,7 +28,7 @@ impl FlightMode {
             FlightMode::Takeoff => (4, 2),
             FlightMode::Hold => (4, 3),
             FlightMode::Rtl => (4, 5),
-            FlightMode::Land => (4, 6),
+            FlightMode::Land | FlightMode::Descend => (4, 6),
             FlightMode::Precland => (4, 9),
         }
     }
@@ -61,8 +64,13 @@ impl FlightMode {
         matches!(self, FlightMode::Manual | FlightMode::Altctl | FlightMode::Stabilized)
     }
 
+    /// Modes that need a position estimate (all but Descend and the stick modes).
+    pub fn needs_position(self) -> bool {
+        !matches!(self, FlightMode::Descend | FlightMode::Manual | FlightMode::Altctl | FlightMode::Stabilized)
+    }
+
     pub fn is_auto(self) -> bool {
-        matches!(self, FlightMode::Takeoff | FlightMode::Hold | FlightMode::Rtl | FlightMode::Land | FlightMode::Precland)
+        matches!(self, FlightMode::Takeoff | FlightMode::Hold | FlightMode::Rtl | FlightMode::Land | FlightMode::Precland | FlightMode::Descend)
     }
 
     pub fn name(self) -> &'static str {
@@ -75,7 +83,7 @@ impl FlightMode {
             FlightMode::Takeoff => "AUTO.TAKEOFF",
             FlightMode::Hold => "AUTO.LOITER",
             FlightMode::Rtl => "AUTO.RTL",
-            FlightMode::Land => "AUTO.LAND",
+            FlightMode::Land | FlightMode::Descend => "AUTO.LAND",
             FlightMode::Precland => "AUTO.PRECLAND",
         }
     }

@@ -40,6 +40,7 @@ const DEFAULTS: &[(&str, ParamValue)] = {
         ("COM_DISARM_PRFLT", Real(10.0)),
         ("COM_OBL_RC_ACT", Int(0)),
         ("COM_OF_LOSS_T", Real(1.0)),
+        ("EKF2_NOAID_TOUT", Int(5_000_000)),
         ("LNDMC_TRIG_TIME", Real(1.0)),
         ("LNDMC_XY_VEL_MAX", Real(1.5)),
         ("LNDMC_Z_VEL_MAX", Real(0.5)),
@@ -202,6 +203,8 @@ pub struct FlightParams {
     pub land_vel_z_max: f64,
     pub land_vel_xy_max: f64,
     pub rtl_return_alt: f64,
+    /// How long the estimator dead-reckons without GPS before its position is invalid.
+    pub no_aid_timeout_s: f64,
 }
 
 impl FlightParams {
@@ -251,6 +254,7 @@ impl FlightParams {
             land_vel_z_max: r("LNDMC_Z_VEL_MAX"),
             land_vel_xy_max: r("LNDMC_XY_VEL_MAX"),
             rtl_return_alt: r("RTL_RETURN_ALT"),
+            no_aid_timeout_s: limit("EKF2_NOAID_TOUT") * 1e-6,
         }
     }
 }

@@ -134,6 +134,11 @@ pub struct Multicopter {
     pub rotor_thrust_n: [f64; 4],
     /// Specific force in body FRD of the last step (what an accelerometer reads).
     pub specific_force_in_body: Vector3<f64>,
+    /// The share of each rotor's thrust that it still gives (1: healthy, 0: dead), a
+    /// motor fault's.
+    pub rotor_health: [f64; 4],
+    /// The motor commands of the last step, 0 to 1.
+    pub motor_commands: [f64; 4],
     inertia: Matrix3<f64>,
     inertia_inv: Matrix3<f64>,
 }
@@ -147,6 +152,8 @@ impl Multicopter {
             state,
             rotor_thrust_n: [0.0; 4],
             specific_force_in_body: Vector3::new(0.0, 0.0, -GRAVITY_MPS2),
+            rotor_health: [1.0; 4],
+            motor_commands: [0.0; 4],
             inertia,
             inertia_inv,
         }
@@ -162,6 +169,7 @@ impl Multicopter {
         contact_force_in_ned: &Vector3<f64>,
         contact_torque_in_body: &Vector3<f64>,
     ) {
+        self.motor_commands = motor_commands.map(|c| c.clamp(0.0, 1.0));
         let af = &self.airframe;
         // First-order lag, exact for a constant command over the step.
         let lag = 1.0 - (-dt / af.motor_time_constant_s).exp();
@@ -169,7 +177,7 @@ impl Multicopter {
         let mut torque_in_body = Vector3::zeros();
         for (i, rotor) in af.rotors.iter().enumerate() {
             let command = motor_commands[i].clamp(0.0, 1.0);
-            let target = command * af.max_thrust_per_rotor_n;
+            let target = command * af.max_thrust_per_rotor_n * self.rotor_health[i];
             self.rotor_thrust_n[i] += (target - self.rotor_thrust_n[i]) * lag;
             let thrust = self.rotor_thrust_n[i];
             thrust_total += thrust;

@@ -31,6 +31,14 @@ pub struct TruthState {
     pub armed: bool,
     /// The flight mode's name as the vehicle side reports it.
     pub mode: String,
+    /// Each rotor's thrust, N, in PX4's motor order (a motor fault shows here). Absent
+    /// in records written before it was.
+    #[serde(default)]
+    pub rotor_thrust_n: [f64; 4],
+    /// The motor commands the rotors were given, 0 to 1 (a weak motor is driven
+    /// harder). Absent in older records.
+    #[serde(default)]
+    pub motor_commands: [f64; 4],
 }
 
 impl Payload for TruthState {
@@ -56,6 +64,8 @@ impl TruthState {
             feet_on_pad: c.on_pad_feet,
             armed,
             mode: mode.to_string(),
+            rotor_thrust_n: world.vehicle.rotor_thrust_n,
+            motor_commands: world.vehicle.motor_commands,
         }
     }
 }

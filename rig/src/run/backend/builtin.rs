@@ -8,6 +8,7 @@ use crate::config::SimConfig;
 use crate::error::Result;
 use crate::link::codec::{Decoded, Encoder};
 use crate::record::topics::Party;
+use crate::run::faults::vehicle::VehicleFaults;
 use crate::run::log::Log;
 use crate::run::router::{From, Router, API_LINK, GCS_LINK};
 use crate::vehicle::autopilot::COMPONENT_ID;
@@ -92,6 +93,11 @@ impl VehicleSide for BuiltinSide {
 
     fn receive(&mut self, from: From, bytes: &[u8]) {
         self.vehicle.receive_bytes_seen(if from == From::Gcs { GCS_LINK } else { API_LINK }, bytes, |_, _| {});
+    }
+
+    fn set_vehicle_faults(&mut self, faults: &VehicleFaults) {
+        self.vehicle.autopilot.set_gps_lost(faults.gps_lost());
+        self.vehicle.world.vehicle.rotor_health = faults.rotor_health;
     }
 
     async fn finish(&mut self, _t_ns: u64, _log: &mut Log<'_>) -> Result<SideSummary> {

@@ -10,7 +10,8 @@
 use std::net::SocketAddr;
 use std::path::Path;
 
-use mavlink::dialects::common::{MavMessage, MavModeFlag};
+use mavlink::dialects::common::{MavCmd, MavMessage, MavModeFlag, COMMAND_LONG_DATA};
+use mavlink::MavHeader;
 use tokio::io::{AsyncRead, AsyncWrite};
 use tokio::net::UdpSocket;
 use tokio::sync::mpsc::UnboundedReceiver;
@@ -22,7 +23,11 @@ use crate::error::Result;
 use crate::hil::px4::{localhost, Px4Process, OFFBOARD_LOCAL_PORT};
 use crate::hil::stream::{record_console, HilEnd, HilLink, HilOptions, LinkEnd};
 use crate::hil::HilSimulator;
-use crate::link::codec::Decoded;
+use crate::link::codec::{Decoded, Encoder};
+use crate::record::record_mavlink;
+use crate::run::faults::vehicle::VehicleFaults;
+use crate::vehicle::autopilot::Outgoing;
+use crate::vehicle::script::GCS_HEADER;
 use crate::record::topics::Party;
 use crate::record::Recorder;
 use crate::run::end::{record_run_end, EndCause, FlightReport};
@@ -56,6 +61,8 @@ pub struct HilSide<S> {
     ended: Option<LinkEnd>,
     buf: Vec<u8>,
     frames: Frames,
+    /// Encodes what the rig sends PX4 as a ground station (failure injection).
+    injector: Encoder,
 }
 
 impl<S: AsyncRead + AsyncWrite> HilSide<S> {
@@ -95,6 +102,7 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
             ended: None,
             buf: vec![0u8; 65_536],
             frames: Frames::default(),
+            injector: Encoder::new(GCS_HEADER.system_id as u8, GCS_HEADER.component_id),
         }
     }
 
@@ -216,6 +224,30 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
             }
             None => self.link.queue_to_px4(bytes),
         }
+    }
+
+    fn set_vehicle_faults(&mut self, faults: &VehicleFaults) {
+        self.sim.set_sensor_faults(faults.sensors);
+        self.sim.world.vehicle.rotor_health = faults.rotor_health;
+    }
+
+    fn inject_px4_failure(&mut self, params: [f32; 3], t_ns: u64, log: &mut Log<'_>) -> Result<()> {
+        // As a ground station sends it (PX4 answers the GCS's system id).
+        let command = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            command: MavCmd::MAV_CMD_INJECT_FAILURE,
+            param1: params[0],
+            param2: params[1],
+            param3: params[2],
+            target_system: self.system.unwrap_or(1),
+            target_component: 1,
+            ..Default::default()
+        });
+        let mut frame = Vec::new();
+        let sequence = self.injector.encode(&Outgoing { link: None, message: command.clone(), command_id_override: None }, &mut frame);
+        let header = MavHeader { sequence, ..GCS_HEADER };
+        record_mavlink(log.rec, t_ns, Party::Gcs, Party::Px4, &Decoded::Message(header, command), &frame)?;
+        self.receive(From::Gcs, &frame);
+        Ok(())
     }
 
     async fn finish(&mut self, t_ns: u64, log: &mut Log<'_>) -> Result<SideSummary> {

@@ -14,6 +14,7 @@ use mavlink::dialects::common::MavMessage;
 use tokio_util::sync::CancellationToken;
 
 use super::end::EndCause;
+use super::faults::vehicle::VehicleFaults;
 use super::log::Log;
 use super::router::{From, Router};
 use crate::error::Result;
@@ -64,6 +65,15 @@ pub(crate) trait VehicleSide {
     async fn step(&mut self, router: &mut Router, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>>;
     /// MAVLink bytes from the agent (or a GCS), as the router delivers them.
     fn receive(&mut self, from: From, bytes: &[u8]);
+    /// What the active sensor and vehicle faults do, from now on. A scenario's check
+    /// (`faults::validate`) lets through only the faults a backend can inject, so a
+    /// side that injects none (attach) keeps this default.
+    fn set_vehicle_faults(&mut self, _faults: &VehicleFaults) {}
+    /// PX4's own failure injection for a `px4_failure` fault starting or ending
+    /// (px4-sitl only, as checked beforehand).
+    fn inject_px4_failure(&mut self, _params: [f32; 3], _t_ns: u64, _log: &mut Log<'_>) -> Result<()> {
+        Ok(())
+    }
     /// The flight is over: stop what the side started.
     async fn finish(&mut self, t_ns: u64, log: &mut Log<'_>) -> Result<SideSummary>;
 }

@@ -75,7 +75,10 @@ pub(crate) async fn start(setup: &FlightSetup, bin: &Path, instance: Option<u16>
     let (console_tx, mut console) = tokio::sync::mpsc::unbounded_channel::<String>();
     Log { rec }.event(0, 2, &format!("starting PX4 SITL {} as instance {} in {}", bin.display(), ports.instance, working_dir.display()))?;
     let timeout = std::time::Duration::from_secs_f64(connect_timeout_s);
-    let (px4, stream) = match crate::hil::px4::start_connected(bin, ports.instance, &working_dir, &ports.simulator, timeout, console_tx, cancel).await {
+    // PX4 takes MAV_CMD_INJECT_FAILURE only with SYS_FAILURE_EN set.
+    let injects = setup.faults.iter().any(|f| f.kind == crate::run::faults::FaultKind::Px4Failure);
+    let params: &[(&str, &str)] = if injects { &[("SYS_FAILURE_EN", "1")] } else { &[] };
+    let (px4, stream) = match crate::hil::px4::start_connected(bin, ports.instance, &working_dir, params, &ports.simulator, timeout, console_tx, cancel).await {
         Started::Connected { process, stream } => (process, stream),
         Started::Failed { detail, interrupted } => {
             while let Ok(line) = console.try_recv() {

@@ -1,12 +1,14 @@
 //! Faults as data: a scenario's `[[faults]]` entries (what, where, when), checked
 //! before anything runs, scheduled on simulated time or by a trigger, and applied at
 //! one place each: link faults in the router (`link`), camera faults at the frame's
-//! delivery (`camera`). Every fault draws from its own random stream, derived from
+//! delivery (`camera`), sensor and vehicle faults in the backend (`vehicle`: the rig's
+//! sensor models, the built-in's GPS, the world's motors, PX4's own injection). Every fault draws from its own random stream, derived from
 //! the run's seed and the fault's index, so that adding a fault never shifts the
 //! draws of another and the same seed gives the same faults. Nothing here does I/O.
 
 pub mod camera;
 pub mod link;
+pub mod vehicle;
 
 use std::path::Path;
 
@@ -25,7 +27,8 @@ pub struct FaultSpec {
     /// What it acts on: a MAVLink leg's direction (`agent->vehicle`, `vehicle->agent`,
     /// `vehicle->gcs`, `gcs->vehicle`, `agent->gcs`, `gcs->agent`, or both directions
     /// as `agent<->vehicle`...; `vehicle` is PX4 on the px4-sitl and pixhawk
-    /// backends), or `camera`.
+    /// backends), `camera`, or for sensor and vehicle faults the part: `gps`, `mag`,
+    /// `baro`, `imu`, `motor`, `px4` (PX4's own failure injection).
     pub target: String,
     /// Simulated seconds from the start (with a trigger: from the trigger) at which
     /// the fault starts; default 0.
@@ -80,6 +83,70 @@ pub enum FaultKind {
     CameraLatency,
     /// The camera dies: the frame stream closes (for good).
     CameraDeath,
+    /// The GPS has no fix (GPS_FIX_TYPE_NO_FIX, no satellites). On the built-in vehicle its
+    /// flight stack reacts as PX4's failsafe does; on px4-sitl and pixhawk the rig's
+    /// GPS model sends it to PX4.
+    GpsLoss,
+    /// The fix jumps by `north_m`, `east_m`, `down_m` (and back at the end).
+    GpsGlitch,
+    /// A poor fix: `eph_m` of scatter (and reported), `satellites` (default 5).
+    GpsDegraded,
+    /// `gauss` added to the magnetometer, along the body's `bearing_deg` (0 forward,
+    /// 90 right; default 90).
+    MagInterference,
+    /// The barometer's height drifts at `rate_mps`.
+    BaroDrift,
+    /// The barometer repeats its last reading.
+    BaroFreeze,
+    /// A step in the IMU's bias: `accel_x_mps2`... and `gyro_x_rads`... (body FRD).
+    ImuBias,
+    /// Motor `motor` (PX4's numbering, 1 to 4) gives only `thrust` (a share, 0: dead)
+    /// of its thrust.
+    MotorFailure,
+    /// PX4's own MAV_CMD_INJECT_FAILURE (px4-sitl; PX4's SYS_FAILURE_EN is set for
+    /// the run): `unit` (FAILURE_UNIT without its prefix, e.g. SENSOR_GPS), `failure`
+    /// (FAILURE_TYPE, e.g. OFF), `instance` (0: all). At its end, FAILURE_TYPE_OK.
+    Px4Failure,
+}
+
+/// What a fault that is not a link's acts on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Part {
+    Camera,
+    Gps,
+    Mag,
+    Baro,
+    Imu,
+    Motor,
+    Px4,
+}
+
+impl Part {
+    pub const ALL: [Part; 7] = [Part::Camera, Part::Gps, Part::Mag, Part::Baro, Part::Imu, Part::Motor, Part::Px4];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Part::Camera => "camera",
+            Part::Gps => "gps",
+            Part::Mag => "mag",
+            Part::Baro => "baro",
+            Part::Imu => "imu",
+            Part::Motor => "motor",
+            Part::Px4 => "px4",
+        }
+    }
+
+    /// The backends on which a fault of `kind` on this part can be injected, and how
+    /// to say why not.
+    fn backends(self, kind: FaultKind) -> (&'static [&'static str], &'static str) {
+        match (self, kind) {
+            (Part::Camera, _) => (&["builtin", "px4-sitl", "pixhawk", "attach"], ""),
+            (Part::Gps, FaultKind::GpsLoss) => (&["builtin", "px4-sitl", "pixhawk"], "the built-in flight stack's GPS or the rig's GPS model (an attached vehicle's sensors are its own)"),
+            (Part::Motor, _) => (&["builtin", "px4-sitl", "pixhawk"], "the rig's physics (an attached vehicle flies in its own)"),
+            (Part::Px4, _) => (&["px4-sitl"], "PX4 SITL started by the rig, which sets SYS_FAILURE_EN"),
+            _ => (&["px4-sitl", "pixhawk"], "the rig's sensor models, which only PX4 flies on (the built-in flight stack flies on the truth)"),
+        }
+    }
 }
 
 impl FaultKind {
@@ -88,14 +155,38 @@ impl FaultKind {
     }
 
     pub fn is_camera(self) -> bool {
-        matches!(self, FaultKind::CameraDrop | FaultKind::CameraFreeze | FaultKind::CameraBlackout | FaultKind::CameraGlare | FaultKind::CameraOcclusion | FaultKind::CameraLatency | FaultKind::CameraDeath)
+        self.part() == Some(Part::Camera)
+    }
+
+    /// What it acts on, unless it acts on a MAVLink leg.
+    pub fn part(self) -> Option<Part> {
+        use FaultKind as K;
+        Some(match self {
+            K::Loss | K::Outage | K::Latency | K::Reorder | K::Duplicate | K::Corrupt | K::Bandwidth => return None,
+            K::CameraDrop | K::CameraFreeze | K::CameraBlackout | K::CameraGlare | K::CameraOcclusion | K::CameraLatency | K::CameraDeath => Part::Camera,
+            K::GpsLoss | K::GpsGlitch | K::GpsDegraded => Part::Gps,
+            K::MagInterference => Part::Mag,
+            K::BaroDrift | K::BaroFreeze => Part::Baro,
+            K::ImuBias => Part::Imu,
+            K::MotorFailure => Part::Motor,
+            K::Px4Failure => Part::Px4,
+        })
+    }
+
+    /// Parameters of which at least one must be given.
+    fn one_of(self) -> &'static [&'static str] {
+        match self {
+            FaultKind::GpsGlitch => &["north_m", "east_m", "down_m"],
+            FaultKind::ImuBias => &["accel_x_mps2", "accel_y_mps2", "accel_z_mps2", "gyro_x_rads", "gyro_y_rads", "gyro_z_rads"],
+            _ => &[],
+        }
     }
 
     /// The parameters this kind takes: (name, required).
     fn params(self) -> &'static [(&'static str, bool)] {
         match self {
             FaultKind::Loss | FaultKind::Duplicate | FaultKind::Corrupt => &[("probability", true)],
-            FaultKind::Outage | FaultKind::CameraFreeze | FaultKind::CameraBlackout | FaultKind::CameraDeath => &[],
+            FaultKind::Outage | FaultKind::CameraFreeze | FaultKind::CameraBlackout | FaultKind::CameraDeath | FaultKind::GpsLoss | FaultKind::BaroFreeze => &[],
             FaultKind::Latency => &[("latency_ms", true), ("jitter_ms", false)],
             FaultKind::Reorder => &[("probability", true), ("delay_ms", true)],
             FaultKind::Bandwidth => &[("bytes_per_s", true), ("queue_bytes", true)],
@@ -103,6 +194,13 @@ impl FaultKind {
             FaultKind::CameraGlare => &[("gain", true)],
             FaultKind::CameraOcclusion => &[("size", true), ("x", false), ("y", false)],
             FaultKind::CameraLatency => &[("latency_ms", true)],
+            FaultKind::GpsGlitch => &[("north_m", false), ("east_m", false), ("down_m", false)],
+            FaultKind::GpsDegraded => &[("eph_m", true), ("satellites", false)],
+            FaultKind::MagInterference => &[("gauss", true), ("bearing_deg", false)],
+            FaultKind::BaroDrift => &[("rate_mps", true)],
+            FaultKind::ImuBias => &[("accel_x_mps2", false), ("accel_y_mps2", false), ("accel_z_mps2", false), ("gyro_x_rads", false), ("gyro_y_rads", false), ("gyro_z_rads", false)],
+            FaultKind::MotorFailure => &[("motor", true), ("thrust", false)],
+            FaultKind::Px4Failure => &[("unit", true), ("failure", true), ("instance", false)],
         }
     }
 }
@@ -145,6 +243,57 @@ pub struct FaultParams {
     pub x: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub y: Option<f64>,
+    /// A GPS glitch's jump, metres.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub north_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub east_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub down_m: Option<f64>,
+    /// A degraded fix's horizontal error, metres (1 sigma).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eph_m: Option<f64>,
+    /// A degraded fix's satellites (default 5).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub satellites: Option<u8>,
+    /// Magnetic interference's strength, gauss (the Earth's field is about 0.5).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gauss: Option<f64>,
+    /// Its direction in the body, degrees from forward towards the right (default 90).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bearing_deg: Option<f64>,
+    /// A barometer's drift, metres of height per second.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rate_mps: Option<f64>,
+    /// An IMU bias step, per body axis.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub accel_x_mps2: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub accel_y_mps2: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub accel_z_mps2: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gyro_x_rads: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gyro_y_rads: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gyro_z_rads: Option<f64>,
+    /// The motor that fails, PX4's numbering 1 to 4 (quad X: front right, rear left,
+    /// front left, rear right).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motor: Option<u8>,
+    /// The share of its thrust a failing motor still gives (default 0: dead).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub thrust: Option<f64>,
+    /// PX4's failure injection: the unit (FAILURE_UNIT_ without the prefix).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unit: Option<String>,
+    /// The failure (FAILURE_TYPE_ without the prefix).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failure: Option<String>,
+    /// The unit's instance (default 0: all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instance: Option<u8>,
 }
 
 impl FaultParams {
@@ -161,11 +310,33 @@ impl FaultParams {
             "size" => self.size,
             "x" => self.x,
             "y" => self.y,
+            "north_m" => self.north_m,
+            "east_m" => self.east_m,
+            "down_m" => self.down_m,
+            "eph_m" => self.eph_m,
+            "satellites" => self.satellites.map(f64::from),
+            "gauss" => self.gauss,
+            "bearing_deg" => self.bearing_deg,
+            "rate_mps" => self.rate_mps,
+            "accel_x_mps2" => self.accel_x_mps2,
+            "accel_y_mps2" => self.accel_y_mps2,
+            "accel_z_mps2" => self.accel_z_mps2,
+            "gyro_x_rads" => self.gyro_x_rads,
+            "gyro_y_rads" => self.gyro_y_rads,
+            "gyro_z_rads" => self.gyro_z_rads,
+            "motor" => self.motor.map(f64::from),
+            "thrust" => self.thrust,
+            "instance" => self.instance.map(f64::from),
+            // Names are checked by `check_name`; a number stands for "given".
+            "unit" => self.unit.as_ref().map(|_| 0.0),
+            "failure" => self.failure.as_ref().map(|_| 0.0),
             _ => None,
         }
     }
 
-    const NAMES: [&'static str; 11] = ["probability", "latency_ms", "jitter_ms", "delay_ms", "bytes_per_s", "queue_bytes", "burst_frames", "gain", "size", "x", "y"];
+    const NAMES: [&'static str; 30] = [
+        "probability", "latency_ms", "jitter_ms", "delay_ms", "bytes_per_s", "queue_bytes", "burst_frames", "gain", "size", "x", "y", "north_m", "east_m", "down_m", "eph_m", "satellites", "gauss", "bearing_deg", "rate_mps", "accel_x_mps2", "accel_y_mps2", "accel_z_mps2", "gyro_x_rads", "gyro_y_rads", "gyro_z_rads", "motor", "thrust", "instance", "unit", "failure",
+    ];
 
     /// What a value of `name` must be, and whether `v` is one.
     fn check(name: &str, v: f64) -> std::result::Result<(), &'static str> {
@@ -177,6 +348,18 @@ impl FaultParams {
             "burst_frames" => (1.0..=100_000.0).contains(&v),
             "gain" => v > 0.0 && v <= 100.0,
             "size" => v > 0.0 && v <= 1.0,
+            "north_m" | "east_m" | "down_m" => v.abs() <= 10_000.0,
+            "eph_m" => (0.5..=1000.0).contains(&v),
+            "satellites" => (0.0..=40.0).contains(&v),
+            "gauss" => v > 0.0 && v <= 10.0,
+            "bearing_deg" => (-360.0..=360.0).contains(&v),
+            "rate_mps" => v != 0.0 && v.abs() <= 100.0,
+            "accel_x_mps2" | "accel_y_mps2" | "accel_z_mps2" => v.abs() <= 50.0,
+            "gyro_x_rads" | "gyro_y_rads" | "gyro_z_rads" => v.abs() <= 10.0,
+            "motor" => (1.0..=4.0).contains(&v),
+            "thrust" => (0.0..1.0).contains(&v),
+            "instance" => (0.0..=8.0).contains(&v),
+            "unit" | "failure" => true,
             _ => false,
         };
         if ok {
@@ -191,6 +374,17 @@ impl FaultParams {
             "burst_frames" => "frames, 1 or more",
             "gain" => "a brightness factor above 0, at most 100",
             "size" => "a share of the image's width above 0, at most 1",
+            "north_m" | "east_m" | "down_m" => "metres, at most 10000 either way",
+            "eph_m" => "metres from 0.5 to 1000",
+            "satellites" => "satellites, 0 to 40",
+            "gauss" => "gauss above 0, at most 10 (the Earth's field is about 0.5)",
+            "bearing_deg" => "degrees from -360 to 360",
+            "rate_mps" => "metres per second, not 0, at most 100 either way",
+            "accel_x_mps2" | "accel_y_mps2" | "accel_z_mps2" => "m/s^2, at most 50 either way",
+            "gyro_x_rads" | "gyro_y_rads" | "gyro_z_rads" => "rad/s, at most 10 either way",
+            "motor" => "a motor, 1 to 4 (PX4's numbering)",
+            "thrust" => "the share of its thrust the motor still gives, from 0 (dead) to below 1",
+            "instance" => "an instance, 0 (all) to 8",
             _ => "nothing",
         })
     }
@@ -280,13 +474,14 @@ impl End {
 pub enum Target {
     /// One or both directions of a leg: (from, to), and whether the way back too.
     Link { from: End, to: End, both: bool },
-    Camera,
+    /// The camera, a sensor, a motor or PX4.
+    Part(Part),
 }
 
 impl Target {
     pub fn parse(text: &str) -> Option<Self> {
-        if text.trim() == "camera" {
-            return Some(Target::Camera);
+        if let Some(part) = Part::ALL.into_iter().find(|p| p.name() == text.trim()) {
+            return Some(Target::Part(part));
         }
         let (from, to, both) = if let Some((a, b)) = text.split_once("<->") {
             (a, b, true)
@@ -302,7 +497,7 @@ impl Target {
     pub fn covers(self, from: End, to: End) -> bool {
         match self {
             Target::Link { from: f, to: t, both } => (f == from && t == to) || (both && f == to && t == from),
-            Target::Camera => false,
+            Target::Part(_) => false,
         }
     }
 }
@@ -337,8 +532,17 @@ fn key_line(text: &str, index: usize, key: &str) -> Option<usize> {
     entry_lines(text, index).find(|(_, l)| l.starts_with(&format!("{key} ")) || l.starts_with(&format!("{key}="))).map(|(n, _)| n)
 }
 
-/// Checks a scenario's faults: every field named by file, line and entry.
-pub fn validate(faults: &[FaultSpec], duration_s: f64, text: &str, file: &Path) -> Result<()> {
+/// PX4's FAILURE_UNIT and FAILURE_TYPE names (MAVLink's common dialect, without the
+/// prefixes) and their values.
+pub const PX4_FAILURE_UNITS: [(&str, u32); 15] = [
+    ("SENSOR_GYRO", 0), ("SENSOR_ACCEL", 1), ("SENSOR_MAG", 2), ("SENSOR_BARO", 3), ("SENSOR_GPS", 4), ("SENSOR_OPTICAL_FLOW", 5), ("SENSOR_VIO", 6), ("SENSOR_DISTANCE_SENSOR", 7), ("SENSOR_AIRSPEED", 8),
+    ("SYSTEM_BATTERY", 100), ("SYSTEM_MOTOR", 101), ("SYSTEM_SERVO", 102), ("SYSTEM_AVOIDANCE", 103), ("SYSTEM_RC_SIGNAL", 104), ("SYSTEM_MAVLINK_SIGNAL", 105),
+];
+pub const PX4_FAILURE_TYPES: [(&str, u32); 8] = [("OK", 0), ("OFF", 1), ("STUCK", 2), ("GARBAGE", 3), ("WRONG", 4), ("SLOW", 5), ("DELAYED", 6), ("INTERMITTENT", 7)];
+
+/// Checks a scenario's faults against the backend that will fly them (its name, as
+/// `Backend::name`): every field named by file, line and entry.
+pub fn validate(faults: &[FaultSpec], duration_s: f64, backend: &str, text: &str, file: &Path) -> Result<()> {
     for (i, f) in faults.iter().enumerate() {
         let at = |key: &str, field: &str| {
             let name = format!("faults[{i}].{field}");
@@ -353,10 +557,17 @@ pub fn validate(faults: &[FaultSpec], duration_s: f64, text: &str, file: &Path) 
         };
         let bad = |key: &str, field: &str, expected: String| Err(Error::invalid(file, at(key, field), expected));
         let target = Target::parse(&f.target);
-        match (target, f.kind.is_camera()) {
-            (Some(Target::Camera), true) | (Some(Target::Link { .. }), false) => {}
-            (_, true) => return bad("target", "target", format!("camera (a {} fault acts on the camera)", f.kind.name())),
-            (_, false) => return bad("target", "target", "a MAVLink leg's direction: agent->vehicle, vehicle->agent, agent<->vehicle, and the same with gcs".into()),
+        match (target, f.kind.part()) {
+            (Some(Target::Link { .. }), None) => {}
+            (Some(Target::Part(given)), Some(part)) if given == part => {}
+            (_, Some(part)) => return bad("target", "target", format!("{} (a {} fault acts on the {})", part.name(), f.kind.name(), part.name())),
+            (_, None) => return bad("target", "target", "a MAVLink leg's direction: agent->vehicle, vehicle->agent, agent<->vehicle, and the same with gcs".into()),
+        }
+        if let Some(part) = f.kind.part() {
+            let (backends, through) = part.backends(f.kind);
+            if !backends.contains(&backend) {
+                return bad("kind", "kind", format!("a fault the {backend} backend can inject: a {} fault acts through {through}, so only on {}", f.kind.name(), backends.join(", ")));
+            }
         }
         let time_ok = |v: f64| v.is_finite() && (0.0..=3600.0).contains(&v);
         if let Some(at_s) = f.at_s {
@@ -389,6 +600,16 @@ pub fn validate(faults: &[FaultSpec], duration_s: f64, text: &str, file: &Path) 
             }
         }
         let takes = f.kind.params();
+        let one_of = f.kind.one_of();
+        if !one_of.is_empty() && one_of.iter().all(|n| f.params.get(n).is_none()) {
+            return bad("params", &format!("params.{}", one_of[0]), format!("at least one of {} for a {} fault", one_of.join(", "), f.kind.name()));
+        }
+        for (name, value, known) in [("unit", &f.params.unit, &PX4_FAILURE_UNITS[..]), ("failure", &f.params.failure, &PX4_FAILURE_TYPES[..])] {
+            if let Some(v) = value.as_deref().filter(|v| !known.iter().any(|(n, _)| n == v)) {
+                let names: Vec<&str> = known.iter().map(|(n, _)| *n).collect();
+                return bad("params", &format!("params.{name}"), format!("one of {} (MAVLink's FAILURE_{}_ names without the prefix), not {v:?}", names.join(", "), if name == "unit" { "UNIT" } else { "TYPE" }));
+            }
+        }
         for name in FaultParams::NAMES {
             let value = f.params.get(name);
             let field = format!("params.{name}");
@@ -541,7 +762,7 @@ mod tests {
             faults: Vec<FaultSpec>,
         }
         let doc: Doc = toml::from_str(text).map_err(|e| e.to_string())?;
-        validate(&doc.faults, 60.0, text, Path::new("s.toml")).map_err(|e| e.to_string())?;
+        validate(&doc.faults, 60.0, "px4-sitl", text, Path::new("s.toml")).map_err(|e| e.to_string())?;
         Ok(doc.faults)
     }
 
@@ -551,7 +772,8 @@ mod tests {
         let both = Target::parse("vehicle<->gcs").unwrap();
         assert!(both.covers(End::Vehicle, End::Gcs) && both.covers(End::Gcs, End::Vehicle) && !both.covers(End::Agent, End::Gcs));
         assert!(!Target::parse("agent->vehicle").unwrap().covers(End::Vehicle, End::Agent));
-        assert_eq!(Target::parse("camera"), Some(Target::Camera));
+        assert_eq!(Target::parse("camera"), Some(Target::Part(Part::Camera)));
+        assert_eq!(Target::parse("gps"), Some(Target::Part(Part::Gps)));
         assert_eq!(Target::parse("agent->agent"), None);
         assert_eq!(Target::parse("agent->px4"), None);
     }
@@ -584,6 +806,37 @@ mod tests {
         // Unknown kinds and fields are refused by the parser, which names the line.
         let e = spec("[[faults]]\nkind = \"gremlins\"\ntarget = \"camera\"\n").unwrap_err();
         assert!(e.contains("line 2") && e.contains("gremlins"), "{e}");
+    }
+
+    #[test]
+    fn sensor_and_vehicle_faults_name_their_part_and_the_backends_that_inject_them() {
+        let on = |backend: &str, text: &str| -> std::result::Result<(), String> {
+            let doc: std::collections::BTreeMap<String, Vec<FaultSpec>> = toml::from_str(text).map_err(|e| e.to_string())?;
+            validate(&doc["faults"], 60.0, backend, text, Path::new("s.toml")).map_err(|e| e.to_string())
+        };
+        let glitch = "[[faults]]\nkind = \"gps_glitch\"\ntarget = \"gps\"\nparams = { north_m = 20 }\n";
+        assert!(on("px4-sitl", glitch).is_ok() && on("pixhawk", glitch).is_ok());
+        let e = on("builtin", glitch).unwrap_err();
+        assert!(e.contains("faults[0].kind (line 2)") && e.contains("only on px4-sitl, pixhawk") && e.contains("flies on the truth"), "{e}");
+        let loss = "[[faults]]\nkind = \"gps_loss\"\ntarget = \"gps\"\n";
+        assert!(on("builtin", loss).is_ok() && on("attach", loss).is_err());
+        let e = on("px4-sitl", "[[faults]]\nkind = \"gps_loss\"\ntarget = \"baro\"\n").unwrap_err();
+        assert!(e.contains("faults[0].target (line 3)") && e.contains("gps (a gps_loss fault acts on the gps)"), "{e}");
+        let e = on("px4-sitl", "[[faults]]\nkind = \"imu_bias\"\ntarget = \"imu\"\n").unwrap_err();
+        assert!(e.contains("faults[0].params.accel_x_mps2") && e.contains("at least one of accel_x_mps2"), "{e}");
+        let e = on("builtin", "[[faults]]\nkind = \"motor_failure\"\ntarget = \"motor\"\nparams = { motor = 5 }\n").unwrap_err();
+        assert!(e.contains("faults[0].params.motor (line 4)") && e.contains("1 to 4"), "{e}");
+        let e = on("builtin", "[[faults]]\nkind = \"motor_failure\"\ntarget = \"motor\"\nparams = { motor = 2, thrust = 1.0 }\n").unwrap_err();
+        assert!(e.contains("faults[0].params.thrust") && e.contains("below 1"), "{e}");
+        let inject = "[[faults]]\nkind = \"px4_failure\"\ntarget = \"px4\"\nparams = { unit = \"SENSOR_GPS\", failure = \"OFF\" }\n";
+        assert!(on("px4-sitl", inject).is_ok());
+        assert!(on("pixhawk", inject).unwrap_err().contains("SYS_FAILURE_EN"));
+        let e = on("px4-sitl", &inject.replace("SENSOR_GPS", "SENSOR_WARP")).unwrap_err();
+        assert!(e.contains("faults[0].params.unit (line 4)") && e.contains("SENSOR_GYRO") && e.contains("\"SENSOR_WARP\""), "{e}");
+        let e = on("px4-sitl", &inject.replace("\"OFF\"", "\"MELTED\"")).unwrap_err();
+        assert!(e.contains("faults[0].params.failure") && e.contains("INTERMITTENT"), "{e}");
+        let e = on("px4-sitl", "[[faults]]\nkind = \"baro_drift\"\ntarget = \"baro\"\nparams = { rate_mps = 0.5, gauss = 1 }\n").unwrap_err();
+        assert!(e.contains("faults[0].params.gauss") && e.contains("only rate_mps"), "{e}");
     }
 
     #[test]
