@@ -240,3 +240,47 @@ def test_link_faults_act_on_px4s_legs_as_on_the_built_in_vehicles(faulted):
         dropped = sum(f["outcome"] == "dropped" for f in fates)
         assert counts["dropped"] == dropped > 0, (direction, counts, dropped)
         assert all(f["faults"] == [loss] for f in fates), "the loss and nothing else"
+
+
+def test_a_pixhawk_in_hitl_gets_the_same_sensor_faults_over_its_serial_cable(tmp_path):
+    """The pixhawk backend shares the simulator side with px4-sitl: a GPS glitch and a
+    frozen barometer reach the board (the stand-in on a pty pair) in its HIL_GPS and
+    HIL_SENSOR, in the fault's window of the board's paced flight."""
+    from conftest import RigProcess
+    from test_backends import SerialCable
+
+    cable = SerialCable()
+    board = RigProcess(["hil-client", "--serial", cable.names[1], "--hitl"], tmp_path)
+    faults = """
+[[faults]]
+kind = "gps_glitch"
+target = "gps"
+at_s = 4.0
+duration_s = 2.0
+params = { east_m = -15.0 }
+
+[[faults]]
+kind = "baro_freeze"
+target = "baro"
+at_s = 4.0
+duration_s = 2.0
+"""
+    try:
+        board.wait_for_line("connected ")
+        path_scenario = scenario(tmp_path, "pixhawk-faults", f'kind = "pixhawk"\nserial = "{cable.names[0]}"\nbaud = 921600', duration_s=30, extra=faults)
+        r, logs = rig_run(tmp_path, path_scenario, timeout=180)
+        assert r.returncode == 0, r.stdout + r.stderr + board.report()
+    finally:
+        board.stop()
+        cable.pull()
+    [path] = list(logs.glob("pixhawk-faults-*.mcap"))
+    m = simulator_messages(path)
+    truth = m["HIL_STATE_QUATERNION"]
+    metres_per_e7_deg_lon = METRES_PER_E7_DEG_LAT * math.cos(math.radians(truth[0][1]["lat"] * 1e-7))
+    east_error = lambda t, f: (f["lon"] - nearest_truth(truth, t - 0.1)["lon"]) * metres_per_e7_deg_lon
+    glitched = [east_error(t, f) for t, f in in_window(m["HIL_GPS"], 4.11, 6.09)]
+    clean = [east_error(t, f) for t, f in in_window(m["HIL_GPS"], 1.0, 4.0) + in_window(m["HIL_GPS"], 6.11, 8.0)]
+    assert glitched and clean and all(abs(e + 15.0) < 2.0 for e in glitched) and max(map(abs, clean)) < 2.0, (glitched, clean)
+    with_baro = [(t, f) for t, f in m["HIL_SENSOR"] if f["abs_pressure"] > 0]
+    assert len({f["pressure_alt"] for _, f in in_window(with_baro, 4.01, 6.0)}) == 1
+    assert len({f["pressure_alt"] for _, f in in_window(with_baro, 6.01, 8.0)}) > 5
