@@ -5,19 +5,11 @@
 //! camera's death (the frame stream closes). No I/O.
 
 use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 
-use super::{rng_for, FaultKind, FaultSpec};
+use super::{set_active, Armed, FaultKind, FaultSpec};
 
 /// Grey level of an occluding patch (dirt on the lens: dark, not black).
 const PATCH_GREY: u8 = 12;
-
-struct CameraFault {
-    index: usize,
-    spec: FaultSpec,
-    rng: ChaCha8Rng,
-    active: bool,
-}
 
 /// What the faults did to one frame.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -35,7 +27,7 @@ pub struct FrameFate {
 /// The camera's faults.
 #[derive(Default)]
 pub struct CameraFaults {
-    faults: Vec<CameraFault>,
+    faults: Vec<Armed>,
     /// The image a freeze holds.
     held: Option<Vec<u8>>,
     /// Frames still to drop in the current burst, and the fault that started it.
@@ -44,8 +36,7 @@ pub struct CameraFaults {
 
 impl CameraFaults {
     pub fn new<'a>(seed: u64, specs: impl IntoIterator<Item = (usize, &'a FaultSpec)>) -> Self {
-        let faults = specs.into_iter().filter(|(_, s)| s.kind.is_camera()).map(|(index, spec)| CameraFault { index, spec: spec.clone(), rng: rng_for(seed, index), active: false }).collect();
-        Self { faults, ..Default::default() }
+        Self { faults: Armed::all(seed, specs.into_iter().filter(|(_, s)| s.kind.is_camera())), ..Default::default() }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -53,13 +44,9 @@ impl CameraFaults {
     }
 
     pub fn set_active(&mut self, index: usize, active: bool) -> bool {
-        let mut found = false;
-        for f in self.faults.iter_mut().filter(|f| f.index == index) {
-            f.active = active;
-            found = true;
-            if !active && f.spec.kind == FaultKind::CameraFreeze {
-                self.held = None;
-            }
+        let found = set_active(&mut self.faults, index, active);
+        if found && !active && self.faults.iter().any(|f| f.index == index && f.spec.kind == FaultKind::CameraFreeze) {
+            self.held = None;
         }
         found
     }

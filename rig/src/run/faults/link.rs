@@ -5,9 +5,8 @@
 //! reordering; duplicates).
 
 use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 
-use super::{rng_for, FaultKind, FaultSpec};
+use super::{set_active, Armed, FaultKind, FaultSpec};
 use crate::record::topics::LinkOutcome;
 
 /// What happens to one frame.
@@ -34,18 +33,10 @@ impl Fate {
     }
 }
 
-struct LinkFault {
-    index: usize,
-    kind: FaultKind,
-    spec: FaultSpec,
-    rng: ChaCha8Rng,
-    active: bool,
-}
-
 /// One direction of a leg and the faults on it.
 #[derive(Default)]
 pub struct LinkModel {
-    faults: Vec<LinkFault>,
+    faults: Vec<Armed>,
     /// The bandwidth cap's queue: when its last byte is out.
     busy_until_us: u64,
     /// The latest delivery so far (messages keep their order unless reordered).
@@ -56,8 +47,7 @@ impl LinkModel {
     /// The faults among `specs` (with their indexes) on this direction, drawing from
     /// the run's `seed`.
     pub fn new<'a>(seed: u64, specs: impl IntoIterator<Item = (usize, &'a FaultSpec)>) -> Self {
-        let faults = specs.into_iter().map(|(index, spec)| LinkFault { index, kind: spec.kind, spec: spec.clone(), rng: rng_for(seed, index), active: false }).collect();
-        Self { faults, ..Default::default() }
+        Self { faults: Armed::all(seed, specs), ..Default::default() }
     }
 
     /// Whether any fault is configured on this direction (none: the router's plain
@@ -68,12 +58,7 @@ impl LinkModel {
 
     /// Turns fault `index` on or off (the schedule's say); false when it is not here.
     pub fn set_active(&mut self, index: usize, active: bool) -> bool {
-        let mut found = false;
-        for f in self.faults.iter_mut().filter(|f| f.index == index) {
-            f.active = active;
-            found = true;
-        }
-        found
+        set_active(&mut self.faults, index, active)
     }
 
     /// What happens to a frame of `frame` bytes taken at `now_us`. Every active fault
@@ -89,7 +74,7 @@ impl LinkModel {
         let mut flip_bit = None;
         // The sender's queue first: the time the frame is out of it.
         let mut out_us = now_us;
-        for f in self.faults.iter().filter(|f| f.active && f.kind == FaultKind::Bandwidth) {
+        for f in self.faults.iter().filter(|f| f.active && f.spec.kind == FaultKind::Bandwidth) {
             let rate = f.spec.params.bytes_per_s.unwrap_or(f64::INFINITY);
             let queue = f.spec.params.queue_bytes.unwrap_or(u64::MAX) as f64;
             let start = self.busy_until_us.max(now_us);
@@ -105,9 +90,9 @@ impl LinkModel {
         let mut delay_us = 0u64;
         let mut reordered = false;
         let mut copies = 1;
-        for f in self.faults.iter_mut().filter(|f| f.active && f.kind != FaultKind::Bandwidth) {
+        for f in self.faults.iter_mut().filter(|f| f.active && f.spec.kind != FaultKind::Bandwidth) {
             let p = f.spec.params.probability.unwrap_or(0.0);
-            match f.kind {
+            match f.spec.kind {
                 FaultKind::Outage => {
                     dropped = true;
                     acted.push(f.index);

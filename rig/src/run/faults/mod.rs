@@ -640,6 +640,34 @@ pub fn rng_for(seed: u64, index: usize) -> ChaCha8Rng {
     rng
 }
 
+/// A fault as the place that applies it holds it: its scenario index, its entry, its
+/// own random stream, and whether the schedule has it on now.
+#[derive(Debug, Clone)]
+pub struct Armed {
+    pub index: usize,
+    pub spec: FaultSpec,
+    pub rng: ChaCha8Rng,
+    pub active: bool,
+}
+
+impl Armed {
+    /// The faults `specs` (index, entry) of a run seeded `seed`, all off.
+    pub fn all<'a>(seed: u64, specs: impl IntoIterator<Item = (usize, &'a FaultSpec)>) -> Vec<Self> {
+        specs.into_iter().map(|(index, spec)| Armed { index, spec: spec.clone(), rng: rng_for(seed, index), active: false }).collect()
+    }
+}
+
+/// Turns fault `index` among `faults` on or off (the schedule's say); false when it is
+/// not among them.
+pub fn set_active(faults: &mut [Armed], index: usize, active: bool) -> bool {
+    let mut found = false;
+    for f in faults.iter_mut().filter(|f| f.index == index) {
+        f.active = active;
+        found = true;
+    }
+    found
+}
+
 /// Where the faults' streams start (far from any other user of the seed).
 const FAULT_STREAMS: u64 = 1 << 32;
 
