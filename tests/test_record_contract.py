@@ -29,8 +29,9 @@ def test_every_message_of_a_real_run_fits_the_schema_its_record_carries(still_pa
     counts = check_record(still_pad_record)
     documented = re.findall(r"^\| `(/[a-z0-9/]+)` \|", (ROOT / "schemas/topics.md").read_text(), re.M)
     # Every topic but PX4's console (only runs that start PX4 have it) and the faults
-    # (only runs that have some; tests/test_faults.py checks them) is there.
-    assert set(counts) == set(documented) - {"/px4/log", "/faults"}, set(documented) ^ set(counts)
+    # and the steps (only runs that have some; tests/test_faults.py and
+    # tests/test_steps.py check them) is there.
+    assert set(counts) == set(documented) - {"/px4/log", "/faults", "/steps"}, set(documented) ^ set(counts)
     assert counts["/truth/contact"] >= 1 and counts["/camera/frames"] > 100
 
 

@@ -20,7 +20,7 @@ from conftest import RIG, ROOT
 SCENARIOS = ROOT / "fixtures/scenarios"
 # Every documented topic but PX4's console, which only runs that start PX4 have, and
 # /faults, which only runs with faults have (tests/test_faults.py).
-TOPICS = [t for t in re.findall(r"^\| `(/[a-z0-9/]+)` \|", (ROOT / "schemas/topics.md").read_text(), re.M) if t not in ("/px4/log", "/faults")]
+TOPICS = [t for t in re.findall(r"^\| `(/[a-z0-9/]+)` \|", (ROOT / "schemas/topics.md").read_text(), re.M) if t not in ("/px4/log", "/faults", "/steps")]
 
 
 def rig_run(*args, timeout=600):

@@ -49,6 +49,10 @@ pub struct Scenario {
     /// (`at_s`/`duration_s`, or a trigger).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub faults: Vec<crate::run::faults::FaultSpec>,
+    /// Scripted steps: actions the rig takes as a ground station would, each with
+    /// expectations and a deadline (`[[steps]]`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub steps: Vec<crate::run::steps::StepSpec>,
 }
 
 /// Which flight controller the agent flies.
@@ -395,6 +399,8 @@ impl Scenario {
             }
         }
         crate::run::faults::validate(&self.faults, self.duration_s, text, file)?;
+        let builtin_params = matches!(self.backend, Backend::Builtin).then(crate::vehicle::params::ParamStore::default);
+        crate::run::steps::validate(&self.steps, self.duration_s, builtin_params.as_ref(), text, file)?;
         // The world's own rules, with this file's name.
         self.sim().validate(file)?;
         Ok(())

@@ -15,6 +15,7 @@ pub(crate) mod log;
 pub mod prepare;
 pub mod router;
 pub mod setup;
+pub mod steps;
 
 pub use prepare::PreparedRun;
 

@@ -13,6 +13,7 @@ pub mod faults;
 pub mod foxglove;
 pub mod mavlink;
 pub mod run_end;
+pub mod steps;
 pub mod truth;
 
 pub use camera::{CameraFrame, CameraFrameFault};
@@ -20,6 +21,7 @@ pub use faults::{FaultEvent, FaultPhase, LinkCounts, LinkFate, LinkOutcome};
 pub use foxglove::{CameraCalibration, CompressedImage, FrameTransform, FrameTransforms, Log, Pose, PoseInFrame, Quaternion, Time, Vector3};
 pub use mavlink::{MavlinkMessage, Party};
 pub use run_end::{EndCause, FlightProfile, LandingRule, RunEnd};
+pub use steps::{SeenValue, StepResult, StepVerdict};
 pub use truth::{Contact, CrashCause, Surface, TruthState, Wind};
 
 /// A recorded message's type, named by its schema (`rig.TruthState`, ...).
@@ -72,11 +74,13 @@ pub enum Topic {
     Px4Log,
     /// The scenario's faults starting and ending.
     Faults,
+    /// The scenario's steps, each as it ended.
+    Steps,
     RunEnd,
 }
 
 impl Topic {
-    pub const ALL: [Topic; 15] = [
+    pub const ALL: [Topic; 16] = [
         Topic::Mavlink,
         Topic::CameraImage,
         Topic::CameraCalibration,
@@ -91,6 +95,7 @@ impl Topic {
         Topic::AgentLog,
         Topic::Px4Log,
         Topic::Faults,
+        Topic::Steps,
         Topic::RunEnd,
     ];
 
@@ -110,6 +115,7 @@ impl Topic {
             Topic::AgentLog => "/agent/log",
             Topic::Px4Log => "/px4/log",
             Topic::Faults => "/faults",
+            Topic::Steps => "/steps",
             Topic::RunEnd => "/run/end",
         }
     }
@@ -127,6 +133,7 @@ impl Topic {
             Topic::TruthContact => Contact::SCHEMA,
             Topic::Events | Topic::AgentLog | Topic::Px4Log => Log::SCHEMA,
             Topic::Faults => FaultEvent::SCHEMA,
+            Topic::Steps => StepResult::SCHEMA,
             Topic::RunEnd => RunEnd::SCHEMA,
         }
     }
@@ -145,6 +152,7 @@ impl Topic {
             Topic::TruthContact => schema_of::<Contact>(),
             Topic::Events | Topic::AgentLog | Topic::Px4Log => schema_of::<Log>(),
             Topic::Faults => schema_of::<FaultEvent>(),
+            Topic::Steps => schema_of::<StepResult>(),
             Topic::RunEnd => schema_of::<RunEnd>(),
         }
     }
