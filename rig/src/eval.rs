@@ -9,7 +9,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::landing::{LandingRule, LandingSample, LandingTouchdown};
-use crate::record::topics::{decode, CameraFrame, Contact, RunEnd, Surface, Topic, TruthState};
+use crate::record::topics::{decode, CameraFrame, Contact, RunEnd, StepResult, StepVerdict, Surface, Topic, TruthState};
 use crate::scenario::{parse_comparison, Criterion, Scenario};
 
 /// A horizontal error below this counts as settled over the pad.
@@ -48,6 +48,9 @@ pub struct Metrics {
     pub frames: u64,
     pub frames_dropped: u64,
     pub duration_s: f64,
+    /// The scenario's steps, each as it ended (`/steps`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub steps: Vec<StepResult>,
 }
 
 /// What a record says of the run itself rather than of the flight: not metrics, since
@@ -75,6 +78,7 @@ struct Record {
     frames: Vec<CameraFrame>,
     truth: Vec<TruthState>,
     contacts: Vec<Contact>,
+    steps: Vec<StepResult>,
     run_end: Option<RunEnd>,
     last_time_ns: u64,
     metadata: std::collections::BTreeMap<String, String>,
@@ -89,6 +93,7 @@ impl Record {
             Some(Topic::TruthState) => self.truth.push(decode(topic, data)?),
             Some(Topic::TruthContact) => self.contacts.push(decode(topic, data)?),
             Some(Topic::RunEnd) => self.run_end = Some(decode(topic, data)?),
+            Some(Topic::Steps) => self.steps.push(decode(topic, data)?),
             _ => {}
         }
         Ok(())
@@ -99,10 +104,10 @@ impl Record {
 /// (it is not judged on part of its data); one cut short is read up to its last
 /// complete chunk.
 fn read(path: &Path) -> Result<Record> {
-    let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::CameraFrames | Topic::TruthState | Topic::TruthContact | Topic::RunEnd));
+    let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::CameraFrames | Topic::TruthState | Topic::TruthContact | Topic::Steps | Topic::RunEnd));
     let contents = crate::record::read::read_file_where(path, used)?.undamaged(path)?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
-    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: contents.last_log_time, metadata: Default::default() };
+    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), steps: Vec::new(), run_end: None, last_time_ns: contents.last_log_time, metadata: Default::default() };
     for message in &contents.messages {
         record.take(&message.topic, message.log_time, &message.data).map_err(bad)?;
     }
@@ -136,6 +141,7 @@ fn metrics_and_facts(path: &Path) -> Result<(Metrics, Option<String>, RunFacts)>
         m.agent_exit_code = end.agent_exit_code.map(i64::from);
     }
     m.armed = r.truth.iter().any(|t| t.armed);
+    m.steps = r.steps.clone();
     m.crashed = r.contacts.iter().any(|c| matches!(c, Contact::Crash { .. }));
 
     // The paper's tracking efficiency: from the first detection to the end, the share
@@ -254,9 +260,22 @@ pub fn verdict(m: &Metrics, scenario: &Scenario) -> Verdict {
         failures.push("the run was cut short: its record has no /run/end".into());
     }
     if let Some(cause) = &m.cause {
-        if !matches!(cause.as_str(), "duration_reached" | "platform_stopped" | "agent_finished") {
+        if !matches!(cause.as_str(), "duration_reached" | "platform_stopped" | "agent_finished" | "steps_done") {
             failures.push(format!("run ended: {cause}: {}", m.detail.as_deref().unwrap_or("")));
         }
+    }
+    // Every step must pass: a failed one says what it expected and what it saw, when.
+    for step in &m.steps {
+        match step.verdict {
+            StepVerdict::Passed => {}
+            StepVerdict::Failed => failures.push(step.describe_failure()),
+            StepVerdict::Skipped => failures.push(format!("{} skipped: {}", step.name(), step.detail)),
+        }
+    }
+    // A record of a scenario with steps that has none of them (cut short before the
+    // first ended, or flown by a rig without steps) cannot pass.
+    if !scenario.steps.is_empty() && m.steps.len() < scenario.steps.len() && m.completed {
+        failures.push(format!("the record has {} of the scenario's {} steps", m.steps.len(), scenario.steps.len()));
     }
     for (name, criterion) in &scenario.criteria {
         match criterion {

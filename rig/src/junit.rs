@@ -11,6 +11,11 @@
 //! - status: `<error>` when the rig failed (`rig_error`) or the record was cut short
 //!   (no `/run/end`): the run says nothing about the agent; `<failure>` for a failed
 //!   verdict; nothing for a pass.
+//!
+//! A run with scripted steps adds one test case per step after its own: name `step N
+//! ACTION` (N from 1), classname the run's; time: the step's simulated seconds;
+//! `<failure>` with what was expected and the last value seen, `<skipped>` for a step
+//! not run.
 
 use std::collections::HashMap;
 use std::time::{Duration, SystemTime};
@@ -20,6 +25,7 @@ use quick_junit::{NonSuccessKind, Report, TestCase, TestCaseStatus, TestSuite};
 
 use crate::error::{Error, Result};
 use crate::eval::Evaluation;
+use crate::record::topics::StepVerdict;
 
 const SUITE: &str = "landing-rig";
 
@@ -131,6 +137,28 @@ pub fn report(evaluations: &[Evaluation], now: SystemTime) -> Result<String> {
         }
         case.set_system_out(format!("{}\n{}", e.file.display(), serde_json::to_string(&e.metrics).unwrap_or_default()));
         suite.add_test_case(case);
+        for step in &e.metrics.steps {
+            let status = match step.verdict {
+                StepVerdict::Passed => TestCaseStatus::success(),
+                StepVerdict::Failed => {
+                    let mut status = TestCaseStatus::non_success(NonSuccessKind::Failure);
+                    status.set_type("step").set_message(step.describe_failure());
+                    status
+                }
+                StepVerdict::Skipped => {
+                    let mut status = TestCaseStatus::skipped();
+                    status.set_message(step.detail.clone());
+                    status
+                }
+            };
+            let mut case = TestCase::new(step.name(), status);
+            case.set_classname(format!("{SUITE}.{}", e.scenario));
+            if let Some(time) = seconds(step.end_s - step.start_s) {
+                case.set_time(time);
+            }
+            case.set_system_out(format!("{}\n{}", e.file.display(), serde_json::to_string(step).unwrap_or_default()));
+            suite.add_test_case(case);
+        }
     }
     suite.set_time(total);
     let mut report = Report::new(SUITE);

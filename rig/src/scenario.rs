@@ -38,8 +38,13 @@ pub struct Scenario {
     #[serde(default)]
     pub platform: PlatformConfig,
     pub camera: CameraSection,
+    /// The agent under test. A scenario with `[[steps]]` and no `[agent]` table flies
+    /// the steps alone; one without steps always has an agent (the default one).
     #[serde(default)]
     pub agent: AgentSection,
+    /// Whether the file has an `[agent]` table (see `flies_agent`).
+    #[serde(skip)]
+    pub agent_given: bool,
     #[serde(default)]
     pub record: RecordSection,
     /// Criteria by metric name: `true`/`false`, or a comparison such as "< 0.15".
@@ -285,6 +290,11 @@ pub(crate) fn line_of(text: &str, table: &str, key: &str) -> Option<usize> {
     None
 }
 
+/// Whether a scenario's text has an `[agent]` table (it parsed already).
+fn agent_given(text: &str) -> bool {
+    toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key("agent"))
+}
+
 impl Scenario {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::input(path, e))?;
@@ -293,11 +303,20 @@ impl Scenario {
 
     /// A scenario as a run's record carries it: its paths are not looked up again.
     pub fn parse_unresolved(text: &str, path: &Path) -> Result<Self> {
-        toml::from_str(text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })
+        let mut s: Scenario = toml::from_str(text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })?;
+        s.agent_given = agent_given(text);
+        Ok(s)
+    }
+
+    /// Whether an agent flies: always without steps; with steps, when the scenario
+    /// has an `[agent]` table (the agent flies while the steps act and check).
+    pub fn flies_agent(&self) -> bool {
+        self.steps.is_empty() || self.agent_given
     }
 
     pub fn parse(text: &str, path: &Path) -> Result<Self> {
         let mut s: Scenario = toml::from_str(text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })?;
+        s.agent_given = agent_given(text);
         let base = path.parent().unwrap_or(Path::new("."));
         let resolve = |p: &mut PathBuf| {
             if p.is_relative() {

@@ -20,6 +20,9 @@ use super::log::Log;
 pub enum EndCause {
     /// The scenario's duration was reached.
     DurationReached,
+    /// A flight of steps without an agent: every step ended (passed, or one failed
+    /// and the rest were skipped).
+    StepsDone,
     /// The platform drove its whole path (scenarios with `stop_with_platform`).
     PlatformStopped,
     /// The agent exited with status 0 (its mission is done).
@@ -55,7 +58,7 @@ pub enum EndCause {
 
 impl EndCause {
     pub fn is_failure(self) -> bool {
-        !matches!(self, EndCause::DurationReached | EndCause::PlatformStopped | EndCause::AgentFinished)
+        !matches!(self, EndCause::DurationReached | EndCause::PlatformStopped | EndCause::AgentFinished | EndCause::StepsDone)
     }
 }
 

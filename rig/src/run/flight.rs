@@ -26,6 +26,7 @@ use super::faults::{Change, Conditions, Schedule};
 use super::log::Log;
 use super::router::Router;
 use super::setup::FlightSetup;
+use super::steps::drive::StepDriver;
 use crate::camera::capture::CameraTimeline;
 use crate::camera::render::PadPose;
 use crate::camera::worker::{CameraWorker, FrameJob, RenderedFrame};
@@ -51,7 +52,7 @@ const CALIBRATION_EVERY_US: u64 = 1_000_000;
 /// Flies the agent until it exits, hangs, the duration is over or `cancel` fires,
 /// recording everything, the run's end last; the MCAP is finished by the caller.
 pub(crate) async fn fly(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
-    let mut report = fly_recorded(setup, side, rec, cancel).await?;
+    let mut report = if setup.with_agent { fly_recorded(setup, side, rec, cancel).await? } else { fly_steps(setup, side, rec, cancel).await? };
     let t_ns = report.end_time_ns;
     let mut log = Log { rec };
     let summary = side.finish(t_ns, &mut log).await?;
@@ -66,7 +67,8 @@ pub(crate) async fn fly(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &
 
 async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
     let mut log = Log { rec };
-    let mut router = Router::bind(setup.gcs, side.vehicle_system(), side.speaker(), &setup.faults, setup.seed).await?;
+    let mut router = Router::bind(setup.gcs, side.vehicle_system(), side.speaker(), &setup.faults, setup.seed, !setup.steps.is_empty()).await?;
+    let mut steps = (!setup.steps.is_empty()).then(|| StepDriver::new(&setup.steps));
     let mut schedule = Schedule::new(&setup.faults);
     let mut camera_faults = CameraFaults::new(setup.seed, setup.faults.iter().enumerate());
     let mavlink_port = router.agent_port()?;
@@ -198,6 +200,9 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         let now_us = side.time_us();
         let t_ns = now_us * 1000;
         router.release(now_us, &mut |from, bytes| side.receive(from, bytes));
+        if let Some(driver) = steps.as_mut() {
+            driver.drive(&mut router, &mut log, now_us, &mut |from, bytes| side.receive(from, bytes))?;
+        }
         router.flush();
         if camera_dead {
             // Nothing waits on frames now: what the agent sends is taken as it comes,
@@ -371,6 +376,9 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         }
     }
     router.drain(side.time_us() * 1000, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
+    if let Some(driver) = steps.as_mut() {
+        driver.finish(&mut log, side.time_us())?;
+    }
     let t_ns = side.time_us() * 1000;
     let dropped = frames.dropped() - gone_at_end as u64;
     frames.end(&End { reason: EndReason::Finished, message: "the run is over".into() }).await;
@@ -411,6 +419,94 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     console.drained(CONSOLE_DRAIN_TIMEOUT).await;
     record_lines(&mut log, &mut lines, t_ns)?;
     let mut report = report(side, &landing_samples, cause, detail, code, sent, dropped, detected_count, timeouts);
+    report.links = router.counts();
+    report.flight_wall_s = flight_wall_s;
+    report.profile = profile;
+    Ok(report)
+}
+
+/// A flight of the scenario's steps alone, without an agent (a bench test): the world
+/// steps, the steps act and check as a ground station on the vehicle's GCS link, until
+/// every step has ended or the duration is over. Recorded as an agent's flight is,
+/// without the camera.
+async fn fly_steps(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+    let mut log = Log { rec };
+    let mut router = Router::bind(setup.gcs, side.vehicle_system(), side.speaker(), &setup.faults, setup.seed, true).await?;
+    let mut driver = StepDriver::new(&setup.steps);
+    let mut schedule = Schedule::new(&setup.faults);
+    log.event(0, 2, &format!("{} steps, no agent", setup.steps.len()))?;
+    let end_us = (setup.duration_s * 1e6) as u64;
+    let started = Instant::now();
+    let rig_cpu_at_start = crate::process_group::own_cpu_s();
+    let mut profile = FlightProfile::default();
+    let mut landing_samples: Vec<LandingSample> = Vec::new();
+    let (mut touchdowns_logged, mut crash_logged) = (0, false);
+    let mut ended: Option<(EndCause, String)> = None;
+    while side.time_us() < end_us {
+        if cancel.is_cancelled() {
+            ended = Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into()));
+            break;
+        }
+        let before_us = side.time_us();
+        for change in schedule.update(before_us, &conditions(side, &router)) {
+            let (index, active) = match change {
+                Change::Started(i) => (i, true),
+                Change::Ended(i) => (i, false),
+            };
+            router.set_fault_active(index, active);
+            record_fault(&mut log, before_us * 1000, &schedule, index, active)?;
+        }
+        router.poll_gcs(before_us * 1000, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
+        if let Some((cause, detail)) = timed(&mut profile.vehicle_s, side.step(&mut router, &mut log, &cancel)).await? {
+            log.event(side.time_us() * 1000, 4, &detail)?;
+            ended = Some((cause, detail));
+            break;
+        }
+        let now_us = side.time_us();
+        let t_ns = now_us * 1000;
+        router.release(now_us, &mut |from, bytes| side.receive(from, bytes));
+        driver.drive(&mut router, &mut log, now_us, &mut |from, bytes| side.receive(from, bytes))?;
+        router.flush();
+        let crossed = |every_us: u64| now_us / every_us != before_us / every_us;
+        if crossed(TRUTH_EVERY_US) {
+            landing_samples.push(LandingSample::from(&record_truth(&mut log, t_ns, side, &setup.camera)?));
+        }
+        if crossed(WIND_EVERY_US) {
+            let w = side.world().air_vel_in_ned;
+            log.rec.write(Topic::Wind, t_ns, &Wind { time_s: t_ns as f64 * 1e-9, air_vel_ned: w.into() })?;
+        }
+        let contact = &side.world().contact;
+        while touchdowns_logged < contact.touchdowns.len() {
+            let td = contact.touchdowns[touchdowns_logged];
+            touchdowns_logged += 1;
+            log.rec.write(Topic::TruthContact, t_ns, &Contact::touchdown(&td))?;
+            log.event(t_ns, 2, &format!("touchdown on the {:?} at {:.2} s, {:.2} m/s", td.surface, td.time_s, td.impact_speed_mps))?;
+        }
+        if let (Some((t, cause)), false) = (contact.crash, crash_logged) {
+            crash_logged = true;
+            log.rec.write(Topic::TruthContact, t_ns, &Contact::Crash { time_s: t, cause: cause.into() })?;
+            log.event(t_ns, 4, &format!("crash: {cause:?} at {t:.2} s"))?;
+        }
+        if driver.is_done() {
+            let detail = if driver.failed() { "the steps are over: one failed, the rest were skipped" } else { "the steps are over: every one passed" };
+            ended = Some((EndCause::StepsDone, detail.into()));
+            break;
+        }
+        if setup.realtime {
+            let ahead = Duration::from_micros(side.time_us()).saturating_sub(started.elapsed());
+            if ahead > Duration::from_millis(2) {
+                tokio::time::sleep(ahead).await;
+                profile.paced_s += ahead.as_secs_f64();
+            }
+        }
+    }
+    router.drain(side.time_us() * 1000, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
+    driver.finish(&mut log, side.time_us())?;
+    let (cause, detail) = ended.unwrap_or_else(|| (EndCause::DurationReached, format!("the duration of {} s was reached before the steps were over", setup.duration_s)));
+    let flight_wall_s = started.elapsed().as_secs_f64();
+    profile.loop_s = (flight_wall_s - profile.vehicle_s - profile.paced_s).max(0.0);
+    profile.rig_cpu_s = crate::process_group::own_cpu_s().zip(rig_cpu_at_start).map(|(end, start)| end - start);
+    let mut report = report(side, &landing_samples, cause, detail, None, 0, 0, 0, 0);
     report.links = router.counts();
     report.flight_wall_s = flight_wall_s;
     report.profile = profile;

@@ -161,7 +161,8 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
     metadata.insert("backend".to_string(), s.backend.name().to_string());
     metadata.insert("start_time_utc".to_string(), humantime::format_rfc3339_seconds(started).to_string());
     metadata.insert("rig_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
-    metadata.insert("agent_command".to_string(), agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" "));
+    let agent_words = if s.flies_agent() { agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" ") } else { "none (steps alone)".to_string() };
+    metadata.insert("agent_command".to_string(), agent_words);
     metadata.insert("lockstep".to_string(), (!options.realtime).to_string());
     // Everything the record needs to say what it was goes in before the flight, and
     // the file appears only with all of it (Recorder::create_with).
@@ -192,6 +193,8 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
         pipelined: s.agent.reaction == crate::scenario::Reaction::NextFrame,
         faults: s.faults.clone(),
         seed: s.seed,
+        steps: s.steps.clone(),
+        with_agent: s.flies_agent(),
     };
     let flown = fly_backend(&setup, &s.backend, path, &mut rec, cancel).await;
     if let Ok(report) = &flown {
@@ -216,7 +219,7 @@ async fn fly_backend(setup: &setup::FlightSetup, backend: &Backend, path: &Path,
     use backend::Start;
     match backend {
         Backend::Builtin => {
-            let mut side = backend::builtin::BuiltinSide::new(&setup.sim, setup.wind_series.clone(), setup.gcs.is_some())?;
+            let mut side = backend::builtin::BuiltinSide::new(&setup.sim, setup.wind_series.clone(), setup.gcs.is_some() || !setup.steps.is_empty())?;
             flight::fly(setup, &mut side, rec, cancel).await
         }
         Backend::Px4Sitl { px4, instance, connect_timeout_s, reply_timeout_s } => {

@@ -113,6 +113,12 @@ pub(crate) struct Router {
     directions: Vec<Direction>,
     /// Frames taken so far (orders what waits for the same time).
     taken: u64,
+    /// The scenario's steps speak as a ground station: the vehicle serves its GCS
+    /// link even without a GCS socket, and what it sends there is kept for them.
+    steps: bool,
+    /// The vehicle's messages on its GCS link since `take_watched`, with their
+    /// simulated time (µs), as the vehicle sent them (before any link fault).
+    watched: Vec<(u64, MavHeader, MavMessage)>,
 }
 
 /// Where a frame goes once its fate is known.
@@ -128,8 +134,9 @@ impl Router {
     /// The agent's UDP port on 127.0.0.1 and, with `gcs`, a socket towards the GCS;
     /// `vehicle_system`: the vehicle's system id when known beforehand.
     /// `faults`: the scenario's, of which the router takes the link faults, drawing
-    /// from `seed`.
-    pub(crate) async fn bind(gcs: Option<SocketAddr>, vehicle_system: Option<u8>, vehicle_party: Party, faults: &[FaultSpec], seed: u64) -> Result<Self> {
+    /// from `seed`. With `steps`, the scenario's steps are a ground station of the
+    /// vehicle's GCS link.
+    pub(crate) async fn bind(gcs: Option<SocketAddr>, vehicle_system: Option<u8>, vehicle_party: Party, faults: &[FaultSpec], seed: u64, steps: bool) -> Result<Self> {
         let api = UdpSocket::bind("127.0.0.1:0").await.map_err(addr_err)?;
         let gcs = match gcs {
             Some(addr) => Some((UdpSocket::bind("127.0.0.1:0").await.map_err(addr_err)?, addr)),
@@ -158,6 +165,8 @@ impl Router {
                 })
                 .collect(),
             taken: 0,
+            steps,
+            watched: Vec::new(),
         })
     }
 
@@ -280,8 +289,22 @@ impl Router {
         Ok(self.api.local_addr().map_err(addr_err)?.port())
     }
 
+    /// Whether the vehicle side serves its GCS link: a ground station's socket, or the
+    /// scenario's steps.
     pub(crate) fn has_gcs(&self) -> bool {
-        self.gcs.is_some()
+        self.gcs.is_some() || self.steps
+    }
+
+    /// The vehicle's messages on its GCS link since the last call (for the steps).
+    pub(crate) fn take_watched(&mut self) -> Vec<(u64, MavHeader, MavMessage)> {
+        std::mem::take(&mut self.watched)
+    }
+
+    /// MAVLink frames of the scenario's steps, carried as a ground station's: on the
+    /// GCS -> vehicle leg (its faults included), recorded, and handed to the vehicle
+    /// side through `deliver`.
+    pub(crate) fn from_steps(&mut self, frames: &[u8], t_ns: u64, log: &mut Log, deliver: &mut dyn FnMut(From, &[u8])) -> Result<()> {
+        self.route(From::Gcs, frames, t_ns, log, deliver)
     }
 
     /// Whether a message from `header` is the vehicle's autopilot's (known from its
@@ -326,6 +349,11 @@ impl Router {
             }
         }
         let vehicle_sequence = (link == API_LINK && self.is_vehicle(h)).then_some(h.sequence);
+        if let (true, GCS_LINK, Decoded::Message(_, m)) = (self.steps, link, decoded) {
+            if self.is_vehicle(h) {
+                self.watched.push((t_ns / 1000, *h, m.clone()));
+            }
+        }
         let dir = if link == API_LINK { VEHICLE_TO_AGENT } else { VEHICLE_TO_GCS };
         debug_assert_eq!(self.directions[dir].counts.source, Some(source));
         let mut now = Vec::new();

@@ -39,4 +39,8 @@ pub struct FlightSetup {
     /// The scenario's faults, and the seed they draw from.
     pub faults: Vec<super::faults::FaultSpec>,
     pub seed: u64,
+    /// The scenario's steps, run by the rig as a ground station.
+    pub steps: Vec<super::steps::StepSpec>,
+    /// Whether an agent flies (a scenario of steps alone has none).
+    pub with_agent: bool,
 }

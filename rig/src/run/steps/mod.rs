@@ -4,6 +4,7 @@
 //! This file reads and checks them before anything runs (every field named by file,
 //! line and entry); `runner` plays them on simulated time without I/O.
 
+pub(crate) mod drive;
 pub mod runner;
 
 use std::collections::BTreeMap;

@@ -1,0 +1,77 @@
+//! The steps in a flight: the runner fed what the vehicle says on its GCS link, its
+//! messages sent through the router as a ground station's, and each step's outcome on
+//! `/steps` and `/events`.
+
+use super::runner::StepRunner;
+use super::StepSpec;
+use crate::error::Result;
+use crate::link::codec::Encoder;
+use crate::record::topics::{StepResult, StepVerdict};
+use crate::record::Topic;
+use crate::run::log::Log;
+use crate::run::router::{From, Router};
+use crate::vehicle::autopilot::Outgoing;
+
+/// The steps' MAVLink identity: a ground station's (QGroundControl's system 255,
+/// MAV_COMP_ID_MISSIONPLANNER).
+pub const STEPS_SYSTEM: u8 = 255;
+pub const STEPS_COMPONENT: u8 = 190;
+
+pub(crate) struct StepDriver {
+    runner: StepRunner,
+    encoder: Encoder,
+    frames: Vec<u8>,
+}
+
+impl StepDriver {
+    pub fn new(specs: &[StepSpec]) -> Self {
+        Self { runner: StepRunner::new(specs), encoder: Encoder::new(STEPS_SYSTEM, STEPS_COMPONENT), frames: Vec::with_capacity(512) }
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.runner.is_done()
+    }
+
+    pub fn failed(&self) -> bool {
+        self.runner.failed()
+    }
+
+    /// One step of the flight at `now_us`: what the vehicle said goes to the runner,
+    /// what the runner sends goes to the vehicle through `deliver`.
+    pub fn drive(&mut self, router: &mut Router, log: &mut Log, now_us: u64, deliver: &mut dyn FnMut(From, &[u8])) -> Result<()> {
+        for (t_us, header, message) in router.take_watched() {
+            self.runner.observe(t_us, &header, &message);
+        }
+        let out = self.runner.poll(now_us);
+        let t_ns = now_us * 1000;
+        if !out.is_empty() {
+            self.frames.clear();
+            for message in out {
+                self.encoder.encode(&Outgoing { link: None, message, command_id_override: None }, &mut self.frames);
+            }
+            router.from_steps(&self.frames, t_ns, log, deliver)?;
+        }
+        for result in self.runner.take_results() {
+            record(log, t_ns, &result)?;
+        }
+        Ok(())
+    }
+
+    /// The flight is over at `now_us`: the step still running fails, the rest are
+    /// skipped; all recorded.
+    pub fn finish(&mut self, log: &mut Log, now_us: u64) -> Result<()> {
+        for result in self.runner.finish(now_us) {
+            record(log, now_us * 1000, &result)?;
+        }
+        Ok(())
+    }
+}
+
+fn record(log: &mut Log, t_ns: u64, result: &StepResult) -> Result<()> {
+    log.rec.write(Topic::Steps, t_ns, result)?;
+    match result.verdict {
+        StepVerdict::Passed => log.event(t_ns, 2, &format!("{} passed ({:.2}-{:.2} s)", result.name(), result.start_s, result.end_s)),
+        StepVerdict::Failed => log.event(t_ns, 4, &format!("failed: {}", result.describe_failure())),
+        StepVerdict::Skipped => log.event(t_ns, 3, &format!("{} skipped: {}", result.name(), result.detail)),
+    }
+}
