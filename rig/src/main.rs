@@ -49,6 +49,9 @@ enum Command {
     /// client of the simulator API (`rig hil`), on its ground truth, serving its
     /// MAVLink API over UDP as `rig vehicle` does.
     HilClient(HilClientArgs),
+    /// Run the bench suite (fixtures/bench/, built in) against a Pixhawk in HITL mode
+    /// on a serial port: no scenario file needed.
+    BenchTest(BenchTestArgs),
     /// Run a grid of scenario variants (a sweep file), several seeds a cell, and
     /// tabulate each metric's mean and spread; or merge shards' results.
     Sweep(SweepArgs),
@@ -134,6 +137,27 @@ struct RunArgs {
     /// Also write each run's report folder beside its record (as `rig review`).
     #[arg(long)]
     review: bool,
+}
+
+#[derive(Args)]
+struct BenchTestArgs {
+    /// The board's serial device (e.g. /dev/ttyACM0).
+    #[arg(long)]
+    serial: PathBuf,
+    #[arg(long, default_value_t = 921_600)]
+    baud: u32,
+    /// Where the run files (and the suite's scenario files) go.
+    #[arg(long, default_value = "logs")]
+    logs: PathBuf,
+    /// Only scenarios whose name or a tag contains this.
+    #[arg(long)]
+    filter: Option<String>,
+    /// Write a JUnit XML report here (a testcase per step).
+    #[arg(long)]
+    junit: Option<PathBuf>,
+    /// Print the evaluations as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -360,6 +384,7 @@ fn main() -> ExitCode {
         Command::Run(args) => run_scenarios(args),
         Command::Eval(args) => run_eval(args),
         Command::Sweep(args) => run_sweep(args),
+        Command::BenchTest(args) => run_bench_test(args),
         Command::Review(args) => run_review(args),
         Command::Serve(args) => run_serve(args),
         Command::Hil(args) => run_hil(args),
@@ -516,6 +541,39 @@ fn run_scenarios(args: RunArgs) -> Result<ExitCode, Failure> {
             println!("{not_run} not run (interrupted)");
         }
         eprintln!("rig: interrupted: {not_run} of {} runs not run", evaluations.len() + not_run);
+        return Ok(ExitCode::from(1));
+    }
+    Ok(code)
+}
+
+fn run_bench_test(args: BenchTestArgs) -> Result<ExitCode, Failure> {
+    if args.baud == 0 {
+        return Err(BadInput(anyhow::anyhow!("--baud 0: expected a baud rate such as 921600")));
+    }
+    if !args.serial.exists() {
+        return Err(BadInput(anyhow::anyhow!("--serial {}: no such device", args.serial.display())));
+    }
+    rig::run::check_logs_dir(&args.logs, "--logs")?;
+    let mut runs = rig::run::steps::suite::pixhawk_suite(&args.serial, args.baud, true, &args.logs.join("bench-suite"))?;
+    if let Some(f) = &args.filter {
+        runs.retain(|r| r.file.scenario.name.contains(f.as_str()) || r.file.scenario.tags.iter().any(|t| t.contains(f.as_str())));
+    }
+    if runs.is_empty() {
+        return Err(BadInput(anyhow::anyhow!("no bench scenario matches --filter {}", args.filter.unwrap_or_default())));
+    }
+    let options = rig::run::RunOptions { logs_dir: args.logs.clone(), realtime: true, gcs: None, default_agent: default_agent(), tap: None };
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| Runtime(e.into()))?;
+    let outcomes = runtime.block_on(async {
+        let cancel = CancellationToken::new();
+        spawn_signal_handler(cancel.clone());
+        // One board: one scenario at a time.
+        rig::run::run_many(runs.into_iter().map(|r| ((), r, None)).collect(), &options, 1, cancel).await
+    });
+    let not_run = outcomes.iter().filter(|(_, o)| o.is_none()).count();
+    let evaluations: Vec<rig::eval::Evaluation> = outcomes.into_iter().filter_map(|(_, o)| o).collect();
+    let code = report_evaluations(&evaluations, args.json, args.junit.as_ref())?;
+    if not_run > 0 {
+        eprintln!("rig: interrupted: {not_run} of {} bench scenarios not run", evaluations.len() + not_run);
         return Ok(ExitCode::from(1));
     }
     Ok(code)

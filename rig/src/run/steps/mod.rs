@@ -6,6 +6,7 @@
 
 pub(crate) mod drive;
 pub mod runner;
+pub mod suite;
 
 use std::collections::BTreeMap;
 use std::path::Path;

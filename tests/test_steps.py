@@ -1,0 +1,230 @@
+"""Scripted bench tests (`[[steps]]`): the bench suite (fixtures/bench/) flown on the
+built-in vehicle, over a pty Pixhawk (`rig bench-test` against `rig hil-client
+--serial --hitl`) and on real PX4 SITL when PX4_SITL_BIN is set; a planted regression
+fails its step with what was expected and seen; bad steps are refused before anything
+runs; JUnit has a testcase per step; the record's `/steps` is read with the `mcap`
+reader. Every wait is on an event or a process's end, never on the wall clock."""
+
+import json
+import os
+import subprocess
+import tomllib
+import xml.etree.ElementTree as ET
+
+import pytest
+
+from conftest import RIG, ROOT, RigProcess, records, run_end
+from record_contract import check_record
+from test_backends import SerialCable
+
+BENCH = ROOT / "fixtures" / "bench"
+FIXTURES = ROOT / "fixtures"
+
+
+def rig_run(*args, timeout=600, env=None):
+    return subprocess.run([str(RIG), "run", *map(str, args)], capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})})
+
+
+def bench_copy(tmp_path, name, replace=(), suffix=""):
+    """A bench fixture with its paths made absolute and `replace` applied (each must hit)."""
+    text = (BENCH / name).read_text().replace('"../', f'"{FIXTURES}/')
+    for old, new in replace:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / f"{name.removesuffix('.toml')}{suffix}.toml"
+    path.write_text(text)
+    return path
+
+
+def steps_of(path):
+    return records(path, "/steps")
+
+
+@pytest.fixture(scope="module")
+def builtin_suite(tmp_path_factory):
+    """fixtures/bench/ flown once on the built-in vehicle: ({name: evaluation}, junit)."""
+    d = tmp_path_factory.mktemp("bench")
+    junit = d / "junit.xml"
+    r = rig_run(BENCH, "--logs", d / "logs", "--json", "--junit", junit)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+    return {e["scenario"]: e for e in json.loads(r.stdout)}, junit
+
+
+def test_the_bench_suite_passes_on_the_builtin_vehicle_every_step_recorded(builtin_suite):
+    evaluations, _ = builtin_suite
+    assert len(evaluations) == len(list(BENCH.glob("*.toml"))) == 7
+    for name, e in evaluations.items():
+        assert e["verdict"]["passed"], (name, e["verdict"])
+        assert e["metrics"]["cause"] == "steps_done", e["metrics"]
+        steps = steps_of(e["file"])
+        assert steps and all(s["verdict"] == "passed" for s in steps), steps
+        assert [s["index"] for s in steps] == list(range(len(steps)))
+        # A step starts when the one before it ended, and the times are simulated.
+        for before, after in zip(steps, steps[1:]):
+            assert before["end_s"] <= after["start_s"] + 1e-9
+        # Every expectation has a value seen and when.
+        for s in steps:
+            for key, seen in s["seen"].items():
+                assert key in s["expected"] and seen["value"], s
+        counts = check_record(e["file"])
+        assert counts["/steps"] == len(steps)
+
+
+def test_the_steps_speak_mavlink_as_a_ground_station_on_the_gcs_leg(builtin_suite):
+    evaluations, _ = builtin_suite
+    path = evaluations["bench-offboard-loss-failsafe"]["file"]
+    sent = [m for m in records(path, "/mavlink") if m["source"] == "gcs"]
+    names = {m["name"] for m in sent}
+    assert {"COMMAND_LONG", "PARAM_SET", "PARAM_REQUEST_READ", "SET_POSITION_TARGET_LOCAL_NED"} <= names, names
+    assert all(m["system_id"] == 255 and m["component_id"] == 190 and m["destination"] == "vehicle" for m in sent)
+    # The setpoints stop at the stop_setpoints step, and the failsafe comes after
+    # COM_OF_LOSS_T (1 s) of silence.
+    steps = steps_of(path)
+    [stop] = [s for s in steps if s["action"] == "stop_setpoints"]
+    setpoints = [m for m in records(path, "/mavlink") if m["name"] == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert setpoints and max(m["fields"]["time_boot_ms"] for m in setpoints) <= stop["start_s"] * 1000 + 1
+    assert stop["seen"]["mode"]["value"] == "AUTO.LAND" and stop["seen"]["mode"]["time_s"] >= stop["start_s"] + 0.9, stop
+    assert run_end(path)["cause"] == "steps_done"
+
+
+def test_junit_has_one_testcase_per_step_named_by_number_and_action(builtin_suite):
+    evaluations, junit = builtin_suite
+    cases = ET.parse(junit).getroot().findall(".//testcase")
+    for name, e in evaluations.items():
+        steps = steps_of(e["file"])
+        mine = [c for c in cases if c.get("classname") == f"landing-rig.{name}" and c.get("name").startswith("step ")]
+        assert [c.get("name") for c in mine] == [f"step {s['index'] + 1} {s['action']}" for s in steps]
+        assert all(c.find("failure") is None and c.find("skipped") is None for c in mine)
+
+
+def test_a_planted_regression_fails_its_step_saying_what_was_expected_and_seen(tmp_path):
+    """The failsafe action changed by a parameter (COM_OBL_RC_ACT 5: hold, not land):
+    the offboard-loss step fails, names the mode expected, the last mode seen and when;
+    the steps after it are skipped; JUnit shows the failure on that step."""
+    planted = bench_copy(tmp_path, "06-offboard-loss-failsafe.toml", [("value = 4\n", "value = 5\n"), ("COM_OBL_RC_ACT = 4 }", "COM_OBL_RC_ACT = 5 }")])
+    junit = tmp_path / "junit.xml"
+    r = rig_run(planted, "--logs", tmp_path / "logs", "--junit", junit)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "stop_setpoints" in r.stdout and "mode: expected AUTO.LAND, last seen AUTO.LOITER at" in r.stdout, r.stdout
+    [path] = (tmp_path / "logs").glob("*.mcap")
+    steps = steps_of(path)
+    failed = [s for s in steps if s["verdict"] == "failed"]
+    assert [s["action"] for s in failed] == ["stop_setpoints"], steps
+    assert failed[0]["expected"]["mode"] == "AUTO.LAND" and failed[0]["seen"]["mode"]["value"] == "AUTO.LOITER"
+    assert failed[0]["seen"]["mode"]["time_s"] > failed[0]["start_s"]
+    assert [s["verdict"] for s in steps[failed[0]["index"] + 1:]] == ["skipped"]
+    [case] = [c for c in ET.parse(junit).getroot().findall(".//testcase") if c.get("name") == f"step {failed[0]['index'] + 1} stop_setpoints"]
+    failure = case.find("failure")
+    assert failure is not None and "expected AUTO.LAND" in failure.get("message"), ET.tostring(case)
+    assert case.get("classname") == "landing-rig.bench-offboard-loss-failsafe"
+    # The rig eval of the file alone says the same.
+    e = subprocess.run([str(RIG), "eval", str(path), "--json"], capture_output=True, text=True, timeout=60)
+    assert e.returncode == 1 and "expected AUTO.LAND" in e.stdout, e.stdout + e.stderr
+
+
+@pytest.mark.parametrize(
+    "name,replace,wants",
+    [
+        ("armed expected false after a refused arming", ("04-arm-disarm.toml", 'statustext = "(?i)arming denied", armed = false', 'statustext = "(?i)arming denied", armed = true'), "armed: expected true"),
+        ("a refusal's STATUSTEXT that never comes", ("04-arm-disarm.toml", '"(?i)arming denied"', '"Arming refused by the moon"'), "statustext: expected /Arming refused by the moon/"),
+        ("an ack the vehicle never gives", ("01-heartbeat-version.toml", 'ack = "ACCEPTED", message', 'ack = "DENIED", message'), "ack: expected DENIED, last seen ACCEPTED"),
+        ("a message field that differs", ("01-heartbeat-version.toml", '"MAV_TYPE_QUADROTOR"', '"MAV_TYPE_HEXAROTOR"'), "message: expected HEARTBEAT"),
+        ("a rate the link does not reach", ("03-message-rates.toml", 'ATTITUDE = ">= 45"', 'ATTITUDE = ">= 90"'), "rate_hz.ATTITUDE: expected >= 90"),
+        ("a parameter that does not read back", ("02-param-round-trip.toml", "expect = { param = { MPC_XY_VEL_MAX = 12.0 } }\n\n[[steps]]\naction = \"param_set\"\nname = \"MPC_XY_VEL_MAX\"\nvalue = 8.5", "expect = { param = { MPC_XY_VEL_MAX = 11.0 } }\n\n[[steps]]\naction = \"param_set\"\nname = \"MPC_XY_VEL_MAX\"\nvalue = 8.5"), "param.MPC_XY_VEL_MAX: expected 11"),
+        ("an altitude not reached", ("05-takeoff-hover-land.toml", 'altitude_m = "4.0 +- 0.3", mode', 'altitude_m = "6.0 +- 0.3", mode'), "altitude_m: expected 6.0 +- 0.3, last seen 4.0"),
+        ("a position not reached", ("07-rtl.toml", "at = [8.0, 0.0, -4.0], within_m = 0.7", "at = [12.0, 0.0, -4.0], within_m = 0.7"), "position_ned_m: expected within 0.7 m of [12.0, 0.0, -4.0]"),
+        ("landed expected while flying", ("05-takeoff-hover-land.toml", 'expect = { altitude_m = "4.0 +- 0.3", position_ned_m', 'expect = { landed = true, altitude_m = "< 1000", position_ned_m'), "landed: expected ON_GROUND, last seen IN_AIR"),
+        ("a failsafe before COM_OF_LOSS_T", ("06-offboard-loss-failsafe.toml", "after_s = 0.9", "after_s = 4.0"), "before after_s = 4"),
+    ],
+)
+def test_every_kind_of_expectation_can_fail(tmp_path, name, replace, wants):
+    fixture, old, new = replace
+    path = bench_copy(tmp_path, fixture, [(old, new)])
+    r = rig_run(path, "--logs", tmp_path / "logs")
+    assert r.returncode == 1, (name, r.stdout + r.stderr)
+    assert wants in r.stdout, (name, r.stdout)
+
+
+@pytest.mark.parametrize(
+    "steps,wants",
+    [
+        ('[[steps]]\naction = "jump"\n', ["line 8", "jump"]),
+        ('[[steps]]\naction = "arm"\nwithin_s = "soon"\n', ["line 9", "within_s"]),
+        ('[[steps]]\naction = "mode"\nmode = "OFFBORD"\n', ["steps[0].mode (line 9)", "OFFBOARD"]),
+        ('[[steps]]\naction = "param_set"\nname = "MPC_XY_VEL_MAXX"\nvalue = 1.0\n', ["steps[0].name (line 9)", "parameters"]),
+        ('[[steps]]\naction = "command"\nname = "MAV_CMD_FLY_TO_MOON"\n', ["steps[0].name (line 9)", "MAV_CMD"]),
+        ('[[steps]]\naction = "arm"\nexpect = { ack = "ACCEPTED", armed = false }\n', ["steps[0].expect.armed (line 9)"]),
+        ('[[steps]]\naction = "wait"\nexpect = { landed = true, altitude_m = "5 +- 0.1" }\n', ["steps[0].expect.altitude_m (line 9)", "landed"]),
+    ],
+)
+def test_bad_steps_are_refused_before_anything_runs(tmp_path, steps, wants):
+    path = tmp_path / "bad.toml"
+    path.write_text(f'name = "bad"\nduration_s = 30\n\n[camera]\nmodel = "{FIXTURES}/cameras/logitech-640x480.toml"\npad = "{FIXTURES}/pads/paper-pad.toml"\n{steps}')
+    r = rig_run(path, "--logs", tmp_path / "logs", timeout=60)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "bad.toml" in r.stderr and all(w in r.stderr for w in wants), r.stderr
+    assert not (tmp_path / "logs").exists(), "a bad scenario left files"
+
+
+def test_steps_and_an_agent_fly_together(tmp_path):
+    """With [agent] the agent flies the landing while the steps check: the vehicle armed
+    by the agent, the mode it switches to, then landed."""
+    text = (ROOT / "fixtures" / "scenarios" / "still-pad.toml").read_text().replace('"../', f'"{FIXTURES}/')
+    text += '\n[agent]\n\n[[steps]]\naction = "wait"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD" }\n\n[[steps]]\naction = "wait"\nwithin_s = 35\nexpect = { landed = true }\n'
+    path = tmp_path / "both.toml"
+    path.write_text(text)
+    r = rig_run(path, "--logs", tmp_path / "logs", "--json")
+    [e] = json.loads(r.stdout)
+    assert r.returncode == 0 and e["verdict"]["passed"], r.stdout[-3000:] + r.stderr[-3000:]
+    assert e["metrics"]["cause"] == "agent_finished" and e["metrics"]["frames"] > 100
+    steps = steps_of(e["file"])
+    assert [s["verdict"] for s in steps] == ["passed", "passed"], steps
+
+
+def test_bench_test_runs_the_suite_over_a_pty_pixhawk(tmp_path):
+    """`rig bench-test --serial` runs the built-in suite (no scenario file) through the
+    pixhawk backend against `rig hil-client --serial --hitl` on a pty cable. The
+    stand-in serves one simulator session per start (as a board does from power-on),
+    so each scenario gets a board of its own (`--filter`)."""
+    names = [tomllib.loads(p.read_text())["name"] for p in sorted(BENCH.glob("*.toml"))]
+    for name in names:
+        cable = SerialCable()
+        board = RigProcess(["hil-client", "--serial", cable.names[1], "--hitl"], tmp_path)
+        try:
+            board.wait_for_line("connected ")
+            junit = tmp_path / f"{name}.xml"
+            r = subprocess.run([str(RIG), "bench-test", "--serial", cable.names[0], "--filter", name, "--logs", str(tmp_path / "logs"), "--json", "--junit", str(junit)], capture_output=True, text=True, timeout=600)
+            assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:] + board.report()
+            [e] = json.loads(r.stdout)
+            assert e["scenario"] == name and e["verdict"]["passed"], e
+            assert run_end(e["file"])["backend"] == "pixhawk"
+            steps = steps_of(e["file"])
+            assert steps and all(s["verdict"] == "passed" for s in steps), steps
+            cases = [c.get("name") for c in ET.parse(junit).getroot().findall(".//testcase")]
+            assert cases[1:] == [f"step {s['index'] + 1} {s['action']}" for s in steps]
+        finally:
+            board.stop()
+            cable.pull()
+
+
+def test_bench_test_refuses_a_missing_device(tmp_path):
+    r = subprocess.run([str(RIG), "bench-test", "--serial", str(tmp_path / "ttyNONE"), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "ttyNONE" in r.stderr, r.stderr
+    assert not (tmp_path / "logs").exists()
+
+
+@pytest.mark.skipif(not os.environ.get("PX4_SITL_BIN"), reason="real PX4 SITL not available: set PX4_SITL_BIN to its px4 binary")
+def test_the_bench_suite_on_real_px4_sitl(tmp_path):
+    """The suite that holds on PX4 SITL as it is (no HITL takeoff needs): heartbeat,
+    version, parameters, rates, arming; on the px4-sitl backend."""
+    paths = []
+    for name in ["01-heartbeat-version.toml", "02-param-round-trip.toml", "03-message-rates.toml"]:
+        text = bench_copy(tmp_path, name).read_text() + '\n[backend]\nkind = "px4-sitl"\n'
+        p = tmp_path / f"px4-{name}"
+        p.write_text(text)
+        paths.append(p)
+    r = rig_run(*paths, "--logs", tmp_path / "logs", "--json", timeout=900)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+    for e in json.loads(r.stdout):
+        assert run_end(e["file"])["backend"] == "px4-sitl"
+        assert all(s["verdict"] == "passed" for s in steps_of(e["file"])), steps_of(e["file"])
