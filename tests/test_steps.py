@@ -7,6 +7,7 @@ reader. Every wait is on an event or a process's end, never on the wall clock.""
 
 import json
 import os
+import re
 import subprocess
 import tomllib
 import xml.etree.ElementTree as ET
@@ -228,3 +229,40 @@ def test_the_bench_suite_on_real_px4_sitl(tmp_path):
     for e in json.loads(r.stdout):
         assert run_end(e["file"])["backend"] == "px4-sitl"
         assert all(s["verdict"] == "passed" for s in steps_of(e["file"])), steps_of(e["file"])
+
+
+WORKFLOW = ROOT / ".github" / "workflows" / "nightly.yml"
+CHECK_JSONSCHEMA = ROOT / ".venv" / "bin" / "check-jsonschema"
+
+
+def lint_workflow(path):
+    return subprocess.run([str(CHECK_JSONSCHEMA), "--builtin-schema", "vendor.github-workflows", str(path)], capture_output=True, text=True, timeout=120)
+
+
+def test_the_nightly_workflow_is_a_valid_github_workflow(tmp_path):
+    """Checked with check-jsonschema (PyPI) against GitHub's workflow schema it ships;
+    a broken copy is refused, so the check can fail."""
+    r = lint_workflow(WORKFLOW)
+    assert r.returncode == 0, r.stdout + r.stderr
+    broken = tmp_path / "broken.yml"
+    broken.write_text(WORKFLOW.read_text().replace("runs-on: ubuntu-24.04\n    timeout-minutes: 60", "runs_on: ubuntu-24.04\n    timeout-minutes: sixty", 1))
+    r = lint_workflow(broken)
+    assert r.returncode != 0 and "timeout-minutes" in (r.stdout + r.stderr), r.stdout + r.stderr
+
+
+def test_the_nightly_workflow_runs_what_the_rig_has():
+    """Every fixture it names exists, every suite folder is a suite, and every rig
+    command it runs passes only flags that `rig SUBCOMMAND --help` lists."""
+    text = WORKFLOW.read_text()
+    for path in set(re.findall(r"fixtures/[a-z0-9_./-]+", text)):
+        assert (ROOT / path.rstrip("/")).exists() or "${{" in path, path
+    suites = re.search(r"suite: \[([^\]]+)\]", text).group(1).split(", ")
+    assert "bench" in suites and all(list((ROOT / "fixtures" / s).glob("*.toml")) for s in suites)
+    assert re.search(r"shard: \[1, 2, 3, 4\]", text) and "--shard ${{ matrix.shard }}/4" in text
+    for line in re.findall(r"run: target/release/rig ([^\n>$]+)", text):
+        words = line.replace("${{ matrix.shard }}", "1").replace("${{ matrix.suite }}", "bench").split()
+        sub = words[0]
+        flags = [w for w in words if w.startswith("--")]
+        usage = subprocess.run([str(RIG), sub, "--help"], capture_output=True, text=True, timeout=30).stdout
+        for flag in flags:
+            assert flag in usage, (sub, flag)

@@ -23,6 +23,9 @@ pub struct StepResult {
     pub expected: BTreeMap<String, String>,
     /// What the rig last saw of each expectation.
     pub seen: BTreeMap<String, SeenValue>,
+    /// The expectations that did not hold when the step ended.
+    #[serde(default)]
+    pub unmet: Vec<String>,
     /// Why it failed, in words (empty when it passed).
     pub detail: String,
 }
@@ -58,7 +61,10 @@ impl StepResult {
     /// A failed step in words: what was expected, the last value seen and when.
     pub fn describe_failure(&self) -> String {
         let mut parts = Vec::new();
-        for (name, want) in &self.expected {
+        // The expectations that failed it; all of them when none failed alone (too early,
+        // or not held for long enough).
+        let shown: Vec<(&String, &String)> = self.expected.iter().filter(|(k, _)| self.unmet.is_empty() || self.unmet.contains(k)).collect();
+        for (name, want) in shown {
             match self.seen.get(name) {
                 Some(SeenValue { value, time_s: Some(t) }) => parts.push(format!("{name}: expected {want}, last seen {value} at {t:.2} s")),
                 Some(SeenValue { value, time_s: None }) => parts.push(format!("{name}: expected {want}, seen {value}")),

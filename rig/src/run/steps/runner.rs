@@ -75,7 +75,6 @@ struct Stream {
 /// One expectation checked now: its name, what was expected, whether it holds, what
 /// was seen.
 struct Check {
-    name: &'static str,
     key: String,
     expected: String,
     holds: bool,
@@ -332,21 +331,21 @@ impl StepRunner {
                 Some((t, r)) => (want.split('|').any(|w| mav_result(w) == Some(r)), seen_at(result_name(r), t)),
                 None => (false, SeenValue { value: "no COMMAND_ACK".into(), time_s: None }),
             };
-            out.push(Check { name: "ack", key: "ack".into(), expected: want.clone(), holds, seen: value });
+            out.push(Check { key: "ack".into(), expected: want.clone(), holds, seen: value });
         }
         if let Some(want) = e.armed {
             let (holds, value) = match seen.heartbeat {
                 Some((t, armed, _)) => (armed == want, seen_at(armed.to_string(), t)),
                 None => (false, never()),
             };
-            out.push(Check { name: "armed", key: "armed".into(), expected: want.to_string(), holds, seen: value });
+            out.push(Check { key: "armed".into(), expected: want.to_string(), holds, seen: value });
         }
         if let Some(want) = &e.mode {
             let (holds, value) = match seen.heartbeat {
                 Some((t, _, custom)) => (mode_name(custom) == *want, seen_at(mode_name(custom), t)),
                 None => (false, never()),
             };
-            out.push(Check { name: "mode", key: "mode".into(), expected: want.clone(), holds, seen: value });
+            out.push(Check { key: "mode".into(), expected: want.clone(), holds, seen: value });
         }
         if let Some(want) = &e.altitude_m {
             let check = NumberCheck::parse(want);
@@ -354,7 +353,7 @@ impl StepRunner {
                 Some((t, a)) => (check.is_some_and(|c| c.holds(a)), seen_at(format!("{a:.2}"), t)),
                 None => (false, never()),
             };
-            out.push(Check { name: "altitude_m", key: "altitude_m".into(), expected: want.clone(), holds, seen: value });
+            out.push(Check { key: "altitude_m".into(), expected: want.clone(), holds, seen: value });
         }
         if let Some(want) = &e.position_ned_m {
             let (holds, value) = match seen.position {
@@ -364,7 +363,7 @@ impl StepRunner {
                 }
                 None => (false, never()),
             };
-            out.push(Check { name: "position_ned_m", key: "position_ned_m".into(), expected: format!("within {} m of {:?}", want.within_m, want.at), holds, seen: value });
+            out.push(Check { key: "position_ned_m".into(), expected: format!("within {} m of {:?}", want.within_m, want.at), holds, seen: value });
         }
         if let Some(want) = e.landed {
             let (holds, value) = match seen.landed {
@@ -374,7 +373,7 @@ impl StepRunner {
                 }
                 None => (false, never()),
             };
-            out.push(Check { name: "landed", key: "landed".into(), expected: if want { "ON_GROUND".into() } else { "not ON_GROUND".into() }, holds, seen: value });
+            out.push(Check { key: "landed".into(), expected: if want { "ON_GROUND".into() } else { "not ON_GROUND".into() }, holds, seen: value });
         }
         for (name, want) in &e.param {
             // Only a report since the step started counts: a write must be confirmed.
@@ -386,7 +385,7 @@ impl StepRunner {
                 ParamNumber::Int(v) => v.to_string(),
                 ParamNumber::Real(v) => format!("{v}"),
             };
-            out.push(Check { name: "param", key: format!("param.{name}"), expected, holds, seen: value });
+            out.push(Check { key: format!("param.{name}"), expected, holds, seen: value });
         }
         for (name, want) in &e.rate_hz {
             let window_us = s_us(RATE_WINDOW_S);
@@ -395,7 +394,7 @@ impl StepRunner {
             let rate = count as f64 / RATE_WINDOW_S;
             let holds = measured && NumberCheck::parse(want).is_some_and(|c| c.holds(rate));
             let value = if measured { seen_at(format!("{rate:.1} Hz over {RATE_WINDOW_S} s"), now_us) } else { SeenValue { value: format!("{count} so far (measuring)"), time_s: Some(us_s(now_us)) } };
-            out.push(Check { name: "rate_hz", key: format!("rate_hz.{name}"), expected: want.clone(), holds, seen: value });
+            out.push(Check { key: format!("rate_hz.{name}"), expected: want.clone(), holds, seen: value });
         }
         if let Some(want) = &e.statustext {
             let value = match (run.statustext_matched, &run.statustext) {
@@ -403,7 +402,7 @@ impl StepRunner {
                 (None, Some((t, text))) => seen_at(format!("{text:?}"), *t),
                 (None, None) => SeenValue { value: "no STATUSTEXT".into(), time_s: None },
             };
-            out.push(Check { name: "statustext", key: "statustext".into(), expected: format!("/{want}/"), holds: run.statustext_matched.is_some(), seen: value });
+            out.push(Check { key: "statustext".into(), expected: format!("/{want}/"), holds: run.statustext_matched.is_some(), seen: value });
         }
         if let Some(want) = &e.message {
             let value = match &run.message {
@@ -411,7 +410,7 @@ impl StepRunner {
                 None => SeenValue { value: format!("no {}", want.name), time_s: None },
             };
             let fields = serde_json::to_string(&want.fields).unwrap_or_default();
-            out.push(Check { name: "message", key: "message".into(), expected: format!("{} {fields}", want.name), holds: run.message_matched.is_some(), seen: value });
+            out.push(Check { key: "message".into(), expected: format!("{} {fields}", want.name), holds: run.message_matched.is_some(), seen: value });
         }
         out
     }
@@ -446,8 +445,8 @@ impl StepRunner {
             }
         }
         if verdict.is_none() && elapsed >= s_us(spec.within_s) {
-            let unmet: Vec<&str> = checks.iter().filter(|c| !c.holds).map(|c| c.name).collect();
-            let detail = if unmet.is_empty() { format!("the expectations did not keep holding for {} s within {} s", spec.hold_s, spec.within_s) } else { format!("not met within {} s: {}", spec.within_s, unmet.join(", ")) };
+            let unmet = checks.iter().any(|c| !c.holds);
+            let detail = if unmet { format!("not met within {} s", spec.within_s) } else { format!("the expectations did not keep holding for {} s within {} s", spec.hold_s, spec.within_s) };
             verdict = Some((StepVerdict::Failed, detail));
         }
         match verdict {
@@ -516,6 +515,7 @@ fn result(spec: &StepSpec, index: usize, start_us: u64, end_us: u64, verdict: St
         verdict,
         expected: checks.iter().map(|c| (c.key.clone(), c.expected.clone())).collect(),
         seen: checks.iter().map(|c| (c.key.clone(), c.seen.clone())).collect(),
+        unmet: if verdict == StepVerdict::Failed { checks.iter().filter(|c| !c.holds).map(|c| c.key.clone()).collect() } else { Vec::new() },
         detail,
     }
 }
