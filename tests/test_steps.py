@@ -266,3 +266,34 @@ def test_the_nightly_workflow_runs_what_the_rig_has():
         usage = subprocess.run([str(RIG), sub, "--help"], capture_output=True, text=True, timeout=30).stdout
         for flag in flags:
             assert flag in usage, (sub, flag)
+
+
+def test_the_review_shows_the_steps_timeline_and_the_dashboard_a_steps_column(tmp_path):
+    from test_dashboard import TOKEN, http
+
+    planted = bench_copy(tmp_path, "06-offboard-loss-failsafe.toml", [("value = 4\n", "value = 5\n"), ("COM_OBL_RC_ACT = 4 }", "COM_OBL_RC_ACT = 5 }")])
+    logs = tmp_path / "logs"
+    assert rig_run(planted, "--logs", logs).returncode == 1
+    [path] = logs.glob("*.mcap")
+    out = tmp_path / "review"
+    r = subprocess.run([str(RIG), "review", str(path), "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    html = (out / "index.html").read_text()
+    table = html[html.index('<table id="steps">'):]
+    table = table[: table.index("</table>")]
+    assert table.count("<tr class=") == 10
+    assert '<tr class="failed"><td>step 9 stop_setpoints</td>' in table and "expected AUTO.LAND" in table
+    assert table.count('<tr class="passed">') == 8 and table.count('<tr class="skipped">') == 1
+    serve = RigProcess(["serve", "--logs", str(logs), "--addr", "127.0.0.1:0", "--token", TOKEN, "--scenarios", str(BENCH)], ROOT)
+    try:
+        base = serve.wait_for_line("listening ", timeout=20).split()[1]
+        status, _, body = http(f"http://{base}/api/runs" if not base.startswith("http") else base + "/api/runs")
+        assert status == 200, body
+        runs = json.loads(body)
+        runs = runs.get("runs", runs) if isinstance(runs, dict) else runs
+        [run] = [x for x in runs if x["path"].endswith(".mcap")]
+        assert run["steps"] == "8/10 passed; step 9 stop_setpoints failed", run
+    finally:
+        serve.stop()
+    page = (ROOT / "rig" / "src" / "serve" / "assets" / "dashboard.html").read_text()
+    assert "<th>steps</th>" in page and "r.steps" in page

@@ -198,6 +198,24 @@ fn page(d: &RunData, e: &Evaluation, moments: &[(data::Moment, Option<String>)],
         }
         html += "</table>\n";
     }
+    if !m.steps.is_empty() {
+        // The steps' timeline: each a bar from its start to its end on the run's time.
+        let span = d.end_time_s.max(m.steps.iter().map(|s| s.end_s).fold(0.0, f64::max)).max(1e-9);
+        html += "<h2>Steps</h2>\n<table id=\"steps\"><tr><th>step</th><th>from</th><th>to</th><th>verdict</th><th>timeline</th><th>expected, seen</th></tr>";
+        for s in &m.steps {
+            let verdict = serde_json::to_value(s.verdict).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
+            let colour = match s.verdict {
+                crate::record::topics::StepVerdict::Passed => "#2a2",
+                crate::record::topics::StepVerdict::Failed => "#d22",
+                crate::record::topics::StepVerdict::Skipped => "#aaa",
+            };
+            let (left, width) = (100.0 * s.start_s / span, (100.0 * (s.end_s - s.start_s) / span).max(0.5));
+            let bar = format!("<div style=\"width:240px;background:#eee;height:10px\"><div style=\"margin-left:{left:.2}%;width:{width:.2}%;height:10px;background:{colour}\"></div></div>");
+            let words = if s.verdict == crate::record::topics::StepVerdict::Failed { s.describe_failure() } else { s.expected.iter().map(|(k, v)| format!("{k}: {v}")).collect::<Vec<_>>().join("; ") };
+            html += &format!("<tr class=\"{verdict}\"><td>{}</td><td>{:.2} s</td><td>{:.2} s</td><td>{verdict}</td><td>{bar}</td><td>{}</td></tr>", xml_escape(&s.name()), s.start_s, s.end_s, xml_escape(&words));
+        }
+        html += "</table>\n";
+    }
     html += "<h2>Plots</h2>\n<div class=\"plots\">\n";
     for (stem, what) in PLOTS {
         html += &format!("<h3>{what}</h3><a href=\"{stem}.svg\"><img class=\"plot\" id=\"plot-{stem}\" src=\"{stem}.png\" alt=\"{what}\"></a>\n");

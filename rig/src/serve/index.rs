@@ -35,6 +35,9 @@ pub struct Entry {
     /// The faults the run had, as `kind on target` (from its `/faults`).
     #[serde(default)]
     pub faults: Vec<String>,
+    /// Its scripted steps: `passed/total`, and the first that failed (empty without steps).
+    #[serde(default)]
+    pub steps: String,
 }
 
 #[derive(Debug, Default)]
@@ -92,6 +95,7 @@ impl Entry {
             duration_s: 0.0,
             failures: Vec::new(),
             faults: Vec::new(),
+            steps: String::new(),
         }
     }
 }
@@ -142,6 +146,14 @@ pub fn entry_of(root: &Path, rel: &str, size: u64, modified_ns: u64) -> Entry {
             entry.time_to_land_s = m.time_to_land_s;
             entry.duration_s = m.duration_s;
             entry.failures = e.verdict.failures.clone();
+            if !m.steps.is_empty() {
+                use crate::record::topics::StepVerdict;
+                let passed = m.steps.iter().filter(|s| s.verdict == StepVerdict::Passed).count();
+                entry.steps = format!("{passed}/{} passed", m.steps.len());
+                if let Some(failed) = m.steps.iter().find(|s| s.verdict == StepVerdict::Failed) {
+                    entry.steps += &format!("; {} failed", failed.name());
+                }
+            }
         }
         Err(e) => entry.failures = vec![e.to_string()],
     }
