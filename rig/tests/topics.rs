@@ -49,6 +49,17 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
         raw: "/QkAAAcBAQAAAAAAAAACAwAAAw==".into(),
         fault: Some(LinkFate { outcome: LinkOutcome::Delivered, faults: vec![0, 2], delivered_time_s: vec![0.25, 0.25] }),
     };
+    let step = StepResult {
+        index: 2,
+        action: "mode".into(),
+        start_s: 3.0,
+        end_s: 4.5,
+        verdict: StepVerdict::Failed,
+        expected: BTreeMap::from([("mode".to_string(), "AUTO.LAND".to_string())]),
+        seen: BTreeMap::from([("mode".to_string(), SeenValue { value: "AUTO.LOITER".into(), time_s: Some(4.0) })]),
+        unmet: vec!["mode".into()],
+        detail: "not met within 1.5 s".into(),
+    };
     let fault = FaultEvent { time_s: 5.0, index: 1, event: FaultPhase::Start, kind: "loss".into(), target: "agent->vehicle".into(), params: serde_json::json!({ "probability": 0.3 }), reason: "at 5 s".into() };
     let image = CompressedImage { timestamp: stamp(1_000), frame_id: "camera".into(), data: "/9j/".into(), format: "jpeg".into() };
     let calibration = CameraCalibration {
@@ -119,6 +130,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
     rec.write(Topic::AgentLog, 80, &log(80, "agent")).unwrap();
     rec.write(Topic::Px4Log, 80, &log(80, "px4")).unwrap();
     rec.write(Topic::Faults, 85, &fault).unwrap();
+    rec.write(Topic::Steps, 86, &step).unwrap();
     rec.write(Topic::RunEnd, 90, &end).unwrap();
     // A payload on a topic of another schema is refused, and nothing is written.
     let wrong = rec.write(Topic::TruthState, 95, &wind).unwrap_err().to_string();
@@ -126,7 +138,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
     rec.finish().unwrap();
 
     let (messages, schemas) = read_back(&path);
-    assert_eq!(messages.len(), 17, "{:?}", messages.iter().map(|m| &m.0).collect::<Vec<_>>());
+    assert_eq!(messages.len(), 18, "{:?}", messages.iter().map(|m| &m.0).collect::<Vec<_>>());
     let mut seen = std::collections::HashSet::new();
     for (topic, _, data) in &messages {
         let t = Topic::from_name(topic).unwrap();
@@ -146,6 +158,7 @@ fn every_topic_round_trips_through_the_recorder_in_its_own_type() {
             Topic::AgentLog => decode::<Log>(topic, data).unwrap() == log(80, "agent"),
             Topic::Px4Log => decode::<Log>(topic, data).unwrap() == log(80, "px4"),
             Topic::Faults => decode::<FaultEvent>(topic, data).unwrap() == fault,
+            Topic::Steps => decode::<StepResult>(topic, data).unwrap() == step,
             Topic::RunEnd => decode::<RunEnd>(topic, data).unwrap() == end,
         };
         assert!(ok, "{topic} did not come back as written: {}", String::from_utf8_lossy(data));
