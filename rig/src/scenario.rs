@@ -38,15 +38,20 @@ pub struct Scenario {
     #[serde(default)]
     pub platform: PlatformConfig,
     pub camera: CameraSection,
+    /// The agent under test. A scenario with `[[steps]]` and no `[agent]` table flies
+    /// the steps alone; one without steps always has an agent (the default one).
     #[serde(default)]
     pub agent: AgentSection,
+    /// Whether the file has an `[agent]` table (see `flies_agent`).
+    #[serde(skip)]
+    pub agent_given: bool,
     #[serde(default)]
     pub record: RecordSection,
     /// Criteria by metric name: `true`/`false`, or a comparison such as "< 0.15".
     #[serde(default)]
     pub criteria: BTreeMap<String, Criterion>,
     /// How the run may end and pass (`/run/end` causes). Default: the flight's own
-    /// ends, duration_reached, platform_stopped and agent_finished. A fault scenario
+    /// ends, duration_reached, platform_stopped, agent_finished and steps_done. A fault scenario
     /// whose agent is meant to give up safely adds agent_failed.
     #[serde(default = "default_passing_ends")]
     pub passing_ends: Vec<crate::run::end::EndCause>,
@@ -54,6 +59,10 @@ pub struct Scenario {
     /// (`at_s`/`duration_s`, or a trigger).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub faults: Vec<crate::run::faults::FaultSpec>,
+    /// Scripted steps: actions the rig takes as a ground station would, each with
+    /// expectations and a deadline (`[[steps]]`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub steps: Vec<crate::run::steps::StepSpec>,
 }
 
 /// Which flight controller the agent flies.
@@ -125,7 +134,7 @@ impl Backend {
 
 fn default_passing_ends() -> Vec<crate::run::end::EndCause> {
     use crate::run::end::EndCause;
-    vec![EndCause::DurationReached, EndCause::PlatformStopped, EndCause::AgentFinished]
+    vec![EndCause::DurationReached, EndCause::PlatformStopped, EndCause::AgentFinished, EndCause::StepsDone]
 }
 
 fn default_connect_timeout_s() -> f64 {
@@ -291,6 +300,11 @@ pub(crate) fn line_of(text: &str, table: &str, key: &str) -> Option<usize> {
     None
 }
 
+/// Whether a scenario's text has an `[agent]` table (it parsed already).
+fn agent_given(text: &str) -> bool {
+    toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key("agent"))
+}
+
 impl Scenario {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::input(path, e))?;
@@ -299,11 +313,20 @@ impl Scenario {
 
     /// A scenario as a run's record carries it: its paths are not looked up again.
     pub fn parse_unresolved(text: &str, path: &Path) -> Result<Self> {
-        toml::from_str(text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })
+        let mut s: Scenario = toml::from_str(text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })?;
+        s.agent_given = agent_given(text);
+        Ok(s)
+    }
+
+    /// Whether an agent flies: always without steps; with steps, when the scenario
+    /// has an `[agent]` table (the agent flies while the steps act and check).
+    pub fn flies_agent(&self) -> bool {
+        self.steps.is_empty() || self.agent_given
     }
 
     pub fn parse(text: &str, path: &Path) -> Result<Self> {
         let mut s: Scenario = toml::from_str(text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })?;
+        s.agent_given = agent_given(text);
         let base = path.parent().unwrap_or(Path::new("."));
         let resolve = |p: &mut PathBuf| {
             if p.is_relative() {
@@ -411,6 +434,8 @@ impl Scenario {
             }
         }
         crate::run::faults::validate(&self.faults, self.duration_s, self.backend.name(), text, file)?;
+        let builtin_params = matches!(self.backend, Backend::Builtin).then(crate::vehicle::params::ParamStore::default);
+        crate::run::steps::validate(&self.steps, self.duration_s, builtin_params.as_ref(), text, file)?;
         // The world's own rules, with this file's name.
         self.sim().validate(file)?;
         Ok(())
