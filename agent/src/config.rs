@@ -11,6 +11,8 @@ pub struct AgentConfig {
     pub pid: PidConfig,
     pub detector: DetectorConfig,
     pub estimator: EstimatorConfig,
+    pub guidance: GuidanceConfig,
+    pub gate: GateConfig,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -163,15 +165,148 @@ impl Default for DetectorConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct EstimatorConfig {
-    /// Process noise of the platform's constant-velocity model (acceleration, m/s^2).
+    /// How the platform moves between frames: `constant_velocity` (the first filter)
+    /// or `constant_acceleration` (turns and speed changes).
+    pub model: crate::estimate::MotionModel,
+    /// Process noise: white-noise acceleration (m/s^2) of the constant-velocity model.
     pub platform_accel_noise: f64,
-    /// Measurement noise of the pad's position, metres.
+    /// Process noise: white-noise jerk (m/s^3) of the constant-acceleration model.
+    pub platform_jerk_noise: f64,
+    /// Measurement noise of the pad's position, metres, and what each metre of the
+    /// camera's height adds to it (a bundle's pose is less sure from higher up).
     pub position_noise_m: f64,
+    pub position_noise_per_height: f64,
+    /// The innovation gate: a measurement this many standard deviations (Mahalanobis,
+    /// two axes) from the prediction is an outlier. 0 gates nothing.
+    pub gate_sigma: f64,
+    /// Consecutive outliers after which the filter restarts on the measurements.
+    pub max_rejections: u32,
 }
 
 impl Default for EstimatorConfig {
     fn default() -> Self {
-        Self { platform_accel_noise: 0.5, position_noise_m: 0.05 }
+        Self {
+            model: crate::estimate::MotionModel::ConstantAcceleration,
+            platform_accel_noise: 0.5,
+            platform_jerk_noise: 1.5,
+            position_noise_m: 0.03,
+            position_noise_per_height: 0.01,
+            gate_sigma: 5.0,
+            max_rejections: 6,
+        }
+    }
+}
+
+impl EstimatorConfig {
+    /// The filter this configuration describes.
+    pub fn filter(&self) -> crate::estimate::PadFilter {
+        let noise = match self.model {
+            crate::estimate::MotionModel::ConstantVelocity => self.platform_accel_noise,
+            crate::estimate::MotionModel::ConstantAcceleration => self.platform_jerk_noise,
+        };
+        let gate = if self.gate_sigma > 0.0 { self.gate_sigma * self.gate_sigma } else { f64::INFINITY };
+        crate::estimate::PadFilter::new(self.model, noise, gate, self.max_rejections)
+    }
+
+    /// The standard deviation of a pad position measured from `camera_height_m`.
+    pub fn measurement_sigma(&self, camera_height_m: f64) -> f64 {
+        self.position_noise_m + self.position_noise_per_height * camera_height_m.max(0.0)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum GuidanceMode {
+    /// The paper's PID on the measured error (`[pid]`), with the platform's velocity
+    /// fed forward when `pid.platform_velocity_feedforward` is on.
+    Pid,
+    /// Beyond the paper: fly to where the platform will be, its velocity and
+    /// acceleration fed forward, gains scheduled by height and speed (`[guidance]`).
+    Intercept,
+}
+
+/// The intercepting guidance (`mode = "intercept"`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct GuidanceConfig {
+    pub mode: GuidanceMode,
+    /// From a frame's capture to its setpoint taking effect (camera latency, processing,
+    /// the link): both the platform and the vehicle are predicted this far ahead.
+    pub lookahead_s: f64,
+    /// The vehicle's velocity response time: the platform's acceleration is fed forward
+    /// as this much velocity lead.
+    pub vehicle_lag_s: f64,
+    /// Position gain (1/s) at `high_height_m` and above, and at `low_height_m` and
+    /// below; in between, interpolated. Low down the camera sees less, so the error
+    /// must close faster.
+    pub kp_high: f64,
+    pub kp_low: f64,
+    pub high_height_m: f64,
+    pub low_height_m: f64,
+    /// How much each m/s of platform speed adds to the gain (a share of it).
+    pub kp_per_speed: f64,
+    /// Integral gain (1/s^2) on the position error, for what feed-forward misses
+    /// (a biased pose, a vehicle that lags its setpoint in wind), and its limit (m/s).
+    pub ki: f64,
+    pub integral_limit_mps: f64,
+    /// Horizontal speed limit; the vehicle's MPC_XY_VEL_MAX (read over MAVLink)
+    /// lowers it when the vehicle offers the parameter.
+    pub max_speed_mps: f64,
+    /// Above this platform speed the vehicle closes in from behind, along the track:
+    /// the aim point lies `behind_m` behind the pad while the vehicle is off the
+    /// track by `behind_m` or more, and slides onto the pad as it lines up.
+    pub behind_speed_mps: f64,
+    pub behind_m: f64,
+    /// After a loss, follow the predicted path for this long at most with the
+    /// platform's last acceleration, then with its last velocity.
+    pub lost_accel_horizon_s: f64,
+    /// Resume an interrupted stage where it was when the pad is found again, without
+    /// waiting out its 2-second hold once more.
+    pub resume_without_hold: bool,
+}
+
+impl Default for GuidanceConfig {
+    fn default() -> Self {
+        Self {
+            mode: GuidanceMode::Intercept,
+            lookahead_s: 0.1,
+            vehicle_lag_s: 0.3,
+            kp_high: 0.8,
+            kp_low: 1.4,
+            high_height_m: 4.0,
+            low_height_m: 0.6,
+            kp_per_speed: 0.03,
+            ki: 0.15,
+            integral_limit_mps: 1.5,
+            max_speed_mps: 14.0,
+            behind_speed_mps: 3.0,
+            behind_m: 1.5,
+            lost_accel_horizon_s: 1.0,
+            resume_without_hold: true,
+        }
+    }
+}
+
+/// The landing gate: descend only while the predicted touchdown error is small.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct GateConfig {
+    /// Off, the agent descends on its stage timers alone and lands on whatever the
+    /// camera sees below the commit height (the paper).
+    pub enabled: bool,
+    /// The predicted touchdown error (metres from the pad's centre) the descent waits
+    /// for: the current error brought forward to touchdown, plus `sigma` standard
+    /// deviations of the estimate.
+    pub max_error_m: f64,
+    pub sigma: f64,
+    /// Below the commit height a gate failing by this much more (metres) aborts: the
+    /// vehicle climbs back to the approach height rather than land off the centre.
+    pub abort_error_m: f64,
+}
+
+impl Default for GateConfig {
+    fn default() -> Self {
+        Self { enabled: true, max_error_m: 0.12, sigma: 1.0, abort_error_m: 0.25 }
     }
 }
 
@@ -204,7 +339,14 @@ impl AgentConfig {
             ("pid.derivative_cutoff_hz", self.pid.derivative_cutoff_hz),
             ("pid.max_speed_mps", self.pid.max_speed_mps),
             ("estimator.platform_accel_noise", self.estimator.platform_accel_noise),
+            ("estimator.platform_jerk_noise", self.estimator.platform_jerk_noise),
             ("estimator.position_noise_m", self.estimator.position_noise_m),
+            ("guidance.kp_high", self.guidance.kp_high),
+            ("guidance.kp_low", self.guidance.kp_low),
+            ("guidance.high_height_m", self.guidance.high_height_m),
+            ("guidance.max_speed_mps", self.guidance.max_speed_mps),
+            ("gate.max_error_m", self.gate.max_error_m),
+            ("gate.abort_error_m", self.gate.abort_error_m),
         ];
         for (field, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -219,6 +361,18 @@ impl AgentConfig {
             ("pid.ki", self.pid.ki),
             ("pid.kd", self.pid.kd),
             ("pid.integral_limit_mps", self.pid.integral_limit_mps),
+            ("estimator.position_noise_per_height", self.estimator.position_noise_per_height),
+            ("estimator.gate_sigma", self.estimator.gate_sigma),
+            ("guidance.lookahead_s", self.guidance.lookahead_s),
+            ("guidance.vehicle_lag_s", self.guidance.vehicle_lag_s),
+            ("guidance.low_height_m", self.guidance.low_height_m),
+            ("guidance.kp_per_speed", self.guidance.kp_per_speed),
+            ("guidance.ki", self.guidance.ki),
+            ("guidance.integral_limit_mps", self.guidance.integral_limit_mps),
+            ("guidance.behind_speed_mps", self.guidance.behind_speed_mps),
+            ("guidance.behind_m", self.guidance.behind_m),
+            ("guidance.lost_accel_horizon_s", self.guidance.lost_accel_horizon_s),
+            ("gate.sigma", self.gate.sigma),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, "a number of 0 or more");
@@ -229,6 +383,12 @@ impl AgentConfig {
         }
         if m.search_height_m > m.max_height_m || m.follow_height_m > m.max_height_m {
             return bad("mission.max_height_m", "a ceiling above the search and follow heights");
+        }
+        if self.guidance.low_height_m >= self.guidance.high_height_m {
+            return bad("guidance.low_height_m", "a height below guidance.high_height_m");
+        }
+        if self.gate.abort_error_m < self.gate.max_error_m {
+            return bad("gate.abort_error_m", "an error no smaller than gate.max_error_m");
         }
         if !(self.detector.decimation.is_finite() && (1.0..=8.0).contains(&self.detector.decimation)) {
             return bad("detector.decimation", "1 to 8");
@@ -254,7 +414,14 @@ pub fn schema() -> serde_json::Value {
 
 impl Default for AgentConfig {
     fn default() -> Self {
-        Self { mission: MissionConfig::default(), pid: PidConfig::default(), detector: DetectorConfig::default(), estimator: EstimatorConfig::default() }
+        Self {
+            mission: MissionConfig::default(),
+            pid: PidConfig::default(),
+            detector: DetectorConfig::default(),
+            estimator: EstimatorConfig::default(),
+            guidance: GuidanceConfig::default(),
+            gate: GateConfig::default(),
+        }
     }
 }
 

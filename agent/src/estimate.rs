@@ -3,7 +3,7 @@
 
 use std::collections::VecDeque;
 
-use nalgebra::{Isometry3, Matrix2, Matrix4, Matrix2x4, UnitQuaternion, Vector2, Vector3, Vector4};
+use nalgebra::{Isometry3, UnitQuaternion, Vector2, Vector3};
 
 /// The vehicle as the telemetry reports it, at one instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -122,65 +122,175 @@ pub fn pad_relative(camera_from_pad: &Isometry3<f64>, body_from_camera: &Isometr
     PadRelative { pos_in_heading, pos_in_ned, camera_height_m: pos_in_ned.z - camera_in_ned.z }
 }
 
-/// A constant-velocity Kalman filter of the pad's horizontal position in the local NED
-/// frame, and a smoothed estimate of its height.
+/// How the platform is assumed to move between measurements.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum MotionModel {
+    /// Constant velocity, driven by white-noise acceleration (the first filter: fine
+    /// for a rover at a steady speed, late in every turn and speed change).
+    ConstantVelocity,
+    /// Constant acceleration, driven by white-noise jerk: it learns a turn's centripetal
+    /// acceleration and a speed change, so its prediction keeps up with both.
+    ConstantAcceleration,
+}
+
+/// The platform's horizontal state on one NED axis: position, velocity, acceleration.
+type AxisState = nalgebra::Vector3<f64>;
+type AxisCovariance = nalgebra::Matrix3<f64>;
+
+/// What a measurement did to the filter.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Fold {
+    /// The first measurement, or one after too many rejections: the filter restarts on it.
+    Started,
+    Accepted { mahalanobis_sq: f64 },
+    /// Outside the innovation gate: not folded in.
+    Rejected { mahalanobis_sq: f64 },
+}
+
+/// The platform's estimated horizontal motion at one instant (local NED).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlatformEstimate {
+    pub pos: Vector2<f64>,
+    pub vel: Vector2<f64>,
+    pub accel: Vector2<f64>,
+    /// Standard deviation of the position, metres (the larger axis).
+    pub pos_sigma_m: f64,
+}
+
+/// A Kalman filter of the pad's horizontal motion in the local NED frame (the two axes
+/// are independent under either model, so each is a 3-state filter of its own), fed the
+/// pad's measured position at each frame's capture time; measurements whose innovation
+/// lies outside the gate are rejected. Also a smoothed estimate of the pad's height.
 #[derive(Debug, Clone)]
 pub struct PadFilter {
-    accel_noise: f64,
-    position_noise: f64,
-    state: Option<(u64, Vector4<f64>, Matrix4<f64>)>,
+    model: MotionModel,
+    /// White-noise acceleration (constant velocity) or jerk (constant acceleration).
+    process_noise: f64,
+    /// Mahalanobis distance squared (2 degrees of freedom) beyond which a measurement is
+    /// an outlier; `f64::INFINITY` gates nothing.
+    gate_mahalanobis_sq: f64,
+    /// Consecutive rejections after which the filter restarts on the measurement: the
+    /// model, not the measurements, is wrong then.
+    max_rejections: u32,
+    rejections: u32,
+    state: Option<(u64, [AxisState; 2], [AxisCovariance; 2])>,
     pub z_in_ned: Option<f64>,
 }
 
+/// Initial uncertainty of an unknown velocity (m/s) and acceleration (m/s^2).
+const START_VEL_SIGMA: f64 = 3.0;
+const START_ACCEL_SIGMA: f64 = 2.0;
+
 impl PadFilter {
-    pub fn new(accel_noise: f64, position_noise: f64) -> Self {
-        Self { accel_noise, position_noise, state: None, z_in_ned: None }
+    pub fn new(model: MotionModel, process_noise: f64, gate_mahalanobis_sq: f64, max_rejections: u32) -> Self {
+        Self { model, process_noise, gate_mahalanobis_sq, max_rejections, rejections: 0, state: None, z_in_ned: None }
     }
 
     pub fn reset(&mut self) {
         self.state = None;
+        self.rejections = 0;
     }
 
-    fn predict(&self, time_us: u64) -> Option<(Vector4<f64>, Matrix4<f64>)> {
+    /// One axis's transition and process noise over `dt`.
+    fn transition(&self, dt: f64) -> (nalgebra::Matrix3<f64>, AxisCovariance) {
+        let q = self.process_noise * self.process_noise;
+        let (dt2, dt3, dt4, dt5) = (dt * dt, dt.powi(3), dt.powi(4), dt.powi(5));
+        match self.model {
+            MotionModel::ConstantVelocity => (
+                nalgebra::Matrix3::new(1.0, dt, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0),
+                nalgebra::Matrix3::new(dt4 / 4.0, dt3 / 2.0, 0.0, dt3 / 2.0, dt2, 0.0, 0.0, 0.0, 0.0) * q,
+            ),
+            MotionModel::ConstantAcceleration => (
+                nalgebra::Matrix3::new(1.0, dt, dt2 / 2.0, 0.0, 1.0, dt, 0.0, 0.0, 1.0),
+                nalgebra::Matrix3::new(dt5 / 20.0, dt4 / 8.0, dt3 / 6.0, dt4 / 8.0, dt3 / 3.0, dt2 / 2.0, dt3 / 6.0, dt2 / 2.0, dt) * q,
+            ),
+        }
+    }
+
+    fn predict(&self, time_us: u64) -> Option<([AxisState; 2], [AxisCovariance; 2])> {
         let (t0, x, p) = self.state?;
         let dt = time_us.saturating_sub(t0) as f64 * 1e-6;
-        let f = Matrix4::new(1.0, 0.0, dt, 0.0, 0.0, 1.0, 0.0, dt, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
-        let q = self.accel_noise * self.accel_noise;
-        let (dt2, dt3, dt4) = (dt * dt, dt * dt * dt / 2.0, dt * dt * dt * dt / 4.0);
-        let qm = Matrix4::new(dt4, 0.0, dt3, 0.0, 0.0, dt4, 0.0, dt3, dt3, 0.0, dt2, 0.0, 0.0, dt3, 0.0, dt2) * q;
-        Some((f * x, f * p * f.transpose() + qm))
+        let (f, q) = self.transition(dt);
+        Some(([f * x[0], f * x[1]], [f * p[0] * f.transpose() + q, f * p[1] * f.transpose() + q]))
     }
 
-    /// Folds in a measured pad position (local NED) at `time_us`.
-    pub fn update(&mut self, time_us: u64, pos_in_ned: &Vector3<f64>) {
-        self.z_in_ned = Some(match self.z_in_ned {
-            Some(z) => z + (pos_in_ned.z - z) * 0.2,
-            None => pos_in_ned.z,
-        });
+    fn start(&mut self, time_us: u64, z: Vector2<f64>, sigma_m: f64, vel: Vector2<f64>) {
+        let accel_var = if self.model == MotionModel::ConstantAcceleration { START_ACCEL_SIGMA.powi(2) } else { 0.0 };
+        let p = AxisCovariance::from_diagonal(&nalgebra::Vector3::new(sigma_m * sigma_m, START_VEL_SIGMA.powi(2), accel_var));
+        self.state = Some((time_us, [AxisState::new(z.x, vel.x, 0.0), AxisState::new(z.y, vel.y, 0.0)], [p, p]));
+        self.rejections = 0;
+    }
+
+    /// Folds in a measured pad position (local NED) at `time_us`, with the measurement's
+    /// standard deviation (it grows with the camera's height).
+    pub fn update(&mut self, time_us: u64, pos_in_ned: &Vector3<f64>, sigma_m: f64) -> Fold {
         let z = Vector2::new(pos_in_ned.x, pos_in_ned.y);
         let Some((x, p)) = self.predict(time_us) else {
-            let mut p = Matrix4::identity();
-            p[(0, 0)] = self.position_noise.powi(2);
-            p[(1, 1)] = self.position_noise.powi(2);
-            p[(2, 2)] = 4.0;
-            p[(3, 3)] = 4.0;
-            self.state = Some((time_us, Vector4::new(z.x, z.y, 0.0, 0.0), p));
-            return;
+            self.z_in_ned = Some(pos_in_ned.z);
+            self.start(time_us, z, sigma_m, Vector2::zeros());
+            return Fold::Started;
         };
-        let h = Matrix2x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0);
-        let r = Matrix2::identity() * self.position_noise.powi(2);
-        let s = h * p * h.transpose() + r;
-        let Some(s_inv) = s.try_inverse() else { return };
-        let k = p * h.transpose() * s_inv;
-        let x = x + k * (z - h * x);
-        let p = (Matrix4::identity() - k * h) * p;
-        self.state = Some((time_us, x, p));
+        let r = sigma_m * sigma_m;
+        let innovation = [z.x - x[0][0], z.y - x[1][0]];
+        let s = [p[0][(0, 0)] + r, p[1][(0, 0)] + r];
+        let mahalanobis_sq = innovation[0].powi(2) / s[0] + innovation[1].powi(2) / s[1];
+        if mahalanobis_sq > self.gate_mahalanobis_sq {
+            self.rejections += 1;
+            if self.rejections <= self.max_rejections {
+                return Fold::Rejected { mahalanobis_sq };
+            }
+            // The model lost the platform (it turned or braked harder than it allows):
+            // start again here, keeping the velocity it had.
+            self.z_in_ned = Some(pos_in_ned.z);
+            self.start(time_us, z, sigma_m, Vector2::new(x[0][1], x[1][1]));
+            return Fold::Started;
+        }
+        self.rejections = 0;
+        self.z_in_ned = Some(match self.z_in_ned {
+            Some(h) => h + (pos_in_ned.z - h) * 0.2,
+            None => pos_in_ned.z,
+        });
+        let mut xs = x;
+        let mut ps = p;
+        for axis in 0..2 {
+            let k = p[axis].column(0) / s[axis];
+            xs[axis] = x[axis] + k * innovation[axis];
+            ps[axis] = p[axis] - k * p[axis].row(0);
+        }
+        self.state = Some((time_us, xs, ps));
+        Fold::Accepted { mahalanobis_sq }
     }
 
     /// Predicted position and velocity (local NED, horizontal) at `time_us`.
     pub fn estimate(&self, time_us: u64) -> Option<(Vector2<f64>, Vector2<f64>)> {
-        let (x, _) = self.predict(time_us)?;
-        Some((Vector2::new(x[0], x[1]), Vector2::new(x[2], x[3])))
+        self.predict_full(time_us).map(|e| (e.pos, e.vel))
+    }
+
+    /// The whole prediction at `time_us`, its uncertainty included.
+    pub fn predict_full(&self, time_us: u64) -> Option<PlatformEstimate> {
+        let (x, p) = self.predict(time_us)?;
+        Some(PlatformEstimate {
+            pos: Vector2::new(x[0][0], x[1][0]),
+            vel: Vector2::new(x[0][1], x[1][1]),
+            accel: Vector2::new(x[0][2], x[1][2]),
+            pos_sigma_m: p[0][(0, 0)].max(p[1][(0, 0)]).max(0.0).sqrt(),
+        })
+    }
+
+    /// A prediction far ahead (a search after a loss): the acceleration is trusted for
+    /// `accel_horizon_s` at most, then the platform keeps the velocity it reached, so a
+    /// turn's acceleration does not fling the prediction off over many seconds.
+    pub fn predict_ahead(&self, time_us: u64, accel_horizon_s: f64) -> Option<PlatformEstimate> {
+        let (t0, _, _) = self.state?;
+        let horizon_us = t0 + (accel_horizon_s.max(0.0) * 1e6) as u64;
+        if time_us <= horizon_us {
+            return self.predict_full(time_us);
+        }
+        let at = self.predict_full(horizon_us)?;
+        let later = time_us.saturating_sub(horizon_us) as f64 * 1e-6;
+        let far = self.predict_full(time_us)?;
+        Some(PlatformEstimate { pos: at.pos + at.vel * later, vel: at.vel, accel: Vector2::zeros(), pos_sigma_m: far.pos_sigma_m })
     }
 }
 
@@ -218,14 +328,118 @@ mod tests {
 
     #[test]
     fn kalman_filter_learns_a_platforms_velocity() {
-        let mut f = PadFilter::new(0.5, 0.05);
+        let mut f = PadFilter::new(MotionModel::ConstantVelocity, 0.5, f64::INFINITY, 0);
         for i in 0..90u64 {
             let t = i * 33_333;
             let x = 0.75 * t as f64 * 1e-6;
-            f.update(t, &Vector3::new(x, 1.0, -0.3));
+            f.update(t, &Vector3::new(x, 1.0, -0.3), 0.05);
         }
         let (p, v) = f.estimate(3_000_000).unwrap();
         assert!((v.x - 0.75).abs() < 0.05 && v.y.abs() < 0.05, "{v:?}");
         assert!((p.x - 2.25).abs() < 0.05, "{p:?}");
+    }
+
+    /// A synthetic rover: `pos(t)`, sampled at 30 Hz, with a little seeded noise.
+    fn feed(filter: &mut PadFilter, pos: impl Fn(f64) -> Vector2<f64>, until_s: f64, noise_m: f64) -> u64 {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut noise = || {
+            // xorshift: deterministic, no dependency
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state as f64 / u64::MAX as f64 - 0.5) * 2.0 * noise_m
+        };
+        let mut t = 0u64;
+        while (t as f64) * 1e-6 <= until_s {
+            let p = pos(t as f64 * 1e-6);
+            filter.update(t, &Vector3::new(p.x + noise(), p.y + noise(), -0.3), 0.03);
+            t += 33_333;
+        }
+        t - 33_333
+    }
+
+    /// A rover circling at 2.5 m/s on a 6 m radius.
+    fn circle(t: f64) -> Vector2<f64> {
+        let (r, w) = (6.0, 2.5 / 6.0);
+        Vector2::new(r * (w * t).sin(), r * (1.0 - (w * t).cos()))
+    }
+
+    fn filter(model: MotionModel) -> PadFilter {
+        let noise = if model == MotionModel::ConstantAcceleration { 3.0 } else { 0.5 };
+        PadFilter::new(model, noise, 25.0, 6)
+    }
+
+    #[test]
+    fn constant_acceleration_keeps_up_with_a_turn_where_constant_velocity_lags() {
+        let mut errors = Vec::new();
+        for model in [MotionModel::ConstantVelocity, MotionModel::ConstantAcceleration] {
+            let mut f = filter(model);
+            let last = feed(&mut f, circle, 10.0, 0.02);
+            // Where the pad will be 0.3 s on (a frame's latency and the vehicle's lag).
+            let ahead = last + 300_000;
+            let e = f.predict_full(ahead).unwrap();
+            errors.push((e.pos - circle(ahead as f64 * 1e-6)).norm());
+            if model == MotionModel::ConstantAcceleration {
+                // The centripetal acceleration v^2/r, pointing at the centre.
+                let centre = Vector2::new(0.0, 6.0);
+                let to_centre = (centre - circle(last as f64 * 1e-6)).normalize();
+                assert!((e.accel.dot(&to_centre) - 2.5 * 2.5 / 6.0).abs() < 0.25, "{:?}", e.accel);
+                assert!((e.vel.norm() - 2.5).abs() < 0.1, "{:?}", e.vel);
+            }
+        }
+        assert!(errors[1] < 0.06, "constant acceleration {:.3} m off 0.3 s ahead", errors[1]);
+        assert!(errors[0] > 2.0 * errors[1], "constant velocity {:.3} m, constant acceleration {:.3} m", errors[0], errors[1]);
+    }
+
+    #[test]
+    fn constant_acceleration_learns_a_speed_ramp() {
+        // 1 m/s, then speeding up at 0.8 m/s^2.
+        let ramp = |t: f64| Vector2::new(t + 0.4 * (t - 3.0).max(0.0).powi(2), 0.0);
+        let mut f = filter(MotionModel::ConstantAcceleration);
+        let last = feed(&mut f, ramp, 6.0, 0.02);
+        let e = f.predict_full(last).unwrap();
+        assert!((e.accel.x - 0.8).abs() < 0.2, "{:?}", e.accel);
+        assert!((e.vel.x - (1.0 + 0.8 * last as f64 * 1e-6 - 2.4)).abs() < 0.1, "{:?}", e.vel);
+    }
+
+    #[test]
+    fn the_innovation_gate_rejects_an_outlier_and_restarts_after_a_run_of_them() {
+        let straight = |t: f64| Vector2::new(3.0 * t, 0.0);
+        let mut f = filter(MotionModel::ConstantAcceleration);
+        let last = feed(&mut f, straight, 3.0, 0.02);
+        let before = f.predict_full(last + 33_333).unwrap();
+        // A bundle pose 1.5 m off (a wrong tag): rejected, the estimate unchanged.
+        let t = last + 33_333;
+        let fold = f.update(t, &Vector3::new(3.0 * t as f64 * 1e-6, 1.5, -0.3), 0.03);
+        assert!(matches!(fold, Fold::Rejected { mahalanobis_sq } if mahalanobis_sq > 25.0), "{fold:?}");
+        assert_eq!(f.predict_full(t).unwrap().pos, before.pos);
+        // The platform really is there now (the model was wrong): after six rejections
+        // the seventh restarts the filter on it, keeping the velocity.
+        let mut folds = Vec::new();
+        for i in 2..=7u64 {
+            let t = last + i * 33_333;
+            folds.push(f.update(t, &Vector3::new(3.0 * t as f64 * 1e-6, 1.5, -0.3), 0.03));
+        }
+        assert!(folds[..5].iter().all(|f| matches!(f, Fold::Rejected { .. })), "{folds:?}");
+        assert_eq!(folds[5], Fold::Started);
+        let e = f.predict_full(last + 7 * 33_333).unwrap();
+        assert!((e.pos.y - 1.5).abs() < 1e-9 && (e.vel.x - 3.0).abs() < 0.2, "{e:?}");
+    }
+
+    #[test]
+    fn uncertainty_grows_without_measurements_and_far_predictions_drop_the_acceleration() {
+        let mut f = filter(MotionModel::ConstantAcceleration);
+        let last = feed(&mut f, circle, 10.0, 0.02);
+        let now = f.predict_full(last).unwrap();
+        let later = f.predict_full(last + 2_000_000).unwrap();
+        assert!(now.pos_sigma_m < 0.03 && later.pos_sigma_m > 5.0 * now.pos_sigma_m, "{now:?} {later:?}");
+        // Five seconds after a loss the turn's acceleration would put the prediction
+        // far outside the circle; with the acceleration trusted for 1 s only, the
+        // prediction runs on along the tangent it had by then.
+        let ahead = f.predict_ahead(last + 5_000_000, 1.0).unwrap();
+        let at_horizon = f.predict_full(last + 1_000_000).unwrap();
+        assert_eq!(ahead.accel, Vector2::zeros());
+        assert!((ahead.pos - (at_horizon.pos + at_horizon.vel * 4.0)).norm() < 1e-9);
+        assert!((ahead.vel.norm() - 2.5).abs() < 0.15, "{ahead:?}");
     }
 }

@@ -7,8 +7,8 @@
 
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
 
-use crate::config::{AgentConfig, MissionKind};
-use crate::estimate::{PadFilter, PadRelative, VehicleSample};
+use crate::config::{AgentConfig, GuidanceMode, MissionKind};
+use crate::estimate::{Fold, PadFilter, PadRelative, PlatformEstimate, VehicleSample};
 use crate::pid::{Pid, PidGains};
 
 /// A missed detection shorter than this is not a loss: one noisy frame does not reset
@@ -110,6 +110,8 @@ pub struct VehicleStatus {
     pub armed: bool,
     pub offboard: bool,
     pub on_ground: bool,
+    /// The vehicle's horizontal speed limit (its MPC_XY_VEL_MAX), once it has said.
+    pub xy_speed_limit_mps: Option<f64>,
 }
 
 /// One frame's worth of input.
@@ -141,7 +143,26 @@ pub struct Mission {
     stalled_since_us: Option<u64>,
     pid: [Pid; 2],
     filter: PadFilter,
+    /// The intercepting guidance's integral of the position error (local NED, m s).
+    integral: Vector2<f64>,
+    /// Hold already served in the stage a loss interrupted, credited when it resumes.
+    hold_credit_s: f64,
+    /// Landings abandoned below the commit height because the gate failed.
+    aborts: u32,
+    /// Measurements the estimator's innovation gate rejected.
+    rejected: u32,
     outcome: Option<Outcome>,
+}
+
+/// What the landing gate sees at one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GateCheck {
+    /// The horizontal distance from the pad's centre the vehicle would touch down at:
+    /// the error now, carried forward by the relative velocity over the time to
+    /// touchdown (at most the vehicle's lag twice: guidance corrects it after that),
+    /// plus the configured standard deviations of the estimate.
+    pub predicted_error_m: f64,
+    pub time_to_touchdown_s: f64,
 }
 
 impl Mission {
@@ -159,7 +180,11 @@ impl Mission {
             hold_xy: None,
             stalled_since_us: None,
             pid: [Pid::default(), Pid::default()],
-            filter: PadFilter::new(config.estimator.platform_accel_noise, config.estimator.position_noise_m),
+            filter: config.estimator.filter(),
+            integral: Vector2::zeros(),
+            hold_credit_s: 0.0,
+            aborts: 0,
+            rejected: 0,
             outcome: None,
         }
     }
@@ -177,8 +202,14 @@ impl Mission {
         self.filter.estimate(time_us)
     }
 
+    /// Landings abandoned so far (the gate failed below the commit height).
+    pub fn aborts(&self) -> u32 {
+        self.aborts
+    }
+
     fn enter(&mut self, stage: Stage, now: u64, out: &mut Vec<Action>) {
         if stage != self.stage {
+            self.hold_credit_s = 0.0;
             out.push(Action::Status(Severity::Info, format!("agent: {} -> {}", self.stage.name(), stage.name())));
             self.stage = stage;
             self.stage_since_us = now;
@@ -202,6 +233,14 @@ impl Mission {
             self.safe_end(SafeEndReason::CameraLost, now, &mut out);
         }
         out
+    }
+
+    /// How long the pad has been seen without a loss, up to now.
+    fn seen_for_s(&self, now: u64) -> f64 {
+        match (self.seen_since_us, self.last_seen_us) {
+            (Some(since), Some(last)) if now.saturating_sub(last) <= LOSS_GRACE_US * 2 => last.saturating_sub(since) as f64 * 1e-6,
+            _ => 0.0,
+        }
     }
 
     fn command_due(&mut self, now: u64) -> bool {
@@ -281,6 +320,69 @@ impl Mission {
         v
     }
 
+    /// The intercepting guidance's position gain at `height` and platform `speed`.
+    fn scheduled_gain(&self, height: Option<f64>, speed: f64) -> f64 {
+        let g = &self.config.guidance;
+        let h = height.unwrap_or(g.high_height_m);
+        let share = ((h - g.low_height_m) / (g.high_height_m - g.low_height_m)).clamp(0.0, 1.0);
+        (g.kp_low + (g.kp_high - g.kp_low) * share) * (1.0 + g.kp_per_speed * speed)
+    }
+
+    /// The horizontal speed the vehicle may be asked for: the configured limit, lowered
+    /// to the vehicle's own MPC_XY_VEL_MAX when it has said.
+    fn speed_limit(&self, input: &FrameInput) -> f64 {
+        let own = self.config.guidance.max_speed_mps;
+        input.status.xy_speed_limit_mps.filter(|v| v.is_finite() && *v > 0.0).map_or(own, |v| own.min(v))
+    }
+
+    /// Beyond the paper: fly to where the platform will be when this frame's setpoint
+    /// acts, with its velocity and acceleration fed forward, and close the remaining
+    /// error with a gain scheduled by height and speed; a fast platform is approached
+    /// from behind, along its track. `platform` is the estimate at the setpoint's time.
+    /// In the heading frame.
+    fn intercept(&mut self, input: &FrameInput, platform: &PlatformEstimate, height: Option<f64>, dt: f64, integrate: bool) -> Vector2<f64> {
+        let g = self.config.guidance.clone();
+        let Some(vehicle) = input.vehicle else { return self.last_horizontal };
+        let vehicle_xy = vehicle.pos_in_ned.xy() + vehicle.vel_in_ned.xy() * g.lookahead_s;
+        let speed = platform.vel.norm();
+        let mut aim = platform.pos;
+        if speed > g.behind_speed_mps && g.behind_m > 0.0 {
+            let along = platform.vel / speed;
+            let from_pad = vehicle_xy - platform.pos;
+            let off_track = (from_pad - along * from_pad.dot(&along)).norm();
+            aim -= along * (g.behind_m * (off_track / g.behind_m).min(1.0));
+        }
+        let error = aim - vehicle_xy;
+        if integrate && g.ki > 0.0 {
+            let limit = g.integral_limit_mps / g.ki;
+            self.integral = (self.integral + error * dt).map(|v| v.clamp(-limit, limit));
+        }
+        let mut v = platform.vel + platform.accel * g.vehicle_lag_s + error * self.scheduled_gain(height, speed) + self.integral * g.ki;
+        let limit = self.speed_limit(input);
+        if v.norm() > limit {
+            v *= limit / v.norm();
+        }
+        let yaw = vehicle.ned_from_body.euler_angles().2;
+        (UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw) * Vector3::new(v.x, v.y, 0.0)).xy()
+    }
+
+    /// The platform at the time this frame's setpoint acts.
+    fn platform_at_setpoint(&self, now: u64) -> Option<PlatformEstimate> {
+        self.filter.predict_full(now + (self.config.guidance.lookahead_s * 1e6) as u64)
+    }
+
+    /// The landing gate's view: where the vehicle would touch down relative to the pad.
+    pub fn gate_check(&self, input: &FrameInput, height: Option<f64>) -> Option<GateCheck> {
+        let vehicle = input.vehicle?;
+        let g = &self.config.guidance;
+        let platform = self.platform_at_setpoint(input.time_us)?;
+        let time_to_touchdown_s = height.unwrap_or(0.0).max(0.0) / self.config.mission.descend_speed_mps;
+        let error = platform.pos - (vehicle.pos_in_ned.xy() + vehicle.vel_in_ned.xy() * g.lookahead_s);
+        let relative_vel = platform.vel - vehicle.vel_in_ned.xy();
+        let carried = error + relative_vel * time_to_touchdown_s.min(2.0 * g.vehicle_lag_s);
+        Some(GateCheck { predicted_error_m: carried.norm() + self.config.gate.sigma * platform.pos_sigma_m, time_to_touchdown_s })
+    }
+
     /// Runs the flowchart for one frame.
     pub fn update(&mut self, input: &FrameInput) -> Vec<Action> {
         let mut out = Vec::new();
@@ -307,7 +409,10 @@ impl Mission {
 
         // Detection bookkeeping, with the grace for single missed frames.
         if let (Some(pad), Some(vehicle)) = (input.pad, input.vehicle) {
-            self.filter.update(now, &(vehicle.pos_in_ned + pad.pos_in_ned));
+            let sigma = self.config.estimator.measurement_sigma(pad.camera_height_m);
+            if let Fold::Rejected { .. } = self.filter.update(now, &(vehicle.pos_in_ned + pad.pos_in_ned), sigma) {
+                self.rejected += 1;
+            }
             if self.last_seen_us.is_none_or(|t| now.saturating_sub(t) > LOSS_GRACE_US) {
                 self.seen_since_us = Some(now);
             }
@@ -329,6 +434,8 @@ impl Mission {
         let since_stage_s = now.saturating_sub(self.stage_since_us) as f64 * 1e-6;
         let height = self.height(input);
         let follow_mission = m.kind == MissionKind::Follow;
+        let intercepting = self.config.guidance.mode == GuidanceMode::Intercept;
+        let gate_on = self.config.gate.enabled && !follow_mission;
         let cruise_height = if follow_mission { m.follow_height_m } else { m.search_height_m };
 
         let mut horizontal = Vector2::zeros();
@@ -384,28 +491,48 @@ impl Mission {
                     if self.stage == Stage::Descend && height.is_some_and(|h| h < m.commit_height_m) {
                         self.enter(Stage::Commit, now, &mut out);
                     } else {
-                        self.resume = if self.stage == Stage::Descend { Stage::Approach } else { self.stage };
+                        let resume_here = intercepting && self.config.guidance.resume_without_hold;
+                        let served = since_stage_s.min(self.seen_for_s(now));
+                        self.resume = if self.stage == Stage::Descend && !resume_here { Stage::Approach } else { self.stage };
                         out.push(Action::Status(Severity::Warning, "agent: pad lost, climbing".into()));
                         self.enter(Stage::Lost, now, &mut out);
+                        if resume_here {
+                            self.hold_credit_s = served;
+                        }
                     }
                 }
-                horizontal = if committed { self.last_horizontal } else { self.track(input, dt) };
+                let credit = self.hold_credit_s;
+                let held = continuous_s + credit >= m.detect_hold_s && since_stage_s + credit >= m.detect_hold_s;
+                horizontal = match (intercepting, self.platform_at_setpoint(now)) {
+                    // Below the commit height unseen: the prediction still knows where the
+                    // pad goes, which the last velocity does not.
+                    (true, Some(platform)) => self.intercept(input, &platform, height, dt, seen_recently),
+                    _ if committed => self.last_horizontal,
+                    _ => self.track(input, dt),
+                };
+                let gate = if gate_on { self.gate_check(input, height) } else { None };
+                if let Some(check) = gate {
+                    out.push(Action::Value("gate_err", check.predicted_error_m));
+                }
+                let gate_open = gate.is_none_or(|c| c.predicted_error_m <= self.config.gate.max_error_m);
                 match self.stage {
                     Stage::Follow => {
                         down = self.vertical(height, cruise_height);
-                        if !follow_mission && continuous_s >= m.detect_hold_s && since_stage_s >= m.detect_hold_s {
+                        if !follow_mission && held {
                             self.enter(Stage::Approach, now, &mut out);
                         }
                     }
                     Stage::Approach => {
                         down = self.vertical(height, m.approach_height_m);
                         let there = height.is_some_and(|h| (h - m.approach_height_m).abs() < m.height_tolerance_m);
-                        if continuous_s >= m.detect_hold_s && since_stage_s >= m.detect_hold_s && there {
+                        if held && there {
                             self.enter(Stage::Descend, now, &mut out);
                         }
                     }
                     Stage::Descend => {
-                        down = m.descend_speed_mps;
+                        // The gate: sink only while the touchdown would be on the centre;
+                        // otherwise hold the height and let guidance close the error.
+                        down = if gate_open { m.descend_speed_mps } else { 0.0 };
                         if height.is_some_and(|h| h < m.commit_height_m) {
                             self.enter(Stage::Commit, now, &mut out);
                         }
@@ -420,23 +547,45 @@ impl Mission {
                             self.stalled_since_us = None;
                         }
                         let stalled = !sinking && now.saturating_sub(*self.stalled_since_us.get_or_insert(now)) >= TOUCHDOWN_HOLD_US;
+                        // Abort only on what the camera sees: unseen this low is the
+                        // normal end of a descent (the camera is too close to the tags),
+                        // and once the vehicle has stopped sinking it is on the deck.
+                        let abort = input.pad.is_some() && sinking && gate.is_some_and(|c| c.predicted_error_m > self.config.gate.abort_error_m);
                         if input.status.on_ground {
                             self.enter(Stage::Touchdown, now, &mut out);
                             out.push(Action::Disarm);
                         } else if stalled {
                             self.enter(Stage::Touchdown, now, &mut out);
                             out.push(Action::ForceDisarm);
+                        } else if abort {
+                            // Never onto the deck's edge: climb back to the approach height
+                            // and try again from there.
+                            self.aborts += 1;
+                            let error = gate.map_or(0.0, |c| c.predicted_error_m);
+                            out.push(Action::Status(Severity::Warning, format!("agent: landing aborted, predicted touchdown {error:.2} m off the centre; climbing")));
+                            self.enter(Stage::Approach, now, &mut out);
+                            down = -m.lost_climb_speed_mps;
                         }
                     }
                     _ => {
-                        // Just lost: climb with the last horizontal velocity.
-                        horizontal = self.last_horizontal;
+                        // Just lost: climb, with the last horizontal velocity (the paper)
+                        // or after the predicted platform (intercepting).
+                        if !intercepting {
+                            horizontal = self.last_horizontal;
+                        }
                         down = -m.lost_climb_speed_mps;
                     }
                 }
             }
             Stage::Lost => {
-                horizontal = self.last_horizontal;
+                // The chase goes on: after where the platform is predicted to be
+                // (intercepting), else the last velocity (the paper); climbing widens
+                // the camera's view.
+                let ahead = self.filter.predict_ahead(now + (self.config.guidance.lookahead_s * 1e6) as u64, self.config.guidance.lost_accel_horizon_s);
+                horizontal = match (intercepting, ahead) {
+                    (true, Some(platform)) => self.intercept(input, &platform, height, dt, false),
+                    _ => self.last_horizontal,
+                };
                 down = if height.is_some_and(|h| h < m.max_height_m) { -m.lost_climb_speed_mps } else { 0.0 };
                 if seen_recently {
                     out.push(Action::Status(Severity::Info, "agent: pad found again".into()));
@@ -444,7 +593,9 @@ impl Mission {
                         pid.reset();
                     }
                     let resume = self.resume;
+                    let credit = self.hold_credit_s;
                     self.enter(resume, now, &mut out);
+                    self.hold_credit_s = credit;
                 } else if since_stage_s > m.lost_timeout_s {
                     self.safe_end(SafeEndReason::PadLost, now, &mut out);
                     return out;
@@ -479,10 +630,13 @@ impl Mission {
             out.push(Action::Value("err_x", p.pos_in_heading.x));
             out.push(Action::Value("err_y", p.pos_in_heading.y));
         }
-        if let Some((_, v)) = self.filter.estimate(now) {
-            out.push(Action::Value("pad_vn", v.x));
-            out.push(Action::Value("pad_ve", v.y));
+        if let Some(e) = self.filter.predict_full(now) {
+            out.push(Action::Value("pad_vn", e.vel.x));
+            out.push(Action::Value("pad_ve", e.vel.y));
+            out.push(Action::Value("pad_sigma", e.pos_sigma_m));
         }
+        out.push(Action::Value(vision_contract::telemetry::ABORTS_VALUE, self.aborts as f64));
+        out.push(Action::Value("rejected", self.rejected as f64));
         out
     }
 }

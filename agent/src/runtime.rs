@@ -262,12 +262,26 @@ impl VehicleState {
                 Vector3::new(p.x as f64, p.y as f64, p.z as f64),
                 Vector3::new(p.vx as f64, p.vy as f64, p.vz as f64),
             ),
+            MavMessage::PARAM_VALUE(p) if p.param_id.to_str().is_ok_and(|n| n.trim_end_matches('\0') == XY_SPEED_PARAM) => {
+                if p.param_value.is_finite() && p.param_value > 0.0 {
+                    self.status.xy_speed_limit_mps = Some(p.param_value as f64);
+                }
+            }
             MavMessage::EXTENDED_SYS_STATE(s) => self.status.on_ground = s.landed_state == MavLandedState::MAV_LANDED_STATE_ON_GROUND,
             MavMessage::COMMAND_ACK(a) => tracing::debug!("COMMAND_ACK {:?}: {:?}", a.command, a.result),
             MavMessage::STATUSTEXT(t) => tracing::info!(target: "vehicle", "{}", t.text.to_str().unwrap_or("").trim_end_matches('\0')),
             _ => {}
         }
     }
+}
+
+/// The vehicle's horizontal speed limit, which the guidance keeps under.
+const XY_SPEED_PARAM: &str = "MPC_XY_VEL_MAX";
+/// Asked for this many times, once a second, before the agent goes on without it.
+const PARAM_REQUESTS: u32 = 5;
+
+fn param_request(name: &str, target: (u8, u8)) -> MavMessage {
+    MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA { param_index: -1, target_system: target.0, target_component: target.1, param_id: name.into() })
 }
 
 fn command(command: MavCmd, p: [f32; 7], target: (u8, u8)) -> MavMessage {
@@ -383,6 +397,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
     let mut vehicle = VehicleState { track: VehicleTrack::default(), status: VehicleStatus::default() };
     let mut last_heartbeat_sent: Option<u64> = None;
     let mut bad_frames = 0u32;
+    let mut param_requests = 0u32;
     let mut now_us = 0u64;
     let camera_timeout = Duration::from_secs_f64(c.mission.camera_timeout_s);
     tracing::info!("agent: mission {:?}, camera {}, MAVLink {}", c.mission.kind, options.camera, options.mavlink);
@@ -461,6 +476,10 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
             if last_heartbeat_sent.is_none_or(|t| now_us >= t + 1_000_000) {
                 link.send(&heartbeat()).await?;
                 last_heartbeat_sent = Some(now_us);
+                if vehicle.status.xy_speed_limit_mps.is_none() && param_requests < PARAM_REQUESTS && vehicle.status.last_heartbeat_us.is_some() {
+                    link.send(&param_request(XY_SPEED_PARAM, link.target())).await?;
+                    param_requests += 1;
+                }
             }
             for action in &actions {
                 if let Action::Status(_, text) = action {

@@ -5,6 +5,10 @@
 /// NAMED_VALUE_FLOAT name of the mission stage.
 pub const STAGE_VALUE: &str = "stage";
 
+/// NAMED_VALUE_FLOAT name of the count of landings the agent abandoned so far (its
+/// landing gate failed below the commit height and it climbed away).
+pub const ABORTS_VALUE: &str = "aborts";
+
 /// The mission stages, by code.
 pub const STAGES: [&str; 14] = [
     "WAIT_VEHICLE",
