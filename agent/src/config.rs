@@ -257,6 +257,15 @@ pub struct GuidanceConfig {
     /// track by `behind_m` or more, and slides onto the pad as it lines up.
     pub behind_speed_mps: f64,
     pub behind_m: f64,
+    /// Keep the pad where the camera looks rather than under the body: a tilted vehicle
+    /// (speeding up, or leaning into the wind and its own drag at speed) looks beside
+    /// itself by its height times the tilt's tangent, and a pad under the body drops
+    /// out of the view. The share of that offset aimed off (0: under the body, 1: in
+    /// the view's centre), from the attitude low-passed over `view_tau_s` (a fast tilt
+    /// fed back would chase itself). The offset shrinks with the height: none at
+    /// touchdown.
+    pub view_centring: f64,
+    pub view_tau_s: f64,
     /// After a loss, follow the predicted path for this long at most with the
     /// platform's last acceleration, then with its last velocity.
     pub lost_accel_horizon_s: f64,
@@ -281,6 +290,8 @@ impl Default for GuidanceConfig {
             max_speed_mps: 14.0,
             behind_speed_mps: 3.0,
             behind_m: 1.5,
+            view_centring: 1.0,
+            view_tau_s: 1.0,
             lost_accel_horizon_s: 1.0,
             resume_without_hold: true,
         }
@@ -372,6 +383,8 @@ impl AgentConfig {
             ("guidance.behind_speed_mps", self.guidance.behind_speed_mps),
             ("guidance.behind_m", self.guidance.behind_m),
             ("guidance.lost_accel_horizon_s", self.guidance.lost_accel_horizon_s),
+            ("guidance.view_centring", self.guidance.view_centring),
+            ("guidance.view_tau_s", self.guidance.view_tau_s),
             ("gate.sigma", self.gate.sigma),
         ] {
             if !(v.is_finite() && v >= 0.0) {

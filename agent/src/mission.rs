@@ -145,6 +145,9 @@ pub struct Mission {
     filter: PadFilter,
     /// The intercepting guidance's integral of the position error (local NED, m s).
     integral: Vector2<f64>,
+    /// The ground offset of the camera's view per metre of height (NED, horizontal),
+    /// from the attitude, low-passed.
+    view_slope: Vector2<f64>,
     /// Hold already served in the stage a loss interrupted, credited when it resumes.
     hold_credit_s: f64,
     /// Landings abandoned below the commit height because the gate failed.
@@ -182,6 +185,7 @@ impl Mission {
             pid: [Pid::default(), Pid::default()],
             filter: config.estimator.filter(),
             integral: Vector2::zeros(),
+            view_slope: Vector2::zeros(),
             hold_credit_s: 0.0,
             aborts: 0,
             rejected: 0,
@@ -345,13 +349,15 @@ impl Mission {
         let Some(vehicle) = input.vehicle else { return self.last_horizontal };
         let vehicle_xy = vehicle.pos_in_ned.xy() + vehicle.vel_in_ned.xy() * g.lookahead_s;
         let speed = platform.vel.norm();
-        let mut aim = platform.pos;
-        if speed > g.behind_speed_mps && g.behind_m > 0.0 {
-            let along = platform.vel / speed;
-            let from_pad = vehicle_xy - platform.pos;
-            let off_track = (from_pad - along * from_pad.dot(&along)).norm();
-            aim -= along * (g.behind_m * (off_track / g.behind_m).min(1.0));
+        // Where the camera looks, off the body: its axis (the body's down, the paper's
+        // camera) meets the pad's plane this far away.
+        let axis = vehicle.ned_from_body * Vector3::z();
+        if axis.z > 0.5 {
+            let slope = axis.xy() / axis.z;
+            let alpha = (dt / (g.view_tau_s + dt)).clamp(0.0, 1.0);
+            self.view_slope += (slope - self.view_slope) * alpha;
         }
+        let aim = self.aim_point(&vehicle_xy, platform, height);
         let error = aim - vehicle_xy;
         if integrate && g.ki > 0.0 {
             let limit = g.integral_limit_mps / g.ki;
@@ -366,6 +372,23 @@ impl Mission {
         (UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw) * Vector3::new(v.x, v.y, 0.0)).xy()
     }
 
+    /// Where guidance wants the vehicle: over the pad, moved against the camera's view
+    /// offset (so that the pad is where the camera looks) and, behind a fast platform
+    /// while off its track, back along it.
+    fn aim_point(&self, vehicle_xy: &Vector2<f64>, platform: &PlatformEstimate, height: Option<f64>) -> Vector2<f64> {
+        let g = &self.config.guidance;
+        let view_offset = self.view_slope * height.unwrap_or(0.0).max(0.0) * g.view_centring;
+        let mut aim = platform.pos - view_offset;
+        let speed = platform.vel.norm();
+        if speed > g.behind_speed_mps && g.behind_m > 0.0 {
+            let along = platform.vel / speed;
+            let from_aim = vehicle_xy - aim;
+            let off_track = (from_aim - along * from_aim.dot(&along)).norm();
+            aim -= along * (g.behind_m * (off_track / g.behind_m).min(1.0));
+        }
+        aim
+    }
+
     /// The platform at the time this frame's setpoint acts.
     fn platform_at_setpoint(&self, now: u64) -> Option<PlatformEstimate> {
         self.filter.predict_full(now + (self.config.guidance.lookahead_s * 1e6) as u64)
@@ -377,7 +400,10 @@ impl Mission {
         let g = &self.config.guidance;
         let platform = self.platform_at_setpoint(input.time_us)?;
         let time_to_touchdown_s = height.unwrap_or(0.0).max(0.0) / self.config.mission.descend_speed_mps;
-        let error = platform.pos - (vehicle.pos_in_ned.xy() + vehicle.vel_in_ned.xy() * g.lookahead_s);
+        let vehicle_xy = vehicle.pos_in_ned.xy() + vehicle.vel_in_ned.xy() * g.lookahead_s;
+        // Against where guidance aims: the view offset it keeps shrinks with the height
+        // and is gone at touchdown.
+        let error = self.aim_point(&vehicle_xy, &platform, height) - vehicle_xy;
         let relative_vel = platform.vel - vehicle.vel_in_ned.xy();
         let carried = error + relative_vel * time_to_touchdown_s.min(2.0 * g.vehicle_lag_s);
         Some(GateCheck { predicted_error_m: carried.norm() + self.config.gate.sigma * platform.pos_sigma_m, time_to_touchdown_s })

@@ -9,7 +9,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::landing::{LandingRule, LandingSample, LandingTouchdown};
-use crate::record::topics::{decode, CameraFrame, Contact, RunEnd, Surface, Topic, TruthState};
+use crate::record::topics::{decode, CameraFrame, Contact, MavlinkMessage, Party, RunEnd, Surface, Topic, TruthState};
 use crate::scenario::{parse_comparison, Criterion, Scenario};
 
 /// A horizontal error below this counts as settled over the pad.
@@ -45,6 +45,10 @@ pub struct Metrics {
     pub pad_losses: u64,
     /// Seen, then not seen over the run's last 3 s, and not landed on the pad.
     pub lost_for_good: bool,
+    /// Landings the agent abandoned (its landing gate failed below the commit height
+    /// and it climbed away), as its `aborts` telemetry last said; none for an agent
+    /// that does not report it.
+    pub aborts: Option<u64>,
     pub frames: u64,
     pub frames_dropped: u64,
     pub duration_s: f64,
@@ -76,6 +80,8 @@ struct Record {
     truth: Vec<TruthState>,
     contacts: Vec<Contact>,
     run_end: Option<RunEnd>,
+    /// The agent's last `aborts` telemetry.
+    aborts: Option<f64>,
     last_time_ns: u64,
     metadata: std::collections::BTreeMap<String, String>,
 }
@@ -89,20 +95,37 @@ impl Record {
             Some(Topic::TruthState) => self.truth.push(decode(topic, data)?),
             Some(Topic::TruthContact) => self.contacts.push(decode(topic, data)?),
             Some(Topic::RunEnd) => self.run_end = Some(decode(topic, data)?),
+            Some(Topic::Mavlink) => {
+                if let Some(aborts) = agent_value(data, vision_contract::telemetry::ABORTS_VALUE)? {
+                    self.aborts = Some(aborts);
+                }
+            }
             _ => {}
         }
         Ok(())
     }
 }
 
+/// The value of the agent's NAMED_VALUE_FLOAT `name` in a recorded MAVLink message,
+/// when it is one.
+fn agent_value(data: &[u8], name: &str) -> std::result::Result<Option<f64>, String> {
+    // Most of /mavlink is telemetry: look before parsing.
+    let has = |marker: &[u8]| data.windows(marker.len()).any(|w| w == marker);
+    if !has(b"NAMED_VALUE_FLOAT") || !has(name.as_bytes()) {
+        return Ok(None);
+    }
+    let message: MavlinkMessage = decode(Topic::Mavlink.name(), data)?;
+    Ok(if message.source == Party::Agent { message.named_value(name) } else { None })
+}
+
 /// The record's contents through the one safe reader: a damaged record is an error
 /// (it is not judged on part of its data); one cut short is read up to its last
 /// complete chunk.
 fn read(path: &Path) -> Result<Record> {
-    let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::CameraFrames | Topic::TruthState | Topic::TruthContact | Topic::RunEnd));
+    let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::CameraFrames | Topic::TruthState | Topic::TruthContact | Topic::RunEnd | Topic::Mavlink));
     let contents = crate::record::read::read_file_where(path, used)?.undamaged(path)?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
-    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, last_time_ns: contents.last_log_time, metadata: Default::default() };
+    let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), run_end: None, aborts: None, last_time_ns: contents.last_log_time, metadata: Default::default() };
     for message in &contents.messages {
         record.take(&message.topic, message.log_time, &message.data).map_err(bad)?;
     }
@@ -136,6 +159,7 @@ fn metrics_and_facts(path: &Path) -> Result<(Metrics, Option<String>, RunFacts)>
         m.agent_exit_code = end.agent_exit_code.map(i64::from);
     }
     m.armed = r.truth.iter().any(|t| t.armed);
+    m.aborts = r.aborts.filter(|v| v.is_finite() && *v >= 0.0).map(|v| v.round() as u64);
     m.crashed = r.contacts.iter().any(|c| matches!(c, Contact::Crash { .. }));
 
     // The paper's tracking efficiency: from the first detection to the end, the share
@@ -243,6 +267,7 @@ fn number(m: &Metrics, name: &str) -> Option<f64> {
         "settling_time_s" => m.settling_time_s,
         "frames_dropped" => Some(m.frames_dropped as f64),
         "pad_losses" => Some(m.pad_losses as f64),
+        "aborts" => m.aborts.map(|n| n as f64),
         _ => None,
     }
 }

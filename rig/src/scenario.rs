@@ -225,6 +225,7 @@ pub const METRICS: &[(&str, bool)] = &[
     ("tracking_rmse_m", false),
     ("settling_time_s", false),
     ("pad_losses", false),
+    ("aborts", false),
     ("frames_dropped", false),
 ];
 

@@ -13,6 +13,16 @@ pub struct TruthSample {
     pub t: f64,
     pub drone_ned: [f64; 3],
     pub platform_ned: [f64; 3],
+    /// The pad's heading, radians clockwise from north.
+    pub platform_heading: f64,
+}
+
+/// Where `drone_ned` is in the pad's own frame: [forward along the pad's heading,
+/// right of it], metres from the pad's centre.
+pub fn pos_in_pad(drone_ned: &[f64; 3], platform_ned: &[f64; 3], platform_heading: f64) -> [f64; 2] {
+    let (north, east) = (drone_ned[0] - platform_ned[0], drone_ned[1] - platform_ned[1]);
+    let (sin, cos) = platform_heading.sin_cos();
+    [north * cos + east * sin, -north * sin + east * cos]
 }
 
 #[derive(Debug, Clone, Default)]
@@ -33,6 +43,8 @@ pub struct RunData {
     pub images: Vec<(f64, Vec<u8>)>,
     pub end_time_s: f64,
     pub run_end: Option<RunEnd>,
+    /// The pad's side, from the recorded scenario (the world's default without one).
+    pub pad_size_m: f64,
 }
 
 /// The agent's stage from a recorded MAVLink message, when it is one.
@@ -75,7 +87,7 @@ impl RunData {
             }
             Some(Topic::TruthState) => {
                 let s: TruthState = decode(topic, data)?;
-                self.truth.push(TruthSample { t: s.time_s, drone_ned: s.drone_pos_ned, platform_ned: s.platform_pos_ned });
+                self.truth.push(TruthSample { t: s.time_s, drone_ned: s.drone_pos_ned, platform_ned: s.platform_pos_ned, platform_heading: s.platform_heading });
             }
             Some(Topic::CameraFrames) => {
                 let f: CameraFrame = decode(topic, data)?;
@@ -119,6 +131,11 @@ pub fn read(path: &Path) -> Result<RunData> {
         }
     }
     data.end_time_s = contents.last_log_time as f64 * 1e-9;
+    let scenario = contents.attachment("scenario.toml").and_then(|text| toml::from_str::<toml::Value>(&String::from_utf8_lossy(text)).ok());
+    data.pad_size_m = scenario
+        .as_ref()
+        .and_then(|s| s.get("platform")?.get("pad_size_m")?.as_float())
+        .unwrap_or_else(|| crate::world::platform::PlatformConfig::default().pad_size_m);
     Ok(data)
 }
 
@@ -167,4 +184,19 @@ pub fn moments(data: &RunData) -> Vec<Moment> {
 /// The recorded image nearest to `t`.
 pub fn image_at(data: &RunData, t: f64) -> Option<&(f64, Vec<u8>)> {
     data.images.iter().min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs()))
+}
+
+#[cfg(test)]
+mod pad_frame_tests {
+    use super::pos_in_pad;
+
+    #[test]
+    fn a_drone_behind_and_right_of_a_pad_heading_east() {
+        // The pad at (10, 20) heading east (90 degrees); the drone 1 m west (behind it)
+        // and 0.5 m south (right of an eastbound heading).
+        let [forward, right] = pos_in_pad(&[9.5, 19.0, -2.0], &[10.0, 20.0, -0.3], std::f64::consts::FRAC_PI_2);
+        assert!((forward + 1.0).abs() < 1e-12 && (right - 0.5).abs() < 1e-12, "{forward} {right}");
+        // Heading north, the frames agree with north and east.
+        assert_eq!(pos_in_pad(&[1.0, 2.0, 0.0], &[0.0, 0.0, 0.0], 0.0), [1.0, 2.0]);
+    }
 }

@@ -26,6 +26,7 @@ pub const PLOTS: &[(&str, &str)] = &[
     ("north", "north (x) of the drone and the platform"),
     ("east", "east (y) of the drone and the platform"),
     ("track", "top-down track, touchdown marked"),
+    ("pad_frame", "the drone in the pad's own frame (forward along the pad's heading, right of it), from the first detection, pad outline and touchdown marked"),
     ("error", "horizontal distance from the drone to the pad's centre"),
     ("detection", "the agent's stage and each frame's detection"),
     ("wind", "the wind at the vehicle"),
@@ -105,7 +106,46 @@ fn charts(d: &RunData) -> Vec<Chart> {
             series("speed", ERROR, d.wind.iter().map(|(time, v)| (*time, (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt())).collect()),
         ],
     );
-    vec![altitude, north, east, track, error, detection, wind]
+    vec![altitude, north, east, track, pad_frame(d), error, detection, wind]
+}
+
+/// The pad-frame track is drawn this far around the pad at most: a chase that lost
+/// the pad by tens of metres would otherwise shrink the landing to a dot.
+const PAD_FRAME_REACH_M: f64 = 6.0;
+
+/// The drone in the pad's own frame: what a landing engineer looks at. On a fast run
+/// the top-down track spans hundreds of metres and shows a line; here the pad stands
+/// still and every approach, loss and abort shows as the drone's path around it.
+fn pad_frame(d: &RunData) -> Chart {
+    let first_seen = d.frames.iter().find(|(_, seen)| *seen).map(|(t, _)| *t);
+    let in_pad = |s: &data::TruthSample| data::pos_in_pad(&s.drone_ned, &s.platform_ned, s.platform_heading);
+    let path: Vec<(f64, f64)> = d
+        .truth
+        .iter()
+        .filter(|s| first_seen.is_some_and(|t| s.t >= t))
+        .map(|s| in_pad(s))
+        .filter(|[f, r]| f.abs() <= PAD_FRAME_REACH_M && r.abs() <= PAD_FRAME_REACH_M)
+        .map(|[forward, right]| (right, forward))
+        .collect();
+    let h = d.pad_size_m / 2.0;
+    let outline = vec![(-h, -h), (-h, h), (h, h), (h, -h), (-h, -h)];
+    let mut chart = Chart {
+        file_stem: "pad_frame".into(),
+        title: "The drone in the pad's frame".into(),
+        x_label: "right of the pad's heading (m)".into(),
+        y_label: "forward along the pad's heading (m)".into(),
+        series: vec![series("pad", PLATFORM, outline), series("drone (from the first detection)", DRONE, path)],
+        markers: Vec::new(),
+        equal_axes: true,
+        y_names: None,
+    };
+    if let Some(&(time, _)) = d.touchdowns.last() {
+        if let Some(s) = d.truth.iter().rev().find(|s| s.t <= time).or(d.truth.first()) {
+            let [forward, right] = in_pad(s);
+            chart.markers.push(Marker { label: format!("touchdown {time:.1} s"), at: (right, forward), color: GREEN });
+        }
+    }
+    chart
 }
 
 fn number(v: Option<f64>, unit: &str) -> String {
@@ -163,6 +203,7 @@ fn page(d: &RunData, e: &Evaluation, moments: &[(data::Moment, Option<String>)],
         ("tracking RMSE", number(m.tracking_rmse_m, " m")),
         ("settling time", number(m.settling_time_s, " s")),
         ("pad losses", m.pad_losses.to_string()),
+        ("landings aborted", m.aborts.map_or("-".into(), |n| n.to_string())),
         ("lost for good", m.lost_for_good.to_string()),
         ("crashed", m.crashed.to_string()),
         ("frames (dropped)", format!("{} ({})", m.frames, m.frames_dropped)),
