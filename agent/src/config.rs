@@ -188,9 +188,9 @@ impl Default for EstimatorConfig {
         Self {
             model: crate::estimate::MotionModel::ConstantAcceleration,
             platform_accel_noise: 0.5,
-            platform_jerk_noise: 1.5,
-            position_noise_m: 0.03,
-            position_noise_per_height: 0.01,
+            platform_jerk_noise: 3.0,
+            position_noise_m: 0.02,
+            position_noise_per_height: 0.005,
             gate_sigma: 5.0,
             max_rejections: 6,
         }
@@ -266,6 +266,11 @@ pub struct GuidanceConfig {
     /// touchdown.
     pub view_centring: f64,
     pub view_tau_s: f64,
+    /// The view offset is aimed off in full from `view_full_height_m` up and fades to
+    /// none at `view_none_height_m`: low down the smaller bundles fill the view, and
+    /// the touchdown wants the body, not the view, over the centre.
+    pub view_full_height_m: f64,
+    pub view_none_height_m: f64,
     /// After a loss, follow the predicted path for this long at most with the
     /// platform's last acceleration, then with its last velocity.
     pub lost_accel_horizon_s: f64,
@@ -292,6 +297,8 @@ impl Default for GuidanceConfig {
             behind_m: 1.5,
             view_centring: 1.0,
             view_tau_s: 1.0,
+            view_full_height_m: 3.0,
+            view_none_height_m: 1.0,
             lost_accel_horizon_s: 1.0,
             resume_without_hold: true,
         }
@@ -310,6 +317,10 @@ pub struct GateConfig {
     /// deviations of the estimate.
     pub max_error_m: f64,
     pub sigma: f64,
+    /// What each metre of height adds to both thresholds: a funnel, since higher up
+    /// there is time to close an error (and turbulence moves the vehicle by more than
+    /// the touchdown's tolerance every few seconds).
+    pub funnel_per_m: f64,
     /// Below the commit height a gate failing by this much more (metres) aborts: the
     /// vehicle climbs back to the approach height rather than land off the centre.
     pub abort_error_m: f64,
@@ -317,7 +328,7 @@ pub struct GateConfig {
 
 impl Default for GateConfig {
     fn default() -> Self {
-        Self { enabled: true, max_error_m: 0.12, sigma: 1.0, abort_error_m: 0.25 }
+        Self { enabled: true, max_error_m: 0.08, sigma: 1.0, funnel_per_m: 0.15, abort_error_m: 0.2 }
     }
 }
 
@@ -385,7 +396,9 @@ impl AgentConfig {
             ("guidance.lost_accel_horizon_s", self.guidance.lost_accel_horizon_s),
             ("guidance.view_centring", self.guidance.view_centring),
             ("guidance.view_tau_s", self.guidance.view_tau_s),
+            ("guidance.view_none_height_m", self.guidance.view_none_height_m),
             ("gate.sigma", self.gate.sigma),
+            ("gate.funnel_per_m", self.gate.funnel_per_m),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, "a number of 0 or more");
@@ -399,6 +412,9 @@ impl AgentConfig {
         }
         if self.guidance.low_height_m >= self.guidance.high_height_m {
             return bad("guidance.low_height_m", "a height below guidance.high_height_m");
+        }
+        if self.guidance.view_none_height_m >= self.guidance.view_full_height_m {
+            return bad("guidance.view_none_height_m", "a height below guidance.view_full_height_m");
         }
         if self.gate.abort_error_m < self.gate.max_error_m {
             return bad("gate.abort_error_m", "an error no smaller than gate.max_error_m");

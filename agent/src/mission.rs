@@ -377,7 +377,9 @@ impl Mission {
     /// while off its track, back along it.
     fn aim_point(&self, vehicle_xy: &Vector2<f64>, platform: &PlatformEstimate, height: Option<f64>) -> Vector2<f64> {
         let g = &self.config.guidance;
-        let view_offset = self.view_slope * height.unwrap_or(0.0).max(0.0) * g.view_centring;
+        let h = height.unwrap_or(0.0).max(0.0);
+        let fade = ((h - g.view_none_height_m) / (g.view_full_height_m - g.view_none_height_m)).clamp(0.0, 1.0);
+        let view_offset = self.view_slope * h * g.view_centring * fade;
         let mut aim = platform.pos - view_offset;
         let speed = platform.vel.norm();
         if speed > g.behind_speed_mps && g.behind_m > 0.0 {
@@ -540,7 +542,8 @@ impl Mission {
                 if let Some(check) = gate {
                     out.push(Action::Value("gate_err", check.predicted_error_m));
                 }
-                let gate_open = gate.is_none_or(|c| c.predicted_error_m <= self.config.gate.max_error_m);
+                let funnel = self.config.gate.funnel_per_m * height.unwrap_or(0.0).max(0.0);
+                let gate_open = gate.is_none_or(|c| c.predicted_error_m <= self.config.gate.max_error_m + funnel);
                 match self.stage {
                     Stage::Follow => {
                         down = self.vertical(height, cruise_height);
@@ -576,7 +579,7 @@ impl Mission {
                         // Abort only on what the camera sees: unseen this low is the
                         // normal end of a descent (the camera is too close to the tags),
                         // and once the vehicle has stopped sinking it is on the deck.
-                        let abort = input.pad.is_some() && sinking && gate.is_some_and(|c| c.predicted_error_m > self.config.gate.abort_error_m);
+                        let abort = input.pad.is_some() && sinking && gate.is_some_and(|c| c.predicted_error_m > self.config.gate.abort_error_m + funnel);
                         if input.status.on_ground {
                             self.enter(Stage::Touchdown, now, &mut out);
                             out.push(Action::Disarm);
