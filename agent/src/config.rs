@@ -297,8 +297,8 @@ impl Default for GuidanceConfig {
             behind_m: 1.5,
             view_centring: 1.0,
             view_tau_s: 1.0,
-            view_full_height_m: 3.0,
-            view_none_height_m: 1.0,
+            view_full_height_m: 1.5,
+            view_none_height_m: 0.4,
             lost_accel_horizon_s: 1.0,
             resume_without_hold: true,
         }
