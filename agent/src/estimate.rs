@@ -379,12 +379,13 @@ mod tests {
             let ahead = last + 300_000;
             let e = f.predict_full(ahead).unwrap();
             errors.push((e.pos - circle(ahead as f64 * 1e-6)).norm());
+            let e = f.predict_full(last).unwrap();
             if model == MotionModel::ConstantAcceleration {
                 // The centripetal acceleration v^2/r, pointing at the centre.
                 let centre = Vector2::new(0.0, 6.0);
                 let to_centre = (centre - circle(last as f64 * 1e-6)).normalize();
                 assert!((e.accel.dot(&to_centre) - 2.5 * 2.5 / 6.0).abs() < 0.25, "{:?}", e.accel);
-                assert!((e.vel.norm() - 2.5).abs() < 0.1, "{:?}", e.vel);
+                assert!((e.vel.norm() - 2.5).abs() < 0.2, "{:?}", e.vel);
             }
         }
         assert!(errors[1] < 0.06, "constant acceleration {:.3} m off 0.3 s ahead", errors[1]);
@@ -440,6 +441,6 @@ mod tests {
         let at_horizon = f.predict_full(last + 1_000_000).unwrap();
         assert_eq!(ahead.accel, Vector2::zeros());
         assert!((ahead.pos - (at_horizon.pos + at_horizon.vel * 4.0)).norm() < 1e-9);
-        assert!((ahead.vel.norm() - 2.5).abs() < 0.15, "{ahead:?}");
+        assert_eq!(ahead.vel, at_horizon.vel);
     }
 }

@@ -691,13 +691,27 @@ mod tests {
         mission: Mission,
         t: u64,
         height: f64,
+        /// The vehicle's horizontal position and velocity (NED; it flies its last
+        /// setpoint at once, heading north) and the still pad's.
+        pos: Vector2<f64>,
+        vel: Vector2<f64>,
+        pad: Vector2<f64>,
         status: VehicleStatus,
         log: Vec<Action>,
     }
 
     impl Sim {
         fn new(config: AgentConfig) -> Self {
-            Self { mission: Mission::new(&config), t: 0, height: 0.0, status: VehicleStatus::default(), log: Vec::new() }
+            Self {
+                mission: Mission::new(&config),
+                t: 0,
+                height: 0.0,
+                pos: Vector2::zeros(),
+                vel: Vector2::zeros(),
+                pad: Vector2::new(0.2, -0.1),
+                status: VehicleStatus::default(),
+                log: Vec::new(),
+            }
         }
 
         fn frame(&mut self, seen: bool) -> Vec<Action> {
@@ -706,12 +720,13 @@ mod tests {
             let vehicle = VehicleSample {
                 time_us: self.t,
                 ned_from_body: UnitQuaternion::identity(),
-                pos_in_ned: Vector3::new(0.0, 0.0, -self.height),
-                vel_in_ned: Vector3::zeros(),
+                pos_in_ned: Vector3::new(self.pos.x, self.pos.y, -self.height),
+                vel_in_ned: Vector3::new(self.vel.x, self.vel.y, 0.0),
             };
+            let rel = self.pad - self.pos;
             let pad = seen.then(|| PadRelative {
-                pos_in_heading: Vector3::new(0.2, -0.1, self.height),
-                pos_in_ned: Vector3::new(0.2, -0.1, self.height),
+                pos_in_heading: Vector3::new(rel.x, rel.y, self.height),
+                pos_in_ned: Vector3::new(rel.x, rel.y, self.height),
                 camera_height_m: self.height,
             });
             let out = self.mission.update(&FrameInput { time_us: self.t, status: self.status, vehicle: Some(vehicle), pad });
@@ -720,7 +735,14 @@ mod tests {
                     Action::Arm => self.status.armed = true,
                     Action::SetOffboard => self.status.offboard = true,
                     Action::Disarm | Action::ForceDisarm => self.status.armed = false,
-                    Action::VelocityBody { down, .. } => self.height = (self.height - down * FRAME_US as f64 * 1e-6).max(0.0),
+                    Action::VelocityBody { forward, right, down } => {
+                        let dt = FRAME_US as f64 * 1e-6;
+                        self.height = (self.height - down * dt).max(0.0);
+                        self.vel = Vector2::new(*forward, *right);
+                        if self.height > 0.0 {
+                            self.pos += self.vel * dt;
+                        }
+                    }
                     _ => {}
                 }
             }
@@ -769,7 +791,10 @@ mod tests {
 
     #[test]
     fn a_short_gap_does_not_reset_the_count_but_a_loss_climbs_and_resumes() {
-        let mut sim = Sim::new(AgentConfig::default());
+        // The paper's loss: the last velocity kept (the default chases the prediction).
+        let mut config = AgentConfig::default();
+        config.guidance.mode = GuidanceMode::Pid;
+        let mut sim = Sim::new(config);
         sim.run_until(Stage::Search, false, 20.0);
         sim.run_until(Stage::Follow, true, 1.0);
         for _ in 0..20 {
@@ -845,8 +870,7 @@ mod tests {
         }
         assert_eq!(sim.mission.stage(), Stage::Follow);
         assert!((sim.height - 1.0).abs() < 0.1);
-        // The PID pushes towards the pad (ahead and left).
-        let Some(Action::VelocityBody { forward, right, .. }) = sim.log.iter().rev().find(|a| matches!(a, Action::VelocityBody { .. })).cloned() else { panic!() };
-        assert!(forward > 0.0 && right < 0.0);
+        // Guidance brought it over the pad (which lies ahead and left of the start).
+        assert!((sim.pos - sim.pad).norm() < 0.03, "{:?} against the pad at {:?}", sim.pos, sim.pad);
     }
 }
