@@ -695,6 +695,7 @@ mod tests {
         /// setpoint at once, heading north) and the still pad's.
         pos: Vector2<f64>,
         vel: Vector2<f64>,
+        sink: f64,
         pad: Vector2<f64>,
         status: VehicleStatus,
         log: Vec<Action>,
@@ -708,6 +709,7 @@ mod tests {
                 height: 0.0,
                 pos: Vector2::zeros(),
                 vel: Vector2::zeros(),
+                sink: 0.0,
                 pad: Vector2::new(0.2, -0.1),
                 status: VehicleStatus::default(),
                 log: Vec::new(),
@@ -721,7 +723,7 @@ mod tests {
                 time_us: self.t,
                 ned_from_body: UnitQuaternion::identity(),
                 pos_in_ned: Vector3::new(self.pos.x, self.pos.y, -self.height),
-                vel_in_ned: Vector3::new(self.vel.x, self.vel.y, 0.0),
+                vel_in_ned: Vector3::new(self.vel.x, self.vel.y, self.sink),
             };
             let rel = self.pad - self.pos;
             let pad = seen.then(|| PadRelative {
@@ -738,6 +740,7 @@ mod tests {
                     Action::VelocityBody { forward, right, down } => {
                         let dt = FRAME_US as f64 * 1e-6;
                         self.height = (self.height - down * dt).max(0.0);
+                        self.sink = if self.height > 0.0 { *down } else { 0.0 };
                         self.vel = Vector2::new(*forward, *right);
                         if self.height > 0.0 {
                             self.pos += self.vel * dt;
@@ -872,5 +875,134 @@ mod tests {
         assert!((sim.height - 1.0).abs() < 0.1);
         // Guidance brought it over the pad (which lies ahead and left of the start).
         assert!((sim.pos - sim.pad).norm() < 0.03, "{:?} against the pad at {:?}", sim.pos, sim.pad);
+    }
+
+    /// Takes the scripted vehicle to the start of the final descent over a still pad.
+    fn to_descend(config: AgentConfig) -> Sim {
+        let mut sim = Sim::new(config);
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Descend, true, 20.0);
+        sim
+    }
+
+    #[test]
+    fn the_gate_holds_the_descent_while_the_touchdown_would_miss_the_centre() {
+        let mut sim = to_descend(AgentConfig::default());
+        // The pad jumps 0.5 m aside. The innovation gate first takes it for an outlier;
+        // once the filter restarts on it (7 frames), the descent stops...
+        sim.pad += Vector2::new(0.0, 0.5);
+        let mut held_at = None;
+        for i in 0..15 {
+            let out = sim.frame(true);
+            if out.iter().any(|a| matches!(a, Action::VelocityBody { down, .. } if *down == 0.0)) {
+                held_at = Some(i);
+                break;
+            }
+        }
+        assert!(held_at.is_some_and(|i| i >= 6), "held at frame {held_at:?}");
+        assert_eq!(sim.mission.stage(), Stage::Descend);
+        // ... and goes on once guidance has the vehicle over the centre: it lands there.
+        sim.run_until(Stage::Landed, true, 30.0);
+        assert!((sim.pos - sim.pad).norm() < 0.05, "landed {:?} off", sim.pos - sim.pad);
+        assert_eq!(sim.mission.aborts(), 0);
+    }
+
+    #[test]
+    fn below_the_commit_height_a_failing_gate_aborts_and_climbs_and_counts() {
+        let mut sim = to_descend(AgentConfig::default());
+        sim.run_until(Stage::Commit, true, 20.0);
+        // The deck swerves 0.6 m while the pad is still in view: no landing on its edge.
+        sim.pad += Vector2::new(0.6, 0.0);
+        let mut out = Vec::new();
+        for _ in 0..10 {
+            out = sim.frame(true);
+            if sim.mission.stage() != Stage::Commit {
+                break;
+            }
+        }
+        assert_eq!(sim.mission.stage(), Stage::Approach, "{out:?}");
+        assert_eq!(sim.mission.aborts(), 1);
+        assert!(out.iter().any(|a| matches!(a, Action::VelocityBody { down, .. } if *down < 0.0)), "{out:?}");
+        assert!(out.iter().any(|a| *a == Action::Value(vision_contract::telemetry::ABORTS_VALUE, 1.0)));
+        // It comes down again and lands on the centre.
+        sim.run_until(Stage::Landed, true, 40.0);
+        assert!((sim.pos - sim.pad).norm() < 0.05);
+        // The paper's agent, without the gate, would have landed on what it saw.
+        let mut config = AgentConfig::default();
+        config.gate.enabled = false;
+        let mut sim = to_descend(config);
+        sim.run_until(Stage::Commit, true, 20.0);
+        sim.pad += Vector2::new(0.5, 0.0);
+        for _ in 0..10 {
+            sim.frame(true);
+        }
+        assert!(matches!(sim.mission.stage(), Stage::Commit | Stage::Touchdown | Stage::Landed), "{:?}", sim.mission.stage());
+    }
+
+    #[test]
+    fn a_loss_mid_descent_resumes_the_descent_without_the_two_second_stages() {
+        let mut sim = to_descend(AgentConfig::default());
+        sim.run_until(Stage::Lost, false, 1.0);
+        sim.frame(true);
+        assert_eq!(sim.mission.stage(), Stage::Descend, "resumed where it was");
+        // The paper's flow goes back to APPROACH and its 2 s hold.
+        let mut config = AgentConfig::default();
+        config.guidance.resume_without_hold = false;
+        let mut sim = to_descend(config);
+        sim.run_until(Stage::Lost, false, 1.0);
+        sim.frame(true);
+        assert_eq!(sim.mission.stage(), Stage::Approach);
+    }
+
+    #[test]
+    fn a_follow_stage_interrupted_late_keeps_the_hold_it_served() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        for _ in 0..45 {
+            sim.frame(true); // 1.5 s of the 2 s hold
+        }
+        sim.run_until(Stage::Lost, false, 1.0);
+        sim.frame(true);
+        assert_eq!(sim.mission.stage(), Stage::Follow);
+        let rest = sim.run_until(Stage::Approach, true, 3.0);
+        assert!(rest < 1.0, "waited {rest} s more instead of the 0.5 s left");
+    }
+
+    #[test]
+    fn when_lost_it_chases_the_predicted_platform() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        // The pad drives north at 2 m/s and the vehicle follows it.
+        for _ in 0..150 {
+            sim.pad.x += 2.0 * FRAME_US as f64 * 1e-6;
+            sim.frame(true);
+        }
+        // Gone from view: the vehicle keeps after it, where the filter says it goes.
+        for _ in 0..30 {
+            sim.pad.x += 2.0 * FRAME_US as f64 * 1e-6;
+            sim.frame(false);
+        }
+        assert_eq!(sim.mission.stage(), Stage::Lost);
+        assert!((sim.vel.x - 2.0).abs() < 0.3 && (sim.pos - sim.pad).norm() < 0.3, "{:?} {:?} {:?}", sim.vel, sim.pos, sim.pad);
+    }
+
+    #[test]
+    fn setpoints_stay_under_the_vehicles_speed_limit() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.status.xy_speed_limit_mps = Some(3.0);
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.pad = Vector2::new(1.5, 1.5);
+        let mut fastest: f64 = 0.0;
+        for _ in 0..60 {
+            sim.pad.x += 5.0 * FRAME_US as f64 * 1e-6;
+            for a in sim.frame(true) {
+                if let Action::VelocityBody { forward, right, .. } = a {
+                    fastest = fastest.max(forward.hypot(right));
+                }
+            }
+        }
+        assert!(fastest > 2.9 && fastest <= 3.0 + 1e-9, "fastest setpoint {fastest} m/s");
     }
 }
