@@ -107,7 +107,7 @@ def test_review_of_a_killed_run_says_it_was_cut_short(logs, tmp_path):
     assert "CUT SHORT" in r.stdout
     page = (out / "index.html").read_text()
     assert 'id="cut-short"' in page and "This run was cut short" in page
-    for stem in ["altitude", "north", "east", "track", "error", "detection", "wind"]:
+    for stem in ["altitude", "north", "east", "track", "pad_frame", "error", "detection", "wind"]:
         assert (out / f"{stem}.png").stat().st_size > 5000, stem
         assert (out / f"{stem}.svg").read_text().startswith("<svg"), stem
     # A whole run's report says PASS and shows the touchdown.
@@ -160,7 +160,7 @@ def test_a_run_page_shows_its_plots(server, browser):
     wait_for(lambda: browser.find_elements(By.ID, "plot-altitude"), timeout=60, what="the report")
     loaded = lambda: all(browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth", img) for img in browser.find_elements(By.CSS_SELECTOR, "img.plot"))
     wait_for(loaded, what="every plot loaded")
-    assert len(browser.find_elements(By.CSS_SELECTOR, "img.plot")) == 7
+    assert len(browser.find_elements(By.CSS_SELECTOR, "img.plot")) == 8
     assert browser.find_element(By.ID, "verdict").text == "PASS"
     shot = Image.open(io.BytesIO(browser.get_screenshot_as_png())).convert("L")
     stat = ImageStat.Stat(shot)
@@ -169,6 +169,9 @@ def test_a_run_page_shows_its_plots(server, browser):
     # The plot itself is a real picture, not an empty frame.
     track = Image.open(io.BytesIO(browser.find_element(By.ID, "plot-track").screenshot_as_png)).convert("L")
     assert ImageStat.Stat(track).stddev[0] > 10 and track.size[0] > 400, track.size
+    # So is the drone's track in the pad's own frame.
+    pad_frame = Image.open(io.BytesIO(browser.find_element(By.ID, "plot-pad_frame").screenshot_as_png)).convert("L")
+    assert ImageStat.Stat(pad_frame).stddev[0] > 10 and pad_frame.size[0] > 400, pad_frame.size
 
 
 def test_two_runs_side_by_side(server, browser, logs):
