@@ -131,11 +131,11 @@ pub fn frame_to_setpoint(layout: &PadLayout, camera: &CameraModel, frames: &[Vec
         for lane in &mut lanes {
             for frame in frames {
                 t_us += 33_333;
-                let vehicle = VehicleSample { time_us: t_us, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::new(0.0, 0.0, -2.0), vel_in_ned: Vector3::zeros() };
+                let vehicle = VehicleSample { time_us: t_us, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::new(0.0, 0.0, -2.0), vel_in_ned: Vector3::zeros(), telemetry_age_us: 0 };
                 let status = VehicleStatus { last_heartbeat_us: Some(t_us), armed: true, offboard: true, on_ground: false, xy_speed_limit_mps: None };
                 let started = Instant::now();
                 let pad = lane.pipeline.process(frame, w, h, Some(&vehicle))?;
-                let actions = lane.mission.update(&FrameInput { time_us: t_us, status, vehicle: Some(vehicle), pad });
+                let actions = lane.mission.update(&FrameInput::in_time(t_us, status, Some(vehicle), pad));
                 lane.times_ms.push(started.elapsed().as_secs_f64() * 1e3);
                 lane.setpoints += actions.iter().filter(|a| matches!(a, Action::VelocityBody { .. })).count();
             }

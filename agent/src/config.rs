@@ -50,6 +50,10 @@ pub struct MissionConfig {
     pub search_timeout_s: f64,
     /// No heartbeat from the vehicle this long: safe end.
     pub vehicle_timeout_s: f64,
+    /// The vehicle's attitude and position this much older than the frame: the descent
+    /// holds (where the vehicle is, and so where the pad is, is no longer known well
+    /// enough to go lower) until they come in time again.
+    pub max_telemetry_age_s: f64,
     /// Wall-clock seconds without any frame before the camera counts as gone.
     pub camera_timeout_s: f64,
     /// Setpoints streamed before arming and switching to OFFBOARD (PX4's rule).
@@ -76,6 +80,7 @@ impl Default for MissionConfig {
             lost_timeout_s: 15.0,
             search_timeout_s: 60.0,
             vehicle_timeout_s: 3.0,
+            max_telemetry_age_s: 0.5,
             camera_timeout_s: 5.0,
             prestream_s: 1.0,
             height_gain: 1.0,
@@ -181,6 +186,13 @@ pub struct EstimatorConfig {
     pub gate_sigma: f64,
     /// Consecutive outliers after which the filter restarts on the measurements.
     pub max_rejections: u32,
+    /// A bundle pose is placed in NED at once when the vehicle's telemetry is at most
+    /// this much older than its capture time (the telemetry's own period); with older
+    /// telemetry (a slow or lossy link) it waits for the telemetry of its own time.
+    pub max_telemetry_lag_s: f64,
+    /// A bundle pose still waiting for its telemetry this long after its capture is
+    /// dropped: too old to say where the platform is.
+    pub max_measurement_age_s: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -193,6 +205,8 @@ impl Default for EstimatorConfig {
             position_noise_per_height: 0.005,
             gate_sigma: 5.0,
             max_rejections: 6,
+            max_telemetry_lag_s: 0.05,
+            max_measurement_age_s: 0.6,
         }
     }
 }
@@ -206,6 +220,11 @@ impl EstimatorConfig {
         };
         let gate = if self.gate_sigma > 0.0 { self.gate_sigma * self.gate_sigma } else { f64::INFINITY };
         crate::estimate::PadFilter::new(self.model, noise, gate, self.max_rejections)
+    }
+
+    /// The queue that places bundle poses with the telemetry of their capture times.
+    pub fn sighting_queue(&self) -> crate::estimate::SightingQueue {
+        crate::estimate::SightingQueue::new(self.max_telemetry_lag_s, self.max_measurement_age_s)
     }
 
     /// The standard deviation of a pad position measured from `camera_height_m`.
@@ -272,8 +291,18 @@ pub struct GuidanceConfig {
     pub view_full_height_m: f64,
     pub view_none_height_m: f64,
     /// After a loss, follow the predicted path for this long at most with the
-    /// platform's last acceleration, then with its last velocity.
+    /// platform's last acceleration, then with its last velocity. Every prediction
+    /// (the lookahead's included) trusts the acceleration this long at most.
     pub lost_accel_horizon_s: f64,
+    /// The chase after a loss follows the prediction while it is worth following: the
+    /// platform's velocity was known within `chase_max_vel_sigma_mps` at the last
+    /// measurement, and the predicted position is still known within
+    /// `chase_max_sigma_m` (the constant-acceleration filter's uncertainty grows fast:
+    /// 10 m is about 5 s after the last measurement). Otherwise (a filter that barely
+    /// started, a long loss) the vehicle holds where it is and climbs instead of
+    /// chasing a phantom.
+    pub chase_max_sigma_m: f64,
+    pub chase_max_vel_sigma_mps: f64,
     /// Resume an interrupted stage where it was when the pad is found again, without
     /// waiting out its 2-second hold once more.
     pub resume_without_hold: bool,
@@ -300,6 +329,8 @@ impl Default for GuidanceConfig {
             view_full_height_m: 1.5,
             view_none_height_m: 0.4,
             lost_accel_horizon_s: 1.0,
+            chase_max_sigma_m: 10.0,
+            chase_max_vel_sigma_mps: 1.0,
             resume_without_hold: true,
         }
     }
@@ -354,6 +385,10 @@ impl AgentConfig {
             ("mission.lost_timeout_s", m.lost_timeout_s),
             ("mission.search_timeout_s", m.search_timeout_s),
             ("mission.vehicle_timeout_s", m.vehicle_timeout_s),
+            ("mission.max_telemetry_age_s", m.max_telemetry_age_s),
+            ("estimator.max_measurement_age_s", self.estimator.max_measurement_age_s),
+            ("guidance.chase_max_sigma_m", self.guidance.chase_max_sigma_m),
+            ("guidance.chase_max_vel_sigma_mps", self.guidance.chase_max_vel_sigma_mps),
             ("mission.camera_timeout_s", m.camera_timeout_s),
             ("mission.height_gain", m.height_gain),
             ("mission.max_climb_mps", m.max_climb_mps),
@@ -385,6 +420,7 @@ impl AgentConfig {
             ("pid.integral_limit_mps", self.pid.integral_limit_mps),
             ("estimator.position_noise_per_height", self.estimator.position_noise_per_height),
             ("estimator.gate_sigma", self.estimator.gate_sigma),
+            ("estimator.max_telemetry_lag_s", self.estimator.max_telemetry_lag_s),
             ("guidance.lookahead_s", self.guidance.lookahead_s),
             ("guidance.vehicle_lag_s", self.guidance.vehicle_lag_s),
             ("guidance.low_height_m", self.guidance.low_height_m),

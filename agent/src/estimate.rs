@@ -13,6 +13,9 @@ pub struct VehicleSample {
     /// Local position (origin at the vehicle's home), NED.
     pub pos_in_ned: Vector3<f64>,
     pub vel_in_ned: Vector3<f64>,
+    /// How far `time_us` lies beyond the latest telemetry: 0 when it was interpolated
+    /// between samples, the link's latency (and more) when the telemetry is late.
+    pub telemetry_age_us: u64,
 }
 
 /// Recent ATTITUDE and LOCAL_POSITION_NED, for their values at a capture time.
@@ -29,30 +32,21 @@ impl VehicleTrack {
         if ![roll, pitch, yaw].iter().all(|v| v.is_finite()) {
             return;
         }
-        if self.attitude.back().is_some_and(|(t, _)| *t >= time_us) {
-            self.attitude.clear();
-        }
-        self.attitude.push_back((time_us, UnitQuaternion::from_euler_angles(roll, pitch, yaw)));
-        while self.attitude.front().is_some_and(|(t, _)| *t + HISTORY_US < time_us) {
-            self.attitude.pop_front();
-        }
+        insert_in_time(&mut self.attitude, (time_us, UnitQuaternion::from_euler_angles(roll, pitch, yaw)));
     }
 
     pub fn push_position(&mut self, time_us: u64, pos: Vector3<f64>, vel: Vector3<f64>) {
         if !pos.iter().chain(vel.iter()).all(|v| v.is_finite()) {
             return;
         }
-        if self.position.back().is_some_and(|(t, _, _)| *t >= time_us) {
-            self.position.clear();
-        }
-        self.position.push_back((time_us, pos, vel));
-        while self.position.front().is_some_and(|(t, _, _)| *t + HISTORY_US < time_us) {
-            self.position.pop_front();
-        }
+        insert_in_time(&mut self.position, (time_us, pos, vel));
     }
 
     /// The vehicle at `time_us`: attitude slerped and position interpolated between the
-    /// samples around it, the nearest sample outside them.
+    /// samples around it, the nearest sample before them. After the last samples (late
+    /// telemetry) the attitude is the last one and the position runs on with the last
+    /// velocity for `MAX_EXTRAPOLATION_US` at most; `telemetry_age_us` says how far
+    /// beyond the telemetry `time_us` lies.
     pub fn at(&self, time_us: u64) -> Option<VehicleSample> {
         let att = interpolate(&self.attitude, time_us, |a, b, f| a.1.slerp(&b.1, f), |s| s.1)?;
         let (pos, vel) = interpolate(
@@ -61,11 +55,49 @@ impl VehicleTrack {
             |a, b, f| (a.1.lerp(&b.1, f), a.2.lerp(&b.2, f)),
             |s| (s.1, s.2),
         )?;
-        Some(VehicleSample { time_us, ned_from_body: att, pos_in_ned: pos, vel_in_ned: vel })
+        let (_, last_pos, last_vel) = *self.position.back()?;
+        let position_age_us = time_us.saturating_sub(self.position.back()?.0);
+        let (pos, vel) = if position_age_us > 0 { (last_pos + last_vel * (position_age_us.min(MAX_EXTRAPOLATION_US) as f64 * 1e-6), last_vel) } else { (pos, vel) };
+        let telemetry_age_us = self.age_at(time_us).unwrap_or(0);
+        Some(VehicleSample { time_us, ned_from_body: att, pos_in_ned: pos, vel_in_ned: vel, telemetry_age_us })
     }
 
+    /// The time of the latest sample of both attitude and position.
     pub fn latest_time_us(&self) -> Option<u64> {
-        self.attitude.back().map(|(t, _)| *t)
+        Some(self.attitude.back()?.0.min(self.position.back()?.0))
+    }
+
+    /// How far `time_us` lies beyond the latest telemetry (0 when the telemetry covers it).
+    pub fn age_at(&self, time_us: u64) -> Option<u64> {
+        Some(time_us.saturating_sub(self.latest_time_us()?))
+    }
+}
+
+/// A position extrapolated past the telemetry runs on with its velocity this long at
+/// most; later, it stays where it got.
+pub const MAX_EXTRAPOLATION_US: u64 = 500_000;
+
+/// Inserts a sample where its time belongs. Over a link with jitter, reordering and
+/// duplicates, samples come out of order or twice: a duplicate is dropped, a late one
+/// goes in its place. Only a clock that jumps back by more than the history (the
+/// vehicle rebooted) starts the history again.
+fn insert_in_time<S: Timed>(samples: &mut VecDeque<S>, sample: S) {
+    let t = sample.time();
+    match samples.back().map(|s| s.time()) {
+        Some(last) if t + HISTORY_US < last => samples.clear(),
+        Some(last) if t <= last => {
+            let i = samples.partition_point(|s| s.time() < t);
+            if samples.get(i).is_some_and(|s| s.time() == t) {
+                return;
+            }
+            samples.insert(i, sample);
+            return;
+        }
+        _ => {}
+    }
+    samples.push_back(sample);
+    while samples.front().is_some_and(|s| s.time() + HISTORY_US < t) {
+        samples.pop_front();
     }
 }
 
@@ -122,6 +154,95 @@ pub fn pad_relative(camera_from_pad: &Isometry3<f64>, body_from_camera: &Isometr
     PadRelative { pos_in_heading, pos_in_ned, camera_height_m: pos_in_ned.z - camera_in_ned.z }
 }
 
+/// A bundle's pose in one frame, before the vehicle's state places it in NED.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sighting {
+    pub capture_time_us: u64,
+    pub camera_from_pad: Isometry3<f64>,
+}
+
+/// A sighting placed with the vehicle's state at its capture time: what the platform
+/// filter is fed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measurement {
+    pub time_us: u64,
+    pub vehicle: VehicleSample,
+    pub pad: PadRelative,
+}
+
+impl Measurement {
+    /// The pad's position in the local NED frame.
+    pub fn pad_in_ned(&self) -> Vector3<f64> {
+        self.vehicle.pos_in_ned + self.pad.pos_in_ned
+    }
+}
+
+/// Places sightings in NED only with telemetry of their own time. A sighting's camera
+/// pose is fresh, but the attitude and position that turn it into a pad position come
+/// over the link: when they are late (latency, loss), the last attitude held would put
+/// the pad where the vehicle's lean since then throws it (4 m up, 5 degrees of tilt is
+/// 0.35 m), the platform filter would take that for the platform moving, and guidance
+/// would chase its own lean. So a sighting whose telemetry is late waits until the
+/// telemetry of its capture time has come, and one that waits too long is dropped.
+#[derive(Debug, Clone)]
+pub struct SightingQueue {
+    pending: VecDeque<Sighting>,
+    /// Telemetry up to this much older than the capture time is used at once (the
+    /// vehicle's own telemetry period, in the normal case).
+    max_lag_us: u64,
+    /// A sighting older than this (against the newest frame) is dropped unplaced.
+    max_age_us: u64,
+    dropped: u64,
+    delayed: u64,
+}
+
+impl SightingQueue {
+    pub fn new(max_lag_s: f64, max_age_s: f64) -> Self {
+        Self { pending: VecDeque::new(), max_lag_us: (max_lag_s * 1e6) as u64, max_age_us: (max_age_s * 1e6) as u64, dropped: 0, delayed: 0 }
+    }
+
+    /// Takes this frame's sighting, if any, and returns in capture order every sighting
+    /// that can be placed now.
+    pub fn place(&mut self, sighting: Option<Sighting>, now_us: u64, track: &VehicleTrack, body_from_camera: &Isometry3<f64>) -> Vec<Measurement> {
+        let mut placed = Vec::new();
+        let place = |s: &Sighting| {
+            let vehicle = track.at(s.capture_time_us)?;
+            Some(Measurement { time_us: s.capture_time_us, vehicle, pad: pad_relative(&s.camera_from_pad, body_from_camera, &vehicle.ned_from_body) })
+        };
+        // Older sightings first: the filter takes its measurements in time order.
+        while let Some(s) = self.pending.front() {
+            if track.age_at(s.capture_time_us).is_some_and(|age| age == 0) {
+                placed.extend(place(s));
+                self.pending.pop_front();
+            } else if now_us.saturating_sub(s.capture_time_us) > self.max_age_us {
+                self.dropped += 1;
+                self.pending.pop_front();
+            } else {
+                break;
+            }
+        }
+        if let Some(s) = sighting {
+            if self.pending.is_empty() && track.age_at(s.capture_time_us).is_some_and(|age| age <= self.max_lag_us) {
+                placed.extend(place(&s));
+            } else {
+                self.delayed += 1;
+                self.pending.push_back(s);
+            }
+        }
+        placed
+    }
+
+    /// Sightings dropped because their telemetry never came in time, and sightings held
+    /// back for it.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+
+    pub fn delayed(&self) -> u64 {
+        self.delayed
+    }
+}
+
 /// How the platform is assumed to move between measurements.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
@@ -154,8 +275,12 @@ pub struct PlatformEstimate {
     pub pos: Vector2<f64>,
     pub vel: Vector2<f64>,
     pub accel: Vector2<f64>,
-    /// Standard deviation of the position, metres (the larger axis).
+    /// Standard deviation of the position, metres, and of the velocity, m/s (the
+    /// larger axis).
     pub pos_sigma_m: f64,
+    pub vel_sigma_mps: f64,
+    /// How far the estimate lies beyond the last measurement folded in.
+    pub since_measurement_s: f64,
 }
 
 /// A Kalman filter of the pad's horizontal motion in the local NED frame (the two axes
@@ -269,13 +394,21 @@ impl PadFilter {
 
     /// The whole prediction at `time_us`, its uncertainty included.
     pub fn predict_full(&self, time_us: u64) -> Option<PlatformEstimate> {
+        let (t0, _, _) = self.state?;
         let (x, p) = self.predict(time_us)?;
         Some(PlatformEstimate {
             pos: Vector2::new(x[0][0], x[1][0]),
             vel: Vector2::new(x[0][1], x[1][1]),
             accel: Vector2::new(x[0][2], x[1][2]),
             pos_sigma_m: p[0][(0, 0)].max(p[1][(0, 0)]).max(0.0).sqrt(),
+            vel_sigma_mps: p[0][(1, 1)].max(p[1][(1, 1)]).max(0.0).sqrt(),
+            since_measurement_s: time_us.saturating_sub(t0) as f64 * 1e-6,
         })
+    }
+
+    /// When the last measurement was folded in.
+    pub fn last_measurement_us(&self) -> Option<u64> {
+        self.state.map(|(t, _, _)| t)
     }
 
     /// A prediction far ahead (a search after a loss): the acceleration is trusted for
@@ -289,8 +422,19 @@ impl PadFilter {
         }
         let at = self.predict_full(horizon_us)?;
         let later = time_us.saturating_sub(horizon_us) as f64 * 1e-6;
-        let far = self.predict_full(time_us)?;
-        Some(PlatformEstimate { pos: at.pos + at.vel * later, vel: at.vel, accel: Vector2::zeros(), pos_sigma_m: far.pos_sigma_m })
+        // Past the horizon the position's uncertainty grows with the velocity's only,
+        // as the prediction now assumes (the full model's would grow with the cube of
+        // the time and say nothing about this prediction).
+        let (_, p) = self.predict(horizon_us)?;
+        let pos_var = |p: &AxisCovariance| p[(0, 0)] + 2.0 * p[(0, 1)] * later + p[(1, 1)] * later * later;
+        Some(PlatformEstimate {
+            pos: at.pos + at.vel * later,
+            vel: at.vel,
+            accel: Vector2::zeros(),
+            pos_sigma_m: pos_var(&p[0]).max(pos_var(&p[1])).max(0.0).sqrt(),
+            vel_sigma_mps: at.vel_sigma_mps,
+            since_measurement_s: time_us.saturating_sub(t0) as f64 * 1e-6,
+        })
     }
 }
 

@@ -8,7 +8,7 @@
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
 
 use crate::config::{AgentConfig, GuidanceMode, MissionKind};
-use crate::estimate::{Fold, PadFilter, PadRelative, PlatformEstimate, VehicleSample};
+use crate::estimate::{Fold, Measurement, PadFilter, PadRelative, PlatformEstimate, VehicleSample};
 use crate::pid::{Pid, PidGains};
 
 /// A missed detection shorter than this is not a loss: one noisy frame does not reset
@@ -115,14 +115,31 @@ pub struct VehicleStatus {
 }
 
 /// One frame's worth of input.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct FrameInput {
     pub time_us: u64,
     pub status: VehicleStatus,
-    /// The vehicle at the capture time, when its telemetry has arrived.
+    /// The vehicle at the capture time, when its telemetry has arrived (run on past
+    /// late telemetry: see its `telemetry_age_us`).
     pub vehicle: Option<VehicleSample>,
-    /// The pad relative to the vehicle, when a bundle was seen in this frame.
+    /// The pad relative to the vehicle, when a bundle was seen in this frame (a frozen
+    /// camera's repeated image sees nothing).
     pub pad: Option<PadRelative>,
+    /// Pad positions placed with the telemetry of their own capture times (this frame's
+    /// when its telemetry came in time, earlier frames' whose telemetry came late), in
+    /// capture order: what the platform filter is fed.
+    pub measurements: Vec<Measurement>,
+}
+
+impl FrameInput {
+    /// A frame whose telemetry came in time: its sighting, if any, is its measurement.
+    pub fn in_time(time_us: u64, status: VehicleStatus, vehicle: Option<VehicleSample>, pad: Option<PadRelative>) -> Self {
+        let measurements = match (vehicle, pad) {
+            (Some(vehicle), Some(pad)) => vec![Measurement { time_us, vehicle, pad }],
+            _ => Vec::new(),
+        };
+        Self { time_us, status, vehicle, pad, measurements }
+    }
 }
 
 pub struct Mission {
@@ -215,6 +232,11 @@ impl Mission {
         if stage != self.stage {
             self.hold_credit_s = 0.0;
             out.push(Action::Status(Severity::Info, format!("agent: {} -> {}", self.stage.name(), stage.name())));
+            if stage == Stage::Lost {
+                // A hold in the search holds where the pad was lost, not where the
+                // vehicle took off.
+                self.hold_xy = None;
+            }
             self.stage = stage;
             self.stage_since_us = now;
             self.last_command_us = None;
@@ -391,9 +413,18 @@ impl Mission {
         aim
     }
 
-    /// The platform at the time this frame's setpoint acts.
+    /// The platform at the time this frame's setpoint acts. The acceleration is trusted
+    /// for `lost_accel_horizon_s` past the last measurement at most: with measurements
+    /// held back by late telemetry, or none for a while, the prediction reaches further
+    /// than the lookahead, and a turn's acceleration squared over seconds is no place.
     fn platform_at_setpoint(&self, now: u64) -> Option<PlatformEstimate> {
-        self.filter.predict_full(now + (self.config.guidance.lookahead_s * 1e6) as u64)
+        let g = &self.config.guidance;
+        self.filter.predict_ahead(now + (g.lookahead_s * 1e6) as u64, g.lost_accel_horizon_s)
+    }
+
+    /// Whether the vehicle's telemetry at this frame is too late to go lower on.
+    fn telemetry_late(&self, input: &FrameInput) -> bool {
+        input.vehicle.is_none_or(|v| v.telemetry_age_us as f64 * 1e-6 > self.config.mission.max_telemetry_age_s)
     }
 
     /// The landing gate's view: where the vehicle would touch down relative to the pad.
@@ -435,12 +466,16 @@ impl Mission {
             return out;
         }
 
-        // Detection bookkeeping, with the grace for single missed frames.
-        if let (Some(pad), Some(vehicle)) = (input.pad, input.vehicle) {
-            let sigma = self.config.estimator.measurement_sigma(pad.camera_height_m);
-            if let Fold::Rejected { .. } = self.filter.update(now, &(vehicle.pos_in_ned + pad.pos_in_ned), sigma) {
+        // The platform filter takes the pad where the telemetry of each capture time
+        // puts it.
+        for measurement in &input.measurements {
+            let sigma = self.config.estimator.measurement_sigma(measurement.pad.camera_height_m);
+            if let Fold::Rejected { .. } = self.filter.update(measurement.time_us, &measurement.pad_in_ned(), sigma) {
                 self.rejected += 1;
             }
+        }
+        // Detection bookkeeping, with the grace for single missed frames.
+        if let (Some(pad), Some(vehicle)) = (input.pad, input.vehicle) {
             if self.last_seen_us.is_none_or(|t| now.saturating_sub(t) > LOSS_GRACE_US) {
                 self.seen_since_us = Some(now);
             }
@@ -543,7 +578,8 @@ impl Mission {
                     out.push(Action::Value("gate_err", check.predicted_error_m));
                 }
                 let funnel = self.config.gate.funnel_per_m * height.unwrap_or(0.0).max(0.0);
-                let gate_open = gate.is_none_or(|c| c.predicted_error_m <= self.config.gate.max_error_m + funnel);
+                let telemetry_late = self.telemetry_late(input);
+                let gate_open = !telemetry_late && gate.is_none_or(|c| c.predicted_error_m <= self.config.gate.max_error_m + funnel);
                 match self.stage {
                     Stage::Follow => {
                         down = self.vertical(height, cruise_height);
@@ -554,7 +590,7 @@ impl Mission {
                     Stage::Approach => {
                         down = self.vertical(height, m.approach_height_m);
                         let there = height.is_some_and(|h| (h - m.approach_height_m).abs() < m.height_tolerance_m);
-                        if held && there {
+                        if held && there && !telemetry_late {
                             self.enter(Stage::Descend, now, &mut out);
                         }
                     }
@@ -610,9 +646,19 @@ impl Mission {
                 // The chase goes on: after where the platform is predicted to be
                 // (intercepting), else the last velocity (the paper); climbing widens
                 // the camera's view.
-                let ahead = self.filter.predict_ahead(now + (self.config.guidance.lookahead_s * 1e6) as u64, self.config.guidance.lost_accel_horizon_s);
+                let g = &self.config.guidance;
+                let ahead = self.filter.predict_ahead(now + (g.lookahead_s * 1e6) as u64, g.lost_accel_horizon_s);
+                // Only a prediction worth following: one that knows the platform's
+                // velocity and still knows roughly where it is. A phantom (a filter
+                // that barely started, or fed the vehicle's own motion) holds instead.
+                let velocity_known = self.filter.last_measurement_us().and_then(|t| self.filter.predict_full(t)).is_some_and(|e| e.vel_sigma_mps <= g.chase_max_vel_sigma_mps);
+                let worth_chasing = |p: &PlatformEstimate| velocity_known && p.pos_sigma_m <= g.chase_max_sigma_m;
                 horizontal = match (intercepting, ahead) {
-                    (true, Some(platform)) => self.intercept(input, &platform, height, dt, false),
+                    (true, Some(platform)) if worth_chasing(&platform) => {
+                        self.hold_xy = None;
+                        self.intercept(input, &platform, height, dt, false)
+                    }
+                    (true, _) => self.hold(input),
                     _ => self.last_horizontal,
                 };
                 down = if height.is_some_and(|h| h < m.max_height_m) { -m.lost_climb_speed_mps } else { 0.0 };
@@ -654,6 +700,9 @@ impl Mission {
         out.push(Action::Value("detected", input.pad.is_some() as u8 as f64));
         if let Some(h) = height {
             out.push(Action::Value("height", h));
+        }
+        if let Some(v) = input.vehicle {
+            out.push(Action::Value("tm_age", v.telemetry_age_us as f64 * 1e-6));
         }
         if let Some(p) = input.pad {
             out.push(Action::Value("err_x", p.pos_in_heading.x));
@@ -724,6 +773,7 @@ mod tests {
                 ned_from_body: UnitQuaternion::identity(),
                 pos_in_ned: Vector3::new(self.pos.x, self.pos.y, -self.height),
                 vel_in_ned: Vector3::new(self.vel.x, self.vel.y, self.sink),
+                telemetry_age_us: 0,
             };
             let rel = self.pad - self.pos;
             let pad = seen.then(|| PadRelative {
@@ -731,7 +781,7 @@ mod tests {
                 pos_in_ned: Vector3::new(rel.x, rel.y, self.height),
                 camera_height_m: self.height,
             });
-            let out = self.mission.update(&FrameInput { time_us: self.t, status: self.status, vehicle: Some(vehicle), pad });
+            let out = self.mission.update(&FrameInput::in_time(self.t, self.status, Some(vehicle), pad));
             for a in &out {
                 match a {
                     Action::Arm => self.status.armed = true,
@@ -851,7 +901,7 @@ mod tests {
         for i in 1..200 {
             let t = last + i * FRAME_US;
             let status = VehicleStatus { last_heartbeat_us: Some(last), ..sim.status };
-            out = sim.mission.update(&FrameInput { time_us: t, status, vehicle: None, pad: None });
+            out = sim.mission.update(&FrameInput::in_time(t, status, None, None));
             if sim.mission.outcome().is_some() {
                 break;
             }

@@ -23,9 +23,9 @@ use vision_contract::stream_io::{Endpoint, FrameClient};
 use vision_contract::vehicle::VehiclePick;
 
 use crate::config::{AgentConfig, MissionKind};
-use crate::estimate::VehicleTrack;
+use crate::estimate::{Sighting, VehicleTrack};
 use crate::mission::{Action, FrameInput, Mission, Outcome, Severity, VehicleStatus};
-use crate::pipeline::FramePipeline;
+use crate::pipeline::{FramePipeline, FreezeWatch};
 use crate::{Error, Result};
 
 pub const SYSTEM_ID: u8 = 1;
@@ -394,6 +394,8 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
     let c = &options.config;
     let mut pipeline = FramePipeline::new(&options.layout, &options.camera_model, &c.detector)?;
     let mut mission = Mission::new(c);
+    let mut sightings = c.estimator.sighting_queue();
+    let mut freeze = FreezeWatch::default();
     let mut vehicle = VehicleState { track: VehicleTrack::default(), status: VehicleStatus::default() };
     let mut last_heartbeat_sent: Option<u64> = None;
     let mut bad_frames = 0u32;
@@ -454,6 +456,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
 
             let sample = vehicle.track.at(now_us);
             let mut pad = None;
+            let mut sighting = None;
             let mut detected = false;
             if let Some((mono, width, height)) = &image.mono {
                 if *width as u32 != options.camera_model.width || *height as u32 != options.camera_model.height {
@@ -462,9 +465,17 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                         "agent: frame {}: {width}x{height} pixels, but the camera model is {}x{}",
                         image.sequence, options.camera_model.width, options.camera_model.height
                     );
+                } else if freeze.repeats(mono, now_us) {
+                    // The same image again: nothing new is seen (a frozen camera is not a
+                    // still platform).
+                    bad_frames = 0;
+                    if freeze.frozen_since_us() == Some(now_us) {
+                        tracing::warn!("agent: frame {}: the image repeats the last one: the camera is frozen; nothing is seen until it changes", image.sequence);
+                    }
                 } else {
                     bad_frames = 0;
-                    pad = pipeline.process(mono, *width, *height, sample.as_ref())?;
+                    sighting = pipeline.camera_from_pad(mono, *width, *height)?.map(|camera_from_pad| Sighting { capture_time_us: now_us, camera_from_pad });
+                    pad = sighting.zip(sample).map(|(s, v)| crate::estimate::pad_relative(&s.camera_from_pad, pipeline.body_from_camera(), &v.ned_from_body));
                     detected = pad.is_some();
                 }
                 if bad_frames >= MAX_BAD_FRAMES {
@@ -472,7 +483,8 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                     return finish_camera_lost(&mut mission, &mut link, now_us).await;
                 }
             }
-            let actions = mission.update(&FrameInput { time_us: now_us, status: vehicle.status, vehicle: sample, pad });
+            let measurements = sightings.place(sighting, now_us, &vehicle.track, pipeline.body_from_camera());
+            let actions = mission.update(&FrameInput { time_us: now_us, status: vehicle.status, vehicle: sample, pad, measurements });
             if last_heartbeat_sent.is_none_or(|t| now_us >= t + 1_000_000) {
                 link.send(&heartbeat()).await?;
                 last_heartbeat_sent = Some(now_us);
@@ -516,6 +528,10 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
         }
     }
     .await;
+    tracing::info!(
+        "agent: bundle poses held back for late telemetry {}, dropped waiting for it {}; frames repeating the last image {}",
+        sightings.delayed(), sightings.dropped(), freeze.repeat_count()
+    );
     let counts = pipeline.search_counts();
     tracing::info!(
         "agent: frames searched in the window around the last tags {}, in the window and then whole (a miss) {}, whole only {}",
