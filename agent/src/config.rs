@@ -295,12 +295,14 @@ pub struct GuidanceConfig {
     /// (the lookahead's included) trusts the acceleration this long at most.
     pub lost_accel_horizon_s: f64,
     /// The chase after a loss follows the prediction while it is worth following: the
+    /// filter tracked the platform for `chase_min_track_s` at least, the
     /// platform's velocity was known within `chase_max_vel_sigma_mps` at the last
     /// measurement, and the predicted position is still known within
     /// `chase_max_sigma_m` (the constant-acceleration filter's uncertainty grows fast:
     /// 10 m is about 5 s after the last measurement). Otherwise (a filter that barely
     /// started, a long loss) the vehicle holds where it is and climbs instead of
     /// chasing a phantom.
+    pub chase_min_track_s: f64,
     pub chase_max_sigma_m: f64,
     pub chase_max_vel_sigma_mps: f64,
     /// Resume an interrupted stage where it was when the pad is found again, without
@@ -329,6 +331,7 @@ impl Default for GuidanceConfig {
             view_full_height_m: 1.5,
             view_none_height_m: 0.4,
             lost_accel_horizon_s: 1.0,
+            chase_min_track_s: 0.5,
             chase_max_sigma_m: 10.0,
             chase_max_vel_sigma_mps: 1.0,
             resume_without_hold: true,
@@ -430,6 +433,7 @@ impl AgentConfig {
             ("guidance.behind_speed_mps", self.guidance.behind_speed_mps),
             ("guidance.behind_m", self.guidance.behind_m),
             ("guidance.lost_accel_horizon_s", self.guidance.lost_accel_horizon_s),
+            ("guidance.chase_min_track_s", self.guidance.chase_min_track_s),
             ("guidance.view_centring", self.guidance.view_centring),
             ("guidance.view_tau_s", self.guidance.view_tau_s),
             ("guidance.view_none_height_m", self.guidance.view_none_height_m),

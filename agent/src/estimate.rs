@@ -62,6 +62,13 @@ impl VehicleTrack {
         Some(VehicleSample { time_us, ned_from_body: att, pos_in_ned: pos, vel_in_ned: vel, telemetry_age_us })
     }
 
+    /// The latest telemetry, taken as the vehicle at `time_us` of another clock (a
+    /// camera that does not share the vehicle's): no interpolation, no age.
+    pub fn latest_as_of(&self, time_us: u64) -> Option<VehicleSample> {
+        let latest = self.at(self.latest_time_us()?)?;
+        Some(VehicleSample { time_us, telemetry_age_us: 0, ..latest })
+    }
+
     /// The time of the latest sample of both attitude and position.
     pub fn latest_time_us(&self) -> Option<u64> {
         Some(self.attitude.back()?.0.min(self.position.back()?.0))
@@ -211,11 +218,11 @@ impl SightingQueue {
         };
         // Older sightings first: the filter takes its measurements in time order.
         while let Some(s) = self.pending.front() {
-            if track.age_at(s.capture_time_us).is_some_and(|age| age == 0) {
-                placed.extend(place(s));
-                self.pending.pop_front();
-            } else if now_us.saturating_sub(s.capture_time_us) > self.max_age_us {
+            if now_us.saturating_sub(s.capture_time_us) > self.max_age_us {
                 self.dropped += 1;
+                self.pending.pop_front();
+            } else if track.age_at(s.capture_time_us).is_some_and(|age| age == 0) {
+                placed.extend(place(s));
                 self.pending.pop_front();
             } else {
                 break;
@@ -300,6 +307,8 @@ pub struct PadFilter {
     max_rejections: u32,
     rejections: u32,
     state: Option<(u64, [AxisState; 2], [AxisCovariance; 2])>,
+    /// When the filter (re)started: its track spans from there to the last measurement.
+    started_us: u64,
     pub z_in_ned: Option<f64>,
 }
 
@@ -309,7 +318,7 @@ const START_ACCEL_SIGMA: f64 = 2.0;
 
 impl PadFilter {
     pub fn new(model: MotionModel, process_noise: f64, gate_mahalanobis_sq: f64, max_rejections: u32) -> Self {
-        Self { model, process_noise, gate_mahalanobis_sq, max_rejections, rejections: 0, state: None, z_in_ned: None }
+        Self { model, process_noise, gate_mahalanobis_sq, max_rejections, rejections: 0, state: None, started_us: 0, z_in_ned: None }
     }
 
     pub fn reset(&mut self) {
@@ -344,6 +353,7 @@ impl PadFilter {
         let accel_var = if self.model == MotionModel::ConstantAcceleration { START_ACCEL_SIGMA.powi(2) } else { 0.0 };
         let p = AxisCovariance::from_diagonal(&nalgebra::Vector3::new(sigma_m * sigma_m, START_VEL_SIGMA.powi(2), accel_var));
         self.state = Some((time_us, [AxisState::new(z.x, vel.x, 0.0), AxisState::new(z.y, vel.y, 0.0)], [p, p]));
+        self.started_us = time_us;
         self.rejections = 0;
     }
 
@@ -404,6 +414,12 @@ impl PadFilter {
             vel_sigma_mps: p[0][(1, 1)].max(p[1][(1, 1)]).max(0.0).sqrt(),
             since_measurement_s: time_us.saturating_sub(t0) as f64 * 1e-6,
         })
+    }
+
+    /// How long the filter has tracked the platform: from its (re)start to the last
+    /// measurement folded in.
+    pub fn track_span_s(&self) -> f64 {
+        self.state.map_or(0.0, |(t, _, _)| t.saturating_sub(self.started_us) as f64 * 1e-6)
     }
 
     /// When the last measurement was folded in.
@@ -586,5 +602,144 @@ mod tests {
         assert_eq!(ahead.accel, Vector2::zeros());
         assert!((ahead.pos - (at_horizon.pos + at_horizon.vel * 4.0)).norm() < 1e-9);
         assert_eq!(ahead.vel, at_horizon.vel);
+    }
+
+    #[test]
+    fn the_history_survives_duplicates_and_reordering_and_restarts_on_a_reboot() {
+        let mut track = VehicleTrack::default();
+        // 50 Hz telemetry over a link that reorders and duplicates: 0, 40, 20, 20, 60 ms.
+        for (t, x) in [(0u64, 0.0), (40_000, 0.4), (20_000, 0.2), (20_000, 0.2), (60_000, 0.6)] {
+            track.push_attitude(t, 0.0, 0.0, 0.0);
+            track.push_position(t, Vector3::new(x, 0.0, -2.0), Vector3::new(10.0, 0.0, 0.0));
+        }
+        assert_eq!(track.position.len(), 4, "one sample each, in time order: {:?}", track.position);
+        assert!(track.position.iter().zip(track.position.iter().skip(1)).all(|(a, b)| a.0 < b.0));
+        let s = track.at(30_000).unwrap();
+        assert!((s.pos_in_ned.x - 0.3).abs() < 1e-9 && s.telemetry_age_us == 0, "{s:?}");
+        // The clock jumps back by more than the history: the vehicle rebooted.
+        track.push_attitude(5_000_000, 0.0, 0.0, 0.0);
+        track.push_position(5_000_000, Vector3::zeros(), Vector3::zeros());
+        track.push_attitude(1_000, 0.0, 0.0, 0.0);
+        track.push_position(1_000, Vector3::new(7.0, 0.0, 0.0), Vector3::zeros());
+        assert_eq!(track.position.len(), 1);
+        assert_eq!(track.at(1_000).unwrap().pos_in_ned.x, 7.0);
+    }
+
+    #[test]
+    fn late_telemetry_runs_the_position_on_with_the_velocity_for_a_bounded_time_and_says_its_age() {
+        let mut track = VehicleTrack::default();
+        for i in 0..=10u64 {
+            let t = i * 20_000;
+            track.push_attitude(t, 0.0, 0.1, 0.0);
+            track.push_position(t, Vector3::new(2.0 * t as f64 * 1e-6, 0.0, -3.0), Vector3::new(2.0, 0.0, 0.0));
+        }
+        // 200 ms after the last sample (at 0.2 s): 0.4 m further on, the attitude held.
+        let s = track.at(400_000).unwrap();
+        assert_eq!(s.telemetry_age_us, 200_000);
+        assert!((s.pos_in_ned.x - 0.8).abs() < 1e-9, "{s:?}");
+        assert!((s.ned_from_body.euler_angles().1 - 0.1).abs() < 1e-9);
+        // Five seconds late: it ran on for half a second only.
+        let s = track.at(5_200_000).unwrap();
+        assert_eq!(s.telemetry_age_us, 5_000_000);
+        assert!((s.pos_in_ned.x - (0.4 + 2.0 * MAX_EXTRAPOLATION_US as f64 * 1e-6)).abs() < 1e-9, "{s:?}");
+    }
+
+    /// A vehicle hovering 4 m over a still pad, rocking in pitch by 8 degrees at 1 Hz,
+    /// the pad at the origin; the camera looks straight down from the body's centre.
+    fn rocking_pitch(t_us: u64) -> f64 {
+        8f64.to_radians() * (2.0 * std::f64::consts::PI * t_us as f64 * 1e-6).sin()
+    }
+
+    fn rocking_sighting(t_us: u64, body_from_camera: &Isometry3<f64>) -> Sighting {
+        let ned_from_body = UnitQuaternion::from_euler_angles(0.0, rocking_pitch(t_us), 0.0);
+        let body_from_pad = Isometry3::from_parts(nalgebra::Translation3::from(ned_from_body.inverse() * Vector3::new(0.0, 0.0, 4.0)), ned_from_body.inverse());
+        Sighting { capture_time_us: t_us, camera_from_pad: body_from_camera.inverse() * body_from_pad }
+    }
+
+    #[test]
+    fn a_bundle_pose_waits_for_the_telemetry_of_its_capture_time_and_finds_a_still_pad_still() {
+        let body_from_camera = Isometry3::identity();
+        let frame_us = 33_333u64;
+        let latency_us = 200_000u64;
+        let mut queue = SightingQueue::new(0.05, 0.6);
+        let mut track = VehicleTrack::default();
+        let mut placed = Vec::new();
+        let mut held_attitude_errors = Vec::new();
+        // Telemetry at 100 Hz, delivered 200 ms late; frames at 30 Hz, fresh.
+        let mut next_telemetry = 0u64;
+        for frame in 1..=150u64 {
+            let now = frame * frame_us;
+            while next_telemetry + latency_us <= now {
+                track.push_attitude(next_telemetry, 0.0, rocking_pitch(next_telemetry), 0.0);
+                track.push_position(next_telemetry, Vector3::new(0.0, 0.0, -4.0), Vector3::zeros());
+                next_telemetry += 10_000;
+            }
+            let sighting = rocking_sighting(now, &body_from_camera);
+            // What the last attitude held would have made of it.
+            if let Some(v) = track.at(now) {
+                let held = pad_relative(&sighting.camera_from_pad, &body_from_camera, &v.ned_from_body);
+                held_attitude_errors.push((v.pos_in_ned + held.pos_in_ned).xy().norm());
+            }
+            placed.extend(queue.place(Some(sighting), now, &track, &body_from_camera));
+        }
+        let worst_held = held_attitude_errors.iter().cloned().fold(0.0, f64::max);
+        assert!(worst_held > 0.3, "the held attitude puts the pad {worst_held:.2} m off at worst");
+        // Every frame but the last 200 ms' was placed, in order, at its own capture time
+        // and where the pad is.
+        assert!(placed.len() >= 150 - 7, "{} placed", placed.len());
+        assert!(placed.iter().zip(placed.iter().skip(1)).all(|(a, b)| a.time_us < b.time_us));
+        for m in &placed {
+            assert_eq!(m.vehicle.telemetry_age_us, 0);
+            assert!(m.pad_in_ned().xy().norm() < 0.01, "at {} the pad placed {:?} off", m.time_us, m.pad_in_ned());
+        }
+        assert_eq!(queue.dropped(), 0);
+        // The filter fed these sees a pad standing still.
+        let mut filter = PadFilter::new(MotionModel::ConstantAcceleration, 3.0, 25.0, 6);
+        for m in &placed {
+            filter.update(m.time_us, &m.pad_in_ned(), 0.04);
+        }
+        let e = filter.predict_full(placed.last().unwrap().time_us).unwrap();
+        assert!(e.vel.norm() < 0.05 && e.pos.norm() < 0.01, "{e:?}");
+    }
+
+    #[test]
+    fn a_bundle_pose_whose_telemetry_never_comes_is_dropped() {
+        let body_from_camera = Isometry3::identity();
+        let mut queue = SightingQueue::new(0.05, 0.6);
+        let mut track = VehicleTrack::default();
+        track.push_attitude(0, 0.0, 0.0, 0.0);
+        track.push_position(0, Vector3::new(0.0, 0.0, -4.0), Vector3::zeros());
+        // The link goes silent: frames keep coming (from 0.1 s on, past the 50 ms that
+        // are used at once), their poses wait, then go.
+        let mut placed = 0;
+        for frame in 3..=32u64 {
+            placed += queue.place(Some(rocking_sighting(frame * 33_333, &body_from_camera)), frame * 33_333, &track, &body_from_camera).len();
+        }
+        assert_eq!(placed, 0);
+        assert_eq!(queue.delayed(), 30);
+        // Those captured more than 0.6 s before the last frame (1.07 s): 0.1-0.43 s.
+        assert_eq!(queue.dropped(), 11, "poses older than 0.6 s dropped");
+        // The telemetry comes after all: the poses still young enough are placed, in
+        // order, where the pad is.
+        for t in (0..=1_100_000u64).step_by(10_000) {
+            track.push_attitude(t, 0.0, rocking_pitch(t), 0.0);
+            track.push_position(t, Vector3::new(0.0, 0.0, -4.0), Vector3::zeros());
+        }
+        let now = 33 * 33_333;
+        let late = queue.place(None, now, &track, &body_from_camera);
+        assert_eq!(late.len() as u64 + queue.dropped(), 30);
+        assert!(!late.is_empty() && late.iter().all(|m| now - m.time_us <= 600_000 && m.pad_in_ned().xy().norm() < 0.01), "{late:?}");
+    }
+
+    #[test]
+    fn past_the_acceleration_horizon_the_uncertainty_grows_with_the_velocitys_only() {
+        let mut f = filter(MotionModel::ConstantAcceleration);
+        let last = feed(&mut f, |t| Vector2::new(2.0 * t, 0.0), 5.0, 0.02);
+        let at = |s: f64| f.predict_ahead(last + (s * 1e6) as u64, 1.0).unwrap();
+        // Linear in the time past the horizon: equal steps add about equal sigma.
+        let (s3, s5, s7) = (at(3.0).pos_sigma_m, at(5.0).pos_sigma_m, at(7.0).pos_sigma_m);
+        assert!(((s7 - s5) - (s5 - s3)).abs() < 0.1 * (s5 - s3), "{s3} {s5} {s7}");
+        assert!(s7 < f.predict_full(last + 7_000_000).unwrap().pos_sigma_m / 3.0);
+        assert!((at(4.0).since_measurement_s - 4.0).abs() < 1e-6);
     }
 }

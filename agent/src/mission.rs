@@ -648,10 +648,12 @@ impl Mission {
                 // the camera's view.
                 let g = &self.config.guidance;
                 let ahead = self.filter.predict_ahead(now + (g.lookahead_s * 1e6) as u64, g.lost_accel_horizon_s);
-                // Only a prediction worth following: one that knows the platform's
-                // velocity and still knows roughly where it is. A phantom (a filter
-                // that barely started, or fed the vehicle's own motion) holds instead.
-                let velocity_known = self.filter.last_measurement_us().and_then(|t| self.filter.predict_full(t)).is_some_and(|e| e.vel_sigma_mps <= g.chase_max_vel_sigma_mps);
+                // Only a prediction worth following: one that has tracked the platform a
+                // while, knows its velocity and still knows roughly where it is. A
+                // phantom (a few frames' worth of a filter, a bad pose's velocity) holds
+                // instead.
+                let velocity_known = self.filter.track_span_s() >= g.chase_min_track_s
+                    && self.filter.last_measurement_us().and_then(|t| self.filter.predict_full(t)).is_some_and(|e| e.vel_sigma_mps <= g.chase_max_vel_sigma_mps);
                 let worth_chasing = |p: &PlatformEstimate| velocity_known && p.pos_sigma_m <= g.chase_max_sigma_m;
                 horizontal = match (intercepting, ahead) {
                     (true, Some(platform)) if worth_chasing(&platform) => {
@@ -748,6 +750,8 @@ mod tests {
         pad: Vector2<f64>,
         status: VehicleStatus,
         log: Vec<Action>,
+        /// How late the vehicle's telemetry is (the link's latency).
+        telemetry_age_us: u64,
     }
 
     impl Sim {
@@ -762,6 +766,7 @@ mod tests {
                 pad: Vector2::new(0.2, -0.1),
                 status: VehicleStatus::default(),
                 log: Vec::new(),
+                telemetry_age_us: 0,
             }
         }
 
@@ -773,7 +778,7 @@ mod tests {
                 ned_from_body: UnitQuaternion::identity(),
                 pos_in_ned: Vector3::new(self.pos.x, self.pos.y, -self.height),
                 vel_in_ned: Vector3::new(self.vel.x, self.vel.y, self.sink),
-                telemetry_age_us: 0,
+                telemetry_age_us: self.telemetry_age_us,
             };
             let rel = self.pad - self.pos;
             let pad = seen.then(|| PadRelative {
@@ -1054,5 +1059,77 @@ mod tests {
             }
         }
         assert!(fastest > 2.9 && fastest <= 3.0 + 1e-9, "fastest setpoint {fastest} m/s");
+    }
+
+    #[test]
+    fn late_telemetry_holds_the_descent_until_it_comes_in_time_again() {
+        let mut sim = to_descend(AgentConfig::default());
+        for _ in 0..5 {
+            sim.frame(true);
+        }
+        // The link slows down: the telemetry is 0.8 s late.
+        sim.telemetry_age_us = 800_000;
+        let h0 = sim.height;
+        for _ in 0..60 {
+            let out = sim.frame(true);
+            assert!(out.iter().any(|a| matches!(a, Action::VelocityBody { down, .. } if *down == 0.0)), "{out:?}");
+        }
+        assert_eq!(sim.mission.stage(), Stage::Descend);
+        assert!((sim.height - h0).abs() < 1e-9, "went from {h0} to {} m", sim.height);
+        // In time again: down it goes, and lands.
+        sim.telemetry_age_us = 0;
+        sim.run_until(Stage::Landed, true, 30.0);
+        assert!((sim.pos - sim.pad).norm() < 0.05);
+    }
+
+    /// Sees a pad that seems to move at 9 m/s for three frames (a bad pose: the filter
+    /// has barely started), then never again; returns how far the vehicle went in 3 s.
+    fn after_a_phantom(config: AgentConfig) -> f64 {
+        let mut sim = Sim::new(config);
+        sim.run_until(Stage::Search, false, 20.0);
+        for _ in 0..3 {
+            sim.pad.x += 0.3;
+            sim.frame(true);
+        }
+        sim.run_until(Stage::Lost, false, 1.0);
+        let at_loss = sim.pos;
+        for _ in 0..90 {
+            sim.frame(false);
+        }
+        assert_eq!(sim.mission.stage(), Stage::Lost);
+        (sim.pos - at_loss).norm()
+    }
+
+    #[test]
+    fn the_chase_holds_instead_of_following_a_filter_that_does_not_know_the_velocity() {
+        let went = after_a_phantom(AgentConfig::default());
+        assert!(went < 0.5, "went {went:.2} m after a phantom");
+        // Chasing whatever the filter says, it would have flown off after it.
+        let mut config = AgentConfig::default();
+        config.guidance.chase_min_track_s = 0.0;
+        let went = after_a_phantom(config);
+        assert!(went > 3.0, "went {went:.2} m chasing the phantom");
+    }
+
+    #[test]
+    fn a_long_loss_ends_the_chase_where_the_prediction_is_no_longer_worth_following() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        for _ in 0..150 {
+            sim.pad.x += 2.0 * FRAME_US as f64 * 1e-6;
+            sim.frame(true);
+        }
+        // Lost for 9 s: it chases at the platform's speed at first, then holds.
+        let mut speeds = Vec::new();
+        for _ in 0..270 {
+            sim.frame(false);
+            speeds.push(sim.vel.norm());
+        }
+        assert_eq!(sim.mission.stage(), Stage::Lost);
+        assert!((speeds[60] - 2.0).abs() < 0.3, "chasing at {:.2} m/s 2 s after the loss", speeds[60]);
+        let sigma = sim.mission.filter.predict_ahead(sim.t, sim.mission.config.guidance.lost_accel_horizon_s).unwrap().pos_sigma_m;
+        assert!(sigma > sim.mission.config.guidance.chase_max_sigma_m, "{sigma}");
+        assert!(speeds[269] < 0.3, "still at {:.2} m/s after 9 s", speeds[269]);
     }
 }

@@ -454,7 +454,11 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                 }
             }
 
-            let sample = vehicle.track.at(now_us);
+            // The rig's frames carry the vehicle's clock, so the telemetry of a capture time
+            // can be looked up; a camera of the agent's own (V4L2, GStreamer, a file) keeps
+            // another clock, and its frames take the telemetry as it has come.
+            let same_clock = image.barrier.is_some() || matches!(source, Source::Stream(_));
+            let sample = if same_clock { vehicle.track.at(now_us) } else { vehicle.track.latest_as_of(now_us) };
             let mut pad = None;
             let mut sighting = None;
             let mut detected = false;
@@ -483,8 +487,13 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                     return finish_camera_lost(&mut mission, &mut link, now_us).await;
                 }
             }
-            let measurements = sightings.place(sighting, now_us, &vehicle.track, pipeline.body_from_camera());
-            let actions = mission.update(&FrameInput { time_us: now_us, status: vehicle.status, vehicle: sample, pad, measurements });
+            let input = if same_clock {
+                let measurements = sightings.place(sighting, now_us, &vehicle.track, pipeline.body_from_camera());
+                FrameInput { time_us: now_us, status: vehicle.status, vehicle: sample, pad, measurements }
+            } else {
+                FrameInput::in_time(now_us, vehicle.status, sample, pad)
+            };
+            let actions = mission.update(&input);
             if last_heartbeat_sent.is_none_or(|t| now_us >= t + 1_000_000) {
                 link.send(&heartbeat()).await?;
                 last_heartbeat_sent = Some(now_us);

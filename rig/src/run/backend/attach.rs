@@ -254,6 +254,15 @@ impl VehicleSide for AttachSide {
     }
 
     async fn step(&mut self, router: &mut Router, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {
+        if self.world.time_us() == 0 {
+            // The wall clock paces the world from its first step, not from the connect:
+            // the run's start-up in between (the agent starting, ~2 s) would otherwise
+            // be caught up in a burst of steps that read the vehicle's newest messages
+            // at a world time near 0, and the vehicle's clock (the least delayed pose)
+            // would run ahead by the start-up: frames stamped that far ahead of the
+            // telemetry they are rendered from.
+            self.started = Instant::now();
+        }
         let due = self.started + Duration::from_micros(self.world.time_us() + STEP_US);
         loop {
             let received = tokio::select! {
