@@ -331,7 +331,7 @@ impl Default for GuidanceConfig {
             view_full_height_m: 1.5,
             view_none_height_m: 0.4,
             lost_accel_horizon_s: 1.0,
-            chase_min_track_s: 0.5,
+            chase_min_track_s: 0.1,
             chase_max_sigma_m: 10.0,
             chase_max_vel_sigma_mps: 1.0,
             resume_without_hold: true,

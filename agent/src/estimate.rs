@@ -307,7 +307,8 @@ pub struct PadFilter {
     max_rejections: u32,
     rejections: u32,
     state: Option<(u64, [AxisState; 2], [AxisCovariance; 2])>,
-    /// When the filter (re)started: its track spans from there to the last measurement.
+    /// When the filter started (a restart after outliers keeps the velocity, and so the
+    /// track): its track spans from there to the last measurement.
     started_us: u64,
     pub z_in_ned: Option<f64>,
 }
@@ -376,9 +377,11 @@ impl PadFilter {
                 return Fold::Rejected { mahalanobis_sq };
             }
             // The model lost the platform (it turned or braked harder than it allows):
-            // start again here, keeping the velocity it had.
+            // start again here, keeping the velocity it had; the track goes on.
             self.z_in_ned = Some(pos_in_ned.z);
+            let track_since = self.started_us;
             self.start(time_us, z, sigma_m, Vector2::new(x[0][1], x[1][1]));
+            self.started_us = track_since;
             return Fold::Started;
         }
         self.rejections = 0;
@@ -416,7 +419,7 @@ impl PadFilter {
         })
     }
 
-    /// How long the filter has tracked the platform: from its (re)start to the last
+    /// How long the filter has tracked the platform: from its start to the last
     /// measurement folded in.
     pub fn track_span_s(&self) -> f64 {
         self.state.map_or(0.0, |(t, _, _)| t.saturating_sub(self.started_us) as f64 * 1e-6)
