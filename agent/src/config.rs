@@ -299,9 +299,10 @@ pub struct GuidanceConfig {
     /// platform's velocity was known within `chase_max_vel_sigma_mps` at the last
     /// measurement, and the predicted position is still known within
     /// `chase_max_sigma_m` (the constant-acceleration filter's uncertainty grows fast:
-    /// 10 m is about 5 s after the last measurement). Otherwise (a filter that barely
-    /// started, a long loss) the vehicle holds where it is and climbs instead of
-    /// chasing a phantom.
+    /// 10 m is about 5 s after the last measurement). A filter that barely started or
+    /// does not know the velocity is not followed but sought where it last measured the
+    /// platform; a prediction past `chase_max_sigma_m` is not followed at all: the
+    /// vehicle holds where it is, climbing.
     pub chase_min_track_s: f64,
     pub chase_max_sigma_m: f64,
     pub chase_max_vel_sigma_mps: f64,
@@ -333,7 +334,7 @@ impl Default for GuidanceConfig {
             lost_accel_horizon_s: 1.0,
             chase_min_track_s: 0.1,
             chase_max_sigma_m: 10.0,
-            chase_max_vel_sigma_mps: 1.0,
+            chase_max_vel_sigma_mps: 2.0,
             resume_without_hold: true,
         }
     }

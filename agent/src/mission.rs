@@ -650,17 +650,23 @@ impl Mission {
                 let ahead = self.filter.predict_ahead(now + (g.lookahead_s * 1e6) as u64, g.lost_accel_horizon_s);
                 // Only a prediction worth following: one that has tracked the platform a
                 // while, knows its velocity and still knows roughly where it is. A
-                // phantom (a few frames' worth of a filter, a bad pose's velocity) holds
-                // instead.
-                let velocity_known = self.filter.track_span_s() >= g.chase_min_track_s
-                    && self.filter.last_measurement_us().and_then(|t| self.filter.predict_full(t)).is_some_and(|e| e.vel_sigma_mps <= g.chase_max_vel_sigma_mps);
-                let worth_chasing = |p: &PlatformEstimate| velocity_known && p.pos_sigma_m <= g.chase_max_sigma_m;
-                horizontal = match (intercepting, ahead) {
-                    (true, Some(platform)) if worth_chasing(&platform) => {
+                // phantom's velocity (a few frames' worth of a filter, a bad pose) is not
+                // followed, and a prediction past its validity holds where it is.
+                let last_measured = self.filter.last_measurement_us().and_then(|t| self.filter.predict_full(t));
+                let velocity_known = self.filter.track_span_s() >= g.chase_min_track_s && last_measured.is_some_and(|e| e.vel_sigma_mps <= g.chase_max_vel_sigma_mps);
+                horizontal = match (intercepting, ahead, last_measured) {
+                    (true, Some(platform), _) if velocity_known && platform.pos_sigma_m <= g.chase_max_sigma_m => {
                         self.hold_xy = None;
                         self.intercept(input, &platform, height, dt, false)
                     }
-                    (true, _) => self.hold(input),
+                    (true, _, Some(last)) if !velocity_known => {
+                        // Its velocity unknown, the platform is sought where it was last
+                        // measured, not where a velocity of a few frames would fling it.
+                        self.hold_xy = None;
+                        let still = PlatformEstimate { vel: Vector2::zeros(), accel: Vector2::zeros(), ..last };
+                        self.intercept(input, &still, height, dt, false)
+                    }
+                    (true, _, _) => self.hold(input),
                     _ => self.last_horizontal,
                 };
                 down = if height.is_some_and(|h| h < m.max_height_m) { -m.lost_climb_speed_mps } else { 0.0 };
@@ -1083,7 +1089,8 @@ mod tests {
     }
 
     /// Sees a pad that seems to move at 9 m/s for three frames (a bad pose: the filter
-    /// has barely started), then never again; returns how far the vehicle went in 3 s.
+    /// has barely started), then never again; returns how far from where the pad was
+    /// last seen the vehicle is 3 s later.
     fn after_a_phantom(config: AgentConfig) -> f64 {
         let mut sim = Sim::new(config);
         sim.run_until(Stage::Search, false, 20.0);
@@ -1091,24 +1098,25 @@ mod tests {
             sim.pad.x += 0.3;
             sim.frame(true);
         }
+        let last_seen = sim.pad;
         sim.run_until(Stage::Lost, false, 1.0);
-        let at_loss = sim.pos;
         for _ in 0..90 {
             sim.frame(false);
         }
         assert_eq!(sim.mission.stage(), Stage::Lost);
-        (sim.pos - at_loss).norm()
+        (sim.pos - last_seen).norm()
     }
 
     #[test]
-    fn the_chase_holds_instead_of_following_a_filter_that_does_not_know_the_velocity() {
-        let went = after_a_phantom(AgentConfig::default());
-        assert!(went < 0.5, "went {went:.2} m after a phantom");
-        // Chasing whatever the filter says, it would have flown off after it.
+    fn the_chase_seeks_where_the_pad_was_when_the_filter_does_not_know_its_velocity() {
+        let off = after_a_phantom(AgentConfig::default());
+        assert!(off < 0.5, "{off:.2} m from where the pad was last seen");
+        // Chasing whatever the filter says, it would have flown off after the phantom.
         let mut config = AgentConfig::default();
         config.guidance.chase_min_track_s = 0.0;
-        let went = after_a_phantom(config);
-        assert!(went > 3.0, "went {went:.2} m chasing the phantom");
+        config.guidance.chase_max_vel_sigma_mps = 100.0;
+        let off = after_a_phantom(config);
+        assert!(off > 3.0, "{off:.2} m from where the pad was last seen, chasing the phantom");
     }
 
     #[test]
