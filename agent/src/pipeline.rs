@@ -58,37 +58,57 @@ impl FramePipeline {
     }
 }
 
-/// Watches for a frozen camera: the same image again under a new capture time. A
-/// sensor's noise makes every real frame differ from the last in some pixel, so a frame
-/// equal to the last one byte for byte is a stuck driver or a stalled pipeline, not a
-/// new look at the world; taken as one, a still pad under a moving vehicle would read
-/// as a platform keeping pace with the vehicle.
+/// What a frame is against the one before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Look {
+    /// A new image.
+    New,
+    /// The same image again, for less than the freeze time: nothing new, nothing lost.
+    Repeat,
+    /// The same image for the freeze time or longer: the camera is frozen.
+    Frozen,
+}
+
+/// Watches for a frozen camera: the same image again and again under new capture
+/// times. Sensor noise makes every real frame differ from the last in some pixel; a
+/// noiseless camera over a still scene (or one rendered from telemetry that has not
+/// changed) repeats a frame now and then, but not for long. An image unchanged for
+/// `freeze_after_us` is a stuck driver or a stalled pipeline, not a new look at the
+/// world; taken as one, a still pad under a moving vehicle would read as a platform
+/// keeping pace with the vehicle.
 #[derive(Debug, Clone, Default)]
 pub struct FreezeWatch {
     last: Vec<u8>,
-    /// Capture time of the first frame of the current run of repeats.
-    frozen_since_us: Option<u64>,
+    freeze_after_us: u64,
+    /// Capture time of the last new image, while it repeats.
+    unchanged_since_us: Option<u64>,
+    frozen: bool,
     repeats: u64,
 }
 
 impl FreezeWatch {
-    /// Whether `mono` repeats the image before it.
-    pub fn repeats(&mut self, mono: &[u8], capture_time_us: u64) -> bool {
-        let same = !self.last.is_empty() && self.last.as_slice() == mono;
-        if same {
-            self.repeats += 1;
-            self.frozen_since_us.get_or_insert(capture_time_us);
-        } else {
-            self.frozen_since_us = None;
-            self.last.clear();
-            self.last.extend_from_slice(mono);
-        }
-        same
+    pub fn new(freeze_after_us: u64) -> Self {
+        Self { freeze_after_us, ..Self::default() }
     }
 
-    /// Since when the image has not changed (the first repeat's capture time).
-    pub fn frozen_since_us(&self) -> Option<u64> {
-        self.frozen_since_us
+    /// Compares `mono` with the image before it.
+    pub fn look(&mut self, mono: &[u8], capture_time_us: u64) -> Look {
+        if self.last.is_empty() || self.last.as_slice() != mono {
+            self.last.clear();
+            self.last.extend_from_slice(mono);
+            self.unchanged_since_us = Some(capture_time_us);
+            self.frozen = false;
+            return Look::New;
+        }
+        self.repeats += 1;
+        let since = *self.unchanged_since_us.get_or_insert(capture_time_us);
+        self.frozen = capture_time_us.saturating_sub(since) >= self.freeze_after_us;
+        if self.frozen { Look::Frozen } else { Look::Repeat }
+    }
+
+    /// Whether the last image looked at was a frozen camera's.
+    pub fn frozen(&self) -> bool {
+        self.frozen
     }
 
     /// Frames that repeated the one before, so far.
@@ -102,18 +122,21 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_repeated_image_is_a_freeze_and_a_new_one_ends_it() {
-        let mut watch = FreezeWatch::default();
+    fn a_brief_repeat_is_a_still_scene_a_long_one_a_freeze_and_a_new_image_ends_it() {
+        let mut watch = FreezeWatch::new(200_000);
         let a = vec![10u8; 64];
         let mut b = a.clone();
         b[37] = 11; // one pixel of noise is a new frame
-        assert!(!watch.repeats(&a, 0));
-        assert!(!watch.repeats(&b, 33_333));
-        assert!(watch.repeats(&b, 66_666));
-        assert!(watch.repeats(&b, 99_999));
-        assert_eq!(watch.frozen_since_us(), Some(66_666));
-        assert!(!watch.repeats(&a, 133_332));
-        assert_eq!(watch.frozen_since_us(), None);
-        assert_eq!(watch.repeat_count(), 2);
+        assert_eq!(watch.look(&a, 0), Look::New);
+        assert_eq!(watch.look(&b, 33_333), Look::New);
+        // b again at 30 fps: a repeat for under 0.2 s after b came (six frames), then
+        // frozen.
+        let looks: Vec<Look> = (2..=9u64).map(|i| watch.look(&b, i * 33_333)).collect();
+        assert_eq!(&looks[..6], &[Look::Repeat; 6], "{looks:?}");
+        assert_eq!(&looks[6..], &[Look::Frozen; 2], "{looks:?}");
+        assert!(watch.frozen());
+        assert_eq!(watch.look(&a, 10 * 33_333), Look::New);
+        assert!(!watch.frozen());
+        assert_eq!(watch.repeat_count(), 8);
     }
 }

@@ -25,7 +25,7 @@ use vision_contract::vehicle::VehiclePick;
 use crate::config::{AgentConfig, MissionKind};
 use crate::estimate::{Sighting, VehicleTrack};
 use crate::mission::{Action, FrameInput, Mission, Outcome, Severity, VehicleStatus};
-use crate::pipeline::{FramePipeline, FreezeWatch};
+use crate::pipeline::{FramePipeline, FreezeWatch, Look};
 use crate::{Error, Result};
 
 pub const SYSTEM_ID: u8 = 1;
@@ -33,6 +33,9 @@ pub const SYSTEM_ID: u8 = 1;
 pub const COMPONENT_ID: u8 = 191;
 /// How long a frame waits for the MAVLink message its barrier names.
 const BARRIER_TIMEOUT: Duration = Duration::from_secs(2);
+/// An image unchanged this long (capture time) is a frozen camera; shorter repeats are
+/// a scene that did not change.
+const FREEZE_AFTER_US: u64 = 200_000;
 /// Consecutive unusable frames before the camera counts as broken.
 const MAX_BAD_FRAMES: u32 = 30;
 
@@ -395,7 +398,9 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
     let mut pipeline = FramePipeline::new(&options.layout, &options.camera_model, &c.detector)?;
     let mut mission = Mission::new(c);
     let mut sightings = c.estimator.sighting_queue();
-    let mut freeze = FreezeWatch::default();
+    let mut freeze = FreezeWatch::new(FREEZE_AFTER_US);
+    let mut last_pose = None;
+    let mut frozen_said = false;
     let mut vehicle = VehicleState { track: VehicleTrack::default(), status: VehicleStatus::default() };
     let mut last_heartbeat_sent: Option<u64> = None;
     let mut bad_frames = 0u32;
@@ -469,17 +474,27 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                         "agent: frame {}: {width}x{height} pixels, but the camera model is {}x{}",
                         image.sequence, options.camera_model.width, options.camera_model.height
                     );
-                } else if freeze.repeats(mono, now_us) {
-                    // The same image again: nothing new is seen (a frozen camera is not a
-                    // still platform).
-                    bad_frames = 0;
-                    if freeze.frozen_since_us() == Some(now_us) {
-                        tracing::warn!("agent: frame {}: the image repeats the last one: the camera is frozen; nothing is seen until it changes", image.sequence);
-                    }
                 } else {
                     bad_frames = 0;
-                    sighting = pipeline.camera_from_pad(mono, *width, *height)?.map(|camera_from_pad| Sighting { capture_time_us: now_us, camera_from_pad });
-                    pad = sighting.zip(sample).map(|(s, v)| crate::estimate::pad_relative(&s.camera_from_pad, pipeline.body_from_camera(), &v.ned_from_body));
+                    match freeze.look(mono, now_us) {
+                        Look::New => {
+                            last_pose = pipeline.camera_from_pad(mono, *width, *height)?;
+                            sighting = last_pose.map(|camera_from_pad| Sighting { capture_time_us: now_us, camera_from_pad });
+                        }
+                        // The same image again, briefly: the pad is still in view (a
+                        // camera without noise over a still scene, or an attached
+                        // vehicle's pose not yet updated, gives the same image twice),
+                        // but the old pose is no new measurement.
+                        Look::Repeat => {}
+                        Look::Frozen => {
+                            last_pose = None;
+                            if !frozen_said {
+                                tracing::warn!("agent: frame {}: the image has not changed for {:.1} s: the camera is frozen; nothing is seen until it changes", image.sequence, FREEZE_AFTER_US as f64 * 1e-6);
+                            }
+                        }
+                    }
+                    frozen_said = freeze.frozen();
+                    pad = last_pose.zip(sample).map(|(pose, v)| crate::estimate::pad_relative(&pose, pipeline.body_from_camera(), &v.ned_from_body));
                     detected = pad.is_some();
                 }
                 if bad_frames >= MAX_BAD_FRAMES {
