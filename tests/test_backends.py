@@ -329,7 +329,10 @@ def test_pixhawk_backend_flies_a_hitl_board_over_a_serial_cable(tmp_path):
         # The board's telemetry is not the simulator's.
         assert ("px4", "simulator", "LOCAL_POSITION_NED") not in counts
         [result] = json.loads(r.stdout)
-        assert result["verdict"]["passed"] and result["metrics"]["tracking_efficiency"] > 0.8, result
+        # Paced by the wall clock, so the share of frames with the pad in them moves
+        # with the machine's load and the agent's search (the fast agent's 0.75-0.95
+        # here); the landing criteria judge the flight, this that it tracked throughout.
+        assert result["verdict"]["passed"] and result["metrics"]["tracking_efficiency"] > 0.6, result
     finally:
         board.stop()
         cable.pull()
@@ -392,7 +395,10 @@ def test_attach_flies_a_vehicle_already_running_and_says_wind_cannot_be_set(tmp_
         counts = mavlink_counts(path)
         assert counts.get(("vehicle", "agent", "LOCAL_POSITION_NED"), 0) > 0 and counts.get(("agent", "vehicle", "SET_POSITION_TARGET_LOCAL_NED"), 0) > 0
         [result] = json.loads(r.stdout)
-        assert result["verdict"]["passed"] and result["metrics"]["tracking_efficiency"] > 0.8, result
+        # Paced by the wall clock, so the share of frames with the pad in them moves
+        # with the machine's load and the agent's search (the fast agent's 0.75-0.95
+        # here); the landing criteria judge the flight, this that it tracked throughout.
+        assert result["verdict"]["passed"] and result["metrics"]["tracking_efficiency"] > 0.6, result
         # Its telemetry gone, the run ends so.
         vehicle.stop()
         sim.stop()

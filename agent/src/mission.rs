@@ -7,8 +7,8 @@
 
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
 
-use crate::config::{AgentConfig, MissionKind};
-use crate::estimate::{PadFilter, PadRelative, VehicleSample};
+use crate::config::{AgentConfig, GuidanceMode, MissionKind};
+use crate::estimate::{Fold, Measurement, PadFilter, PadRelative, PlatformEstimate, VehicleSample};
 use crate::pid::{Pid, PidGains};
 
 /// A missed detection shorter than this is not a loss: one noisy frame does not reset
@@ -110,17 +110,36 @@ pub struct VehicleStatus {
     pub armed: bool,
     pub offboard: bool,
     pub on_ground: bool,
+    /// The vehicle's horizontal speed limit (its MPC_XY_VEL_MAX), once it has said.
+    pub xy_speed_limit_mps: Option<f64>,
 }
 
 /// One frame's worth of input.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct FrameInput {
     pub time_us: u64,
     pub status: VehicleStatus,
-    /// The vehicle at the capture time, when its telemetry has arrived.
+    /// The vehicle at the capture time, when its telemetry has arrived (run on past
+    /// late telemetry: see its `telemetry_age_us`).
     pub vehicle: Option<VehicleSample>,
-    /// The pad relative to the vehicle, when a bundle was seen in this frame.
+    /// The pad relative to the vehicle, when a bundle was seen in this frame (a frozen
+    /// camera's repeated image sees nothing).
     pub pad: Option<PadRelative>,
+    /// Pad positions placed with the telemetry of their own capture times (this frame's
+    /// when its telemetry came in time, earlier frames' whose telemetry came late), in
+    /// capture order: what the platform filter is fed.
+    pub measurements: Vec<Measurement>,
+}
+
+impl FrameInput {
+    /// A frame whose telemetry came in time: its sighting, if any, is its measurement.
+    pub fn in_time(time_us: u64, status: VehicleStatus, vehicle: Option<VehicleSample>, pad: Option<PadRelative>) -> Self {
+        let measurements = match (vehicle, pad) {
+            (Some(vehicle), Some(pad)) => vec![Measurement { time_us, vehicle, pad }],
+            _ => Vec::new(),
+        };
+        Self { time_us, status, vehicle, pad, measurements }
+    }
 }
 
 pub struct Mission {
@@ -141,7 +160,29 @@ pub struct Mission {
     stalled_since_us: Option<u64>,
     pid: [Pid; 2],
     filter: PadFilter,
+    /// The intercepting guidance's integral of the position error (local NED, m s).
+    integral: Vector2<f64>,
+    /// The ground offset of the camera's view per metre of height (NED, horizontal),
+    /// from the attitude, low-passed.
+    view_slope: Vector2<f64>,
+    /// Hold already served in the stage a loss interrupted, credited when it resumes.
+    hold_credit_s: f64,
+    /// Landings abandoned below the commit height because the gate failed.
+    aborts: u32,
+    /// Measurements the estimator's innovation gate rejected.
+    rejected: u32,
     outcome: Option<Outcome>,
+}
+
+/// What the landing gate sees at one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GateCheck {
+    /// The horizontal distance from the pad's centre the vehicle would touch down at:
+    /// the error now, carried forward by the relative velocity over the time to
+    /// touchdown (at most the vehicle's lag twice: guidance corrects it after that),
+    /// plus the configured standard deviations of the estimate.
+    pub predicted_error_m: f64,
+    pub time_to_touchdown_s: f64,
 }
 
 impl Mission {
@@ -159,7 +200,12 @@ impl Mission {
             hold_xy: None,
             stalled_since_us: None,
             pid: [Pid::default(), Pid::default()],
-            filter: PadFilter::new(config.estimator.platform_accel_noise, config.estimator.position_noise_m),
+            filter: config.estimator.filter(),
+            integral: Vector2::zeros(),
+            view_slope: Vector2::zeros(),
+            hold_credit_s: 0.0,
+            aborts: 0,
+            rejected: 0,
             outcome: None,
         }
     }
@@ -177,9 +223,20 @@ impl Mission {
         self.filter.estimate(time_us)
     }
 
+    /// Landings abandoned so far (the gate failed below the commit height).
+    pub fn aborts(&self) -> u32 {
+        self.aborts
+    }
+
     fn enter(&mut self, stage: Stage, now: u64, out: &mut Vec<Action>) {
         if stage != self.stage {
+            self.hold_credit_s = 0.0;
             out.push(Action::Status(Severity::Info, format!("agent: {} -> {}", self.stage.name(), stage.name())));
+            if stage == Stage::Lost {
+                // A hold in the search holds where the pad was lost, not where the
+                // vehicle took off.
+                self.hold_xy = None;
+            }
             self.stage = stage;
             self.stage_since_us = now;
             self.last_command_us = None;
@@ -202,6 +259,14 @@ impl Mission {
             self.safe_end(SafeEndReason::CameraLost, now, &mut out);
         }
         out
+    }
+
+    /// How long the pad has been seen without a loss, up to now.
+    fn seen_for_s(&self, now: u64) -> f64 {
+        match (self.seen_since_us, self.last_seen_us) {
+            (Some(since), Some(last)) if now.saturating_sub(last) <= LOSS_GRACE_US * 2 => last.saturating_sub(since) as f64 * 1e-6,
+            _ => 0.0,
+        }
     }
 
     fn command_due(&mut self, now: u64) -> bool {
@@ -281,6 +346,102 @@ impl Mission {
         v
     }
 
+    /// The intercepting guidance's position gain at `height` and platform `speed`.
+    fn scheduled_gain(&self, height: Option<f64>, speed: f64) -> f64 {
+        let g = &self.config.guidance;
+        let h = height.unwrap_or(g.high_height_m);
+        let share = ((h - g.low_height_m) / (g.high_height_m - g.low_height_m)).clamp(0.0, 1.0);
+        (g.kp_low + (g.kp_high - g.kp_low) * share) * (1.0 + g.kp_per_speed * speed)
+    }
+
+    /// The horizontal speed the vehicle may be asked for: the configured limit, lowered
+    /// to the vehicle's own MPC_XY_VEL_MAX when it has said.
+    fn speed_limit(&self, input: &FrameInput) -> f64 {
+        let own = self.config.guidance.max_speed_mps;
+        input.status.xy_speed_limit_mps.filter(|v| v.is_finite() && *v > 0.0).map_or(own, |v| own.min(v))
+    }
+
+    /// Beyond the paper: fly to where the platform will be when this frame's setpoint
+    /// acts, with its velocity and acceleration fed forward, and close the remaining
+    /// error with a gain scheduled by height and speed; a fast platform is approached
+    /// from behind, along its track. `platform` is the estimate at the setpoint's time.
+    /// In the heading frame.
+    fn intercept(&mut self, input: &FrameInput, platform: &PlatformEstimate, height: Option<f64>, dt: f64, integrate: bool) -> Vector2<f64> {
+        let g = self.config.guidance.clone();
+        let Some(vehicle) = input.vehicle else { return self.last_horizontal };
+        let vehicle_xy = vehicle.pos_in_ned.xy() + vehicle.vel_in_ned.xy() * g.lookahead_s;
+        let speed = platform.vel.norm();
+        // Where the camera looks, off the body: its axis (the body's down, the paper's
+        // camera) meets the pad's plane this far away.
+        let axis = vehicle.ned_from_body * Vector3::z();
+        if axis.z > 0.5 {
+            let slope = axis.xy() / axis.z;
+            let alpha = (dt / (g.view_tau_s + dt)).clamp(0.0, 1.0);
+            self.view_slope += (slope - self.view_slope) * alpha;
+        }
+        let aim = self.aim_point(&vehicle_xy, platform, height);
+        let error = aim - vehicle_xy;
+        if integrate && g.ki > 0.0 {
+            let limit = g.integral_limit_mps / g.ki;
+            self.integral = (self.integral + error * dt).map(|v| v.clamp(-limit, limit));
+        }
+        let mut v = platform.vel + platform.accel * g.vehicle_lag_s + error * self.scheduled_gain(height, speed) + self.integral * g.ki;
+        let limit = self.speed_limit(input);
+        if v.norm() > limit {
+            v *= limit / v.norm();
+        }
+        let yaw = vehicle.ned_from_body.euler_angles().2;
+        (UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw) * Vector3::new(v.x, v.y, 0.0)).xy()
+    }
+
+    /// Where guidance wants the vehicle: over the pad, moved against the camera's view
+    /// offset (so that the pad is where the camera looks) and, behind a fast platform
+    /// while off its track, back along it.
+    fn aim_point(&self, vehicle_xy: &Vector2<f64>, platform: &PlatformEstimate, height: Option<f64>) -> Vector2<f64> {
+        let g = &self.config.guidance;
+        let h = height.unwrap_or(0.0).max(0.0);
+        let fade = ((h - g.view_none_height_m) / (g.view_full_height_m - g.view_none_height_m)).clamp(0.0, 1.0);
+        let view_offset = self.view_slope * h * g.view_centring * fade;
+        let mut aim = platform.pos - view_offset;
+        let speed = platform.vel.norm();
+        if speed > g.behind_speed_mps && g.behind_m > 0.0 {
+            let along = platform.vel / speed;
+            let from_aim = vehicle_xy - aim;
+            let off_track = (from_aim - along * from_aim.dot(&along)).norm();
+            aim -= along * (g.behind_m * (off_track / g.behind_m).min(1.0));
+        }
+        aim
+    }
+
+    /// The platform at the time this frame's setpoint acts. The acceleration is trusted
+    /// for `lost_accel_horizon_s` past the last measurement at most: with measurements
+    /// held back by late telemetry, or none for a while, the prediction reaches further
+    /// than the lookahead, and a turn's acceleration squared over seconds is no place.
+    fn platform_at_setpoint(&self, now: u64) -> Option<PlatformEstimate> {
+        let g = &self.config.guidance;
+        self.filter.predict_ahead(now + (g.lookahead_s * 1e6) as u64, g.lost_accel_horizon_s)
+    }
+
+    /// Whether the vehicle's telemetry at this frame is too late to go lower on.
+    fn telemetry_late(&self, input: &FrameInput) -> bool {
+        input.vehicle.is_none_or(|v| v.telemetry_age_us as f64 * 1e-6 > self.config.mission.max_telemetry_age_s)
+    }
+
+    /// The landing gate's view: where the vehicle would touch down relative to the pad.
+    pub fn gate_check(&self, input: &FrameInput, height: Option<f64>) -> Option<GateCheck> {
+        let vehicle = input.vehicle?;
+        let g = &self.config.guidance;
+        let platform = self.platform_at_setpoint(input.time_us)?;
+        let time_to_touchdown_s = height.unwrap_or(0.0).max(0.0) / self.config.mission.descend_speed_mps;
+        let vehicle_xy = vehicle.pos_in_ned.xy() + vehicle.vel_in_ned.xy() * g.lookahead_s;
+        // Against where guidance aims: the view offset it keeps shrinks with the height
+        // and is gone at touchdown.
+        let error = self.aim_point(&vehicle_xy, &platform, height) - vehicle_xy;
+        let relative_vel = platform.vel - vehicle.vel_in_ned.xy();
+        let carried = error + relative_vel * time_to_touchdown_s.min(2.0 * g.vehicle_lag_s);
+        Some(GateCheck { predicted_error_m: carried.norm() + self.config.gate.sigma * platform.pos_sigma_m, time_to_touchdown_s })
+    }
+
     /// Runs the flowchart for one frame.
     pub fn update(&mut self, input: &FrameInput) -> Vec<Action> {
         let mut out = Vec::new();
@@ -305,9 +466,16 @@ impl Mission {
             return out;
         }
 
+        // The platform filter takes the pad where the telemetry of each capture time
+        // puts it.
+        for measurement in &input.measurements {
+            let sigma = self.config.estimator.measurement_sigma(measurement.pad.camera_height_m);
+            if let Fold::Rejected { .. } = self.filter.update(measurement.time_us, &measurement.pad_in_ned(), sigma) {
+                self.rejected += 1;
+            }
+        }
         // Detection bookkeeping, with the grace for single missed frames.
         if let (Some(pad), Some(vehicle)) = (input.pad, input.vehicle) {
-            self.filter.update(now, &(vehicle.pos_in_ned + pad.pos_in_ned));
             if self.last_seen_us.is_none_or(|t| now.saturating_sub(t) > LOSS_GRACE_US) {
                 self.seen_since_us = Some(now);
             }
@@ -329,6 +497,8 @@ impl Mission {
         let since_stage_s = now.saturating_sub(self.stage_since_us) as f64 * 1e-6;
         let height = self.height(input);
         let follow_mission = m.kind == MissionKind::Follow;
+        let intercepting = self.config.guidance.mode == GuidanceMode::Intercept;
+        let gate_on = self.config.gate.enabled && !follow_mission;
         let cruise_height = if follow_mission { m.follow_height_m } else { m.search_height_m };
 
         let mut horizontal = Vector2::zeros();
@@ -384,28 +554,50 @@ impl Mission {
                     if self.stage == Stage::Descend && height.is_some_and(|h| h < m.commit_height_m) {
                         self.enter(Stage::Commit, now, &mut out);
                     } else {
-                        self.resume = if self.stage == Stage::Descend { Stage::Approach } else { self.stage };
+                        let resume_here = intercepting && self.config.guidance.resume_without_hold;
+                        let served = since_stage_s.min(self.seen_for_s(now));
+                        self.resume = if self.stage == Stage::Descend && !resume_here { Stage::Approach } else { self.stage };
                         out.push(Action::Status(Severity::Warning, "agent: pad lost, climbing".into()));
                         self.enter(Stage::Lost, now, &mut out);
+                        if resume_here {
+                            self.hold_credit_s = served;
+                        }
                     }
                 }
-                horizontal = if committed { self.last_horizontal } else { self.track(input, dt) };
+                let credit = self.hold_credit_s;
+                let held = continuous_s + credit >= m.detect_hold_s && since_stage_s + credit >= m.detect_hold_s;
+                horizontal = match (intercepting, self.platform_at_setpoint(now)) {
+                    // Below the commit height unseen: the prediction still knows where the
+                    // pad goes, which the last velocity does not.
+                    (true, Some(platform)) => self.intercept(input, &platform, height, dt, seen_recently),
+                    _ if committed => self.last_horizontal,
+                    _ => self.track(input, dt),
+                };
+                let gate = if gate_on { self.gate_check(input, height) } else { None };
+                if let Some(check) = gate {
+                    out.push(Action::Value("gate_err", check.predicted_error_m));
+                }
+                let funnel = self.config.gate.funnel_per_m * height.unwrap_or(0.0).max(0.0);
+                let telemetry_late = self.telemetry_late(input);
+                let gate_open = !telemetry_late && gate.is_none_or(|c| c.predicted_error_m <= self.config.gate.max_error_m + funnel);
                 match self.stage {
                     Stage::Follow => {
                         down = self.vertical(height, cruise_height);
-                        if !follow_mission && continuous_s >= m.detect_hold_s && since_stage_s >= m.detect_hold_s {
+                        if !follow_mission && held {
                             self.enter(Stage::Approach, now, &mut out);
                         }
                     }
                     Stage::Approach => {
                         down = self.vertical(height, m.approach_height_m);
                         let there = height.is_some_and(|h| (h - m.approach_height_m).abs() < m.height_tolerance_m);
-                        if continuous_s >= m.detect_hold_s && since_stage_s >= m.detect_hold_s && there {
+                        if held && there && !telemetry_late {
                             self.enter(Stage::Descend, now, &mut out);
                         }
                     }
                     Stage::Descend => {
-                        down = m.descend_speed_mps;
+                        // The gate: sink only while the touchdown would be on the centre;
+                        // otherwise hold the height and let guidance close the error.
+                        down = if gate_open { m.descend_speed_mps } else { 0.0 };
                         if height.is_some_and(|h| h < m.commit_height_m) {
                             self.enter(Stage::Commit, now, &mut out);
                         }
@@ -420,23 +612,63 @@ impl Mission {
                             self.stalled_since_us = None;
                         }
                         let stalled = !sinking && now.saturating_sub(*self.stalled_since_us.get_or_insert(now)) >= TOUCHDOWN_HOLD_US;
+                        // Abort only on what the camera sees: unseen this low is the
+                        // normal end of a descent (the camera is too close to the tags),
+                        // and once the vehicle has stopped sinking it is on the deck.
+                        let abort = input.pad.is_some() && sinking && gate.is_some_and(|c| c.predicted_error_m > self.config.gate.abort_error_m + funnel);
                         if input.status.on_ground {
                             self.enter(Stage::Touchdown, now, &mut out);
                             out.push(Action::Disarm);
                         } else if stalled {
                             self.enter(Stage::Touchdown, now, &mut out);
                             out.push(Action::ForceDisarm);
+                        } else if abort {
+                            // Never onto the deck's edge: climb back to the approach height
+                            // and try again from there.
+                            self.aborts += 1;
+                            let error = gate.map_or(0.0, |c| c.predicted_error_m);
+                            out.push(Action::Status(Severity::Warning, format!("agent: landing aborted, predicted touchdown {error:.2} m off the centre; climbing")));
+                            self.enter(Stage::Approach, now, &mut out);
+                            down = -m.lost_climb_speed_mps;
                         }
                     }
                     _ => {
-                        // Just lost: climb with the last horizontal velocity.
-                        horizontal = self.last_horizontal;
+                        // Just lost: climb, with the last horizontal velocity (the paper)
+                        // or after the predicted platform (intercepting).
+                        if !intercepting {
+                            horizontal = self.last_horizontal;
+                        }
                         down = -m.lost_climb_speed_mps;
                     }
                 }
             }
             Stage::Lost => {
-                horizontal = self.last_horizontal;
+                // The chase goes on: after where the platform is predicted to be
+                // (intercepting), else the last velocity (the paper); climbing widens
+                // the camera's view.
+                let g = &self.config.guidance;
+                let ahead = self.filter.predict_ahead(now + (g.lookahead_s * 1e6) as u64, g.lost_accel_horizon_s);
+                // Only a prediction worth following: one that has tracked the platform a
+                // while, knows its velocity and still knows roughly where it is. A
+                // phantom's velocity (a few frames' worth of a filter, a bad pose) is not
+                // followed, and a prediction past its validity holds where it is.
+                let last_measured = self.filter.last_measurement_us().and_then(|t| self.filter.predict_full(t));
+                let velocity_known = self.filter.track_span_s() >= g.chase_min_track_s && last_measured.is_some_and(|e| e.vel_sigma_mps <= g.chase_max_vel_sigma_mps);
+                horizontal = match (intercepting, ahead, last_measured) {
+                    (true, Some(platform), _) if velocity_known && platform.pos_sigma_m <= g.chase_max_sigma_m => {
+                        self.hold_xy = None;
+                        self.intercept(input, &platform, height, dt, false)
+                    }
+                    (true, _, Some(last)) if !velocity_known => {
+                        // Its velocity unknown, the platform is sought where it was last
+                        // measured, not where a velocity of a few frames would fling it.
+                        self.hold_xy = None;
+                        let still = PlatformEstimate { vel: Vector2::zeros(), accel: Vector2::zeros(), ..last };
+                        self.intercept(input, &still, height, dt, false)
+                    }
+                    (true, _, _) => self.hold(input),
+                    _ => self.last_horizontal,
+                };
                 down = if height.is_some_and(|h| h < m.max_height_m) { -m.lost_climb_speed_mps } else { 0.0 };
                 if seen_recently {
                     out.push(Action::Status(Severity::Info, "agent: pad found again".into()));
@@ -444,7 +676,9 @@ impl Mission {
                         pid.reset();
                     }
                     let resume = self.resume;
+                    let credit = self.hold_credit_s;
                     self.enter(resume, now, &mut out);
+                    self.hold_credit_s = credit;
                 } else if since_stage_s > m.lost_timeout_s {
                     self.safe_end(SafeEndReason::PadLost, now, &mut out);
                     return out;
@@ -475,14 +709,20 @@ impl Mission {
         if let Some(h) = height {
             out.push(Action::Value("height", h));
         }
+        if let Some(v) = input.vehicle {
+            out.push(Action::Value("tm_age", v.telemetry_age_us as f64 * 1e-6));
+        }
         if let Some(p) = input.pad {
             out.push(Action::Value("err_x", p.pos_in_heading.x));
             out.push(Action::Value("err_y", p.pos_in_heading.y));
         }
-        if let Some((_, v)) = self.filter.estimate(now) {
-            out.push(Action::Value("pad_vn", v.x));
-            out.push(Action::Value("pad_ve", v.y));
+        if let Some(e) = self.filter.predict_full(now) {
+            out.push(Action::Value("pad_vn", e.vel.x));
+            out.push(Action::Value("pad_ve", e.vel.y));
+            out.push(Action::Value("pad_sigma", e.pos_sigma_m));
         }
+        out.push(Action::Value(vision_contract::telemetry::ABORTS_VALUE, self.aborts as f64));
+        out.push(Action::Value("rejected", self.rejected as f64));
         out
     }
 }
@@ -508,13 +748,32 @@ mod tests {
         mission: Mission,
         t: u64,
         height: f64,
+        /// The vehicle's horizontal position and velocity (NED; it flies its last
+        /// setpoint at once, heading north) and the still pad's.
+        pos: Vector2<f64>,
+        vel: Vector2<f64>,
+        sink: f64,
+        pad: Vector2<f64>,
         status: VehicleStatus,
         log: Vec<Action>,
+        /// How late the vehicle's telemetry is (the link's latency).
+        telemetry_age_us: u64,
     }
 
     impl Sim {
         fn new(config: AgentConfig) -> Self {
-            Self { mission: Mission::new(&config), t: 0, height: 0.0, status: VehicleStatus::default(), log: Vec::new() }
+            Self {
+                mission: Mission::new(&config),
+                t: 0,
+                height: 0.0,
+                pos: Vector2::zeros(),
+                vel: Vector2::zeros(),
+                sink: 0.0,
+                pad: Vector2::new(0.2, -0.1),
+                status: VehicleStatus::default(),
+                log: Vec::new(),
+                telemetry_age_us: 0,
+            }
         }
 
         fn frame(&mut self, seen: bool) -> Vec<Action> {
@@ -523,21 +782,31 @@ mod tests {
             let vehicle = VehicleSample {
                 time_us: self.t,
                 ned_from_body: UnitQuaternion::identity(),
-                pos_in_ned: Vector3::new(0.0, 0.0, -self.height),
-                vel_in_ned: Vector3::zeros(),
+                pos_in_ned: Vector3::new(self.pos.x, self.pos.y, -self.height),
+                vel_in_ned: Vector3::new(self.vel.x, self.vel.y, self.sink),
+                telemetry_age_us: self.telemetry_age_us,
             };
+            let rel = self.pad - self.pos;
             let pad = seen.then(|| PadRelative {
-                pos_in_heading: Vector3::new(0.2, -0.1, self.height),
-                pos_in_ned: Vector3::new(0.2, -0.1, self.height),
+                pos_in_heading: Vector3::new(rel.x, rel.y, self.height),
+                pos_in_ned: Vector3::new(rel.x, rel.y, self.height),
                 camera_height_m: self.height,
             });
-            let out = self.mission.update(&FrameInput { time_us: self.t, status: self.status, vehicle: Some(vehicle), pad });
+            let out = self.mission.update(&FrameInput::in_time(self.t, self.status, Some(vehicle), pad));
             for a in &out {
                 match a {
                     Action::Arm => self.status.armed = true,
                     Action::SetOffboard => self.status.offboard = true,
                     Action::Disarm | Action::ForceDisarm => self.status.armed = false,
-                    Action::VelocityBody { down, .. } => self.height = (self.height - down * FRAME_US as f64 * 1e-6).max(0.0),
+                    Action::VelocityBody { forward, right, down } => {
+                        let dt = FRAME_US as f64 * 1e-6;
+                        self.height = (self.height - down * dt).max(0.0);
+                        self.sink = if self.height > 0.0 { *down } else { 0.0 };
+                        self.vel = Vector2::new(*forward, *right);
+                        if self.height > 0.0 {
+                            self.pos += self.vel * dt;
+                        }
+                    }
                     _ => {}
                 }
             }
@@ -586,7 +855,10 @@ mod tests {
 
     #[test]
     fn a_short_gap_does_not_reset_the_count_but_a_loss_climbs_and_resumes() {
-        let mut sim = Sim::new(AgentConfig::default());
+        // The paper's loss: the last velocity kept (the default chases the prediction).
+        let mut config = AgentConfig::default();
+        config.guidance.mode = GuidanceMode::Pid;
+        let mut sim = Sim::new(config);
         sim.run_until(Stage::Search, false, 20.0);
         sim.run_until(Stage::Follow, true, 1.0);
         for _ in 0..20 {
@@ -640,7 +912,7 @@ mod tests {
         for i in 1..200 {
             let t = last + i * FRAME_US;
             let status = VehicleStatus { last_heartbeat_us: Some(last), ..sim.status };
-            out = sim.mission.update(&FrameInput { time_us: t, status, vehicle: None, pad: None });
+            out = sim.mission.update(&FrameInput::in_time(t, status, None, None));
             if sim.mission.outcome().is_some() {
                 break;
             }
@@ -662,8 +934,210 @@ mod tests {
         }
         assert_eq!(sim.mission.stage(), Stage::Follow);
         assert!((sim.height - 1.0).abs() < 0.1);
-        // The PID pushes towards the pad (ahead and left).
-        let Some(Action::VelocityBody { forward, right, .. }) = sim.log.iter().rev().find(|a| matches!(a, Action::VelocityBody { .. })).cloned() else { panic!() };
-        assert!(forward > 0.0 && right < 0.0);
+        // Guidance brought it over the pad (which lies ahead and left of the start).
+        assert!((sim.pos - sim.pad).norm() < 0.03, "{:?} against the pad at {:?}", sim.pos, sim.pad);
+    }
+
+    /// Takes the scripted vehicle to the start of the final descent over a still pad.
+    fn to_descend(config: AgentConfig) -> Sim {
+        let mut sim = Sim::new(config);
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Descend, true, 20.0);
+        sim
+    }
+
+    #[test]
+    fn the_gate_holds_the_descent_while_the_touchdown_would_miss_the_centre() {
+        let mut sim = to_descend(AgentConfig::default());
+        // The pad jumps 0.5 m aside. The innovation gate first takes it for an outlier;
+        // once the filter restarts on it (7 frames), the descent stops...
+        sim.pad += Vector2::new(0.0, 0.5);
+        let mut held_at = None;
+        for i in 0..15 {
+            let out = sim.frame(true);
+            if out.iter().any(|a| matches!(a, Action::VelocityBody { down, .. } if *down == 0.0)) {
+                held_at = Some(i);
+                break;
+            }
+        }
+        assert!(held_at.is_some_and(|i| i >= 6), "held at frame {held_at:?}");
+        assert_eq!(sim.mission.stage(), Stage::Descend);
+        // ... and goes on once guidance has the vehicle over the centre: it lands there.
+        sim.run_until(Stage::Landed, true, 30.0);
+        assert!((sim.pos - sim.pad).norm() < 0.05, "landed {:?} off", sim.pos - sim.pad);
+        assert_eq!(sim.mission.aborts(), 0);
+    }
+
+    #[test]
+    fn below_the_commit_height_a_failing_gate_aborts_and_climbs_and_counts() {
+        let mut sim = to_descend(AgentConfig::default());
+        sim.run_until(Stage::Commit, true, 20.0);
+        // The deck swerves 0.6 m while the pad is still in view: no landing on its edge.
+        sim.pad += Vector2::new(0.6, 0.0);
+        let mut out = Vec::new();
+        for _ in 0..10 {
+            out = sim.frame(true);
+            if sim.mission.stage() != Stage::Commit {
+                break;
+            }
+        }
+        assert_eq!(sim.mission.stage(), Stage::Approach, "{out:?}");
+        assert_eq!(sim.mission.aborts(), 1);
+        assert!(out.iter().any(|a| matches!(a, Action::VelocityBody { down, .. } if *down < 0.0)), "{out:?}");
+        assert!(out.iter().any(|a| *a == Action::Value(vision_contract::telemetry::ABORTS_VALUE, 1.0)));
+        // It comes down again and lands on the centre.
+        sim.run_until(Stage::Landed, true, 40.0);
+        assert!((sim.pos - sim.pad).norm() < 0.05);
+        // The paper's agent, without the gate, would have landed on what it saw.
+        let mut config = AgentConfig::default();
+        config.gate.enabled = false;
+        let mut sim = to_descend(config);
+        sim.run_until(Stage::Commit, true, 20.0);
+        sim.pad += Vector2::new(0.5, 0.0);
+        for _ in 0..10 {
+            sim.frame(true);
+        }
+        assert!(matches!(sim.mission.stage(), Stage::Commit | Stage::Touchdown | Stage::Landed), "{:?}", sim.mission.stage());
+    }
+
+    #[test]
+    fn a_loss_mid_descent_resumes_the_descent_without_the_two_second_stages() {
+        let mut sim = to_descend(AgentConfig::default());
+        sim.run_until(Stage::Lost, false, 1.0);
+        sim.frame(true);
+        assert_eq!(sim.mission.stage(), Stage::Descend, "resumed where it was");
+        // The paper's flow goes back to APPROACH and its 2 s hold.
+        let mut config = AgentConfig::default();
+        config.guidance.resume_without_hold = false;
+        let mut sim = to_descend(config);
+        sim.run_until(Stage::Lost, false, 1.0);
+        sim.frame(true);
+        assert_eq!(sim.mission.stage(), Stage::Approach);
+    }
+
+    #[test]
+    fn a_follow_stage_interrupted_late_keeps_the_hold_it_served() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        for _ in 0..45 {
+            sim.frame(true); // 1.5 s of the 2 s hold
+        }
+        sim.run_until(Stage::Lost, false, 1.0);
+        sim.frame(true);
+        assert_eq!(sim.mission.stage(), Stage::Follow);
+        let rest = sim.run_until(Stage::Approach, true, 3.0);
+        assert!(rest < 1.0, "waited {rest} s more instead of the 0.5 s left");
+    }
+
+    #[test]
+    fn when_lost_it_chases_the_predicted_platform() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        // The pad drives north at 2 m/s and the vehicle follows it.
+        for _ in 0..150 {
+            sim.pad.x += 2.0 * FRAME_US as f64 * 1e-6;
+            sim.frame(true);
+        }
+        // Gone from view: the vehicle keeps after it, where the filter says it goes.
+        for _ in 0..30 {
+            sim.pad.x += 2.0 * FRAME_US as f64 * 1e-6;
+            sim.frame(false);
+        }
+        assert_eq!(sim.mission.stage(), Stage::Lost);
+        assert!((sim.vel.x - 2.0).abs() < 0.3 && (sim.pos - sim.pad).norm() < 0.3, "{:?} {:?} {:?}", sim.vel, sim.pos, sim.pad);
+    }
+
+    #[test]
+    fn setpoints_stay_under_the_vehicles_speed_limit() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.status.xy_speed_limit_mps = Some(3.0);
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.pad = Vector2::new(1.5, 1.5);
+        let mut fastest: f64 = 0.0;
+        for _ in 0..60 {
+            sim.pad.x += 5.0 * FRAME_US as f64 * 1e-6;
+            for a in sim.frame(true) {
+                if let Action::VelocityBody { forward, right, .. } = a {
+                    fastest = fastest.max(forward.hypot(right));
+                }
+            }
+        }
+        assert!(fastest > 2.9 && fastest <= 3.0 + 1e-9, "fastest setpoint {fastest} m/s");
+    }
+
+    #[test]
+    fn late_telemetry_holds_the_descent_until_it_comes_in_time_again() {
+        let mut sim = to_descend(AgentConfig::default());
+        for _ in 0..5 {
+            sim.frame(true);
+        }
+        // The link slows down: the telemetry is 0.8 s late.
+        sim.telemetry_age_us = 800_000;
+        let h0 = sim.height;
+        for _ in 0..60 {
+            let out = sim.frame(true);
+            assert!(out.iter().any(|a| matches!(a, Action::VelocityBody { down, .. } if *down == 0.0)), "{out:?}");
+        }
+        assert_eq!(sim.mission.stage(), Stage::Descend);
+        assert!((sim.height - h0).abs() < 1e-9, "went from {h0} to {} m", sim.height);
+        // In time again: down it goes, and lands.
+        sim.telemetry_age_us = 0;
+        sim.run_until(Stage::Landed, true, 30.0);
+        assert!((sim.pos - sim.pad).norm() < 0.05);
+    }
+
+    /// Sees a pad that seems to move at 9 m/s for three frames (a bad pose: the filter
+    /// has barely started), then never again; returns how far from where the pad was
+    /// last seen the vehicle is 3 s later.
+    fn after_a_phantom(config: AgentConfig) -> f64 {
+        let mut sim = Sim::new(config);
+        sim.run_until(Stage::Search, false, 20.0);
+        for _ in 0..3 {
+            sim.pad.x += 0.3;
+            sim.frame(true);
+        }
+        let last_seen = sim.pad;
+        sim.run_until(Stage::Lost, false, 1.0);
+        for _ in 0..90 {
+            sim.frame(false);
+        }
+        assert_eq!(sim.mission.stage(), Stage::Lost);
+        (sim.pos - last_seen).norm()
+    }
+
+    #[test]
+    fn the_chase_seeks_where_the_pad_was_when_the_filter_does_not_know_its_velocity() {
+        let off = after_a_phantom(AgentConfig::default());
+        assert!(off < 0.5, "{off:.2} m from where the pad was last seen");
+        // Chasing whatever the filter says, it would have flown off after the phantom.
+        let mut config = AgentConfig::default();
+        config.guidance.chase_min_track_s = 0.0;
+        config.guidance.chase_max_vel_sigma_mps = 100.0;
+        let off = after_a_phantom(config);
+        assert!(off > 3.0, "{off:.2} m from where the pad was last seen, chasing the phantom");
+    }
+
+    #[test]
+    fn a_long_loss_ends_the_chase_where_the_prediction_is_no_longer_worth_following() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        for _ in 0..150 {
+            sim.pad.x += 2.0 * FRAME_US as f64 * 1e-6;
+            sim.frame(true);
+        }
+        // Lost for 9 s: it chases at the platform's speed at first, then holds.
+        let mut speeds = Vec::new();
+        for _ in 0..270 {
+            sim.frame(false);
+            speeds.push(sim.vel.norm());
+        }
+        assert_eq!(sim.mission.stage(), Stage::Lost);
+        assert!((speeds[60] - 2.0).abs() < 0.3, "chasing at {:.2} m/s 2 s after the loss", speeds[60]);
+        let sigma = sim.mission.filter.predict_ahead(sim.t, sim.mission.config.guidance.lost_accel_horizon_s).unwrap().pos_sigma_m;
+        assert!(sigma > sim.mission.config.guidance.chase_max_sigma_m, "{sigma}");
+        assert!(speeds[269] < 0.3, "still at {:.2} m/s after 9 s", speeds[269]);
     }
 }

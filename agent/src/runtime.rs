@@ -23,9 +23,9 @@ use vision_contract::stream_io::{Endpoint, FrameClient};
 use vision_contract::vehicle::VehiclePick;
 
 use crate::config::{AgentConfig, MissionKind};
-use crate::estimate::VehicleTrack;
+use crate::estimate::{Sighting, VehicleTrack};
 use crate::mission::{Action, FrameInput, Mission, Outcome, Severity, VehicleStatus};
-use crate::pipeline::FramePipeline;
+use crate::pipeline::{FramePipeline, FreezeWatch, Look};
 use crate::{Error, Result};
 
 pub const SYSTEM_ID: u8 = 1;
@@ -33,6 +33,9 @@ pub const SYSTEM_ID: u8 = 1;
 pub const COMPONENT_ID: u8 = 191;
 /// How long a frame waits for the MAVLink message its barrier names.
 const BARRIER_TIMEOUT: Duration = Duration::from_secs(2);
+/// An image unchanged this long (capture time) is a frozen camera; shorter repeats are
+/// a scene that did not change.
+const FREEZE_AFTER_US: u64 = 200_000;
 /// Consecutive unusable frames before the camera counts as broken.
 const MAX_BAD_FRAMES: u32 = 30;
 
@@ -262,12 +265,26 @@ impl VehicleState {
                 Vector3::new(p.x as f64, p.y as f64, p.z as f64),
                 Vector3::new(p.vx as f64, p.vy as f64, p.vz as f64),
             ),
+            MavMessage::PARAM_VALUE(p) if p.param_id.to_str().is_ok_and(|n| n.trim_end_matches('\0') == XY_SPEED_PARAM) => {
+                if p.param_value.is_finite() && p.param_value > 0.0 {
+                    self.status.xy_speed_limit_mps = Some(p.param_value as f64);
+                }
+            }
             MavMessage::EXTENDED_SYS_STATE(s) => self.status.on_ground = s.landed_state == MavLandedState::MAV_LANDED_STATE_ON_GROUND,
             MavMessage::COMMAND_ACK(a) => tracing::debug!("COMMAND_ACK {:?}: {:?}", a.command, a.result),
             MavMessage::STATUSTEXT(t) => tracing::info!(target: "vehicle", "{}", t.text.to_str().unwrap_or("").trim_end_matches('\0')),
             _ => {}
         }
     }
+}
+
+/// The vehicle's horizontal speed limit, which the guidance keeps under.
+const XY_SPEED_PARAM: &str = "MPC_XY_VEL_MAX";
+/// Asked for this many times, once a second, before the agent goes on without it.
+const PARAM_REQUESTS: u32 = 5;
+
+fn param_request(name: &str, target: (u8, u8)) -> MavMessage {
+    MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA { param_index: -1, target_system: target.0, target_component: target.1, param_id: name.into() })
 }
 
 fn command(command: MavCmd, p: [f32; 7], target: (u8, u8)) -> MavMessage {
@@ -380,9 +397,14 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
     let c = &options.config;
     let mut pipeline = FramePipeline::new(&options.layout, &options.camera_model, &c.detector)?;
     let mut mission = Mission::new(c);
+    let mut sightings = c.estimator.sighting_queue();
+    let mut freeze = FreezeWatch::new(FREEZE_AFTER_US);
+    let mut last_pose = None;
+    let mut frozen_said = false;
     let mut vehicle = VehicleState { track: VehicleTrack::default(), status: VehicleStatus::default() };
     let mut last_heartbeat_sent: Option<u64> = None;
     let mut bad_frames = 0u32;
+    let mut param_requests = 0u32;
     let mut now_us = 0u64;
     let camera_timeout = Duration::from_secs_f64(c.mission.camera_timeout_s);
     tracing::info!("agent: mission {:?}, camera {}, MAVLink {}", c.mission.kind, options.camera, options.mavlink);
@@ -437,8 +459,13 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                 }
             }
 
-            let sample = vehicle.track.at(now_us);
+            // The rig's frames carry the vehicle's clock, so the telemetry of a capture time
+            // can be looked up; a camera of the agent's own (V4L2, GStreamer, a file) keeps
+            // another clock, and its frames take the telemetry as it has come.
+            let same_clock = image.barrier.is_some() || matches!(source, Source::Stream(_));
+            let sample = if same_clock { vehicle.track.at(now_us) } else { vehicle.track.latest_as_of(now_us) };
             let mut pad = None;
+            let mut sighting = None;
             let mut detected = false;
             if let Some((mono, width, height)) = &image.mono {
                 if *width as u32 != options.camera_model.width || *height as u32 != options.camera_model.height {
@@ -449,7 +476,25 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                     );
                 } else {
                     bad_frames = 0;
-                    pad = pipeline.process(mono, *width, *height, sample.as_ref())?;
+                    match freeze.look(mono, now_us) {
+                        Look::New => {
+                            last_pose = pipeline.camera_from_pad(mono, *width, *height)?;
+                            sighting = last_pose.map(|camera_from_pad| Sighting { capture_time_us: now_us, camera_from_pad });
+                        }
+                        // The same image again, briefly: the pad is still in view (a
+                        // camera without noise over a still scene, or an attached
+                        // vehicle's pose not yet updated, gives the same image twice),
+                        // but the old pose is no new measurement.
+                        Look::Repeat => {}
+                        Look::Frozen => {
+                            last_pose = None;
+                            if !frozen_said {
+                                tracing::warn!("agent: frame {}: the image has not changed for {:.1} s: the camera is frozen; nothing is seen until it changes", image.sequence, FREEZE_AFTER_US as f64 * 1e-6);
+                            }
+                        }
+                    }
+                    frozen_said = freeze.frozen();
+                    pad = last_pose.zip(sample).map(|(pose, v)| crate::estimate::pad_relative(&pose, pipeline.body_from_camera(), &v.ned_from_body));
                     detected = pad.is_some();
                 }
                 if bad_frames >= MAX_BAD_FRAMES {
@@ -457,10 +502,20 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                     return finish_camera_lost(&mut mission, &mut link, now_us).await;
                 }
             }
-            let actions = mission.update(&FrameInput { time_us: now_us, status: vehicle.status, vehicle: sample, pad });
+            let input = if same_clock {
+                let measurements = sightings.place(sighting, now_us, &vehicle.track, pipeline.body_from_camera());
+                FrameInput { time_us: now_us, status: vehicle.status, vehicle: sample, pad, measurements }
+            } else {
+                FrameInput::in_time(now_us, vehicle.status, sample, pad)
+            };
+            let actions = mission.update(&input);
             if last_heartbeat_sent.is_none_or(|t| now_us >= t + 1_000_000) {
                 link.send(&heartbeat()).await?;
                 last_heartbeat_sent = Some(now_us);
+                if vehicle.status.xy_speed_limit_mps.is_none() && param_requests < PARAM_REQUESTS && vehicle.status.last_heartbeat_us.is_some() {
+                    link.send(&param_request(XY_SPEED_PARAM, link.target())).await?;
+                    param_requests += 1;
+                }
             }
             for action in &actions {
                 if let Action::Status(_, text) = action {
@@ -497,6 +552,10 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
         }
     }
     .await;
+    tracing::info!(
+        "agent: bundle poses held back for late telemetry {}, dropped waiting for it {}; frames repeating the last image {}",
+        sightings.delayed(), sightings.dropped(), freeze.repeat_count()
+    );
     let counts = pipeline.search_counts();
     tracing::info!(
         "agent: frames searched in the window around the last tags {}, in the window and then whole (a miss) {}, whole only {}",
