@@ -53,7 +53,7 @@ def builtin_suite(tmp_path_factory):
 
 def test_the_bench_suite_passes_on_the_builtin_vehicle_every_step_recorded(builtin_suite):
     evaluations, _ = builtin_suite
-    assert len(evaluations) == len(list(BENCH.glob("*.toml"))) == 7
+    assert len(evaluations) == len(list(BENCH.glob("*.toml"))) == 8
     for name, e in evaluations.items():
         assert e["verdict"]["passed"], (name, e["verdict"])
         assert e["metrics"]["cause"] == "steps_done", e["metrics"]
@@ -69,6 +69,31 @@ def test_the_bench_suite_passes_on_the_builtin_vehicle_every_step_recorded(built
                 assert key in s["expected"] and seen["value"], s
         counts = check_record(e["file"])
         assert counts["/steps"] == len(steps)
+
+
+def test_gps_loss_in_a_hover_fails_safe_to_descend_and_lands_on_the_builtin_vehicle(builtin_suite):
+    """The `fault` step starts gps_loss in the hover (on /faults, by that step); PX4's
+    failsafe text (two STATUSTEXT chunks, seen whole), AUTO.LAND, landed."""
+    evaluations, _ = builtin_suite
+    path = evaluations["bench-gps-loss"]["file"]
+    steps = steps_of(path)
+    fault_step = next(s for s in steps if s["action"] == "fault")
+    [start] = [f for f in records(path, "/faults") if f["event"] == "start"]
+    assert start["kind"] == "gps_loss" and start["target"] == "gps", start
+    assert start["reason"].startswith(f"by step {fault_step['index'] + 1} ") and abs(start["time_s"] - fault_step["start_s"]) < 0.01, (start, fault_step)
+    # The failsafe comes after EKF2_NOAID_TOUT (5 s) without aiding, not at once.
+    seen = fault_step["seen"]["statustext"]
+    assert "switching to Descend" in seen["value"] and 4.5 <= seen["time_s"] - fault_step["start_s"] <= 7.0, fault_step
+    assert [s["verdict"] for s in steps] == ["passed"] * len(steps)
+
+
+def test_a_planted_gps_loss_regression_fails_the_fault_step(tmp_path):
+    """A vehicle that dead-reckons for 10 s (EKF2_NOAID_TOUT) does not fail safe within 7 s."""
+    late = '[[steps]]\naction = "param_set"\nname = "EKF2_NOAID_TOUT"\nvalue = 10000000\nwithin_s = 5\nexpect = { param = { EKF2_NOAID_TOUT = 10000000 } }\n\n[[steps]]\naction = "arm"'
+    planted = bench_copy(tmp_path, "08-gps-loss.toml", [('[[steps]]\naction = "arm"', late)])
+    r = rig_run(planted, "--logs", tmp_path / "logs")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "step 6 fault" in r.stdout and "statustext: expected /switching to Descend/" in r.stdout, r.stdout
 
 
 def test_the_steps_speak_mavlink_as_a_ground_station_on_the_gcs_leg(builtin_suite):
@@ -156,6 +181,13 @@ def test_every_kind_of_expectation_can_fail(tmp_path, name, replace, wants):
         ('[[steps]]\naction = "command"\nname = "MAV_CMD_FLY_TO_MOON"\n', ["steps[0].name (line 9)", "MAV_CMD"]),
         ('[[steps]]\naction = "arm"\nexpect = { ack = "ACCEPTED", armed = false }\n', ["steps[0].expect.armed (line 9)"]),
         ('[[steps]]\naction = "wait"\nexpect = { landed = true, altitude_m = "5 +- 0.1" }\n', ["steps[0].expect.altitude_m (line 9)", "landed"]),
+        ('[[steps]]\naction = "fault"\nfault = { kind = "gps_glitch", target = "gps", params = { north_m = 5 } }\n', ["steps[0].fault.kind (line 9)", "only on px4-sitl, pixhawk"]),
+        ('[[steps]]\naction = "fault"\nfault = { kind = "gps_loss", target = "baro" }\n', ["steps[0].fault.target (line 9)", "acts on the gps"]),
+        ('[[steps]]\naction = "fault"\nfault = { kind = "loss", target = "agent->vehicle", params = { probability = 2 } }\n', ["steps[0].fault.params.probability (line 9)", "0 to 1"]),
+        ('[[steps]]\naction = "fault"\nfault = 0\n', ["steps[0].fault (line 9)", "the scenario has 0"]),
+        ('[[faults]]\nkind = "gps_loss"\ntarget = "gps"\nat_s = 3\n\n[[steps]]\naction = "fault"\nfault = 0\n', ["steps[0].fault (line 14)", "no time of its own"]),
+        ('[[steps]]\naction = "fault"\nfault = { kind = "gps_loss", target = "gps" }\nduration_s = -1\n', ["steps[0].duration_s (line 10)"]),
+        ('[[steps]]\naction = "wait"\nhold_s = 1\nduration_s = 3\n', ["steps[0].duration_s (line 10)", "takes no duration_s"]),
     ],
 )
 def test_bad_steps_are_refused_before_anything_runs(tmp_path, steps, wants):
@@ -187,7 +219,11 @@ def test_bench_test_runs_the_suite_over_a_pty_pixhawk(tmp_path):
     pixhawk backend against `rig hil-client --serial --hitl` on a pty cable. The
     stand-in serves one simulator session per start (as a board does from power-on),
     so each scenario gets a board of its own (`--filter`)."""
-    names = [tomllib.loads(p.read_text())["name"] for p in sorted(BENCH.glob("*.toml"))]
+    # The scenarios tagged builtin-only say why in their file (GPS loss: the stand-in
+    # flies on the truth and does not fail safe); `rig bench-test` leaves them out.
+    suite = [tomllib.loads(p.read_text()) for p in sorted(BENCH.glob("*.toml"))]
+    names = [s["name"] for s in suite if "builtin-only" not in s["tags"]]
+    assert "bench-gps-loss" not in names and len(names) == len(suite) - 1
     for name in names:
         cable = SerialCable()
         board = RigProcess(["hil-client", "--serial", cable.names[1], "--hitl"], tmp_path)

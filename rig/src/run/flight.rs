@@ -69,8 +69,8 @@ pub(crate) async fn fly(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &
 async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
     let mut log = Log { rec };
     let mut router = Router::bind(setup.gcs, side.vehicle_system(), side.speaker(), &setup.faults, setup.seed, !setup.steps.is_empty()).await?;
-    let mut steps = (!setup.steps.is_empty()).then(|| StepDriver::new(&setup.steps));
-    let mut schedule = Schedule::new(&setup.faults);
+    let mut steps = (!setup.steps.is_empty()).then(|| StepDriver::new(&setup.steps, &setup.step_faults));
+    let mut schedule = Schedule::with_step_faults(&setup.faults, &setup.step_faults.iter().flatten().copied().collect::<Vec<_>>());
     let mut camera_faults = CameraFaults::new(setup.seed, setup.faults.iter().enumerate());
     let mavlink_port = router.agent_port()?;
     let server = FrameServer::bind(&"tcp://127.0.0.1:0".parse().map_err(Error::Render)?).await?;
@@ -204,6 +204,9 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         router.release(now_us, &mut |from, bytes| side.receive(from, bytes));
         if let Some(driver) = steps.as_mut() {
             driver.drive(&mut router, &mut log, now_us, &mut |from, bytes| side.receive(from, bytes))?;
+            for (fault, step) in driver.take_fault_starts() {
+                schedule.start_by_step(fault, now_us, step + 1);
+            }
         }
         router.flush();
         if camera_dead {
@@ -434,8 +437,8 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
 async fn fly_steps(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
     let mut log = Log { rec };
     let mut router = Router::bind(setup.gcs, side.vehicle_system(), side.speaker(), &setup.faults, setup.seed, true).await?;
-    let mut driver = StepDriver::new(&setup.steps);
-    let mut schedule = Schedule::new(&setup.faults);
+    let mut driver = StepDriver::new(&setup.steps, &setup.step_faults);
+    let mut schedule = Schedule::with_step_faults(&setup.faults, &setup.step_faults.iter().flatten().copied().collect::<Vec<_>>());
     log.event(0, 2, &format!("{} steps, no agent", setup.steps.len()))?;
     let end_us = (setup.duration_s * 1e6) as u64;
     let started = Instant::now();
@@ -457,6 +460,8 @@ async fn fly_steps(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut R
             };
             router.set_fault_active(index, active);
             record_fault(&mut log, before_us * 1000, &schedule, index, active)?;
+            // A bench test's sensor and vehicle faults act as an agent's flight's do.
+            apply_vehicle_fault(side, &schedule, index, active, before_us * 1000, &mut log)?;
         }
         router.poll_gcs(before_us * 1000, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
         if let Some((cause, detail)) = timed(&mut profile.vehicle_s, side.step(&mut router, &mut log, &cancel)).await? {
@@ -468,6 +473,9 @@ async fn fly_steps(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut R
         let t_ns = now_us * 1000;
         router.release(now_us, &mut |from, bytes| side.receive(from, bytes));
         driver.drive(&mut router, &mut log, now_us, &mut |from, bytes| side.receive(from, bytes))?;
+        for (fault, step) in driver.take_fault_starts() {
+            schedule.start_by_step(fault, now_us, step + 1);
+        }
         router.flush();
         let crossed = |every_us: u64| now_us / every_us != before_us / every_us;
         if crossed(TRUTH_EVERY_US) {

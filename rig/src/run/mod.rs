@@ -175,6 +175,7 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
     if !record {
         rec.disable();
     }
+    let (faults, step_faults) = steps::fault_plan(&s.faults, &s.steps);
     let setup = setup::FlightSetup {
         sim: s.sim(),
         wind_series: run.wind_series.clone(),
@@ -191,9 +192,10 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
         gcs: options.gcs,
         realtime: options.realtime,
         pipelined: s.agent.reaction == crate::scenario::Reaction::NextFrame,
-        faults: s.faults.clone(),
+        faults,
         seed: s.seed,
         steps: s.steps.clone(),
+        step_faults,
         with_agent: s.flies_agent(),
     };
     let flown = fly_backend(&setup, &s.backend, path, &mut rec, cancel).await;

@@ -41,6 +41,9 @@ pub struct FlightSetup {
     pub seed: u64,
     /// The scenario's steps, run by the rig as a ground station.
     pub steps: Vec<super::steps::StepSpec>,
+    /// For each step, the index among `faults` of the fault it starts (`faults` holds
+    /// the scenario's `[[faults]]`, then the steps' inline faults: `steps::fault_plan`).
+    pub step_faults: Vec<Option<usize>>,
     /// Whether an agent flies (a scenario of steps alone has none).
     pub with_agent: bool,
 }

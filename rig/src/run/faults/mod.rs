@@ -556,77 +556,84 @@ pub fn validate(faults: &[FaultSpec], duration_s: f64, backend: &str, text: &str
             }
         };
         let bad = |key: &str, field: &str, expected: String| Err(Error::invalid(file, at(key, field), expected));
-        let target = Target::parse(&f.target);
-        match (target, f.kind.part()) {
-            (Some(Target::Link { .. }), None) => {}
-            (Some(Target::Part(given)), Some(part)) if given == part => {}
-            (_, Some(part)) => return bad("target", "target", format!("{} (a {} fault acts on the {})", part.name(), f.kind.name(), part.name())),
-            (_, None) => return bad("target", "target", "a MAVLink leg's direction: agent->vehicle, vehicle->agent, agent<->vehicle, and the same with gcs".into()),
+        check_entry(f, duration_s, backend, &bad)?;
+    }
+    Ok(())
+}
+
+/// Checks one fault entry (a `[[faults]]` entry, or a step's `fault`) against the
+/// backend; `bad(key, field, expected)` says where, as its caller names the entry.
+pub(crate) fn check_entry(f: &FaultSpec, duration_s: f64, backend: &str, bad: &dyn Fn(&str, &str, String) -> Result<()>) -> Result<()> {
+    let target = Target::parse(&f.target);
+    match (target, f.kind.part()) {
+        (Some(Target::Link { .. }), None) => {}
+        (Some(Target::Part(given)), Some(part)) if given == part => {}
+        (_, Some(part)) => return bad("target", "target", format!("{} (a {} fault acts on the {})", part.name(), f.kind.name(), part.name())),
+        (_, None) => return bad("target", "target", "a MAVLink leg's direction: agent->vehicle, vehicle->agent, agent<->vehicle, and the same with gcs".into()),
+    }
+    if let Some(part) = f.kind.part() {
+        let (backends, through) = part.backends(f.kind);
+        if !backends.contains(&backend) {
+            return bad("kind", "kind", format!("a fault the {backend} backend can inject: a {} fault acts through {through}, so only on {}", f.kind.name(), backends.join(", ")));
         }
-        if let Some(part) = f.kind.part() {
-            let (backends, through) = part.backends(f.kind);
-            if !backends.contains(&backend) {
-                return bad("kind", "kind", format!("a fault the {backend} backend can inject: a {} fault acts through {through}, so only on {}", f.kind.name(), backends.join(", ")));
+    }
+    let time_ok = |v: f64| v.is_finite() && (0.0..=3600.0).contains(&v);
+    if let Some(at_s) = f.at_s {
+        if !time_ok(at_s) || (f.trigger.is_none() && at_s >= duration_s) {
+            return bad("at_s", "at_s", format!("seconds from 0 to below the scenario's duration_s ({duration_s})"));
+        }
+    }
+    if let Some(d) = f.duration_s {
+        if !(time_ok(d) && d > 0.0) {
+            return bad("duration_s", "duration_s", "seconds above 0, at most 3600 (or absent: to the end of the run)".into());
+        }
+        if f.kind == FaultKind::CameraDeath {
+            return bad("duration_s", "duration_s", "nothing: a camera that died stays dead (leave duration_s out)".into());
+        }
+    }
+    if let Some(t) = &f.trigger {
+        let given = [t.agent_stage.is_some(), t.altitude_below_m.is_some(), t.armed.is_some(), t.platform_within_m.is_some()].iter().filter(|g| **g).count();
+        if given != 1 {
+            return bad("trigger", "trigger", "exactly one of agent_stage, altitude_below_m, armed, platform_within_m".into());
+        }
+        if let Some(s) = &t.agent_stage {
+            if !vision_contract::telemetry::STAGES.contains(&s.as_str()) {
+                return bad("trigger", "trigger.agent_stage", format!("one of the agent's stages {}", vision_contract::telemetry::STAGES.join(", ")));
             }
         }
-        let time_ok = |v: f64| v.is_finite() && (0.0..=3600.0).contains(&v);
-        if let Some(at_s) = f.at_s {
-            if !time_ok(at_s) || (f.trigger.is_none() && at_s >= duration_s) {
-                return bad("at_s", "at_s", format!("seconds from 0 to below the scenario's duration_s ({duration_s})"));
+        for (name, v) in [("altitude_below_m", t.altitude_below_m), ("platform_within_m", t.platform_within_m)] {
+            if v.is_some_and(|v| !(v.is_finite() && v > 0.0 && v < 10_000.0)) {
+                return bad("trigger", &format!("trigger.{name}"), "metres above 0".into());
             }
         }
-        if let Some(d) = f.duration_s {
-            if !(time_ok(d) && d > 0.0) {
-                return bad("duration_s", "duration_s", "seconds above 0, at most 3600 (or absent: to the end of the run)".into());
-            }
-            if f.kind == FaultKind::CameraDeath {
-                return bad("duration_s", "duration_s", "nothing: a camera that died stays dead (leave duration_s out)".into());
-            }
+    }
+    let takes = f.kind.params();
+    let one_of = f.kind.one_of();
+    if !one_of.is_empty() && one_of.iter().all(|n| f.params.get(n).is_none()) {
+        return bad("params", &format!("params.{}", one_of[0]), format!("at least one of {} for a {} fault", one_of.join(", "), f.kind.name()));
+    }
+    for (name, value, known) in [("unit", &f.params.unit, &PX4_FAILURE_UNITS[..]), ("failure", &f.params.failure, &PX4_FAILURE_TYPES[..])] {
+        if let Some(v) = value.as_deref().filter(|v| !known.iter().any(|(n, _)| n == v)) {
+            let names: Vec<&str> = known.iter().map(|(n, _)| *n).collect();
+            return bad("params", &format!("params.{name}"), format!("one of {} (MAVLink's FAILURE_{}_ names without the prefix), not {v:?}", names.join(", "), if name == "unit" { "UNIT" } else { "TYPE" }));
         }
-        if let Some(t) = &f.trigger {
-            let given = [t.agent_stage.is_some(), t.altitude_below_m.is_some(), t.armed.is_some(), t.platform_within_m.is_some()].iter().filter(|g| **g).count();
-            if given != 1 {
-                return bad("trigger", "trigger", "exactly one of agent_stage, altitude_below_m, armed, platform_within_m".into());
+    }
+    for name in FaultParams::NAMES {
+        let value = f.params.get(name);
+        let field = format!("params.{name}");
+        match (takes.iter().find(|(n, _)| *n == name), value) {
+            (None, Some(_)) => {
+                let known: Vec<&str> = takes.iter().map(|(n, _)| *n).collect();
+                let expected = if known.is_empty() { format!("no parameter (a {} fault takes none)", f.kind.name()) } else { format!("only {} for a {} fault", known.join(", "), f.kind.name()) };
+                return bad("params", &field, expected);
             }
-            if let Some(s) = &t.agent_stage {
-                if !vision_contract::telemetry::STAGES.contains(&s.as_str()) {
-                    return bad("trigger", "trigger.agent_stage", format!("one of the agent's stages {}", vision_contract::telemetry::STAGES.join(", ")));
+            (Some((_, true)), None) => return bad("params", &field, format!("{name}: a {} fault needs it", f.kind.name())),
+            (Some(_), Some(v)) => {
+                if let Err(expected) = FaultParams::check(name, v) {
+                    return bad("params", &field, expected.into());
                 }
             }
-            for (name, v) in [("altitude_below_m", t.altitude_below_m), ("platform_within_m", t.platform_within_m)] {
-                if v.is_some_and(|v| !(v.is_finite() && v > 0.0 && v < 10_000.0)) {
-                    return bad("trigger", &format!("trigger.{name}"), "metres above 0".into());
-                }
-            }
-        }
-        let takes = f.kind.params();
-        let one_of = f.kind.one_of();
-        if !one_of.is_empty() && one_of.iter().all(|n| f.params.get(n).is_none()) {
-            return bad("params", &format!("params.{}", one_of[0]), format!("at least one of {} for a {} fault", one_of.join(", "), f.kind.name()));
-        }
-        for (name, value, known) in [("unit", &f.params.unit, &PX4_FAILURE_UNITS[..]), ("failure", &f.params.failure, &PX4_FAILURE_TYPES[..])] {
-            if let Some(v) = value.as_deref().filter(|v| !known.iter().any(|(n, _)| n == v)) {
-                let names: Vec<&str> = known.iter().map(|(n, _)| *n).collect();
-                return bad("params", &format!("params.{name}"), format!("one of {} (MAVLink's FAILURE_{}_ names without the prefix), not {v:?}", names.join(", "), if name == "unit" { "UNIT" } else { "TYPE" }));
-            }
-        }
-        for name in FaultParams::NAMES {
-            let value = f.params.get(name);
-            let field = format!("params.{name}");
-            match (takes.iter().find(|(n, _)| *n == name), value) {
-                (None, Some(_)) => {
-                    let known: Vec<&str> = takes.iter().map(|(n, _)| *n).collect();
-                    let expected = if known.is_empty() { format!("no parameter (a {} fault takes none)", f.kind.name()) } else { format!("only {} for a {} fault", known.join(", "), f.kind.name()) };
-                    return bad("params", &field, expected);
-                }
-                (Some((_, true)), None) => return bad("params", &field, format!("{name}: a {} fault needs it", f.kind.name())),
-                (Some(_), Some(v)) => {
-                    if let Err(expected) = FaultParams::check(name, v) {
-                        return bad("params", &field, expected.into());
-                    }
-                }
-                _ => {}
-            }
+            _ => {}
         }
     }
     Ok(())
@@ -715,10 +722,17 @@ pub struct Schedule {
 
 impl Schedule {
     pub fn new(specs: &[FaultSpec]) -> Self {
+        Self::with_step_faults(specs, &[])
+    }
+
+    /// The faults `specs`, of which those in `by_steps` have no time of their own: a
+    /// step's `fault` action starts each (`start_by_step`).
+    pub fn with_step_faults(specs: &[FaultSpec], by_steps: &[usize]) -> Self {
         let windows = specs
             .iter()
-            .map(|f| Window {
-                start_us: f.trigger.is_none().then(|| secs_us(f.at_s.unwrap_or(0.0))),
+            .enumerate()
+            .map(|(i, f)| Window {
+                start_us: (f.trigger.is_none() && !by_steps.contains(&i)).then(|| secs_us(f.at_s.unwrap_or(0.0))),
                 duration_us: f.duration_s.map(secs_us),
                 active: false,
                 over: false,
@@ -739,6 +753,17 @@ impl Schedule {
     /// Why fault `index` started.
     pub fn reason(&self, index: usize) -> &str {
         &self.reasons[index]
+    }
+
+    /// Step number `step` (from 1, as the summary and JUnit count them) starts fault
+    /// `index` at `now_us` (its `duration_s` ends it); the next
+    /// `update` reports it started. A fault that started once does not start again.
+    pub fn start_by_step(&mut self, index: usize, now_us: u64, step: usize) {
+        let Some(w) = self.windows.get_mut(index) else { return };
+        if w.start_us.is_none() && !w.over {
+            w.start_us = Some(now_us);
+            self.reasons[index] = format!("by step {step} at {:.3} s", now_us as f64 * 1e-6);
+        }
     }
 
     /// The faults that start or end at `now_us`.
@@ -896,6 +921,22 @@ mod tests {
         assert_eq!(s.update(5_500_000, &low), vec![Change::Started(1)]);
         assert_eq!(s.update(6_000_000, &low), vec![Change::Ended(0)]);
         assert!(s.is_active(1), "no duration: to the end");
+    }
+
+    #[test]
+    fn a_fault_a_step_starts_waits_for_the_step_then_keeps_its_duration() {
+        let f = spec("[[faults]]\nkind = \"outage\"\ntarget = \"agent->vehicle\"\nduration_s = 2\n\n[[faults]]\nkind = \"outage\"\ntarget = \"vehicle->agent\"\n").unwrap();
+        let mut s = Schedule::with_step_faults(&f, &[0]);
+        let c = Conditions::default();
+        assert_eq!(s.update(0, &c), vec![Change::Started(1)], "the other one starts at 0 as before");
+        assert!(s.update(5_000_000, &c).is_empty(), "no time of its own: only a step starts it");
+        s.start_by_step(0, 6_000_000, 3);
+        assert_eq!(s.update(6_000_000, &c), vec![Change::Started(0)]);
+        assert_eq!(s.reason(0), "by step 3 at 6.000 s");
+        assert!(s.update(7_999_999, &c).is_empty());
+        assert_eq!(s.update(8_000_000, &c), vec![Change::Ended(0)]);
+        s.start_by_step(0, 9_000_000, 4);
+        assert!(s.update(9_000_000, &c).is_empty(), "over for good");
     }
 
     #[test]

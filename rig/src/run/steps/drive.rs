@@ -21,11 +21,19 @@ pub(crate) struct StepDriver {
     runner: StepRunner,
     encoder: Encoder,
     frames: Vec<u8>,
+    /// For each step, the index of the fault it starts (`steps::fault_plan`).
+    fault_of_step: Vec<Option<usize>>,
 }
 
 impl StepDriver {
-    pub fn new(specs: &[StepSpec]) -> Self {
-        Self { runner: StepRunner::new(specs), encoder: Encoder::new(STEPS_SYSTEM, STEPS_COMPONENT), frames: Vec::with_capacity(512) }
+    pub fn new(specs: &[StepSpec], fault_of_step: &[Option<usize>]) -> Self {
+        Self { runner: StepRunner::new(specs), encoder: Encoder::new(STEPS_SYSTEM, STEPS_COMPONENT), frames: Vec::with_capacity(512), fault_of_step: fault_of_step.to_vec() }
+    }
+
+    /// The faults the `fault` steps started since the last call: (fault index, step
+    /// index), for the flight's schedule.
+    pub fn take_fault_starts(&mut self) -> Vec<(usize, usize)> {
+        self.runner.take_fault_starts().into_iter().filter_map(|step| self.fault_of_step.get(step).copied().flatten().map(|fault| (fault, step))).collect()
     }
 
     pub fn is_done(&self) -> bool {

@@ -16,6 +16,7 @@ use mavlink::Message;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::run::faults::{FaultKind, FaultParams, FaultSpec};
 use crate::scenario::{parse_comparison, Op};
 use crate::vehicle::modes::FlightMode;
 
@@ -71,8 +72,62 @@ pub struct StepSpec {
     /// `command`: param1 to param7 (missing ones are 0).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub params: Vec<f64>,
+    /// `fault`: the fault it starts, the index of a `[[faults]]` entry with no time of
+    /// its own (no at_s, no trigger) or one given inline (kind, target, params).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fault: Option<StepFault>,
+    /// `fault`: how long the fault lasts from the step's start (default: to the end
+    /// of the run, or the `[[faults]]` entry's own duration_s).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schemars(range(min = 0, max = 3600))]
+    pub duration_s: Option<f64>,
     #[serde(default)]
     pub expect: Expect,
+}
+
+/// The fault a `fault` step starts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(untagged)]
+pub enum StepFault {
+    /// The index of a `[[faults]]` entry.
+    Entry(usize),
+    Inline(InlineFault),
+}
+
+/// A fault given in the step, as a `[[faults]]` entry without its time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct InlineFault {
+    pub kind: FaultKind,
+    pub target: String,
+    #[serde(default)]
+    pub params: FaultParams,
+}
+
+/// The faults of a run with steps: the scenario's `[[faults]]` (each entry a step names
+/// taking the step's duration_s when it gives one), then each step's inline fault in
+/// the order of the steps; and for each step, the index among them of the fault it
+/// starts (the record's `/faults` index).
+pub fn fault_plan(faults: &[FaultSpec], steps: &[StepSpec]) -> (Vec<FaultSpec>, Vec<Option<usize>>) {
+    let mut all = faults.to_vec();
+    let mut starts = Vec::with_capacity(steps.len());
+    for s in steps {
+        let index = match (&s.fault, s.action) {
+            (Some(StepFault::Entry(i)), Action::Fault) if *i < faults.len() => {
+                if s.duration_s.is_some() {
+                    all[*i].duration_s = s.duration_s;
+                }
+                Some(*i)
+            }
+            (Some(StepFault::Inline(f)), Action::Fault) => {
+                all.push(FaultSpec { kind: f.kind, target: f.target.clone(), at_s: None, duration_s: s.duration_s, trigger: None, params: f.params.clone() });
+                Some(all.len() - 1)
+            }
+            _ => None,
+        };
+        starts.push(index);
+    }
+    (all, starts)
 }
 
 fn default_within_s() -> f64 {
@@ -100,6 +155,9 @@ pub enum Action {
     ParamSet,
     /// A COMMAND_LONG of MAV_CMD `name` with `params`.
     Command,
+    /// Starts a sensor, vehicle, link or camera fault (`fault`), ended after
+    /// `duration_s` if given.
+    Fault,
 }
 
 impl Action {
@@ -320,8 +378,12 @@ fn key_line(text: &str, index: usize, key: &str) -> Option<usize> {
 /// Checks a scenario's steps: every field named by file, line and entry.
 /// `builtin_params`: the built-in vehicle's parameters, when that is the backend (a
 /// name it does not have is refused; other backends check the form of the name only).
-pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&crate::vehicle::params::ParamStore>, text: &str, file: &Path) -> Result<()> {
+/// `faults` and `backend`: the scenario's `[[faults]]` and its backend's name, which a
+/// `fault` step's fault is checked against as `faults::validate` checks an entry.
+#[allow(clippy::too_many_arguments)]
+pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&crate::vehicle::params::ParamStore>, faults: &[FaultSpec], backend: &str, text: &str, file: &Path) -> Result<()> {
     let mut total_s = 0.0;
+    let mut named_entries: Vec<usize> = Vec::new();
     for (i, s) in steps.iter().enumerate() {
         let at = |field: &str| {
             let name = format!("steps[{i}].{field}");
@@ -357,6 +419,7 @@ pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&cra
             Action::Setpoint => &["frame", "position_m", "velocity_mps", "rate_hz"],
             Action::ParamSet => &["name", "value"],
             Action::Command => &["name", "params"],
+            Action::Fault => &["fault", "duration_s"],
             Action::Wait | Action::Land | Action::Rtl | Action::StopSetpoints => &[],
         };
         let given = [
@@ -370,6 +433,8 @@ pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&cra
             ("name", s.name.is_some()),
             ("value", s.value.is_some()),
             ("params", !s.params.is_empty()),
+            ("fault", s.fault.is_some()),
+            ("duration_s", s.duration_s.is_some()),
         ];
         for (field, is_given) in given {
             if is_given && !takes.contains(&field) {
@@ -433,6 +498,37 @@ pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&cra
                 }
                 if s.params.len() > 7 || !s.params.iter().all(|p| p.is_finite()) {
                     return bad("params", "at most seven finite numbers (param1 to param7)".into());
+                }
+            }
+            Action::Fault => {
+                if s.duration_s.is_some_and(|d| !(seconds_ok(d) && d > 0.0)) {
+                    return bad("duration_s", "seconds above 0, at most 3600 (or absent: to the end of the run)".into());
+                }
+                match &s.fault {
+                    None => return bad("fault", "the fault to start: the index of a [[faults]] entry, or { kind, target, params }".into()),
+                    Some(StepFault::Entry(n)) => {
+                        let Some(entry) = faults.get(*n) else {
+                            return bad("fault", format!("the index of a [[faults]] entry: 0 to {} (the scenario has {})", faults.len().saturating_sub(1), faults.len()));
+                        };
+                        if entry.at_s.is_some() || entry.trigger.is_some() {
+                            return bad("fault", format!("a [[faults]] entry with no time of its own: faults[{n}] has an at_s or a trigger (leave them out for a step to start it)"));
+                        }
+                        if named_entries.contains(n) {
+                            return bad("fault", format!("a [[faults]] entry no other step starts: an earlier step starts faults[{n}] already"));
+                        }
+                        if s.duration_s.is_some() && entry.duration_s.is_some() {
+                            return bad("duration_s", format!("nothing: faults[{n}] has a duration_s of its own"));
+                        }
+                        if entry.kind == FaultKind::CameraDeath && s.duration_s.is_some() {
+                            return bad("duration_s", "nothing: a camera that died stays dead (leave duration_s out)".into());
+                        }
+                        named_entries.push(*n);
+                    }
+                    Some(StepFault::Inline(f)) => {
+                        let spec = FaultSpec { kind: f.kind, target: f.target.clone(), at_s: None, duration_s: s.duration_s, trigger: None, params: f.params.clone() };
+                        let in_step = |_key: &str, field: &str, expected: String| if field == "duration_s" { bad("duration_s", expected) } else { bad(&format!("fault.{field}"), expected) };
+                        crate::run::faults::check_entry(&spec, duration_s, backend, &in_step)?;
+                    }
                 }
             }
             Action::Wait if s.expect == Expect::default() && s.hold_s == 0.0 => {
@@ -558,7 +654,7 @@ mod tests {
             steps: Vec<StepSpec>,
         }
         let doc: Doc = toml::from_str(text).map_err(|e| e.to_string())?;
-        validate(&doc.steps, 120.0, Some(&Default::default()), text, Path::new("s.toml")).map_err(|e| e.to_string())?;
+        validate(&doc.steps, 120.0, Some(&Default::default()), &[], "builtin", text, Path::new("s.toml")).map_err(|e| e.to_string())?;
         Ok(doc.steps)
     }
 

@@ -24,6 +24,8 @@ const PARAM_RETRY_US: u64 = 1_000_000;
 /// PX4's magic number that forces arming or disarming.
 const FORCE_MAGIC: f32 = 21196.0;
 const DEFAULT_SETPOINT_HZ: f64 = 20.0;
+/// A STATUSTEXT's text field; a chunk shorter than this is a text's last.
+const STATUSTEXT_BYTES: usize = 50;
 
 /// What the vehicle said last, and when (simulated µs).
 #[derive(Debug, Default)]
@@ -40,6 +42,8 @@ struct Seen {
     params: BTreeMap<String, (u64, f64)>,
     /// Arrival times of the messages some step's rate expectation names.
     arrivals: BTreeMap<String, VecDeque<u64>>,
+    /// A chunked STATUSTEXT so far: its id and the text of its chunks.
+    statustext_chunks: Option<(u16, String)>,
 }
 
 /// The step now running.
@@ -94,6 +98,8 @@ pub struct StepRunner {
     /// The vehicle's autopilot (system, component), from its HEARTBEAT.
     target: (u8, u8),
     rate_names: BTreeSet<String>,
+    /// The `fault` steps started since last asked (their indices among the steps).
+    fault_starts: Vec<usize>,
 }
 
 fn us_s(us: u64) -> f64 {
@@ -156,7 +162,7 @@ impl StepRunner {
     pub fn new(specs: &[StepSpec]) -> Self {
         let statustext = specs.iter().map(|s| s.expect.statustext.as_deref().and_then(|r| Regex::new(r).ok())).collect();
         let rate_names = specs.iter().flat_map(|s| s.expect.rate_hz.keys().cloned()).collect();
-        Self { specs: specs.to_vec(), statustext, next: 0, running: None, stopped: false, results: Vec::new(), seen: Seen::default(), stream: None, target: (1, 1), rate_names }
+        Self { specs: specs.to_vec(), statustext, next: 0, running: None, stopped: false, results: Vec::new(), seen: Seen::default(), stream: None, target: (1, 1), rate_names, fault_starts: Vec::new() }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -201,20 +207,39 @@ impl StepRunner {
             }
             _ => {}
         }
+        // A text longer than a STATUSTEXT's 50 bytes comes in chunks (PX4's failsafe
+        // messages do): the steps see it whole, once its last chunk came.
+        let whole_text = match message {
+            MavMessage::STATUSTEXT(s) => {
+                let part = s.text.to_str().unwrap_or_default().trim_end_matches('\0').to_string();
+                let last = part.len() < STATUSTEXT_BYTES;
+                if s.id == 0 {
+                    Some(part)
+                } else {
+                    if s.chunk_seq == 0 || self.seen.statustext_chunks.as_ref().is_none_or(|(id, _)| *id != s.id) {
+                        self.seen.statustext_chunks = Some((s.id, String::new()));
+                    }
+                    if let Some((_, text)) = &mut self.seen.statustext_chunks {
+                        text.push_str(&part);
+                    }
+                    if last { self.seen.statustext_chunks.take().map(|(_, text)| text) } else { None }
+                }
+            }
+            _ => None,
+        };
         let Some(run) = &mut self.running else { return };
         let spec = &self.specs[run.index];
+        if let Some(text) = whole_text {
+            if run.statustext_matched.is_none() && self.statustext[run.index].as_ref().is_some_and(|r| r.is_match(&text)) {
+                run.statustext_matched = Some(t_us);
+            }
+            run.statustext = Some((t_us, text));
+        }
         match message {
             MavMessage::COMMAND_ACK(a) => {
                 if run.command.is_some_and(|(c, _)| c == a.command) && a.result != MavResult::MAV_RESULT_IN_PROGRESS {
                     run.ack = Some((t_us, a.result));
                 }
-            }
-            MavMessage::STATUSTEXT(s) => {
-                let text = s.text.to_str().unwrap_or_default().trim_end_matches('\0').to_string();
-                if run.statustext_matched.is_none() && self.statustext[run.index].as_ref().is_some_and(|r| r.is_match(&text)) {
-                    run.statustext_matched = Some(t_us);
-                }
-                run.statustext = Some((t_us, text));
             }
             _ => {}
         }
@@ -285,7 +310,7 @@ impl StepRunner {
                 }
                 (c, p)
             }),
-            Action::Wait | Action::Setpoint | Action::StopSetpoints | Action::ParamSet => None,
+            Action::Wait | Action::Setpoint | Action::StopSetpoints | Action::ParamSet | Action::Fault => None,
         };
         match spec.action {
             Action::Setpoint => {
@@ -293,6 +318,8 @@ impl StepRunner {
                 self.stream = Some(Stream { frame: spec.frame, position_m: spec.position_m, velocity_mps: spec.velocity_mps, every_us, next_us: now_us });
             }
             Action::StopSetpoints => self.stream = None,
+            // The flight's fault schedule starts it (the runner does no I/O).
+            Action::Fault => self.fault_starts.push(index),
             Action::ParamSet => {
                 if let (Some(name), Some(value)) = (&spec.name, spec.value) {
                     out.push(param_set(self.target, name, value));
@@ -462,6 +489,12 @@ impl StepRunner {
     }
 
     /// The outcomes of the steps that ended since the last call.
+    /// The `fault` steps that started since the last call, by their index among the
+    /// steps: the flight starts their faults.
+    pub fn take_fault_starts(&mut self) -> Vec<usize> {
+        std::mem::take(&mut self.fault_starts)
+    }
+
     pub fn take_results(&mut self) -> Vec<StepResult> {
         std::mem::take(&mut self.results)
     }
@@ -591,9 +624,11 @@ mod tests {
         #[derive(serde::Deserialize)]
         struct Doc {
             steps: Vec<StepSpec>,
+            #[serde(default)]
+            faults: Vec<crate::run::faults::FaultSpec>,
         }
         let doc: Doc = toml::from_str(text).unwrap();
-        super::super::validate(&doc.steps, 600.0, None, text, std::path::Path::new("s.toml")).unwrap();
+        super::super::validate(&doc.steps, 600.0, None, &doc.faults, "builtin", text, std::path::Path::new("s.toml")).unwrap();
         StepRunner::new(&doc.steps)
     }
 
@@ -694,6 +729,37 @@ mod tests {
         r.observe(1_100_000, &VEHICLE, &report(4));
         r.poll(1_100_000);
         assert_eq!(r.take_results()[0].verdict, StepVerdict::Passed);
+    }
+
+    #[test]
+    fn a_fault_step_asks_for_its_fault_once_and_passes_on_what_the_vehicle_says() {
+        let mut r = runner("[[steps]]\naction = \"wait\"\nhold_s = 1\n\n[[steps]]\naction = \"fault\"\nfault = { kind = \"gps_loss\", target = \"gps\" }\nwithin_s = 7\nexpect = { statustext = \"switching to Descend\" }\n");
+        assert!(r.poll(0).is_empty() && r.take_fault_starts().is_empty(), "the wait first");
+        r.poll(1_000_000);
+        assert_eq!(r.take_results()[0].verdict, StepVerdict::Passed);
+        assert!(r.poll(1_000_000).is_empty(), "a fault step sends nothing itself");
+        assert_eq!(r.take_fault_starts(), vec![1]);
+        r.poll(2_000_000);
+        assert!(r.take_fault_starts().is_empty(), "asked for once");
+        let text = |t: &str| MavMessage::STATUSTEXT(STATUSTEXT_DATA { severity: MavSeverity::MAV_SEVERITY_CRITICAL, text: t.into(), ..Default::default() });
+        // PX4's failsafe text is longer than 50 bytes: it comes in two chunks of id 7.
+        let chunk = |t: &str, seq: u8| MavMessage::STATUSTEXT(STATUSTEXT_DATA { severity: MavSeverity::MAV_SEVERITY_CRITICAL, text: t.into(), id: 7, chunk_seq: seq });
+        r.observe(6_500_000, &VEHICLE, &chunk("Failsafe activated: Autopilot disengaged, switchin", 0));
+        r.poll(6_500_000);
+        assert!(r.take_results().is_empty(), "half a text matches nothing");
+        r.observe(6_500_000, &VEHICLE, &chunk("g to Descend", 1));
+        r.poll(6_500_000);
+        let done = r.take_results();
+        assert_eq!(done[0].verdict, StepVerdict::Passed, "{done:?}");
+        assert_eq!(done[0].start_s, 1.0);
+        // Without the failsafe's text within 7 s, it fails saying so.
+        let mut silent = runner("[[steps]]\naction = \"fault\"\nfault = { kind = \"gps_loss\", target = \"gps\" }\nwithin_s = 7\nexpect = { statustext = \"switching to Descend\" }\n");
+        silent.poll(0);
+        silent.observe(1_000_000, &VEHICLE, &text("GPS lost"));
+        silent.poll(7_000_001);
+        let failed = silent.take_results();
+        assert_eq!(failed[0].verdict, StepVerdict::Failed);
+        assert!(failed[0].seen["statustext"].value.contains("GPS lost"), "{:?}", failed[0].seen);
     }
 
     #[test]

@@ -7,7 +7,7 @@ use crate::error::{Error, Result};
 use crate::run::PreparedRun;
 
 /// The suite's scenarios, by file name, as `fixtures/bench/` has them.
-const SCENARIOS: [(&str, &str); 7] = [
+const SCENARIOS: [(&str, &str); 8] = [
     ("01-heartbeat-version.toml", include_str!("../../../../fixtures/bench/01-heartbeat-version.toml")),
     ("02-param-round-trip.toml", include_str!("../../../../fixtures/bench/02-param-round-trip.toml")),
     ("03-message-rates.toml", include_str!("../../../../fixtures/bench/03-message-rates.toml")),
@@ -15,14 +15,19 @@ const SCENARIOS: [(&str, &str); 7] = [
     ("05-takeoff-hover-land.toml", include_str!("../../../../fixtures/bench/05-takeoff-hover-land.toml")),
     ("06-offboard-loss-failsafe.toml", include_str!("../../../../fixtures/bench/06-offboard-loss-failsafe.toml")),
     ("07-rtl.toml", include_str!("../../../../fixtures/bench/07-rtl.toml")),
+    ("08-gps-loss.toml", include_str!("../../../../fixtures/bench/08-gps-loss.toml")),
 ];
+/// The tag of a scenario that only the built-in vehicle can pass (its file says why):
+/// `rig bench-test` leaves it out.
+pub const BUILTIN_ONLY: &str = "builtin-only";
 /// The camera and pad the scenarios name (a run records them, though no agent looks).
 const NAMED: [(&str, &str); 2] = [
     ("cameras/logitech-640x480.toml", include_str!("../../../../fixtures/cameras/logitech-640x480.toml")),
     ("pads/paper-pad.toml", include_str!("../../../../fixtures/pads/paper-pad.toml")),
 ];
 
-/// The bench suite against the Pixhawk on `serial` at `baud`, written under `dir`
+/// The bench suite against the Pixhawk on `serial` at `baud` (without the scenarios
+/// tagged `BUILTIN_ONLY`), written under `dir`
 /// (`dir/bench/*.toml` and the files they name, which the records attach) and read
 /// back as every scenario is.
 pub fn pixhawk_suite(serial: &Path, baud: u32, hitl_check: bool, dir: &Path) -> Result<Vec<PreparedRun>> {
@@ -41,7 +46,10 @@ pub fn pixhawk_suite(serial: &Path, baud: u32, hitl_check: bool, dir: &Path) -> 
     let mut runs = Vec::new();
     for (name, text) in SCENARIOS {
         let text = format!("{text}\n[backend]\nkind = \"pixhawk\"\nserial = {serial}\nbaud = {baud}\nhitl_check = {hitl_check}\n");
-        runs.push(PreparedRun::load(&write(&format!("bench/{name}"), &text)?)?);
+        let run = PreparedRun::load(&write(&format!("bench/{name}"), &text)?)?;
+        if !run.file.scenario.tags.iter().any(|t| t == BUILTIN_ONLY) {
+            runs.push(run);
+        }
     }
     Ok(runs)
 }
@@ -58,5 +66,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let runs = super::pixhawk_suite(std::path::Path::new("/dev/ttyACM0"), 57_600, true, dir.path()).unwrap();
         assert!(runs.iter().all(|r| r.file.scenario.backend.name() == "pixhawk" && !r.file.scenario.flies_agent()));
+        assert_eq!(runs.len(), built_in.len() - 1, "the built-in-only GPS loss is left out");
+        assert!(runs.iter().all(|r| r.file.scenario.name != "bench-gps-loss"));
     }
 }
