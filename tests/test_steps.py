@@ -73,7 +73,8 @@ def test_the_bench_suite_passes_on_the_builtin_vehicle_every_step_recorded(built
 
 def test_gps_loss_in_a_hover_fails_safe_to_descend_and_lands_on_the_builtin_vehicle(builtin_suite):
     """The `fault` step starts gps_loss in the hover (on /faults, by that step); PX4's
-    failsafe text (two STATUSTEXT chunks, seen whole), AUTO.LAND, landed."""
+    failsafe text (longer than a STATUSTEXT: two chunks, matched joined), AUTO.LAND,
+    landed."""
     evaluations, _ = builtin_suite
     path = evaluations["bench-gps-loss"]["file"]
     steps = steps_of(path)
@@ -83,7 +84,7 @@ def test_gps_loss_in_a_hover_fails_safe_to_descend_and_lands_on_the_builtin_vehi
     assert start["reason"].startswith(f"by step {fault_step['index'] + 1} ") and abs(start["time_s"] - fault_step["start_s"]) < 0.01, (start, fault_step)
     # The failsafe comes after EKF2_NOAID_TOUT (5 s) without aiding, not at once.
     seen = fault_step["seen"]["statustext"]
-    assert "switching to Descend" in seen["value"] and 4.5 <= seen["time_s"] - fault_step["start_s"] <= 7.0, fault_step
+    assert seen["value"] == "a match" and 4.5 <= seen["time_s"] - fault_step["start_s"] <= 7.0, fault_step
     assert [s["verdict"] for s in steps] == ["passed"] * len(steps)
 
 
