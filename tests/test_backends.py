@@ -492,7 +492,7 @@ def test_real_px4_on_two_instances_at_once_lands_both_and_keeps_its_ulog(tmp_pat
     from mcap.reader import make_reader
     from pyulog import ULog
 
-    fixtures = sorted((FIXTURES / "px4").glob("*.toml"))
+    fixtures = sorted((FIXTURES / "px4").rglob("*.toml"))
     names = {tomllib.loads(p.read_text())["name"]: tomllib.loads(p.read_text()) for p in fixtures}
     assert len(names) >= 2, names
     r, logs = rig_run(tmp_path, FIXTURES / "px4", "--jobs", "2", "--review", timeout=3600)

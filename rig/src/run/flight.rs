@@ -233,18 +233,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             // Read while it runs: an agent that exits by itself takes its figure along.
             profile.agent_cpu_s = group.leader_cpu_s().or(profile.agent_cpu_s);
         }
-        let contact = &side.world().contact;
-        while touchdowns_logged < contact.touchdowns.len() {
-            let td = contact.touchdowns[touchdowns_logged];
-            touchdowns_logged += 1;
-            log.rec.write(Topic::TruthContact, t_ns, &Contact::touchdown(&td))?;
-            log.event(t_ns, 2, &format!("touchdown on the {:?} at {:.2} s, {:.2} m/s", td.surface, td.time_s, td.impact_speed_mps))?;
-        }
-        if let (Some((t, cause)), false) = (contact.crash, crash_logged) {
-            crash_logged = true;
-            log.rec.write(Topic::TruthContact, t_ns, &Contact::Crash { time_s: t, cause: cause.into() })?;
-            log.event(t_ns, 4, &format!("crash: {cause:?} at {t:.2} s"))?;
-        }
+        record_contacts(&mut log, t_ns, &side.world().contact, &mut touchdowns_logged, &mut crash_logged)?;
 
         let s = &side.world().vehicle.state;
         let p = &side.world().platform.state;
@@ -485,18 +474,7 @@ async fn fly_steps(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut R
             let w = side.world().air_vel_in_ned;
             log.rec.write(Topic::Wind, t_ns, &Wind { time_s: t_ns as f64 * 1e-9, air_vel_ned: w.into() })?;
         }
-        let contact = &side.world().contact;
-        while touchdowns_logged < contact.touchdowns.len() {
-            let td = contact.touchdowns[touchdowns_logged];
-            touchdowns_logged += 1;
-            log.rec.write(Topic::TruthContact, t_ns, &Contact::touchdown(&td))?;
-            log.event(t_ns, 2, &format!("touchdown on the {:?} at {:.2} s, {:.2} m/s", td.surface, td.time_s, td.impact_speed_mps))?;
-        }
-        if let (Some((t, cause)), false) = (contact.crash, crash_logged) {
-            crash_logged = true;
-            log.rec.write(Topic::TruthContact, t_ns, &Contact::Crash { time_s: t, cause: cause.into() })?;
-            log.event(t_ns, 4, &format!("crash: {cause:?} at {t:.2} s"))?;
-        }
+        record_contacts(&mut log, t_ns, &side.world().contact, &mut touchdowns_logged, &mut crash_logged)?;
         if driver.is_done() {
             let detail = if driver.failed() { "the steps are over: one failed, the rest were skipped" } else { "the steps are over: every one passed" };
             ended = Some((EndCause::StepsDone, detail.into()));
@@ -544,6 +522,22 @@ fn conditions<'a>(side: &impl VehicleSide, router: &Router) -> Conditions<'a> {
         agent_stage: router.agent_stage().map(vision_contract::telemetry::stage_name),
         platform_distance_m: (drone.xy() - pad.xy()).norm(),
     }
+}
+
+/// The touchdowns and the crash the contact tracker has seen since the last call, on
+/// `/truth/contact` and `/events` (`logged` and `crash_logged` say what went already).
+fn record_contacts(log: &mut Log, t_ns: u64, contact: &crate::world::contact::ContactTracker, logged: &mut usize, crash_logged: &mut bool) -> Result<()> {
+    for td in &contact.touchdowns[*logged..] {
+        log.rec.write(Topic::TruthContact, t_ns, &Contact::touchdown(td))?;
+        log.event(t_ns, 2, &format!("touchdown on the {:?} at {:.2} s, {:.2} m/s", td.surface, td.time_s, td.impact_speed_mps))?;
+    }
+    *logged = contact.touchdowns.len();
+    if let (Some((t, cause)), false) = (contact.crash, *crash_logged) {
+        *crash_logged = true;
+        log.rec.write(Topic::TruthContact, t_ns, &Contact::Crash { time_s: t, cause: cause.into() })?;
+        log.event(t_ns, 4, &format!("crash: {cause:?} at {t:.2} s"))?;
+    }
+    Ok(())
 }
 
 /// A sensor or vehicle fault starting or ending: the side gets what all the active
