@@ -278,7 +278,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             camera_drops += u32::from(dropped_by_fault);
             let header = FrameHeader {
                 sequence,
-                capture_time_us: exposure.mid_us.saturating_add_signed(side.clock_offset_us()),
+                capture_time_us: side.capture_time_us(exposure.mid_us),
                 mavlink_barrier: router.frame_barrier(),
                 pixel_format: if dropped_by_fault { PixelFormat::None } else { setup.render.format },
                 width: if dropped_by_fault { 0 } else { setup.camera.width },

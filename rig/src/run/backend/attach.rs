@@ -4,6 +4,7 @@
 //! the drone in the rig's world, where the rig's platform carries the pad and the
 //! camera is rendered. The scenario's wind cannot reach it, and the rig says so.
 
+use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
@@ -50,8 +51,10 @@ impl AttachAddress {
 
 /// The rig's step on an attached vehicle: the wall clock, 4 ms at a time.
 const STEP_US: u64 = 4000;
-/// How often the vehicle is asked to send its simulator's truth (50 Hz).
+/// How often the vehicle is asked to send its simulator's truth and its outputs (50 Hz).
 const TRUTH_INTERVAL_US: f32 = 20_000.0;
+/// MAVLink's HIL_ACTUATOR_CONTROLS.
+const HIL_ACTUATOR_CONTROLS_ID: f32 = 93.0;
 
 /// A vehicle flying elsewhere as the vehicle side: its telemetry places the drone in
 /// the rig's world (the pad and the camera are the rig's), its MAVLink goes to the
@@ -79,6 +82,7 @@ pub(crate) struct AttachSide {
     truth_asked: bool,
     truth_origin: Option<(GeoOrigin, Vector3<f64>)>,
     clock: VehicleClock,
+    pose_times: PoseTimes,
     state: BodyState,
     armed: bool,
     mode: String,
@@ -111,6 +115,7 @@ impl AttachSide {
             truth_asked: false,
             truth_origin: None,
             clock: VehicleClock::default(),
+            pose_times: PoseTimes::default(),
             state,
             armed: false,
             mode: "unknown".into(),
@@ -139,26 +144,47 @@ impl AttachSide {
 
     /// Asks the vehicle for its simulator's truth at 50 Hz (MAV_CMD_SET_MESSAGE_INTERVAL
     /// of HIL_STATE_QUATERNION): PX4's estimate of its height wanders by tens of
-    /// centimetres in SIH, enough to land above the rig's deck or below it.
+    /// centimetres in SIH, enough to land above the rig's deck or below it. And for its
+    /// motor outputs (HIL_ACTUATOR_CONTROLS), whose mode says armed 50 times a second:
+    /// PX4 sends HEARTBEAT once a second and refuses to send it faster, and a vehicle
+    /// the pad does not carry is judged where it disarms (`disarmed_on_pad`), so a
+    /// disarm seen up to a second late had the pad 0.5 m further on.
     fn ask_for_truth(&mut self, system: u8, component: u8) {
         let Some(peer) = self.peer else { return };
         self.truth_asked = true;
-        let ask = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-            target_system: system,
-            target_component: component,
-            command: MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
-            param1: crate::hil::HIL_STATE_QUATERNION_ID,
-            param2: TRUTH_INTERVAL_US,
-            ..Default::default()
-        });
-        self.send_as_rig(ask, peer);
+        for message_id in [crate::hil::HIL_STATE_QUATERNION_ID, HIL_ACTUATOR_CONTROLS_ID] {
+            let ask = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                target_system: system,
+                target_component: component,
+                command: MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                param1: message_id,
+                param2: TRUTH_INTERVAL_US,
+                ..Default::default()
+            });
+            self.send_as_rig(ask, peer);
+        }
+    }
+
+    /// The vehicle's own simulator decides where its ground is, and the rig's ground
+    /// (or a flush deck) is that ground: a vehicle lower than where it stood before
+    /// take-off is standing there. PX4 SIH's ground gives way while the thrust still
+    /// carries the weight: after a landing its vehicle sank 8 cm below its start, which
+    /// put the feet through the rig's pad and onto the ground under it.
+    fn standing_on_the_ground(&self, mut state: BodyState) -> BodyState {
+        if state.pos_in_ned.z > self.rest_in_ned.z {
+            state.pos_in_ned.z = self.rest_in_ned.z;
+            state.vel_in_ned.z = state.vel_in_ned.z.min(0.0);
+        }
+        state
     }
 
     /// What the vehicle's autopilot's telemetry says about its pose.
     fn absorb(&mut self, message: &MavMessage) {
         // The pose is used from the coming step on.
         self.clock.observe(message, self.world.time_us() + STEP_US);
+        self.pose_times.observe(message);
         match message {
+            MavMessage::HIL_ACTUATOR_CONTROLS(c) => self.armed = c.mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED),
             MavMessage::HEARTBEAT(hb) => {
                 self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
                 self.mode = FlightMode::from_custom_mode(hb.custom_mode).map_or_else(|| format!("custom {}", hb.custom_mode), |m| m.name().to_string());
@@ -216,6 +242,68 @@ impl AttachSide {
     }
 }
 
+/// How long the vehicle's times of the world's poses are kept: frames are stamped
+/// at delivery, up to the camera's latency (and a latency fault) after exposure.
+const POSE_TIMES_KEPT_US: u64 = 2_000_000;
+
+/// The vehicle's time of the pose the world held after each step. A frame shows that
+/// pose, so it carries that time, and the agent places what it sees with the attitude
+/// and position of the same moment. One offset for the whole flight (the least
+/// delayed pose) does not do: the other simulator's clock drifts from the rig's wall
+/// clock (SIH on a loaded machine ran 0.12 s slow in 18 s), and after a stall the rig
+/// catches up in a burst of steps; either way frames were stamped up to a few tenths
+/// of a second ahead of the pose they show, and a vehicle pitching at 3 rad/s put the
+/// pad a metre off, which the agent chased as the platform's speed.
+#[derive(Debug, Default)]
+struct PoseTimes {
+    /// The newest time the vehicle's pose messages carried (µs of its boot).
+    newest_us: Option<u64>,
+    /// (the rig's time after a step, the vehicle's time of the world's pose then).
+    steps: VecDeque<(u64, u64)>,
+}
+
+impl PoseTimes {
+    /// A message from the vehicle. Its simulator's truth (HIL_STATE_QUATERNION) carries
+    /// no time in PX4 (time_usec stays 0): it comes with the stamped telemetry of the
+    /// same moment, whose time it takes.
+    fn observe(&mut self, message: &MavMessage) {
+        let stamp_us = match message {
+            MavMessage::ATTITUDE(a) => a.time_boot_ms,
+            MavMessage::ATTITUDE_QUATERNION(a) => a.time_boot_ms,
+            MavMessage::LOCAL_POSITION_NED(p) => p.time_boot_ms,
+            _ => return,
+        };
+        let stamp_us = u64::from(stamp_us) * 1000;
+        self.newest_us = Some(self.newest_us.map_or(stamp_us, |n| n.max(stamp_us)));
+    }
+
+    /// The world stepped to `rig_time_us` with the pose absorbed so far.
+    fn stepped(&mut self, rig_time_us: u64) {
+        let Some(vehicle_us) = self.newest_us else { return };
+        self.steps.push_back((rig_time_us, vehicle_us));
+        while self.steps.front().is_some_and(|(t, _)| t + POSE_TIMES_KEPT_US < rig_time_us) {
+            self.steps.pop_front();
+        }
+    }
+
+    /// The vehicle's time of the pose at `rig_time_us`, between steps interpolated as
+    /// the camera's timeline interpolates the poses; None before any stamped pose.
+    fn at(&self, rig_time_us: u64) -> Option<u64> {
+        let after = self.steps.partition_point(|(t, _)| *t < rig_time_us);
+        match (after.checked_sub(1).and_then(|i| self.steps.get(i)), self.steps.get(after)) {
+            (Some(&(t0, v0)), Some(&(t1, v1))) => {
+                let f = (rig_time_us - t0) as f64 / (t1 - t0) as f64;
+                Some(v0 + ((v1 - v0) as f64 * f).round() as u64)
+            }
+            // Past the newest step: that pose; before the oldest kept: the oldest's time,
+            // run back on the rig's clock.
+            (Some(&(_, v)), None) => Some(v),
+            (None, Some(&(t, v))) => Some(v.saturating_sub(t - rig_time_us)),
+            (None, None) => None,
+        }
+    }
+}
+
 /// The rig's identity towards an attached vehicle before the agent speaks.
 const RIG_SYSTEM: u8 = 255;
 const RIG_COMPONENT: u8 = 190;
@@ -251,6 +339,10 @@ impl VehicleSide for AttachSide {
 
     fn clock_offset_us(&self) -> i64 {
         self.clock.offset_us()
+    }
+
+    fn capture_time_us(&self, rig_time_us: u64) -> u64 {
+        self.pose_times.at(rig_time_us).unwrap_or_else(|| rig_time_us.saturating_add_signed(self.clock.offset_us()))
     }
 
     async fn step(&mut self, router: &mut Router, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>> {
@@ -313,7 +405,8 @@ impl VehicleSide for AttachSide {
                 }
             }
         }
-        self.world.step_observed(STEP_US, self.state);
+        self.world.step_observed(STEP_US, self.standing_on_the_ground(self.state));
+        self.pose_times.stepped(self.world.time_us());
         Ok(None)
     }
 
@@ -354,4 +447,59 @@ pub(crate) async fn start(setup: &FlightSetup, address: &str, telemetry_timeout_
         Log { rec }.event(0, 3, &deck_note)?;
     }
     Ok(side)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::{ATTITUDE_DATA, HIL_STATE_QUATERNION_DATA};
+
+    fn attitude(time_boot_ms: u32) -> MavMessage {
+        MavMessage::ATTITUDE(ATTITUDE_DATA { time_boot_ms, ..Default::default() })
+    }
+
+    #[test]
+    fn a_frame_carries_the_vehicles_time_of_the_pose_it_shows() {
+        let mut times = PoseTimes::default();
+        assert_eq!(times.at(4_000), None, "no stamped pose yet");
+        times.stepped(4_000);
+        assert_eq!(times.at(4_000), None);
+        // Booted 60 s earlier; a pose every 8 ms, its clock running 1% slow.
+        times.observe(&attitude(60_000));
+        times.stepped(8_000);
+        times.observe(&MavMessage::HIL_STATE_QUATERNION(HIL_STATE_QUATERNION_DATA::default()));
+        times.stepped(12_000);
+        times.observe(&attitude(60_008));
+        times.stepped(16_000);
+        assert_eq!(times.at(8_000), Some(60_000_000));
+        assert_eq!(times.at(12_000), Some(60_000_000), "the truth took the time of the telemetry before it");
+        assert_eq!(times.at(14_000), Some(60_004_000), "between steps interpolated");
+        assert_eq!(times.at(16_000), Some(60_008_000));
+        assert_eq!(times.at(20_000), Some(60_008_000), "no newer pose: the same pose");
+        assert_eq!(times.at(6_000), Some(59_998_000), "before the first: run back on the rig's clock");
+        // A burst after a stall: many steps, no newer pose; then the vehicle's clock,
+        // not the rig's, says what the next frame shows.
+        for k in 0..50 {
+            times.stepped(20_000 + k * 4_000);
+        }
+        times.observe(&attitude(60_100));
+        times.stepped(220_000);
+        assert_eq!(times.at(216_000), Some(60_008_000));
+        assert_eq!(times.at(220_000), Some(60_100_000));
+        // A stale stamp never takes the time back.
+        times.observe(&attitude(60_050));
+        times.stepped(224_000);
+        assert_eq!(times.at(224_000), Some(60_100_000));
+    }
+
+    #[test]
+    fn old_pose_times_are_let_go() {
+        let mut times = PoseTimes::default();
+        for k in 0..2_000u64 {
+            times.observe(&attitude((k * 4) as u32));
+            times.stepped(k * 4_000);
+        }
+        assert!(times.steps.len() <= (POSE_TIMES_KEPT_US / 4_000 + 2) as usize, "{}", times.steps.len());
+        assert_eq!(times.at(7_996_000), Some(7_996_000));
+    }
 }

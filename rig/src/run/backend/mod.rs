@@ -54,6 +54,11 @@ pub(crate) trait VehicleSide {
     fn clock_offset_us(&self) -> i64 {
         0
     }
+    /// The vehicle's time of what a frame exposed at the rig's `rig_time_us` shows: the
+    /// time its telemetry of that moment carries, so the agent can look that up.
+    fn capture_time_us(&self, rig_time_us: u64) -> u64 {
+        rig_time_us.saturating_add_signed(self.clock_offset_us())
+    }
     /// The vehicle's MAVLink system id when the side knows it beforehand (the built-in
     /// vehicle's MAV_SYS_ID, PX4 SITL's instance + 1); None: the first autopilot whose
     /// HEARTBEAT comes (a Pixhawk, an attached vehicle).
