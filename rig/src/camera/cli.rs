@@ -189,8 +189,8 @@ fn render_flight(args: &RenderArgs, dir: &std::path::Path) -> anyhow::Result<()>
         let p = &vehicle.world.platform.state;
         timeline.record(vehicle.time_us(), &ned_from_body, PadPose { centre_in_ned: p.pad_centre_in_ned, heading: p.heading });
         if let Some(exposure) = timeline.due(vehicle.time_us()) {
-            let reference = super::capture::blur_reference(&exposure);
-            let blur = renderer.motion_blur_px(&exposure.ned_from_camera_start, &exposure.ned_from_camera_end, &reference);
+            let (reference_at_start, reference_at_end) = super::capture::blur_reference(&exposure);
+            let blur = renderer.motion_blur_px(&exposure.ned_from_camera_start, &exposure.ned_from_camera_end, &reference_at_start, &reference_at_end);
             let frame = renderer.render(&exposure.ned_from_camera_mid, &exposure.pad_mid, blur)?;
             let name = format!("frame-{:06}.png", exposure.index);
             write_png(&dir.join(&name), frame)?;

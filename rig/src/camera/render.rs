@@ -306,9 +306,9 @@ impl Renderer {
 
     /// Image motion during the exposure of a world point (e.g. the pad centre): where it
     /// is at the end minus where it was at the start.
-    pub fn motion_blur_px(&self, start: &Isometry3<f64>, end: &Isometry3<f64>, point_in_ned: &Vector3<f64>) -> Vector2<f64> {
-        let a = self.camera.project(&(start.inverse() * nalgebra::Point3::from(*point_in_ned)).coords);
-        let b = self.camera.project(&(end.inverse() * nalgebra::Point3::from(*point_in_ned)).coords);
+    pub fn motion_blur_px(&self, start: &Isometry3<f64>, end: &Isometry3<f64>, point_at_start: &Vector3<f64>, point_at_end: &Vector3<f64>) -> Vector2<f64> {
+        let a = self.camera.project(&(start.inverse() * nalgebra::Point3::from(*point_at_start)).coords);
+        let b = self.camera.project(&(end.inverse() * nalgebra::Point3::from(*point_at_end)).coords);
         match (a, b) {
             (Some(a), Some(b)) => b - a,
             _ => Vector2::zeros(),

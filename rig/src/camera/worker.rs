@@ -144,11 +144,12 @@ impl Drop for CameraWorker {
 
 fn render_job(renderer: &mut Renderer, layout: &PadLayout, job: FrameJob) -> Result<RenderedFrame> {
     let exposure = job.exposure;
-    let reference = blur_reference(&exposure);
+    let (reference_at_start, reference_at_end) = blur_reference(&exposure);
     let blur_px = renderer.motion_blur_px(
         &exposure.ned_from_camera_start,
         &exposure.ned_from_camera_end,
-        &reference,
+        &reference_at_start,
+        &reference_at_end,
     );
     let tags_in_view = renderer
         .tags_in_view(layout, &exposure.ned_from_camera_mid, &exposure.pad_mid)
