@@ -108,8 +108,11 @@ def test_loss_drops_messages_and_latency_delays_them_in_simulated_time(suite):
     for ack, t in acks:
         before = [(c, ct) for c, ct in commands if c["fields"]["command"]["type"] == ack["fields"]["command"]["type"] and ct <= t]
         assert before, ack
-        command, sent_at = before[-1]
-        assert t >= command["fault"]["delivered_time_s"][0] - 1e-9, "acknowledged before it arrived"
+        # Two commands of a kind can be in flight at once (a disarm, then the forced
+        # disarm a frame later): the ack answers the latest that had arrived.
+        arrived = [(c, ct) for c, ct in before if c["fault"]["delivered_time_s"][0] <= t + 1e-9]
+        assert arrived, ("acknowledged before any such command arrived", ack, before[-1])
+        command, sent_at = arrived[-1]
         assert t - sent_at >= 0.2 - 1e-6
 
 
