@@ -309,6 +309,23 @@ pub struct GuidanceConfig {
     /// Resume an interrupted stage where it was when the pad is found again, without
     /// waiting out its 2-second hold once more.
     pub resume_without_hold: bool,
+    /// Beyond the paper: turn the image's wide axis along the platform's track while
+    /// the platform is faster than `yaw_min_speed_mps` (the paper never yaws). A fast
+    /// platform's error, and the vehicle's lean into its own drag, lie along the track;
+    /// the fixture webcam sees +-28.1 deg across its heading and +-21.8 deg along it.
+    /// The heading error (to the nearer of the two headings that put the wide axis
+    /// along the track) is closed at `yaw_gain` (1/s), at most `yaw_rate_max_radps`,
+    /// with the track's own turn rate fed forward. Off by default: on the built-in
+    /// vehicle's ladder (fixtures/sweeps/fast-ladder.toml) it passed 17 of 30 runs
+    /// against 24 without (README, "Fast platforms").
+    pub yaw_along_track: bool,
+    pub yaw_min_speed_mps: f64,
+    pub yaw_gain: f64,
+    pub yaw_rate_max_radps: f64,
+    /// Beyond the paper: the approach height grows by this much per m/s of platform
+    /// speed above `behind_speed_mps` (the view grows with the height), up to
+    /// `mission.search_height_m`.
+    pub approach_height_per_mps: f64,
 }
 
 impl Default for GuidanceConfig {
@@ -336,6 +353,11 @@ impl Default for GuidanceConfig {
             chase_max_sigma_m: 10.0,
             chase_max_vel_sigma_mps: 2.0,
             resume_without_hold: true,
+            yaw_along_track: false,
+            yaw_min_speed_mps: 1.5,
+            yaw_gain: 1.0,
+            yaw_rate_max_radps: 0.6,
+            approach_height_per_mps: 0.0,
         }
     }
 }
@@ -438,6 +460,10 @@ impl AgentConfig {
             ("guidance.view_centring", self.guidance.view_centring),
             ("guidance.view_tau_s", self.guidance.view_tau_s),
             ("guidance.view_none_height_m", self.guidance.view_none_height_m),
+            ("guidance.yaw_min_speed_mps", self.guidance.yaw_min_speed_mps),
+            ("guidance.yaw_gain", self.guidance.yaw_gain),
+            ("guidance.yaw_rate_max_radps", self.guidance.yaw_rate_max_radps),
+            ("guidance.approach_height_per_mps", self.guidance.approach_height_per_mps),
             ("gate.sigma", self.gate.sigma),
             ("gate.funnel_per_m", self.gate.funnel_per_m),
         ] {

@@ -88,8 +88,9 @@ pub enum Severity {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Action {
     /// SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_BODY_NED: velocities forward, right,
-    /// down (m/s), yaw rate 0.
-    VelocityBody { forward: f64, right: f64, down: f64 },
+    /// down (m/s) and the yaw rate (rad/s, clockwise seen from above; 0 but while the
+    /// intercepting guidance turns the camera along a fast platform's track).
+    VelocityBody { forward: f64, right: f64, down: f64, yaw_rate: f64 },
     Arm,
     Disarm,
     /// Disarm even though the autopilot does not think it has landed (PX4's forced
@@ -171,6 +172,13 @@ pub struct Mission {
     aborts: u32,
     /// Measurements the estimator's innovation gate rejected.
     rejected: u32,
+    /// The direction of the image's wide axis in the body's horizontal plane (rad from
+    /// the body's forward axis, clockwise seen from above): what yaw along the track
+    /// turns along it.
+    wide_axis_in_body_rad: f64,
+    /// The yaw rate last commanded: the vehicle turns the body-frame velocity into NED
+    /// with its yaw at receipt, which is this much further on than the frame's.
+    last_yaw_rate: f64,
     outcome: Option<Outcome>,
 }
 
@@ -206,8 +214,60 @@ impl Mission {
             hold_credit_s: 0.0,
             aborts: 0,
             rejected: 0,
+            // The fixture webcam's (and any camera looking down with its image's x
+            // axis to the body's right, the rig's camera mount without rotation).
+            wide_axis_in_body_rad: std::f64::consts::FRAC_PI_2,
+            last_yaw_rate: 0.0,
             outcome: None,
         }
+    }
+
+    /// Tell the mission which way the image's wide axis lies on the body, from the
+    /// camera's mount and size (the longer of its image axes), for yaw along the track.
+    pub fn set_camera(&mut self, body_from_camera: &nalgebra::Isometry3<f64>, width_px: u32, height_px: u32) {
+        let wide_in_camera = if width_px >= height_px { Vector3::x() } else { Vector3::y() };
+        let wide_in_body = body_from_camera.rotation * wide_in_camera;
+        if wide_in_body.xy().norm() > 1e-6 {
+            self.wide_axis_in_body_rad = wide_in_body.y.atan2(wide_in_body.x);
+        }
+    }
+
+    /// The rotation from local NED into the heading frame the vehicle will use for this
+    /// frame's setpoint: its yaw now, carried on by the yaw rate commanded last over
+    /// the lookahead (the setpoint's time to act).
+    fn heading_from_ned(&self, vehicle: &VehicleSample) -> UnitQuaternion<f64> {
+        let yaw = vehicle.ned_from_body.euler_angles().2 + self.last_yaw_rate * self.config.guidance.lookahead_s;
+        UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw)
+    }
+
+    /// Beyond the paper: the yaw rate that turns the image's wide axis along the
+    /// platform's track (either way along it: the nearer), 0 for a slow platform.
+    fn yaw_rate_along_track(&self, input: &FrameInput, platform: Option<&PlatformEstimate>) -> f64 {
+        let g = &self.config.guidance;
+        let (Some(vehicle), Some(platform)) = (input.vehicle, platform) else { return 0.0 };
+        if !g.yaw_along_track || g.mode != GuidanceMode::Intercept || platform.vel.norm() < g.yaw_min_speed_mps {
+            return 0.0;
+        }
+        let track = platform.vel.y.atan2(platform.vel.x);
+        let wide_axis_in_ned = vehicle.ned_from_body.euler_angles().2 + self.wide_axis_in_body_rad;
+        // The wide axis is a line, not a direction: its error to the track modulo pi.
+        let pi = std::f64::consts::PI;
+        let error = (track - wide_axis_in_ned + pi / 2.0).rem_euclid(pi) - pi / 2.0;
+        // In a turn the track itself turns (speed x acceleration / speed squared): fed
+        // forward, the heading keeps up with it instead of lagging by rate/gain.
+        let track_rate = (platform.vel.x * platform.accel.y - platform.vel.y * platform.accel.x) / platform.vel.norm_squared();
+        (track_rate + g.yaw_gain * error).clamp(-g.yaw_rate_max_radps, g.yaw_rate_max_radps)
+    }
+
+    /// The approach height for a platform at `speed`: higher for a fast one, whose
+    /// tracking error needs the wider view.
+    fn approach_height(&self, speed: f64) -> f64 {
+        let m = &self.config.mission;
+        let g = &self.config.guidance;
+        if g.mode != GuidanceMode::Intercept {
+            return m.approach_height_m;
+        }
+        (m.approach_height_m + g.approach_height_per_mps * (speed - g.behind_speed_mps).max(0.0)).min(m.search_height_m)
     }
 
     pub fn stage(&self) -> Stage {
@@ -304,8 +364,7 @@ impl Mission {
         let Some(v) = input.vehicle else { return Vector2::zeros() };
         let hold = *self.hold_xy.get_or_insert(v.pos_in_ned.xy());
         let to_hold = (hold - v.pos_in_ned.xy()) * 0.5;
-        let yaw = v.ned_from_body.euler_angles().2;
-        let h = (UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw) * Vector3::new(to_hold.x, to_hold.y, 0.0)).xy();
+        let h = (self.heading_from_ned(&v) * Vector3::new(to_hold.x, to_hold.y, 0.0)).xy();
         let limit = 2.0;
         if h.norm() > limit { h * (limit / h.norm()) } else { h }
     }
@@ -390,8 +449,7 @@ impl Mission {
         if v.norm() > limit {
             v *= limit / v.norm();
         }
-        let yaw = vehicle.ned_from_body.euler_angles().2;
-        (UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw) * Vector3::new(v.x, v.y, 0.0)).xy()
+        (self.heading_from_ned(&vehicle) * Vector3::new(v.x, v.y, 0.0)).xy()
     }
 
     /// Where guidance wants the vehicle: over the pad, moved against the camera's view
@@ -503,6 +561,7 @@ impl Mission {
 
         let mut horizontal = Vector2::zeros();
         let mut down = 0.0;
+        let mut yaw_rate = 0.0;
         let mut stream = true;
         match self.stage {
             Stage::WaitVehicle => {
@@ -573,6 +632,7 @@ impl Mission {
                     _ if committed => self.last_horizontal,
                     _ => self.track(input, dt),
                 };
+                yaw_rate = self.yaw_rate_along_track(input, self.platform_at_setpoint(now).as_ref());
                 let gate = if gate_on { self.gate_check(input, height) } else { None };
                 if let Some(check) = gate {
                     out.push(Action::Value("gate_err", check.predicted_error_m));
@@ -588,8 +648,10 @@ impl Mission {
                         }
                     }
                     Stage::Approach => {
-                        down = self.vertical(height, m.approach_height_m);
-                        let there = height.is_some_and(|h| (h - m.approach_height_m).abs() < m.height_tolerance_m);
+                        let speed = self.platform_at_setpoint(now).map_or(0.0, |p| p.vel.norm());
+                        let approach_height = self.approach_height(speed);
+                        down = self.vertical(height, approach_height);
+                        let there = height.is_some_and(|h| (h - approach_height).abs() < m.height_tolerance_m);
                         if held && there && !telemetry_late {
                             self.enter(Stage::Descend, now, &mut out);
                         }
@@ -669,6 +731,9 @@ impl Mission {
                     (true, _, _) => self.hold(input),
                     _ => self.last_horizontal,
                 };
+                if velocity_known {
+                    yaw_rate = self.yaw_rate_along_track(input, ahead.as_ref());
+                }
                 down = if height.is_some_and(|h| h < m.max_height_m) { -m.lost_climb_speed_mps } else { 0.0 };
                 if seen_recently {
                     out.push(Action::Status(Severity::Info, "agent: pad found again".into()));
@@ -699,7 +764,8 @@ impl Mission {
         }
         if stream {
             self.last_horizontal = horizontal;
-            out.push(Action::VelocityBody { forward: horizontal.x, right: horizontal.y, down });
+            self.last_yaw_rate = yaw_rate;
+            out.push(Action::VelocityBody { forward: horizontal.x, right: horizontal.y, down, yaw_rate });
             out.push(Action::Value("cmd_vx", horizontal.x));
             out.push(Action::Value("cmd_vy", horizontal.y));
             out.push(Action::Value("cmd_vz", down));
@@ -749,9 +815,11 @@ mod tests {
         t: u64,
         height: f64,
         /// The vehicle's horizontal position and velocity (NED; it flies its last
-        /// setpoint at once, heading north) and the still pad's.
+        /// setpoint at once, turned into NED with its yaw at receipt, and turns at the
+        /// commanded yaw rate) and the still pad's.
         pos: Vector2<f64>,
         vel: Vector2<f64>,
+        yaw: f64,
         sink: f64,
         pad: Vector2<f64>,
         status: VehicleStatus,
@@ -768,6 +836,7 @@ mod tests {
                 height: 0.0,
                 pos: Vector2::zeros(),
                 vel: Vector2::zeros(),
+                yaw: 0.0,
                 sink: 0.0,
                 pad: Vector2::new(0.2, -0.1),
                 status: VehicleStatus::default(),
@@ -781,14 +850,15 @@ mod tests {
             self.status.last_heartbeat_us = Some(self.t);
             let vehicle = VehicleSample {
                 time_us: self.t,
-                ned_from_body: UnitQuaternion::identity(),
+                ned_from_body: UnitQuaternion::from_euler_angles(0.0, 0.0, self.yaw),
                 pos_in_ned: Vector3::new(self.pos.x, self.pos.y, -self.height),
                 vel_in_ned: Vector3::new(self.vel.x, self.vel.y, self.sink),
                 telemetry_age_us: self.telemetry_age_us,
             };
             let rel = self.pad - self.pos;
+            let rel_in_heading = nalgebra::Rotation2::new(-self.yaw) * rel;
             let pad = seen.then(|| PadRelative {
-                pos_in_heading: Vector3::new(rel.x, rel.y, self.height),
+                pos_in_heading: Vector3::new(rel_in_heading.x, rel_in_heading.y, self.height),
                 pos_in_ned: Vector3::new(rel.x, rel.y, self.height),
                 camera_height_m: self.height,
             });
@@ -798,11 +868,12 @@ mod tests {
                     Action::Arm => self.status.armed = true,
                     Action::SetOffboard => self.status.offboard = true,
                     Action::Disarm | Action::ForceDisarm => self.status.armed = false,
-                    Action::VelocityBody { forward, right, down } => {
+                    Action::VelocityBody { forward, right, down, yaw_rate } => {
                         let dt = FRAME_US as f64 * 1e-6;
                         self.height = (self.height - down * dt).max(0.0);
                         self.sink = if self.height > 0.0 { *down } else { 0.0 };
-                        self.vel = Vector2::new(*forward, *right);
+                        self.vel = nalgebra::Rotation2::new(self.yaw) * Vector2::new(*forward, *right);
+                        self.yaw += yaw_rate * dt;
                         if self.height > 0.0 {
                             self.pos += self.vel * dt;
                         }
@@ -1139,5 +1210,99 @@ mod tests {
         let sigma = sim.mission.filter.predict_ahead(sim.t, sim.mission.config.guidance.lost_accel_horizon_s).unwrap().pos_sigma_m;
         assert!(sigma > sim.mission.config.guidance.chase_max_sigma_m, "{sigma}");
         assert!(speeds[269] < 0.3, "still at {:.2} m/s after 9 s", speeds[269]);
+    }
+
+    /// A platform driving at `speed` on `track_deg` (from north, clockwise) for 12 s,
+    /// followed (a follow mission: the point pad of the script cannot be landed on and
+    /// driven on): the vehicle's final yaw (degrees) and its distance from the pad.
+    fn chase_on_track(mut config: AgentConfig, speed: f64, track_deg: f64) -> (f64, f64) {
+        config.mission.kind = MissionKind::Follow;
+        let mut sim = Sim::new(config);
+        sim.pad = Vector2::zeros();
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        let along = nalgebra::Rotation2::new(track_deg.to_radians()) * Vector2::x();
+        for _ in 0..360 {
+            sim.pad += along * speed * FRAME_US as f64 * 1e-6;
+            sim.frame(true);
+        }
+        (sim.yaw.to_degrees(), (sim.pad - sim.pos).norm())
+    }
+
+    #[test]
+    fn the_wide_axis_turns_along_a_fast_track_by_the_nearer_way_and_tracking_holds() {
+        // The webcam's wide axis is the body's right: along a track to the north the
+        // heading is east or west; to the north-east (45 deg), the nearer is -45 deg.
+        for (track_deg, want_yaw_deg) in [(0.0, -90.0), (45.0, -45.0), (100.0, 10.0), (-30.0, 60.0)] {
+            let (yaw, off) = chase_on_track(yawing(), 4.0, track_deg);
+            let error = (yaw - want_yaw_deg + 90.0).rem_euclid(180.0) - 90.0;
+            assert!(error.abs() < 3.0, "track {track_deg} deg: yaw {yaw:.1} deg, want {want_yaw_deg} (mod 180)");
+            assert!(yaw.abs() <= 91.0, "track {track_deg} deg: turned {yaw:.1} deg, the longer way");
+            assert!(off < 0.3, "track {track_deg} deg: {off:.2} m off the pad while turning");
+        }
+    }
+
+    #[test]
+    fn in_a_turn_the_heading_keeps_up_with_the_track() {
+        // 4 m/s on a 10 m circle: the track turns at 0.4 rad/s, which a heading closed
+        // on its error alone (gain 1/s) lags by 23 deg.
+        let mut config = yawing();
+        config.mission.kind = MissionKind::Follow;
+        let mut sim = Sim::new(config);
+        sim.pad = Vector2::zeros();
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        let (speed, radius) = (4.0, 10.0);
+        let mut angle: f64 = 0.0;
+        let centre = Vector2::new(0.0, radius);
+        let mut worst: f64 = 0.0;
+        for frame in 0..600 {
+            angle += speed / radius * FRAME_US as f64 * 1e-6;
+            // Clockwise seen from above (north, then east): the track's heading is `angle`.
+            sim.pad = centre + Vector2::new(angle.sin(), -angle.cos()) * radius;
+            sim.frame(true);
+            if frame > 300 {
+                // The wide axis (the body's right) along the track: yaw = track - 90 deg.
+                let error = (angle - std::f64::consts::FRAC_PI_2 - sim.yaw + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::PI) - std::f64::consts::FRAC_PI_2;
+                worst = worst.max(error.abs());
+            }
+        }
+        assert!(worst.to_degrees() < 8.0, "the wide axis {:.1} deg off the track", worst.to_degrees());
+    }
+
+    /// The default agent with yaw along the track turned on (it is off by default).
+    fn yawing() -> AgentConfig {
+        let mut config = AgentConfig::default();
+        config.guidance.yaw_along_track = true;
+        config
+    }
+
+    #[test]
+    fn no_yaw_for_a_slow_platform_nor_for_the_paper_nor_by_default() {
+        let (yaw, _) = chase_on_track(yawing(), 1.0, 0.0);
+        assert_eq!(yaw, 0.0);
+        let mut paper = yawing();
+        paper.guidance.mode = GuidanceMode::Pid;
+        let (yaw, _) = chase_on_track(paper, 4.0, 0.0);
+        assert_eq!(yaw, 0.0);
+        let (yaw, _) = chase_on_track(AgentConfig::default(), 4.0, 0.0);
+        assert_eq!(yaw, 0.0);
+    }
+
+    #[test]
+    fn the_wide_axis_comes_from_the_cameras_mount_and_size() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/cameras/logitech-640x480.toml");
+        let mut camera = vision_contract::camera::CameraModel::load(&path).unwrap();
+        let mut mission = Mission::new(&AgentConfig::default());
+        mission.set_camera(&camera.body_from_camera(), camera.width, camera.height);
+        assert!((mission.wide_axis_in_body_rad - std::f64::consts::FRAC_PI_2).abs() < 1e-9, "{}", mission.wide_axis_in_body_rad);
+        // Held in portrait, its wide axis is the image's y: the body's back.
+        mission.set_camera(&camera.body_from_camera(), camera.height, camera.width);
+        assert!((mission.wide_axis_in_body_rad.abs() - std::f64::consts::PI).abs() < 1e-9, "{}", mission.wide_axis_in_body_rad);
+        // Mounted turned by 90 degrees about its axis: the image's x lies along the body.
+        camera.mount.yaw_deg = 90.0;
+        mission.set_camera(&camera.body_from_camera(), camera.width, camera.height);
+        let along_body = (mission.wide_axis_in_body_rad + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::PI) - std::f64::consts::FRAC_PI_2;
+        assert!(along_body.abs() < 1e-9, "{}", mission.wide_axis_in_body_rad);
     }
 }

@@ -307,7 +307,7 @@ fn command(command: MavCmd, p: [f32; 7], target: (u8, u8)) -> MavMessage {
 fn to_mavlink(action: &Action, time_us: u64, target: (u8, u8)) -> Option<MavMessage> {
     let time_boot_ms = (time_us / 1000) as u32;
     Some(match action {
-        Action::VelocityBody { forward, right, down } => {
+        Action::VelocityBody { forward, right, down, yaw_rate } => {
             let mut sp = SET_POSITION_TARGET_LOCAL_NED_DATA::DEFAULT;
             sp.time_boot_ms = time_boot_ms;
             sp.coordinate_frame = MavFrame::MAV_FRAME_BODY_NED;
@@ -316,7 +316,7 @@ fn to_mavlink(action: &Action, time_us: u64, target: (u8, u8)) -> Option<MavMess
             sp.vx = *forward as f32;
             sp.vy = *right as f32;
             sp.vz = *down as f32;
-            sp.yaw_rate = 0.0;
+            sp.yaw_rate = *yaw_rate as f32;
             (sp.target_system, sp.target_component) = target;
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp)
         }
@@ -397,6 +397,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
     let c = &options.config;
     let mut pipeline = FramePipeline::new(&options.layout, &options.camera_model, &c.detector)?;
     let mut mission = Mission::new(c);
+    mission.set_camera(pipeline.body_from_camera(), options.camera_model.width, options.camera_model.height);
     let mut sightings = c.estimator.sighting_queue();
     let mut freeze = FreezeWatch::new(FREEZE_AFTER_US);
     let mut last_pose = None;
