@@ -40,5 +40,17 @@ fn the_paper_table_on_px4_plans_the_built_in_tables_cells_on_px4_sitl() {
             assert_eq!((agent["pid"]["kp"].as_float(), agent["pid"]["kd"].as_float()), (Some(kp), Some(kd)), "{}", file.path.display());
         }
     }
+    // Issue 16's ladder on PX4 (fast-ladder-px4.toml, the default agent, and
+    // fast-ladder-paper-px4.toml, the paper's): the same 8 cells, on px4-sitl, and the
+    // paper's cells fly the paper's PID mode, which never yaws.
+    let (ladder, paper) = (load("fast-ladder-px4.toml"), load("fast-ladder-paper-px4.toml"));
+    assert_eq!((ladder.cells.len(), ladder.seeds.len(), paper.seeds.len()), (8, 3, 2));
+    assert_eq!(paper.cells, ladder.cells);
+    assert_eq!(ladder.base.scenario.backend.name(), "px4-sitl");
+    let out = tempfile::tempdir().unwrap();
+    let file = &paper.materialize(0, out.path()).unwrap_or_else(|e| panic!("{e}"))[0];
+    assert_eq!(file.scenario.backend.name(), "px4-sitl");
+    let agent: toml::Value = toml::from_str(&std::fs::read_to_string(file.scenario.agent.config.as_ref().unwrap()).unwrap()).unwrap();
+    assert_eq!((agent["guidance"]["mode"].as_str(), agent["guidance"]["yaw_along_track"].as_bool()), (Some("pid"), Some(false)));
 }
 
