@@ -189,6 +189,9 @@ def test_every_kind_of_expectation_can_fail(tmp_path, name, replace, wants):
         ('[[faults]]\nkind = "gps_loss"\ntarget = "gps"\nat_s = 3\n\n[[steps]]\naction = "fault"\nfault = 0\n', ["steps[0].fault (line 14)", "no time of its own"]),
         ('[[steps]]\naction = "fault"\nfault = { kind = "gps_loss", target = "gps" }\nduration_s = -1\n', ["steps[0].duration_s (line 10)"]),
         ('[[steps]]\naction = "wait"\nhold_s = 1\nduration_s = 3\n', ["steps[0].duration_s (line 10)", "takes no duration_s"]),
+        ('[[steps]]\naction = "wait"\nexpect = { metric = { tracking_eficiency = ">= 0.6" } }\n', ["steps[0].expect.metric.tracking_eficiency (line 9)", "tracking_efficiency, touchdown_error_m", "pad_losses"]),
+        ('[[steps]]\naction = "wait"\nexpect = { metric = { crashed = ">= 1" } }\n', ["steps[0].expect.metric.crashed (line 9)", "true or false"]),
+        ('[[steps]]\naction = "wait"\nexpect = { metric = { tracking_efficiency = ">= 0.6" } }\n', ["steps[0].expect.metric.tracking_efficiency (line 9)", "no [agent]"]),
     ],
 )
 def test_bad_steps_are_refused_before_anything_runs(tmp_path, steps, wants):
@@ -200,19 +203,43 @@ def test_bad_steps_are_refused_before_anything_runs(tmp_path, steps, wants):
     assert not (tmp_path / "logs").exists(), "a bad scenario left files"
 
 
+def with_agent_and_steps(tmp_path, steps, name="both"):
+    """fixtures/scenarios/still-pad.toml with [agent] and `steps` added."""
+    text = (ROOT / "fixtures" / "scenarios" / "still-pad.toml").read_text().replace('"../', f'"{FIXTURES}/')
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text + "\n[agent]\n\n" + steps)
+    return path
+
+
 def test_steps_and_an_agent_fly_together(tmp_path):
     """With [agent] the agent flies the landing while the steps check: the vehicle armed
-    by the agent, the mode it switches to, then landed."""
-    text = (ROOT / "fixtures" / "scenarios" / "still-pad.toml").read_text().replace('"../', f'"{FIXTURES}/')
-    text += '\n[agent]\n\n[[steps]]\naction = "wait"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD" }\n\n[[steps]]\naction = "wait"\nwithin_s = 35\nexpect = { landed = true }\n'
-    path = tmp_path / "both.toml"
-    path.write_text(text)
+    by the agent, the mode it switches to, the tracking efficiency of the record so far
+    once the agent follows (a metric expectation), then landed."""
+    path = with_agent_and_steps(tmp_path, '[[steps]]\naction = "wait"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD" }\n\n[[steps]]\naction = "wait"\nwithin_s = 10\nexpect = { metric = { tracking_efficiency = ">= 0.6", crashed = false } }\n\n[[steps]]\naction = "wait"\nwithin_s = 30\nexpect = { landed = true }\n')
     r = rig_run(path, "--logs", tmp_path / "logs", "--json")
     [e] = json.loads(r.stdout)
     assert r.returncode == 0 and e["verdict"]["passed"], r.stdout[-3000:] + r.stderr[-3000:]
     assert e["metrics"]["cause"] == "agent_finished" and e["metrics"]["frames"] > 100
     steps = steps_of(e["file"])
-    assert [s["verdict"] for s in steps] == ["passed", "passed"], steps
+    assert [s["verdict"] for s in steps] == ["passed", "passed", "passed"], steps
+    seen = steps[1]["seen"]["metric.tracking_efficiency"]
+    assert float(seen["value"]) >= 0.6 and steps[1]["start_s"] <= seen["time_s"] <= steps[1]["end_s"], steps[1]
+    assert steps[1]["seen"]["metric.crashed"]["value"] == "false"
+
+
+def test_a_metric_expectation_that_does_not_hold_fails_saying_the_value_and_when(tmp_path):
+    """The same flight asked for a tracking efficiency it does not have (below 0.05):
+    the step fails naming the metric, the comparison, the value of the record so far and
+    when it was computed; the landing step after it is skipped."""
+    path = with_agent_and_steps(tmp_path, '[[steps]]\naction = "wait"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD" }\n\n[[steps]]\naction = "wait"\nwithin_s = 3\nexpect = { metric = { tracking_efficiency = "< 0.05" } }\n\n[[steps]]\naction = "wait"\nwithin_s = 35\nexpect = { landed = true }\n', "unmet")
+    r = rig_run(path, "--logs", tmp_path / "logs")
+    assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-3000:]
+    found = re.search(r"step 2 wait \(([0-9.]+)-([0-9.]+) s\) not met within 3 s: metric.tracking_efficiency: expected < 0.05, last seen ([0-9.]+) at ([0-9.]+) s", r.stdout)
+    assert found, r.stdout
+    start, end, value, at = map(float, found.groups())
+    assert value >= 0.05 and start <= at <= end, found.group(0)
+    [mcap] = (tmp_path / "logs").glob("*.mcap")
+    assert [s["verdict"] for s in steps_of(mcap)] == ["passed", "failed", "skipped"]
 
 
 def test_bench_test_runs_the_suite_over_a_pty_pixhawk(tmp_path):

@@ -127,7 +127,7 @@ fn agent_value(data: &[u8], name: &str) -> std::result::Result<Option<f64>, Stri
 /// (it is not judged on part of its data); one cut short is read up to its last
 /// complete chunk.
 fn read(path: &Path) -> Result<Record> {
-    let used = |topic: &str| matches!(Topic::from_name(topic), Some(Topic::CameraFrames | Topic::TruthState | Topic::TruthContact | Topic::Steps | Topic::RunEnd | Topic::Mavlink));
+    let used = |topic: &str| Topic::from_name(topic).is_some_and(SoFar::keeps);
     let contents = crate::record::read::read_file_where(path, used)?.undamaged(path)?;
     let bad = |m: String| Error::Record { path: path.to_path_buf(), message: m };
     let mut record = Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), steps: Vec::new(), run_end: None, aborts: None, last_time_ns: contents.last_log_time, metadata: Default::default() };
@@ -154,6 +154,13 @@ fn metrics_and_facts(path: &Path) -> Result<(Metrics, Option<String>, RunFacts)>
         started_utc: r.metadata.get("start_time_utc").cloned(),
         wall_s: r.run_end.as_ref().and_then(|end| end.wall_s.or(end.flight_wall_s)),
     };
+    let m = metrics_of(&r);
+    Ok((m, r.scenario_text, facts))
+}
+
+/// A record's metrics: of a whole file (`rig eval`), or of a run's record so far (a
+/// step's metric expectation, `SoFar`).
+fn metrics_of(r: &Record) -> Metrics {
     let mut m = Metrics { duration_s: r.last_time_ns as f64 * 1e-9, ..Default::default() };
     m.frames = r.frames.len() as u64;
     m.frames_dropped = r.frames.iter().filter(|f| f.dropped).count() as u64;
@@ -232,7 +239,34 @@ fn metrics_and_facts(path: &Path) -> Result<(Metrics, Option<String>, RunFacts)>
         }
     }
     m.scenario = r.scenario_text.as_deref().and_then(|t| toml::from_str::<toml::Value>(t).ok()).and_then(|v| v.get("name").and_then(|n| n.as_str()).map(str::to_string));
-    Ok((m, r.scenario_text, facts))
+    m
+}
+
+/// A run's record as it is being written, kept for its metrics: the recorder hands it
+/// every message it writes, decoded as `rig eval` decodes the file, so that a step's
+/// metric expectation sees the figures eval would compute of the record up to now.
+pub struct SoFar(Record);
+
+impl SoFar {
+    /// `metadata`: the record's (its backend names the landing rule until `/run/end`).
+    pub fn new(metadata: std::collections::BTreeMap<String, String>) -> Self {
+        SoFar(Record { scenario_text: None, frames: Vec::new(), truth: Vec::new(), contacts: Vec::new(), steps: Vec::new(), run_end: None, aborts: None, last_time_ns: 0, metadata })
+    }
+
+    /// Whether eval reads this topic (the others are not kept).
+    pub fn keeps(topic: Topic) -> bool {
+        matches!(topic, Topic::CameraFrames | Topic::TruthState | Topic::TruthContact | Topic::Steps | Topic::RunEnd | Topic::Mavlink)
+    }
+
+    /// One message as written (its JSON); a message eval could not decode is an error
+    /// of the rig's own, said as eval would.
+    pub fn take(&mut self, topic: Topic, log_time_ns: u64, json: &[u8]) -> std::result::Result<(), String> {
+        self.0.take(topic.name(), log_time_ns, json)
+    }
+
+    pub fn metrics(&self) -> Metrics {
+        metrics_of(&self.0)
+    }
 }
 
 /// The rule the record names; a record from before it was written: its backend's.

@@ -436,7 +436,7 @@ impl Scenario {
         }
         crate::run::faults::validate(&self.faults, self.duration_s, self.backend.name(), text, file)?;
         let builtin_params = matches!(self.backend, Backend::Builtin).then(crate::vehicle::params::ParamStore::default);
-        crate::run::steps::validate(&self.steps, self.duration_s, builtin_params.as_ref(), &self.faults, self.backend.name(), text, file)?;
+        crate::run::steps::validate(&self.steps, self.duration_s, builtin_params.as_ref(), &self.faults, self.backend.name(), self.flies_agent(), text, file)?;
         // The world's own rules, with this file's name.
         self.sim().validate(file)?;
         Ok(())

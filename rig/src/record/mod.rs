@@ -31,6 +31,10 @@ pub struct Recorder {
     tap: Option<Tap>,
     /// When the record was opened: the run's wall-clock start (`/run/end` `wall_s`).
     opened: std::time::Instant,
+    /// The `run` metadata written (what `keep_metrics` starts from).
+    metadata: BTreeMap<String, String>,
+    /// What eval reads of the record so far, kept when a step expects a metric.
+    so_far: Option<crate::eval::SoFar>,
 }
 
 /// One recorded message, for live views.
@@ -71,14 +75,14 @@ impl Recorder {
             .profile("")
             .library(format!("landing-rig {}", env!("CARGO_PKG_VERSION")));
         let mut writer = options.create(BufWriter::new(file)).map_err(mcap_err(path))?;
-        writer.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata }).map_err(mcap_err(path))?;
+        writer.write_metadata(&mcap::records::Metadata { name: "run".into(), metadata: metadata.clone() }).map_err(mcap_err(path))?;
         for (name, media_type, data) in attachments {
             let attachment = mcap::Attachment { log_time: 0, create_time: 0, name: (*name).into(), media_type: (*media_type).into(), data: (*data).into() };
             writer.attach(&attachment).map_err(mcap_err(path))?;
         }
         writer.flush().map_err(mcap_err(path))?;
         std::fs::rename(&partial, path).map_err(|e| Error::io(path, e))?;
-        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, first_chunk_closed: false, last_time_ns: 0, enabled: true, tap: None, opened: std::time::Instant::now() })
+        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, first_chunk_closed: false, last_time_ns: 0, enabled: true, tap: None, opened: std::time::Instant::now(), metadata, so_far: None })
     }
 
     /// Wall-clock seconds since the record was opened.
@@ -90,6 +94,18 @@ impl Recorder {
     /// record never waits for them).
     pub fn set_tap(&mut self, tap: Tap) {
         self.tap = Some(tap);
+    }
+
+    /// Keeps what `rig eval` reads of every message written from now on, for
+    /// `metrics_so_far` (a run whose steps expect metrics; the others pay nothing).
+    pub fn keep_metrics(&mut self) {
+        self.so_far.get_or_insert_with(|| crate::eval::SoFar::new(self.metadata.clone()));
+    }
+
+    /// The metrics `rig eval` would compute of the record as written so far (None
+    /// unless `keep_metrics` was called).
+    pub fn metrics_so_far(&self) -> Option<crate::eval::Metrics> {
+        self.so_far.as_ref().map(crate::eval::SoFar::metrics)
     }
 
     /// A recorder that writes nothing (the file still holds a valid, empty MCAP).
@@ -143,6 +159,9 @@ impl Recorder {
         let channel_id = self.channel(topic)?;
         self.buf.clear();
         serde_json::to_writer(&mut self.buf, message).map_err(|e| Error::Record { path: self.path.clone(), message: e.to_string() })?;
+        if let Some(so_far) = self.so_far.as_mut().filter(|_| crate::eval::SoFar::keeps(topic)) {
+            so_far.take(topic, time_ns, &self.buf).map_err(|message| Error::Record { path: self.path.clone(), message })?;
+        }
         if let Some(tap) = &self.tap {
             if tap.receiver_count() > 0 && topic != Topic::Mavlink {
                 let _ = tap.send(Tapped { topic, time_ns, json: self.buf.as_slice().into() });

@@ -175,6 +175,10 @@ pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Pat
     if !record {
         rec.disable();
     }
+    // A step that expects a metric reads the record so far, from its first message.
+    if s.steps.iter().any(|step| !step.expect.metric.is_empty()) {
+        rec.keep_metrics();
+    }
     let (faults, step_faults) = steps::fault_plan(&s.faults, &s.steps);
     let setup = setup::FlightSetup {
         sim: s.sim(),

@@ -23,11 +23,16 @@ pub(crate) struct StepDriver {
     frames: Vec<u8>,
     /// For each step, the index of the fault it starts (`steps::fault_plan`).
     fault_of_step: Vec<Option<usize>>,
+    /// When the record's metrics were last handed to the runner.
+    metrics_at_us: Option<u64>,
 }
+
+/// How often a step expecting a metric gets the record's metrics again.
+const METRICS_EVERY_US: u64 = 100_000;
 
 impl StepDriver {
     pub fn new(specs: &[StepSpec], fault_of_step: &[Option<usize>]) -> Self {
-        Self { runner: StepRunner::new(specs), encoder: Encoder::new(STEPS_SYSTEM, STEPS_COMPONENT), frames: Vec::with_capacity(512), fault_of_step: fault_of_step.to_vec() }
+        Self { runner: StepRunner::new(specs), encoder: Encoder::new(STEPS_SYSTEM, STEPS_COMPONENT), frames: Vec::with_capacity(512), fault_of_step: fault_of_step.to_vec(), metrics_at_us: None }
     }
 
     /// The faults the `fault` steps started since the last call: (fault index, step
@@ -49,6 +54,15 @@ impl StepDriver {
     pub fn drive(&mut self, router: &mut Router, log: &mut Log, now_us: u64, deliver: &mut dyn FnMut(From, &[u8])) -> Result<()> {
         for (t_us, header, message) in router.take_watched() {
             self.runner.observe(t_us, &header, &message);
+        }
+        // A step's metric expectation reads the record so far (kept from its start,
+        // `run::run_scenario_to`), as rig eval would read it; computed every
+        // METRICS_EVERY_US of simulated time, since it reads it whole.
+        if self.runner.wants_metrics() && self.metrics_at_us.is_none_or(|t| now_us >= t + METRICS_EVERY_US) {
+            if let Some(metrics) = log.rec.metrics_so_far() {
+                self.runner.observe_metrics(now_us, metrics);
+                self.metrics_at_us = Some(now_us);
+            }
         }
         let out = self.runner.poll(now_us);
         let t_ns = now_us * 1000;

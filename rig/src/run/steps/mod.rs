@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::run::faults::{FaultKind, FaultParams, FaultSpec};
-use crate::scenario::{parse_comparison, Op};
+use crate::scenario::{parse_comparison, Criterion, Op, METRICS};
 use crate::vehicle::modes::FlightMode;
 
 /// One `[[steps]]` entry of a scenario.
@@ -230,6 +230,12 @@ pub struct Expect {
     /// (numbers or comparisons such as `"> 0"`, enum names as strings).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub message: Option<MessageExpect>,
+    /// Metrics `rig eval` computes, by their criteria names, over the run's record so
+    /// far (from its start to the moment checked): flags as true or false, numbers as
+    /// comparisons such as `">= 0.6"`. A metric not measured yet (no detection yet, no
+    /// touchdown yet) does not hold.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub metric: BTreeMap<String, Criterion>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -250,6 +256,9 @@ pub struct MessageExpect {
     #[schemars(with = "BTreeMap<String, serde_json::Value>")]
     pub fields: BTreeMap<String, serde_json::Value>,
 }
+
+/// The metrics that come from the agent's answers to camera frames (`rig eval`).
+const FRAME_METRICS: [&str; 7] = ["tracking_efficiency", "pad_losses", "lost_for_good", "aborts", "tracking_rmse_m", "settling_time_s", "frames_dropped"];
 
 /// How long a message rate is measured over.
 pub const RATE_WINDOW_S: f64 = 2.0;
@@ -380,8 +389,9 @@ fn key_line(text: &str, index: usize, key: &str) -> Option<usize> {
 /// name it does not have is refused; other backends check the form of the name only).
 /// `faults` and `backend`: the scenario's `[[faults]]` and its backend's name, which a
 /// `fault` step's fault is checked against as `faults::validate` checks an entry.
+/// `with_agent`: whether an agent flies (the scenario has `[agent]`).
 #[allow(clippy::too_many_arguments)]
-pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&crate::vehicle::params::ParamStore>, faults: &[FaultSpec], backend: &str, text: &str, file: &Path) -> Result<()> {
+pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&crate::vehicle::params::ParamStore>, faults: &[FaultSpec], backend: &str, with_agent: bool, text: &str, file: &Path) -> Result<()> {
     let mut total_s = 0.0;
     let mut named_entries: Vec<usize> = Vec::new();
     for (i, s) in steps.iter().enumerate() {
@@ -536,12 +546,12 @@ pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&cra
             }
             _ => {}
         }
-        validate_expect(s, &bad)?;
+        validate_expect(s, with_agent, &bad)?;
     }
     Ok(())
 }
 
-fn validate_expect(s: &StepSpec, bad: &dyn Fn(&str, String) -> Result<()>) -> Result<()> {
+fn validate_expect(s: &StepSpec, with_agent: bool, bad: &dyn Fn(&str, String) -> Result<()>) -> Result<()> {
     let e = &s.expect;
     let sends_command = matches!(s.action, Action::Arm | Action::Disarm | Action::Takeoff | Action::Land | Action::Rtl | Action::Mode | Action::Command);
     if let Some(ack) = &e.ack {
@@ -622,6 +632,31 @@ fn validate_expect(s: &StepSpec, bad: &dyn Fn(&str, String) -> Result<()>) -> Re
             return bad("expect.statustext", format!("a regular expression ({err})"));
         }
     }
+    for (name, want) in &e.metric {
+        let field = format!("expect.metric.{name}");
+        let Some(&(_, is_flag)) = METRICS.iter().find(|(m, _)| m == name) else {
+            let known: Vec<&str> = METRICS.iter().map(|(m, _)| *m).collect();
+            return bad(&field, format!("one of the metrics rig eval computes: {} (not {name})", known.join(", ")));
+        };
+        match (want, is_flag) {
+            (Criterion::Flag(_), true) => {}
+            (Criterion::Flag(_), false) => return bad(&field, "a comparison such as \">= 0.6\" (this metric is a number)".into()),
+            (Criterion::Compare(_), true) => return bad(&field, "true or false (this metric is a flag)".into()),
+            (Criterion::Compare(text), false) => {
+                if parse_comparison(text).is_none() {
+                    return bad(&field, "a comparison: <, <=, >, >=, == or != and a number, such as \">= 0.6\"".into());
+                }
+            }
+        }
+        // Metrics of the camera frames are measured only while an agent answers them.
+        if FRAME_METRICS.contains(&name.as_str()) && !with_agent {
+            return bad(&field, format!("a metric a flight without an agent measures: {name} comes from the agent's answers to camera frames, and this scenario has no [agent]"));
+        }
+        // The record so far never holds the run's end: `completed` is false until then.
+        if name == "completed" {
+            return bad(&field, "a metric of the run so far: completed is true only once the run has ended (use criteria for it)".into());
+        }
+    }
     if let Some(m) = &e.message {
         let Some(id) = MavMessage::message_id_from_name(&m.name) else {
             return bad("expect.message.name", format!("a MAVLink message of the common dialect by name, such as AUTOPILOT_VERSION (not {})", m.name));
@@ -654,7 +689,7 @@ mod tests {
             steps: Vec<StepSpec>,
         }
         let doc: Doc = toml::from_str(text).map_err(|e| e.to_string())?;
-        validate(&doc.steps, 120.0, Some(&Default::default()), &[], "builtin", text, Path::new("s.toml")).map_err(|e| e.to_string())?;
+        validate(&doc.steps, 120.0, Some(&Default::default()), &[], "builtin", text.contains("[agent]"), text, Path::new("s.toml")).map_err(|e| e.to_string())?;
         Ok(doc.steps)
     }
 
@@ -691,6 +726,10 @@ mod tests {
         check("[[steps]]\naction = \"land\"\naltitude_m = 3\n", &["steps[0].altitude_m (line 3)", "takes no altitude_m"]);
         check("[[steps]]\naction = \"wait\"\n", &["steps[0].hold_s (line 1)"]);
         check("[[steps]]\naction = \"wait\"\nhold_s = 1\nwithin_s = 100\n\n[[steps]]\naction = \"wait\"\nhold_s = 1\nwithin_s = 30\n", &["steps[1].within_s (line 9)", "duration_s (120)"]);
+        check("[[steps]]\naction = \"wait\"\nexpect = { metric = { tracking_eficiency = \">= 0.6\" } }\n[agent]\n", &["steps[0].expect.metric.tracking_eficiency (line 3)", "tracking_efficiency, touchdown_error_m"]);
+        check("[[steps]]\naction = \"wait\"\nexpect = { metric = { crashed = \"< 1\" } }\n", &["steps[0].expect.metric.crashed (line 3)", "true or false"]);
+        check("[[steps]]\naction = \"wait\"\nexpect = { metric = { pad_losses = true } }\n[agent]\n", &["steps[0].expect.metric.pad_losses (line 3)", "a comparison"]);
+        check("[[steps]]\naction = \"wait\"\nexpect = { metric = { tracking_efficiency = \">= 0.6\" } }\n", &["steps[0].expect.metric.tracking_efficiency (line 3)", "no [agent]"]);
         check("[[steps]]\naction = \"setpoint\"\nrate_hz = 1\nvelocity_mps = [0, 0, 0]\n", &["steps[0].rate_hz (line 3)", "2 Hz"]);
     }
 }

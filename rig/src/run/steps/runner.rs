@@ -13,6 +13,7 @@ use regex::Regex;
 
 use super::{enum_name, mav_cmd, mav_result, mode_by_name, result_name, Action, NumberCheck, ParamNumber, SetpointFrame, StepSpec, RATE_WINDOW_S};
 use crate::record::topics::{SeenValue, StepResult, StepVerdict};
+use crate::scenario::{parse_comparison, Criterion};
 use crate::vehicle::modes::FlightMode;
 
 /// A command unacknowledged this long is sent again (as QGroundControl and MAVSDK do),
@@ -44,6 +45,8 @@ struct Seen {
     arrivals: BTreeMap<String, VecDeque<u64>>,
     /// A chunked STATUSTEXT so far: its id and the text of its chunks.
     statustext_chunks: Option<(u16, String)>,
+    /// The metrics of the run's record so far, as of when they were computed.
+    metrics: Option<(u64, crate::eval::Metrics)>,
 }
 
 /// The step now running.
@@ -177,6 +180,22 @@ impl StepRunner {
     /// Whether every step that ran passed so far.
     pub fn failed(&self) -> bool {
         self.stopped
+    }
+
+    /// Whether the step running now, or the one to start next, expects a metric (the
+    /// flight then hands it the record's metrics, `observe_metrics`).
+    pub fn wants_metrics(&self) -> bool {
+        let index = match &self.running {
+            Some(run) => run.index,
+            None if !self.stopped => self.next,
+            None => return false,
+        };
+        self.specs.get(index).is_some_and(|s| !s.expect.metric.is_empty())
+    }
+
+    /// The metrics `rig eval` computes of the run's record up to simulated `t_us`.
+    pub fn observe_metrics(&mut self, t_us: u64, metrics: crate::eval::Metrics) {
+        self.seen.metrics = Some((t_us, metrics));
     }
 
     /// A message from the vehicle at simulated `t_us`.
@@ -431,6 +450,24 @@ impl StepRunner {
             };
             out.push(Check { key: "statustext".into(), expected: format!("/{want}/"), holds: run.statustext_matched.is_some(), seen: value });
         }
+        for (name, want) in &e.metric {
+            let (expected, holds_for): (String, Box<dyn Fn(f64) -> bool>) = match want {
+                Criterion::Flag(flag) => (flag.to_string(), Box::new(move |v| (v != 0.0) == *flag)),
+                Criterion::Compare(text) => {
+                    let check = parse_comparison(text);
+                    (text.clone(), Box::new(move |v| check.is_some_and(|(op, limit)| op.holds(v, limit))))
+                }
+            };
+            let is_flag = matches!(want, Criterion::Flag(_));
+            let (holds, value) = match &seen.metrics {
+                Some((t, m)) => match m.value(name) {
+                    Some(v) => (holds_for(v), seen_at(if is_flag { (v != 0.0).to_string() } else { format!("{v:.4}") }, *t)),
+                    None => (false, seen_at("not measured yet".into(), *t)),
+                },
+                None => (false, never()),
+            };
+            out.push(Check { key: format!("metric.{name}"), expected, holds, seen: value });
+        }
         if let Some(want) = &e.message {
             let value = match &run.message {
                 Some((t, fields)) => seen_at(fields.clone(), *t),
@@ -525,7 +562,7 @@ fn expected_of(spec: &StepSpec) -> BTreeMap<String, String> {
     let mut out = BTreeMap::new();
     for (k, v) in value.as_object().into_iter().flatten() {
         match v {
-            serde_json::Value::Object(inner) if k == "param" || k == "rate_hz" => {
+            serde_json::Value::Object(inner) if k == "param" || k == "rate_hz" || k == "metric" => {
                 for (name, want) in inner {
                     out.insert(format!("{k}.{name}"), want.as_str().map_or_else(|| want.to_string(), str::to_string));
                 }
@@ -628,7 +665,7 @@ mod tests {
             faults: Vec<crate::run::faults::FaultSpec>,
         }
         let doc: Doc = toml::from_str(text).unwrap();
-        super::super::validate(&doc.steps, 600.0, None, &doc.faults, "builtin", text, std::path::Path::new("s.toml")).unwrap();
+        super::super::validate(&doc.steps, 600.0, None, &doc.faults, "builtin", true, text, std::path::Path::new("s.toml")).unwrap();
         StepRunner::new(&doc.steps)
     }
 
@@ -809,6 +846,35 @@ mod tests {
         version.observe(30_000, &VEHICLE, &heartbeat(false, FlightMode::Hold));
         version.poll(30_000);
         assert_eq!(version.take_results()[0].verdict, StepVerdict::Passed);
+    }
+
+    #[test]
+    fn a_metric_expectation_reads_the_records_metrics_so_far_and_fails_saying_what_and_when() {
+        let text = "[[steps]]\naction = \"wait\"\nwithin_s = 5\nexpect = { metric = { tracking_efficiency = \">= 0.6\", crashed = false } }\n";
+        let mut r = runner(text);
+        assert!(r.wants_metrics(), "the first step, before it starts");
+        r.poll(0);
+        r.observe_metrics(100_000, crate::eval::Metrics::default());
+        r.poll(100_000);
+        assert!(r.take_results().is_empty(), "no detection yet: not measured");
+        r.observe_metrics(200_000, crate::eval::Metrics { tracking_efficiency: Some(0.4), ..Default::default() });
+        r.poll(200_000);
+        assert!(r.take_results().is_empty(), "0.4 is below 0.6");
+        r.observe_metrics(300_000, crate::eval::Metrics { tracking_efficiency: Some(0.75), ..Default::default() });
+        r.poll(300_000);
+        let passed = r.take_results();
+        assert_eq!(passed[0].verdict, StepVerdict::Passed, "{passed:?}");
+        assert_eq!(passed[0].seen["metric.tracking_efficiency"].value, "0.7500");
+        assert!(!r.wants_metrics(), "no step left that expects one");
+
+        let mut low = runner(text);
+        low.poll(0);
+        low.observe_metrics(1_500_000, crate::eval::Metrics { tracking_efficiency: Some(0.31), crashed: true, ..Default::default() });
+        low.poll(5_000_000);
+        let failed = low.take_results();
+        assert_eq!(failed[0].verdict, StepVerdict::Failed);
+        let words = failed[0].describe_failure();
+        assert!(words.contains("metric.tracking_efficiency: expected >= 0.6, last seen 0.3100 at 1.50 s") && words.contains("metric.crashed: expected false, last seen true"), "{words}");
     }
 
     #[test]
