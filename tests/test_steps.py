@@ -203,9 +203,13 @@ def test_bad_steps_are_refused_before_anything_runs(tmp_path, steps, wants):
     assert not (tmp_path / "logs").exists(), "a bad scenario left files"
 
 
-def with_agent_and_steps(tmp_path, steps, name="both"):
-    """fixtures/scenarios/still-pad.toml with [agent] and `steps` added."""
+def with_agent_and_steps(tmp_path, steps, name="both", replace=()):
+    """fixtures/scenarios/still-pad.toml with [agent] and `steps` added (`replace` applied
+    to it first, each must hit)."""
     text = (ROOT / "fixtures" / "scenarios" / "still-pad.toml").read_text().replace('"../', f'"{FIXTURES}/')
+    for old, new in replace:
+        assert old in text, old
+        text = text.replace(old, new)
     path = tmp_path / f"{name}.toml"
     path.write_text(text + "\n[agent]\n\n" + steps)
     return path
@@ -240,6 +244,83 @@ def test_a_metric_expectation_that_does_not_hold_fails_saying_the_value_and_when
     assert value >= 0.05 and start <= at <= end, found.group(0)
     [mcap] = (tmp_path / "logs").glob("*.mcap")
     assert [s["verdict"] for s in steps_of(mcap)] == ["passed", "failed", "skipped"]
+
+
+STOP_MID_FOLLOW = (
+    '[[steps]]\naction = "param_set"\nname = "COM_OF_LOSS_T"\nvalue = 1.0\nwithin_s = 5\nexpect = { param = { COM_OF_LOSS_T = 1.0 } }\n\n'
+    '[[steps]]\naction = "param_set"\nname = "COM_OBL_RC_ACT"\nvalue = 4\nwithin_s = 5\nexpect = { param = { COM_OBL_RC_ACT = 4 } }\n\n'
+    '[[steps]]\naction = "wait"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD", altitude_m = "> 1.0" }\n\n'
+    '[[steps]]\naction = "stop_agent"\nafter_s = 0.9\nwithin_s = 6\nexpect = { mode = "AUTO.LAND" }\n\n'
+    '[[steps]]\naction = "wait"\nwithin_s = 30\nexpect = { landed = true }\n'
+)
+# Where the vehicle lands after the failsafe is PX4's business, not the agent's.
+NO_LANDING_CRITERIA = [("duration_s = 60", "duration_s = 90"), ('[criteria]\nlanded_on_pad = true\ntouchdown_error_m = "< 0.10"\n', "")]
+
+
+def test_stop_agent_mid_follow_then_px4s_offboard_loss_failsafe_lands(tmp_path):
+    """The real agent follows; a stop_agent step ends it (SIGTERM, awaited, its exit on
+    /events and /run/end); no frame goes out after; the vehicle, without setpoints,
+    switches to AUTO.LAND after COM_OF_LOSS_T (1 s, not before: after_s) and lands; the
+    run ends steps_done, not agent_failed."""
+    path = with_agent_and_steps(tmp_path, STOP_MID_FOLLOW, "stop", NO_LANDING_CRITERIA)
+    r = rig_run(path, "--logs", tmp_path / "logs", "--json")
+    [e] = json.loads(r.stdout)
+    assert r.returncode == 0 and e["verdict"]["passed"], r.stdout[-3000:] + r.stderr[-3000:]
+    steps = steps_of(e["file"])
+    assert [s["verdict"] for s in steps] == ["passed"] * 5, steps
+    stop = steps[3]
+    assert stop["action"] == "stop_agent" and stop["seen"]["mode"]["time_s"] >= stop["start_s"] + 0.9, stop
+    end = run_end(e["file"])
+    assert end["cause"] == "steps_done", end
+    [stopped] = [m for m in records(e["file"], "/events") if "stopped the agent" in m["message"]]
+    assert stopped["message"].startswith("step 4 stopped the agent (") and "the run goes on with the steps" in stopped["message"], stopped
+    frames = records(e["file"], "/camera/frames")
+    assert frames and max(f["delivered_time_s"] for f in frames) <= stop["start_s"] + 1e-6, (frames[-1], stop)
+    # The agent's last words were read before the run went on.
+    assert records(e["file"], "/agent/log")
+
+
+def test_a_planted_failsafe_regression_fails_the_stop_agent_step(tmp_path):
+    """COM_OBL_RC_ACT 5 (hold, not land): the stop_agent step fails saying the mode seen."""
+    steps = STOP_MID_FOLLOW.replace("value = 4\n", "value = 5\n").replace("COM_OBL_RC_ACT = 4 }", "COM_OBL_RC_ACT = 5 }")
+    path = with_agent_and_steps(tmp_path, steps, "stop-hold", NO_LANDING_CRITERIA)
+    r = rig_run(path, "--logs", tmp_path / "logs")
+    assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "step 4 stop_agent" in r.stdout and "mode: expected AUTO.LAND, last seen AUTO.LOITER at" in r.stdout, r.stdout
+    [mcap] = (tmp_path / "logs").glob("*.mcap")
+    assert run_end(mcap)["cause"] == "steps_done"
+
+
+def test_start_agent_after_a_wait_then_offboard(tmp_path):
+    """With a start_agent step the agent does not start with the run: the vehicle waits
+    on the ground, no frame goes out, then the step starts the real agent, which arms
+    and switches to OFFBOARD; it then lands and finishes the run as always."""
+    steps = '[[steps]]\naction = "wait"\nhold_s = 3\nwithin_s = 5\nexpect = { landed = true, armed = false }\n\n[[steps]]\naction = "start_agent"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD" }\n'
+    path = with_agent_and_steps(tmp_path, steps, "start")
+    r = rig_run(path, "--logs", tmp_path / "logs", "--json")
+    [e] = json.loads(r.stdout)
+    assert r.returncode == 0 and e["verdict"]["passed"], r.stdout[-3000:] + r.stderr[-3000:]
+    steps = steps_of(e["file"])
+    assert [s["verdict"] for s in steps] == ["passed", "passed"] and steps[1]["start_s"] >= 3.0, steps
+    events = [m["message"] for m in records(e["file"], "/events")]
+    assert "step 2 starts the agent" in events and events.index("step 2 starts the agent") < events.index("the agent connected to the frame stream"), events
+    frames = records(e["file"], "/camera/frames")
+    assert frames and min(f["delivered_time_s"] for f in frames) >= steps[1]["start_s"], frames[0]
+    assert e["metrics"]["cause"] == "agent_finished" and e["metrics"]["landed_on_pad"], e["metrics"]
+
+
+def test_agent_steps_are_refused_without_an_agent_or_out_of_order(tmp_path):
+    for steps, wants in [
+        ('[[steps]]\naction = "stop_agent"\n', ["steps[0].action (line 8)", "needs an [agent] table"]),
+        ('[agent]\n\n[[steps]]\naction = "stop_agent"\n\n[[steps]]\naction = "stop_agent"\n', ["steps[1].action (line 13)", "not running here"]),
+        ('[agent]\n\n[[steps]]\naction = "wait"\nhold_s = 1\n\n[[steps]]\naction = "start_agent"\n\n[[steps]]\naction = "start_agent"\n', ["steps[2].action (line 17)", "it is running here"]),
+    ]:
+        path = tmp_path / "bad.toml"
+        path.write_text(f'name = "bad"\nduration_s = 30\n\n[camera]\nmodel = "{FIXTURES}/cameras/logitech-640x480.toml"\npad = "{FIXTURES}/pads/paper-pad.toml"\n{steps}')
+        r = rig_run(path, "--logs", tmp_path / "logs", timeout=60)
+        assert r.returncode == 2, r.stdout + r.stderr
+        assert "bad.toml" in r.stderr and all(w in r.stderr for w in wants), (steps, r.stderr)
+        assert not (tmp_path / "logs").exists(), "a bad scenario left files"
 
 
 def test_bench_test_runs_the_suite_over_a_pty_pixhawk(tmp_path):

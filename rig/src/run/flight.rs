@@ -28,6 +28,7 @@ use super::log::Log;
 use super::router::Router;
 use super::setup::FlightSetup;
 use super::steps::drive::StepDriver;
+use super::steps::Action as StepAction;
 use crate::camera::capture::CameraTimeline;
 use crate::camera::render::PadPose;
 use crate::camera::worker::{CameraWorker, FrameJob, RenderedFrame};
@@ -77,77 +78,21 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     // The renderer is built on its thread while the agent starts.
     let mut camera = CameraWorker::start(&setup.camera, &setup.layout, setup.render)?;
 
-    let (program, args) = setup.agent_command.split_first().ok_or_else(|| Error::Render("no agent command".into()))?;
-    let mut command = tokio::process::Command::new(program);
-    command
-        .args(args)
-        .arg("--mavlink")
-        .arg(format!("udpout:127.0.0.1:{mavlink_port}"))
-        .arg("--camera")
-        .arg(server.endpoint.to_string())
-        .arg("--pad")
-        .arg(&setup.layout_path)
-        .arg("--camera-model")
-        .arg(&setup.camera_path)
-        .env("NO_COLOR", "1")
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        // Its own process group: ending the agent ends the helpers it started too.
-        .process_group(0)
-        .kill_on_drop(true);
-    if let Some(config) = &setup.agent_config {
-        command.arg("--config").arg(config);
-    }
-    log.event(0, 2, &format!("starting the agent: {}", setup.agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" ")))?;
-    let mut child = match command.spawn() {
-        Ok(c) => c,
-        Err(e) => {
-            let detail = format!("the agent could not start: {}: {e}", program.to_string_lossy());
-            log.event(0, 4, &detail)?;
-            return Ok(report(side, &[], EndCause::AgentCrashed, detail, None, 0, 0, 0, 0));
-        }
-    };
-    let group = ProcessGroup::of(&child);
     let (lines_tx, mut lines) = mpsc::unbounded_channel::<String>();
-    let console = crate::console::forward_lines(&mut child, lines_tx);
-    let record_lines = |log: &mut Log, lines: &mut mpsc::UnboundedReceiver<String>, t_ns: u64| -> Result<()> {
-        while let Ok(line) = lines.try_recv() {
-            let line = crate::console::strip_ansi(&line);
-            log.rec.write(Topic::AgentLog, t_ns, &topics::Log::line(t_ns, log_level(&line), "agent", line))?;
+    // The agent starts with the run, unless a step starts it (`start_agent`).
+    let started_by_step = setup.steps.iter().any(|s| s.action == StepAction::StartAgent);
+    let mut agent: Option<Agent> = None;
+    if !started_by_step {
+        match start_agent(setup, &server, mavlink_port, &lines_tx, &mut lines, &mut log, 0).await? {
+            Ok(a) => agent = Some(a),
+            Err((cause, detail, code)) => return Ok(report(side, &[], cause, detail, code, 0, 0, 0, 0)),
         }
-        Ok(())
-    };
-
-    let mut frames = tokio::select! {
-        r = tokio::time::timeout(Duration::from_secs(10), server.accept()) => match r {
-            Ok(Ok(link)) => link,
-            Ok(Err(e)) => return Err(e.into()),
-            Err(_) => {
-                group.stop(&mut child, AGENT_STOP_GRACE).await;
-                console.drained(CONSOLE_DRAIN_TIMEOUT).await;
-                record_lines(&mut log, &mut lines, 0)?;
-                let detail = "the agent never connected to the frame stream within 10 s".to_string();
-                log.event(0, 4, &detail)?;
-                return Ok(report(side, &[], EndCause::AgentHung, detail, None, 0, 0, 0, 0));
-            }
-        },
-        status = child.wait() => {
-            group.stop(&mut child, AGENT_STOP_GRACE).await;
-            console.drained(CONSOLE_DRAIN_TIMEOUT).await;
-            record_lines(&mut log, &mut lines, 0)?;
-            let code = status.ok().and_then(|s| s.code());
-            let detail = format!("the agent exited before connecting (status {code:?})");
-            log.event(0, 4, &detail)?;
-            let cause = if code.is_some() { EndCause::AgentFailed } else { EndCause::AgentCrashed };
-            return Ok(report(side, &[], cause, detail, code, 0, 0, 0, 0));
-        }
-    };
-    log.event(0, 2, "the agent connected to the frame stream")?;
-    record_calibration(&mut log, 0, &setup.camera)?;
-
+    }
     camera.ready().await?;
     let mut timeline = CameraTimeline::new(&setup.camera);
+    // Frames the stopped agents' links dropped, and the exit status of the last agent a
+    // step stopped.
+    let (mut dropped_before, mut stopped_exit) = (0u64, None::<Option<i32>>);
     let latency_us = (setup.camera.latency_s * 1e6).round() as u64;
     // When each exposure handed to the camera thread is delivered.
     let mut deliveries: VecDeque<(u64, Vec<usize>)> = VecDeque::new();
@@ -207,13 +152,53 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             for (fault, step) in driver.take_fault_starts() {
                 schedule.start_by_step(fault, now_us, step + 1);
             }
+            for (step, start) in driver.take_agent_actions() {
+                if start && agent.is_none() {
+                    log.event(t_ns, 2, &format!("step {} starts the agent", step + 1))?;
+                    match start_agent(setup, &server, mavlink_port, &lines_tx, &mut lines, &mut log, t_ns).await? {
+                        Ok(a) => agent = Some(a),
+                        Err(ending) => {
+                            ended = Some(ending);
+                            break 'flight;
+                        }
+                    }
+                } else if let (false, Some(Agent { mut child, group, console, frames })) = (start, agent.take()) {
+                    // The frame on its way to it, and the ones being rendered, are
+                    // never delivered: recorded as unanswered, the camera's queue
+                    // emptied.
+                    if let Some((_, record)) = pending.take() {
+                        log.rec.write(Topic::CameraFrames, t_ns, &record)?;
+                    }
+                    for _ in deliveries.drain(..) {
+                        camera.take().await?;
+                    }
+                    dropped_before += frames.dropped();
+                    profile.agent_cpu_s = group.leader_cpu_s().or(profile.agent_cpu_s);
+                    // Signalled, not told the run is over: it is stopped as a crash
+                    // or a kill would stop it, mid-flight.
+                    group.stop(&mut child, AGENT_STOP_GRACE).await;
+                    console.drained(CONSOLE_DRAIN_TIMEOUT).await;
+                    record_lines(&mut log, &mut lines, t_ns)?;
+                    drop(frames);
+                    let code = child.try_wait().ok().flatten().and_then(|s| s.code());
+                    let how = code.map_or_else(|| "killed by a signal".to_string(), |c| format!("exit status {c}"));
+                    log.event(t_ns, 3, &format!("step {} stopped the agent ({how}); the run goes on with the steps", step + 1))?;
+                    stopped_exit = Some(code);
+                }
+            }
+            // No agent flies now (not started yet, or stopped): the steps end the run.
+            if agent.is_none() && driver.is_done() {
+                let detail = if driver.failed() { "the steps are over: one failed, the rest were skipped" } else { "the steps are over: every one passed" };
+                ended = Some((EndCause::StepsDone, detail.into(), stopped_exit.flatten()));
+                break;
+            }
         }
         router.flush();
         if camera_dead {
             // Nothing waits on frames now: what the agent sends is taken as it comes,
             // and its exit ends the flight.
             router.poll_agent(t_ns, &mut log, &mut |from, bytes| side.receive(from, bytes))?;
-            if child.try_wait().ok().flatten().is_some() {
+            if agent.as_mut().is_some_and(|a| a.child.try_wait().ok().flatten().is_some()) {
                 break 'flight;
             }
         }
@@ -231,14 +216,15 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         if crossed(CALIBRATION_EVERY_US) {
             record_calibration(&mut log, t_ns, &setup.camera)?;
             // Read while it runs: an agent that exits by itself takes its figure along.
-            profile.agent_cpu_s = group.leader_cpu_s().or(profile.agent_cpu_s);
+            profile.agent_cpu_s = agent.as_ref().and_then(|a| a.group.leader_cpu_s()).or(profile.agent_cpu_s);
         }
         record_contacts(&mut log, t_ns, &side.world().contact, &mut touchdowns_logged, &mut crash_logged)?;
 
         let s = &side.world().vehicle.state;
         let p = &side.world().platform.state;
         timeline.record(now_us, &Isometry3::from_parts(s.pos_in_ned.into(), s.ned_from_body), PadPose { centre_in_ned: p.pad_centre_in_ned, heading: p.heading });
-        if let (Some(exposure), false) = (timeline.due(now_us), camera_dead) {
+        // Frames go out only while an agent flies.
+        if let (Some(exposure), false) = (timeline.due(now_us), camera_dead || agent.is_none()) {
             // Rendered on the camera thread while the vehicle steps on to its delivery.
             let (extra_us, late_by) = camera_faults.extra_latency_us();
             let at = exposure.mid_us + latency_us + extra_us;
@@ -247,6 +233,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             deliveries.push_back((at, late_by));
         }
         while deliveries.front().is_some_and(|(at, _)| *at <= now_us) {
+            let Some(a) = agent.as_mut() else { break };
             let late_by = deliveries.pop_front().map(|(_, by)| by).unwrap_or_default();
             let RenderedFrame { exposure, mut pixels, tags_in_view: in_view, blur_px: blur, jpeg } = timed(&mut profile.camera_wait_s, camera.take()).await?;
             let channels = setup.render.format.channels();
@@ -259,7 +246,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             if fault.as_ref().is_some_and(|f| f.died) {
                 // The previous frame's reaction first, then the stream stops.
                 if let Some((previous, previous_record)) = pending.take() {
-                    let mut waiter = Waiter { frames: &mut frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
+                    let mut waiter = Waiter { frames: &mut a.frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut a.child, group: a.group, cancel: &cancel };
                     if let Some(end) = timed(&mut profile.agent_wait_s, waiter.answer(&previous, previous_record, t_ns, &mut detected_count)).await? {
                         if end.0 == EndCause::AgentHung {
                             timeouts += 1;
@@ -268,7 +255,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                         break 'flight;
                     }
                 }
-                frames.close().await;
+                a.frames.close().await;
                 camera_dead = true;
                 deliveries.clear();
                 log.event(t_ns, 3, "camera fault: the camera died; the frame stream is closed")?;
@@ -312,7 +299,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
             };
             // Pipelined: the previous frame's reaction lands now, before this frame goes.
             if let Some((previous, previous_record)) = pending.take() {
-                let mut waiter = Waiter { frames: &mut frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
+                let mut waiter = Waiter { frames: &mut a.frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut a.child, group: a.group, cancel: &cancel };
                 let outcome = timed(&mut profile.agent_wait_s, waiter.answer(&previous, previous_record, t_ns, &mut detected_count)).await?;
                 if let Some(end) = outcome {
                     if end.0 == EndCause::AgentHung {
@@ -322,9 +309,9 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                     break 'flight;
                 }
             }
-            let offered = frames.offer(&header, &pixels)?;
+            let offered = a.frames.offer(&header, &pixels)?;
             if offered != Offer::Queued {
-                if frames.is_gone() {
+                if a.frames.is_gone() {
                     // The agent has closed its side: this frame never existed for it.
                     gone_at_end = true;
                     break 'flight;
@@ -338,7 +325,7 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
                 pending = Some((header, record));
                 continue;
             }
-            let mut waiter = Waiter { frames: &mut frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
+            let mut waiter = Waiter { frames: &mut a.frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut a.child, group: a.group, cancel: &cancel };
             let outcome = timed(&mut profile.agent_wait_s, waiter.answer(&header, record, t_ns, &mut detected_count)).await?;
             if let Some(end) = outcome {
                 if end.0 == EndCause::AgentHung {
@@ -357,10 +344,10 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         }
     }
     // The last frame's answer, when the flight ended with one outstanding.
-    if let (Some((previous, record)), None) = (pending.take(), &ended) {
+    if let (Some((previous, record)), None, Some(a)) = (pending.take(), &ended, agent.as_mut()) {
         let t_ns = side.time_us() * 1000;
-        if !frames.is_gone() {
-            let mut waiter = Waiter { frames: &mut frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut child, group, cancel: &cancel };
+        if !a.frames.is_gone() {
+            let mut waiter = Waiter { frames: &mut a.frames, router: &mut router, side: &mut *side, log: &mut log, child: &mut a.child, group: a.group, cancel: &cancel };
             if let Some(end) = waiter.answer(&previous, record, t_ns, &mut detected_count).await? {
                 if end.0 == EndCause::AgentHung {
                     timeouts += 1;
@@ -374,22 +361,31 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
         driver.finish(&mut log, side.time_us())?;
     }
     let t_ns = side.time_us() * 1000;
-    let dropped = frames.dropped() - gone_at_end as u64;
-    frames.end(&End { reason: EndReason::Finished, message: "the run is over".into() }).await;
-    let (cause, detail, code) = match ended {
-        Some(e) => e,
-        None => {
+    let mut dropped = dropped_before;
+    // The agent flying at the end hears that the run is over.
+    let mut last = None;
+    if let Some(Agent { child, group, console, frames }) = agent.take() {
+        dropped += frames.dropped() - gone_at_end as u64;
+        frames.end(&End { reason: EndReason::Finished, message: "the run is over".into() }).await;
+        last = Some((child, group, console));
+    }
+    let (cause, detail, code) = match (ended, last.as_mut()) {
+        (Some(e), _) => e,
+        // No agent at the end (a step stopped it, or never started it): the duration.
+        (None, None) => (EndCause::DurationReached, format!("the duration of {} s was reached", setup.duration_s), stopped_exit.flatten()),
+        (None, Some((child, group, _))) => {
+            let group = *group;
             // The duration is over (or the agent closed its stream): let it exit.
             match tokio::time::timeout(Duration::from_secs(5), child.wait()).await {
                 Ok(Ok(status)) if platform_stopped => (EndCause::PlatformStopped, "the platform drove its whole path".into(), status.code()),
                 Ok(Ok(status)) if side.time_us() < end_us => agent_exit(status.code()),
                 Ok(Ok(status)) => (EndCause::DurationReached, format!("the duration of {} s was reached", setup.duration_s), status.code()),
                 _ if platform_stopped => {
-                    group.stop(&mut child, AGENT_STOP_GRACE).await;
+                    group.stop(child, AGENT_STOP_GRACE).await;
                     (EndCause::PlatformStopped, "the platform drove its whole path; the agent was stopped".into(), None)
                 }
                 _ => {
-                    group.stop(&mut child, AGENT_STOP_GRACE).await;
+                    group.stop(child, AGENT_STOP_GRACE).await;
                     (EndCause::DurationReached, format!("the duration of {} s was reached; the agent was stopped", setup.duration_s), None)
                 }
             }
@@ -406,17 +402,106 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     let flight_wall_s = started.elapsed().as_secs_f64();
     profile.loop_s = (flight_wall_s - profile.vehicle_s - profile.agent_wait_s - profile.camera_wait_s - profile.paced_s).max(0.0);
     profile.rig_cpu_s = crate::process_group::own_cpu_s().zip(rig_cpu_at_start).map(|(end, start)| end - start);
-    profile.agent_cpu_s = group.leader_cpu_s().or(profile.agent_cpu_s);
     // The agent's whole group is ended (a hung or crashed agent's helpers too, and an
     // agent still running after the run's own end), and its console read to the end.
-    group.stop(&mut child, AGENT_STOP_GRACE).await;
-    console.drained(CONSOLE_DRAIN_TIMEOUT).await;
+    if let Some((mut child, group, console)) = last {
+        profile.agent_cpu_s = group.leader_cpu_s().or(profile.agent_cpu_s);
+        group.stop(&mut child, AGENT_STOP_GRACE).await;
+        console.drained(CONSOLE_DRAIN_TIMEOUT).await;
+    }
     record_lines(&mut log, &mut lines, t_ns)?;
     let mut report = report(side, &landing_samples, cause, detail, code, sent, dropped, detected_count, timeouts);
     report.links = router.counts();
     report.flight_wall_s = flight_wall_s;
     report.profile = profile;
     Ok(report)
+}
+
+/// The agent's process while it flies: its process group, its console's readers and
+/// its frame stream.
+struct Agent {
+    child: tokio::process::Child,
+    group: ProcessGroup,
+    console: crate::console::Console,
+    frames: vision_contract::stream_io::FrameLink,
+}
+
+/// The agent's console lines so far, on `/agent/log`.
+fn record_lines(log: &mut Log, lines: &mut mpsc::UnboundedReceiver<String>, t_ns: u64) -> Result<()> {
+    while let Ok(line) = lines.try_recv() {
+        let line = crate::console::strip_ansi(&line);
+        log.rec.write(Topic::AgentLog, t_ns, &topics::Log::line(t_ns, log_level(&line), "agent", line))?;
+    }
+    Ok(())
+}
+
+/// Starts the agent at `t_ns` and waits for it to connect to the frame stream; how the
+/// flight ends when it does not (it could not start, exited first, or never connected).
+async fn start_agent(setup: &FlightSetup, server: &FrameServer, mavlink_port: u16, lines_tx: &mpsc::UnboundedSender<String>, lines: &mut mpsc::UnboundedReceiver<String>, log: &mut Log<'_>, t_ns: u64) -> Result<std::result::Result<Agent, Ending>> {
+    let (program, args) = setup.agent_command.split_first().ok_or_else(|| Error::Render("no agent command".into()))?;
+    let mut command = tokio::process::Command::new(program);
+    command
+        .args(args)
+        .arg("--mavlink")
+        .arg(format!("udpout:127.0.0.1:{mavlink_port}"))
+        .arg("--camera")
+        .arg(server.endpoint.to_string())
+        .arg("--pad")
+        .arg(&setup.layout_path)
+        .arg("--camera-model")
+        .arg(&setup.camera_path)
+        .env("NO_COLOR", "1")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        // Its own process group: ending the agent ends the helpers it started too.
+        .process_group(0)
+        .kill_on_drop(true);
+    if let Some(config) = &setup.agent_config {
+        command.arg("--config").arg(config);
+    }
+    log.event(t_ns, 2, &format!("starting the agent: {}", setup.agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" ")))?;
+    let mut child = match command.spawn() {
+        Ok(c) => c,
+        Err(e) => {
+            let detail = format!("the agent could not start: {}: {e}", program.to_string_lossy());
+            log.event(t_ns, 4, &detail)?;
+            return Ok(Err((EndCause::AgentCrashed, detail, None)));
+        }
+    };
+    let group = ProcessGroup::of(&child);
+    let console = crate::console::forward_lines(&mut child, lines_tx.clone());
+    let frames = tokio::select! {
+        r = tokio::time::timeout(Duration::from_secs(10), server.accept()) => match r {
+            Ok(Ok(link)) => link,
+            Ok(Err(e)) => {
+                group.stop(&mut child, AGENT_STOP_GRACE).await;
+                console.drained(CONSOLE_DRAIN_TIMEOUT).await;
+                return Err(e.into());
+            }
+            Err(_) => {
+                group.stop(&mut child, AGENT_STOP_GRACE).await;
+                console.drained(CONSOLE_DRAIN_TIMEOUT).await;
+                record_lines(log, lines, t_ns)?;
+                let detail = "the agent never connected to the frame stream within 10 s".to_string();
+                log.event(t_ns, 4, &detail)?;
+                return Ok(Err((EndCause::AgentHung, detail, None)));
+            }
+        },
+        status = child.wait() => {
+            group.stop(&mut child, AGENT_STOP_GRACE).await;
+            console.drained(CONSOLE_DRAIN_TIMEOUT).await;
+            record_lines(log, lines, t_ns)?;
+            let code = status.ok().and_then(|s| s.code());
+            let detail = format!("the agent exited before connecting (status {code:?})");
+            log.event(t_ns, 4, &detail)?;
+            let cause = if code.is_some() { EndCause::AgentFailed } else { EndCause::AgentCrashed };
+            return Ok(Err((cause, detail, code)));
+        }
+    };
+    log.event(t_ns, 2, "the agent connected to the frame stream")?;
+    record_calibration(log, t_ns, &setup.camera)?;
+    Ok(Ok(Agent { child, group, console, frames }))
 }
 
 /// A flight of the scenario's steps alone, without an agent (a bench test): the world

@@ -41,6 +41,12 @@ impl StepDriver {
         self.runner.take_fault_starts().into_iter().filter_map(|step| self.fault_of_step.get(step).copied().flatten().map(|fault| (fault, step))).collect()
     }
 
+    /// The `start_agent` (true) and `stop_agent` (false) steps started since the last
+    /// call, by step index, for the flight to act on.
+    pub fn take_agent_actions(&mut self) -> Vec<(usize, bool)> {
+        self.runner.take_agent_actions()
+    }
+
     pub fn is_done(&self) -> bool {
         self.runner.is_done()
     }

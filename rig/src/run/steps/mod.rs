@@ -158,6 +158,11 @@ pub enum Action {
     /// Starts a sensor, vehicle, link or camera fault (`fault`), ended after
     /// `duration_s` if given.
     Fault,
+    /// Starts the scenario's agent (which then is not started with the run).
+    StartAgent,
+    /// Stops the agent (SIGTERM, then SIGKILL after a grace), its exit recorded; the
+    /// run goes on with the steps.
+    StopAgent,
 }
 
 impl Action {
@@ -394,6 +399,9 @@ fn key_line(text: &str, index: usize, key: &str) -> Option<usize> {
 pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&crate::vehicle::params::ParamStore>, faults: &[FaultSpec], backend: &str, with_agent: bool, text: &str, file: &Path) -> Result<()> {
     let mut total_s = 0.0;
     let mut named_entries: Vec<usize> = Vec::new();
+    // Whether the agent runs when each step starts: from the run's start unless a step
+    // starts it.
+    let mut agent_running = with_agent && !steps.iter().any(|s| s.action == Action::StartAgent);
     for (i, s) in steps.iter().enumerate() {
         let at = |field: &str| {
             let name = format!("steps[{i}].{field}");
@@ -430,7 +438,7 @@ pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&cra
             Action::ParamSet => &["name", "value"],
             Action::Command => &["name", "params"],
             Action::Fault => &["fault", "duration_s"],
-            Action::Wait | Action::Land | Action::Rtl | Action::StopSetpoints => &[],
+            Action::Wait | Action::Land | Action::Rtl | Action::StopSetpoints | Action::StartAgent | Action::StopAgent => &[],
         };
         let given = [
             ("force", s.force),
@@ -541,6 +549,17 @@ pub fn validate(steps: &[StepSpec], duration_s: f64, builtin_params: Option<&cra
                     }
                 }
             }
+            Action::StartAgent | Action::StopAgent if !with_agent => {
+                return bad("action", format!("an action of a scenario with an agent: {action} needs an [agent] table (this scenario flies the steps alone)"));
+            }
+            Action::StartAgent if agent_running => {
+                return bad("action", "start_agent only while the agent is not running: it is running here (started with the run or by an earlier step, and not stopped since)".into());
+            }
+            Action::StopAgent if !agent_running => {
+                return bad("action", "stop_agent only while the agent runs: it is not running here (a start_agent step starts it; an earlier stop_agent stopped it)".into());
+            }
+            Action::StartAgent => agent_running = true,
+            Action::StopAgent => agent_running = false,
             Action::Wait if s.expect == Expect::default() && s.hold_s == 0.0 => {
                 return bad("hold_s", "how long to wait (a wait without expectations needs hold_s)".into());
             }
@@ -730,6 +749,10 @@ mod tests {
         check("[[steps]]\naction = \"wait\"\nexpect = { metric = { crashed = \"< 1\" } }\n", &["steps[0].expect.metric.crashed (line 3)", "true or false"]);
         check("[[steps]]\naction = \"wait\"\nexpect = { metric = { pad_losses = true } }\n[agent]\n", &["steps[0].expect.metric.pad_losses (line 3)", "a comparison"]);
         check("[[steps]]\naction = \"wait\"\nexpect = { metric = { tracking_efficiency = \">= 0.6\" } }\n", &["steps[0].expect.metric.tracking_efficiency (line 3)", "no [agent]"]);
+        check("[[steps]]\naction = \"stop_agent\"\n", &["steps[0].action (line 2)", "needs an [agent] table"]);
+        check("[[steps]]\naction = \"start_agent\"\n\n[[steps]]\naction = \"start_agent\"\n[agent]\n", &["steps[1].action (line 5)", "it is running here"]);
+        check("[[steps]]\naction = \"start_agent\"\n\n[[steps]]\naction = \"stop_agent\"\n\n[[steps]]\naction = \"stop_agent\"\n[agent]\n", &["steps[2].action (line 8)", "not running here"]);
+        check("[[steps]]\naction = \"stop_agent\"\nmode = \"OFFBOARD\"\n[agent]\n", &["steps[0].mode (line 3)", "takes no mode"]);
         check("[[steps]]\naction = \"setpoint\"\nrate_hz = 1\nvelocity_mps = [0, 0, 0]\n", &["steps[0].rate_hz (line 3)", "2 Hz"]);
     }
 }

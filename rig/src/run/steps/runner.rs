@@ -103,6 +103,8 @@ pub struct StepRunner {
     rate_names: BTreeSet<String>,
     /// The `fault` steps started since last asked (their indices among the steps).
     fault_starts: Vec<usize>,
+    /// The `start_agent` and `stop_agent` steps started since last asked.
+    agent_actions: Vec<usize>,
 }
 
 fn us_s(us: u64) -> f64 {
@@ -165,7 +167,7 @@ impl StepRunner {
     pub fn new(specs: &[StepSpec]) -> Self {
         let statustext = specs.iter().map(|s| s.expect.statustext.as_deref().and_then(|r| Regex::new(r).ok())).collect();
         let rate_names = specs.iter().flat_map(|s| s.expect.rate_hz.keys().cloned()).collect();
-        Self { specs: specs.to_vec(), statustext, next: 0, running: None, stopped: false, results: Vec::new(), seen: Seen::default(), stream: None, target: (1, 1), rate_names, fault_starts: Vec::new() }
+        Self { specs: specs.to_vec(), statustext, next: 0, running: None, stopped: false, results: Vec::new(), seen: Seen::default(), stream: None, target: (1, 1), rate_names, fault_starts: Vec::new(), agent_actions: Vec::new() }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -329,7 +331,7 @@ impl StepRunner {
                 }
                 (c, p)
             }),
-            Action::Wait | Action::Setpoint | Action::StopSetpoints | Action::ParamSet | Action::Fault => None,
+            Action::Wait | Action::Setpoint | Action::StopSetpoints | Action::ParamSet | Action::Fault | Action::StartAgent | Action::StopAgent => None,
         };
         match spec.action {
             Action::Setpoint => {
@@ -339,6 +341,8 @@ impl StepRunner {
             Action::StopSetpoints => self.stream = None,
             // The flight's fault schedule starts it (the runner does no I/O).
             Action::Fault => self.fault_starts.push(index),
+            // The flight starts and stops the agent's process.
+            Action::StartAgent | Action::StopAgent => self.agent_actions.push(index),
             Action::ParamSet => {
                 if let (Some(name), Some(value)) = (&spec.name, spec.value) {
                     out.push(param_set(self.target, name, value));
@@ -530,6 +534,12 @@ impl StepRunner {
     /// steps: the flight starts their faults.
     pub fn take_fault_starts(&mut self) -> Vec<usize> {
         std::mem::take(&mut self.fault_starts)
+    }
+
+    /// The `start_agent` and `stop_agent` steps that started since the last call: each
+    /// step's index and whether it starts the agent (true) or stops it.
+    pub fn take_agent_actions(&mut self) -> Vec<(usize, bool)> {
+        std::mem::take(&mut self.agent_actions).into_iter().map(|i| (i, self.specs[i].action == Action::StartAgent)).collect()
     }
 
     pub fn take_results(&mut self) -> Vec<StepResult> {
