@@ -359,22 +359,40 @@ def test_bench_test_refuses_a_missing_device(tmp_path):
     assert not (tmp_path / "logs").exists()
 
 
+# The whole bench suite runs on real PX4 SITL (08's builtin-only tag keeps it from a
+# board over `rig bench-test`, not from PX4 SITL).
+ON_REAL_PX4 = sorted(p.name for p in BENCH.glob("*.toml"))
+# Where PX4 1.16 legitimately differs it reports by MAVLink EVENTs of its events
+# interface and sends no STATUSTEXT on the link: a refused arming ("Arming denied: ..."
+# in its console) and the GPS-loss failsafe ("Failsafe: blind land", then AUTO.LAND).
+# Its copies expect the EVENT in the text's place; the refused ack and the vehicle
+# staying disarmed, and the failsafe's AUTO.LAND not before EKF2_NOAID_TOUT (5 s) and
+# within 7 s, are checked as on the built-in vehicle.
+PX4_DIFFERS = {
+    "04-arm-disarm.toml": [('statustext = "(?i)arming denied", armed = false', 'message = { name = "EVENT" }, armed = false')],
+    "08-gps-loss.toml": [('within_s = 7\nexpect = { statustext = "switching to Descend" }', 'after_s = 4.5\nwithin_s = 7\nexpect = { mode = "AUTO.LAND", message = { name = "EVENT" } }'), ("hold_s = 3\nwithin_s = 10\n", "hold_s = 3\nwithin_s = 20\n")],
+}
+
+
 @pytest.mark.skipif(not os.environ.get("PX4_SITL_BIN"), reason="real PX4 SITL not available: set PX4_SITL_BIN to its px4 binary")
 def test_the_bench_suite_on_real_px4_sitl(tmp_path):
-    """The part of the suite that holds on real PX4 SITL so far (heartbeat, version,
-    message rates), on the px4-sitl backend. The parameter round trip is left out: PX4
-    SITL's PARAM_VALUE did not reach the steps within 5 s (not yet understood)."""
-    paths = []
-    for name in ["01-heartbeat-version.toml", "03-message-rates.toml"]:
-        text = bench_copy(tmp_path, name).read_text() + '\n[backend]\nkind = "px4-sitl"\n'
-        p = tmp_path / f"px4-{name}"
-        p.write_text(text)
-        paths.append(p)
-    r = rig_run(*paths, "--logs", tmp_path / "logs", "--json", timeout=900)
-    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
-    for e in json.loads(r.stdout):
-        assert run_end(e["file"])["backend"] == "px4-sitl"
-        assert all(s["verdict"] == "passed" for s in steps_of(e["file"])), steps_of(e["file"])
+    """The bench suite on the px4-sitl backend, one PX4 at a time: heartbeat and
+    version, the parameter round trip (PX4 answers parameter messages once its startup
+    script has finished, ~10 s into SITL: the first read waits, writes are sent again
+    until confirmed), message rates, a refused arming (PX4's EVENT for it), takeoff /
+    hover / land, the offboard-loss failsafe, RTL, GPS loss in a hover (PX4's blind
+    land). Every step passes."""
+    assert len(ON_REAL_PX4) == 8
+    for name in ON_REAL_PX4:
+        text = bench_copy(tmp_path, name, PX4_DIFFERS.get(name, ())).read_text() + '\n[backend]\nkind = "px4-sitl"\n'
+        path = tmp_path / f"px4-{name}"
+        path.write_text(text)
+        r = rig_run(path, "--logs", tmp_path / "logs", "--json", timeout=900)
+        assert r.returncode == 0, (name, r.stdout[-4000:] + r.stderr[-4000:])
+        [e] = json.loads(r.stdout)
+        assert run_end(e["file"])["backend"] == "px4-sitl" and e["metrics"]["cause"] == "steps_done", (name, e["metrics"])
+        steps = steps_of(e["file"])
+        assert len(steps) == len(tomllib.loads(text)["steps"]) and all(s["verdict"] == "passed" for s in steps), (name, steps)
 
 
 WORKFLOW = ROOT / ".github" / "workflows" / "nightly.yml"
