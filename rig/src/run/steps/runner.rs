@@ -492,7 +492,13 @@ impl StepRunner {
         let unreported: Vec<&String> = spec.expect.param.keys().filter(|n| !checks.iter().any(|c| c.key == format!("param.{n}") && c.holds)).collect();
         if !unreported.is_empty() && run.param_asked_us.is_none_or(|t| now_us >= t + PARAM_RETRY_US) {
             for name in unreported {
-                out.push(param_request(self.target, name));
+                match (spec.action, &spec.name, spec.value) {
+                    // A write not confirmed yet goes again, as QGroundControl retries
+                    // one (PX4 drops parameter messages until its startup script has
+                    // finished; its PARAM_VALUE answers the write).
+                    (Action::ParamSet, Some(set), Some(value)) if set == name && run.param_asked_us.is_some() => out.push(param_set(self.target, name, value)),
+                    _ => out.push(param_request(self.target, name)),
+                }
             }
             run.param_asked_us = Some(now_us);
         }
@@ -772,7 +778,7 @@ mod tests {
         r.observe(100_000, &VEHICLE, &report(0));
         r.poll(100_000);
         assert!(r.take_results().is_empty(), "still 0");
-        assert!(matches!(r.poll(1_000_000).as_slice(), [MavMessage::PARAM_REQUEST_READ(_)]), "asked again");
+        assert!(matches!(r.poll(1_000_000).as_slice(), [MavMessage::PARAM_SET(_)]), "a write not confirmed goes again");
         r.observe(1_100_000, &VEHICLE, &report(4));
         r.poll(1_100_000);
         assert_eq!(r.take_results()[0].verdict, StepVerdict::Passed);
