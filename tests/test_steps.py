@@ -189,6 +189,9 @@ def test_every_kind_of_expectation_can_fail(tmp_path, name, replace, wants):
         ('[[faults]]\nkind = "gps_loss"\ntarget = "gps"\nat_s = 3\n\n[[steps]]\naction = "fault"\nfault = 0\n', ["steps[0].fault (line 14)", "no time of its own"]),
         ('[[steps]]\naction = "fault"\nfault = { kind = "gps_loss", target = "gps" }\nduration_s = -1\n', ["steps[0].duration_s (line 10)"]),
         ('[[steps]]\naction = "wait"\nhold_s = 1\nduration_s = 3\n', ["steps[0].duration_s (line 10)", "takes no duration_s"]),
+        ('[[steps]]\naction = "wait"\nexpect = { metric = { tracking_eficiency = ">= 0.6" } }\n', ["steps[0].expect.metric.tracking_eficiency (line 9)", "tracking_efficiency, touchdown_error_m", "pad_losses"]),
+        ('[[steps]]\naction = "wait"\nexpect = { metric = { crashed = ">= 1" } }\n', ["steps[0].expect.metric.crashed (line 9)", "true or false"]),
+        ('[[steps]]\naction = "wait"\nexpect = { metric = { tracking_efficiency = ">= 0.6" } }\n', ["steps[0].expect.metric.tracking_efficiency (line 9)", "no [agent]"]),
     ],
 )
 def test_bad_steps_are_refused_before_anything_runs(tmp_path, steps, wants):
@@ -200,19 +203,124 @@ def test_bad_steps_are_refused_before_anything_runs(tmp_path, steps, wants):
     assert not (tmp_path / "logs").exists(), "a bad scenario left files"
 
 
+def with_agent_and_steps(tmp_path, steps, name="both", replace=()):
+    """fixtures/scenarios/still-pad.toml with [agent] and `steps` added (`replace` applied
+    to it first, each must hit)."""
+    text = (ROOT / "fixtures" / "scenarios" / "still-pad.toml").read_text().replace('"../', f'"{FIXTURES}/')
+    for old, new in replace:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text + "\n[agent]\n\n" + steps)
+    return path
+
+
 def test_steps_and_an_agent_fly_together(tmp_path):
     """With [agent] the agent flies the landing while the steps check: the vehicle armed
-    by the agent, the mode it switches to, then landed."""
-    text = (ROOT / "fixtures" / "scenarios" / "still-pad.toml").read_text().replace('"../', f'"{FIXTURES}/')
-    text += '\n[agent]\n\n[[steps]]\naction = "wait"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD" }\n\n[[steps]]\naction = "wait"\nwithin_s = 35\nexpect = { landed = true }\n'
-    path = tmp_path / "both.toml"
-    path.write_text(text)
+    by the agent, the mode it switches to, the tracking efficiency of the record so far
+    once the agent follows (a metric expectation), then landed."""
+    path = with_agent_and_steps(tmp_path, '[[steps]]\naction = "wait"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD" }\n\n[[steps]]\naction = "wait"\nwithin_s = 10\nexpect = { metric = { tracking_efficiency = ">= 0.6", crashed = false } }\n\n[[steps]]\naction = "wait"\nwithin_s = 30\nexpect = { landed = true }\n')
     r = rig_run(path, "--logs", tmp_path / "logs", "--json")
     [e] = json.loads(r.stdout)
     assert r.returncode == 0 and e["verdict"]["passed"], r.stdout[-3000:] + r.stderr[-3000:]
     assert e["metrics"]["cause"] == "agent_finished" and e["metrics"]["frames"] > 100
     steps = steps_of(e["file"])
-    assert [s["verdict"] for s in steps] == ["passed", "passed"], steps
+    assert [s["verdict"] for s in steps] == ["passed", "passed", "passed"], steps
+    seen = steps[1]["seen"]["metric.tracking_efficiency"]
+    assert float(seen["value"]) >= 0.6 and steps[1]["start_s"] <= seen["time_s"] <= steps[1]["end_s"], steps[1]
+    assert steps[1]["seen"]["metric.crashed"]["value"] == "false"
+
+
+def test_a_metric_expectation_that_does_not_hold_fails_saying_the_value_and_when(tmp_path):
+    """The same flight asked for a tracking efficiency it does not have (below 0.05):
+    the step fails naming the metric, the comparison, the value of the record so far and
+    when it was computed; the landing step after it is skipped."""
+    path = with_agent_and_steps(tmp_path, '[[steps]]\naction = "wait"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD" }\n\n[[steps]]\naction = "wait"\nwithin_s = 3\nexpect = { metric = { tracking_efficiency = "< 0.05" } }\n\n[[steps]]\naction = "wait"\nwithin_s = 35\nexpect = { landed = true }\n', "unmet")
+    r = rig_run(path, "--logs", tmp_path / "logs")
+    assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-3000:]
+    found = re.search(r"step 2 wait \(([0-9.]+)-([0-9.]+) s\) not met within 3 s: metric.tracking_efficiency: expected < 0.05, last seen ([0-9.]+) at ([0-9.]+) s", r.stdout)
+    assert found, r.stdout
+    start, end, value, at = map(float, found.groups())
+    assert value >= 0.05 and start <= at <= end, found.group(0)
+    [mcap] = (tmp_path / "logs").glob("*.mcap")
+    assert [s["verdict"] for s in steps_of(mcap)] == ["passed", "failed", "skipped"]
+
+
+STOP_MID_FOLLOW = (
+    '[[steps]]\naction = "param_set"\nname = "COM_OF_LOSS_T"\nvalue = 1.0\nwithin_s = 5\nexpect = { param = { COM_OF_LOSS_T = 1.0 } }\n\n'
+    '[[steps]]\naction = "param_set"\nname = "COM_OBL_RC_ACT"\nvalue = 4\nwithin_s = 5\nexpect = { param = { COM_OBL_RC_ACT = 4 } }\n\n'
+    '[[steps]]\naction = "wait"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD", altitude_m = "> 1.0" }\n\n'
+    '[[steps]]\naction = "stop_agent"\nafter_s = 0.9\nwithin_s = 6\nexpect = { mode = "AUTO.LAND" }\n\n'
+    '[[steps]]\naction = "wait"\nwithin_s = 30\nexpect = { landed = true }\n'
+)
+# Where the vehicle lands after the failsafe is PX4's business, not the agent's.
+NO_LANDING_CRITERIA = [("duration_s = 60", "duration_s = 90"), ('[criteria]\nlanded_on_pad = true\ntouchdown_error_m = "< 0.10"\n', "")]
+
+
+def test_stop_agent_mid_follow_then_px4s_offboard_loss_failsafe_lands(tmp_path):
+    """The real agent follows; a stop_agent step ends it (SIGTERM, awaited, its exit on
+    /events and /run/end); no frame goes out after; the vehicle, without setpoints,
+    switches to AUTO.LAND after COM_OF_LOSS_T (1 s, not before: after_s) and lands; the
+    run ends steps_done, not agent_failed."""
+    path = with_agent_and_steps(tmp_path, STOP_MID_FOLLOW, "stop", NO_LANDING_CRITERIA)
+    r = rig_run(path, "--logs", tmp_path / "logs", "--json")
+    [e] = json.loads(r.stdout)
+    assert r.returncode == 0 and e["verdict"]["passed"], r.stdout[-3000:] + r.stderr[-3000:]
+    steps = steps_of(e["file"])
+    assert [s["verdict"] for s in steps] == ["passed"] * 5, steps
+    stop = steps[3]
+    assert stop["action"] == "stop_agent" and stop["seen"]["mode"]["time_s"] >= stop["start_s"] + 0.9, stop
+    end = run_end(e["file"])
+    assert end["cause"] == "steps_done", end
+    [stopped] = [m for m in records(e["file"], "/events") if "stopped the agent" in m["message"]]
+    assert stopped["message"].startswith("step 4 stopped the agent (") and "the run goes on with the steps" in stopped["message"], stopped
+    frames = records(e["file"], "/camera/frames")
+    assert frames and max(f["delivered_time_s"] for f in frames) <= stop["start_s"] + 1e-6, (frames[-1], stop)
+    # The agent's last words were read before the run went on.
+    assert records(e["file"], "/agent/log")
+
+
+def test_a_planted_failsafe_regression_fails_the_stop_agent_step(tmp_path):
+    """COM_OBL_RC_ACT 5 (hold, not land): the stop_agent step fails saying the mode seen."""
+    steps = STOP_MID_FOLLOW.replace("value = 4\n", "value = 5\n").replace("COM_OBL_RC_ACT = 4 }", "COM_OBL_RC_ACT = 5 }")
+    path = with_agent_and_steps(tmp_path, steps, "stop-hold", NO_LANDING_CRITERIA)
+    r = rig_run(path, "--logs", tmp_path / "logs")
+    assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "step 4 stop_agent" in r.stdout and "mode: expected AUTO.LAND, last seen AUTO.LOITER at" in r.stdout, r.stdout
+    [mcap] = (tmp_path / "logs").glob("*.mcap")
+    assert run_end(mcap)["cause"] == "steps_done"
+
+
+def test_start_agent_after_a_wait_then_offboard(tmp_path):
+    """With a start_agent step the agent does not start with the run: the vehicle waits
+    on the ground, no frame goes out, then the step starts the real agent, which arms
+    and switches to OFFBOARD; it then lands and finishes the run as always."""
+    steps = '[[steps]]\naction = "wait"\nhold_s = 3\nwithin_s = 5\nexpect = { landed = true, armed = false }\n\n[[steps]]\naction = "start_agent"\nwithin_s = 20\nexpect = { armed = true, mode = "OFFBOARD" }\n'
+    path = with_agent_and_steps(tmp_path, steps, "start")
+    r = rig_run(path, "--logs", tmp_path / "logs", "--json")
+    [e] = json.loads(r.stdout)
+    assert r.returncode == 0 and e["verdict"]["passed"], r.stdout[-3000:] + r.stderr[-3000:]
+    steps = steps_of(e["file"])
+    assert [s["verdict"] for s in steps] == ["passed", "passed"] and steps[1]["start_s"] >= 3.0, steps
+    events = [m["message"] for m in records(e["file"], "/events")]
+    assert "step 2 starts the agent" in events and events.index("step 2 starts the agent") < events.index("the agent connected to the frame stream"), events
+    frames = records(e["file"], "/camera/frames")
+    assert frames and min(f["delivered_time_s"] for f in frames) >= steps[1]["start_s"], frames[0]
+    assert e["metrics"]["cause"] == "agent_finished" and e["metrics"]["landed_on_pad"], e["metrics"]
+
+
+def test_agent_steps_are_refused_without_an_agent_or_out_of_order(tmp_path):
+    for steps, wants in [
+        ('[[steps]]\naction = "stop_agent"\n', ["steps[0].action (line 8)", "needs an [agent] table"]),
+        ('[agent]\n\n[[steps]]\naction = "stop_agent"\n\n[[steps]]\naction = "stop_agent"\n', ["steps[1].action (line 13)", "not running here"]),
+        ('[agent]\n\n[[steps]]\naction = "wait"\nhold_s = 1\n\n[[steps]]\naction = "start_agent"\n\n[[steps]]\naction = "start_agent"\n', ["steps[2].action (line 17)", "it is running here"]),
+    ]:
+        path = tmp_path / "bad.toml"
+        path.write_text(f'name = "bad"\nduration_s = 30\n\n[camera]\nmodel = "{FIXTURES}/cameras/logitech-640x480.toml"\npad = "{FIXTURES}/pads/paper-pad.toml"\n{steps}')
+        r = rig_run(path, "--logs", tmp_path / "logs", timeout=60)
+        assert r.returncode == 2, r.stdout + r.stderr
+        assert "bad.toml" in r.stderr and all(w in r.stderr for w in wants), (steps, r.stderr)
+        assert not (tmp_path / "logs").exists(), "a bad scenario left files"
 
 
 def test_bench_test_runs_the_suite_over_a_pty_pixhawk(tmp_path):
@@ -251,22 +359,40 @@ def test_bench_test_refuses_a_missing_device(tmp_path):
     assert not (tmp_path / "logs").exists()
 
 
+# The whole bench suite runs on real PX4 SITL (08's builtin-only tag keeps it from a
+# board over `rig bench-test`, not from PX4 SITL).
+ON_REAL_PX4 = sorted(p.name for p in BENCH.glob("*.toml"))
+# Where PX4 1.16 legitimately differs it reports by MAVLink EVENTs of its events
+# interface and sends no STATUSTEXT on the link: a refused arming ("Arming denied: ..."
+# in its console) and the GPS-loss failsafe ("Failsafe: blind land", then AUTO.LAND).
+# Its copies expect the EVENT in the text's place; the refused ack and the vehicle
+# staying disarmed, and the failsafe's AUTO.LAND not before EKF2_NOAID_TOUT (5 s) and
+# within 7 s, are checked as on the built-in vehicle.
+PX4_DIFFERS = {
+    "04-arm-disarm.toml": [('statustext = "(?i)arming denied", armed = false', 'message = { name = "EVENT" }, armed = false')],
+    "08-gps-loss.toml": [('within_s = 7\nexpect = { statustext = "switching to Descend" }', 'after_s = 4.5\nwithin_s = 7\nexpect = { mode = "AUTO.LAND", message = { name = "EVENT" } }'), ("hold_s = 3\nwithin_s = 10\n", "hold_s = 3\nwithin_s = 20\n")],
+}
+
+
 @pytest.mark.skipif(not os.environ.get("PX4_SITL_BIN"), reason="real PX4 SITL not available: set PX4_SITL_BIN to its px4 binary")
 def test_the_bench_suite_on_real_px4_sitl(tmp_path):
-    """The part of the suite that holds on real PX4 SITL so far (heartbeat, version,
-    message rates), on the px4-sitl backend. The parameter round trip is left out: PX4
-    SITL's PARAM_VALUE did not reach the steps within 5 s (not yet understood)."""
-    paths = []
-    for name in ["01-heartbeat-version.toml", "03-message-rates.toml"]:
-        text = bench_copy(tmp_path, name).read_text() + '\n[backend]\nkind = "px4-sitl"\n'
-        p = tmp_path / f"px4-{name}"
-        p.write_text(text)
-        paths.append(p)
-    r = rig_run(*paths, "--logs", tmp_path / "logs", "--json", timeout=900)
-    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
-    for e in json.loads(r.stdout):
-        assert run_end(e["file"])["backend"] == "px4-sitl"
-        assert all(s["verdict"] == "passed" for s in steps_of(e["file"])), steps_of(e["file"])
+    """The bench suite on the px4-sitl backend, one PX4 at a time: heartbeat and
+    version, the parameter round trip (PX4 answers parameter messages once its startup
+    script has finished, ~10 s into SITL: the first read waits, writes are sent again
+    until confirmed), message rates, a refused arming (PX4's EVENT for it), takeoff /
+    hover / land, the offboard-loss failsafe, RTL, GPS loss in a hover (PX4's blind
+    land). Every step passes."""
+    assert len(ON_REAL_PX4) == 8
+    for name in ON_REAL_PX4:
+        text = bench_copy(tmp_path, name, PX4_DIFFERS.get(name, ())).read_text() + '\n[backend]\nkind = "px4-sitl"\n'
+        path = tmp_path / f"px4-{name}"
+        path.write_text(text)
+        r = rig_run(path, "--logs", tmp_path / "logs", "--json", timeout=900)
+        assert r.returncode == 0, (name, r.stdout[-4000:] + r.stderr[-4000:])
+        [e] = json.loads(r.stdout)
+        assert run_end(e["file"])["backend"] == "px4-sitl" and e["metrics"]["cause"] == "steps_done", (name, e["metrics"])
+        steps = steps_of(e["file"])
+        assert len(steps) == len(tomllib.loads(text)["steps"]) and all(s["verdict"] == "passed" for s in steps), (name, steps)
 
 
 WORKFLOW = ROOT / ".github" / "workflows" / "nightly.yml"

@@ -13,6 +13,7 @@ use regex::Regex;
 
 use super::{enum_name, mav_cmd, mav_result, mode_by_name, result_name, Action, NumberCheck, ParamNumber, SetpointFrame, StepSpec, RATE_WINDOW_S};
 use crate::record::topics::{SeenValue, StepResult, StepVerdict};
+use crate::scenario::{parse_comparison, Criterion};
 use crate::vehicle::modes::FlightMode;
 
 /// A command unacknowledged this long is sent again (as QGroundControl and MAVSDK do),
@@ -44,6 +45,8 @@ struct Seen {
     arrivals: BTreeMap<String, VecDeque<u64>>,
     /// A chunked STATUSTEXT so far: its id and the text of its chunks.
     statustext_chunks: Option<(u16, String)>,
+    /// The metrics of the run's record so far, as of when they were computed.
+    metrics: Option<(u64, crate::eval::Metrics)>,
 }
 
 /// The step now running.
@@ -100,6 +103,8 @@ pub struct StepRunner {
     rate_names: BTreeSet<String>,
     /// The `fault` steps started since last asked (their indices among the steps).
     fault_starts: Vec<usize>,
+    /// The `start_agent` and `stop_agent` steps started since last asked.
+    agent_actions: Vec<usize>,
 }
 
 fn us_s(us: u64) -> f64 {
@@ -162,7 +167,7 @@ impl StepRunner {
     pub fn new(specs: &[StepSpec]) -> Self {
         let statustext = specs.iter().map(|s| s.expect.statustext.as_deref().and_then(|r| Regex::new(r).ok())).collect();
         let rate_names = specs.iter().flat_map(|s| s.expect.rate_hz.keys().cloned()).collect();
-        Self { specs: specs.to_vec(), statustext, next: 0, running: None, stopped: false, results: Vec::new(), seen: Seen::default(), stream: None, target: (1, 1), rate_names, fault_starts: Vec::new() }
+        Self { specs: specs.to_vec(), statustext, next: 0, running: None, stopped: false, results: Vec::new(), seen: Seen::default(), stream: None, target: (1, 1), rate_names, fault_starts: Vec::new(), agent_actions: Vec::new() }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -177,6 +182,22 @@ impl StepRunner {
     /// Whether every step that ran passed so far.
     pub fn failed(&self) -> bool {
         self.stopped
+    }
+
+    /// Whether the step running now, or the one to start next, expects a metric (the
+    /// flight then hands it the record's metrics, `observe_metrics`).
+    pub fn wants_metrics(&self) -> bool {
+        let index = match &self.running {
+            Some(run) => run.index,
+            None if !self.stopped => self.next,
+            None => return false,
+        };
+        self.specs.get(index).is_some_and(|s| !s.expect.metric.is_empty())
+    }
+
+    /// The metrics `rig eval` computes of the run's record up to simulated `t_us`.
+    pub fn observe_metrics(&mut self, t_us: u64, metrics: crate::eval::Metrics) {
+        self.seen.metrics = Some((t_us, metrics));
     }
 
     /// A message from the vehicle at simulated `t_us`.
@@ -310,7 +331,7 @@ impl StepRunner {
                 }
                 (c, p)
             }),
-            Action::Wait | Action::Setpoint | Action::StopSetpoints | Action::ParamSet | Action::Fault => None,
+            Action::Wait | Action::Setpoint | Action::StopSetpoints | Action::ParamSet | Action::Fault | Action::StartAgent | Action::StopAgent => None,
         };
         match spec.action {
             Action::Setpoint => {
@@ -320,6 +341,8 @@ impl StepRunner {
             Action::StopSetpoints => self.stream = None,
             // The flight's fault schedule starts it (the runner does no I/O).
             Action::Fault => self.fault_starts.push(index),
+            // The flight starts and stops the agent's process.
+            Action::StartAgent | Action::StopAgent => self.agent_actions.push(index),
             Action::ParamSet => {
                 if let (Some(name), Some(value)) = (&spec.name, spec.value) {
                     out.push(param_set(self.target, name, value));
@@ -431,6 +454,24 @@ impl StepRunner {
             };
             out.push(Check { key: "statustext".into(), expected: format!("/{want}/"), holds: run.statustext_matched.is_some(), seen: value });
         }
+        for (name, want) in &e.metric {
+            let (expected, holds_for): (String, Box<dyn Fn(f64) -> bool>) = match want {
+                Criterion::Flag(flag) => (flag.to_string(), Box::new(move |v| (v != 0.0) == *flag)),
+                Criterion::Compare(text) => {
+                    let check = parse_comparison(text);
+                    (text.clone(), Box::new(move |v| check.is_some_and(|(op, limit)| op.holds(v, limit))))
+                }
+            };
+            let is_flag = matches!(want, Criterion::Flag(_));
+            let (holds, value) = match &seen.metrics {
+                Some((t, m)) => match m.value(name) {
+                    Some(v) => (holds_for(v), seen_at(if is_flag { (v != 0.0).to_string() } else { format!("{v:.4}") }, *t)),
+                    None => (false, seen_at("not measured yet".into(), *t)),
+                },
+                None => (false, never()),
+            };
+            out.push(Check { key: format!("metric.{name}"), expected, holds, seen: value });
+        }
         if let Some(want) = &e.message {
             let value = match &run.message {
                 Some((t, fields)) => seen_at(fields.clone(), *t),
@@ -451,7 +492,13 @@ impl StepRunner {
         let unreported: Vec<&String> = spec.expect.param.keys().filter(|n| !checks.iter().any(|c| c.key == format!("param.{n}") && c.holds)).collect();
         if !unreported.is_empty() && run.param_asked_us.is_none_or(|t| now_us >= t + PARAM_RETRY_US) {
             for name in unreported {
-                out.push(param_request(self.target, name));
+                match (spec.action, &spec.name, spec.value) {
+                    // A write not confirmed yet goes again, as QGroundControl retries
+                    // one (PX4 drops parameter messages until its startup script has
+                    // finished; its PARAM_VALUE answers the write).
+                    (Action::ParamSet, Some(set), Some(value)) if set == name && run.param_asked_us.is_some() => out.push(param_set(self.target, name, value)),
+                    _ => out.push(param_request(self.target, name)),
+                }
             }
             run.param_asked_us = Some(now_us);
         }
@@ -495,6 +542,12 @@ impl StepRunner {
         std::mem::take(&mut self.fault_starts)
     }
 
+    /// The `start_agent` and `stop_agent` steps that started since the last call: each
+    /// step's index and whether it starts the agent (true) or stops it.
+    pub fn take_agent_actions(&mut self) -> Vec<(usize, bool)> {
+        std::mem::take(&mut self.agent_actions).into_iter().map(|i| (i, self.specs[i].action == Action::StartAgent)).collect()
+    }
+
     pub fn take_results(&mut self) -> Vec<StepResult> {
         std::mem::take(&mut self.results)
     }
@@ -525,7 +578,7 @@ fn expected_of(spec: &StepSpec) -> BTreeMap<String, String> {
     let mut out = BTreeMap::new();
     for (k, v) in value.as_object().into_iter().flatten() {
         match v {
-            serde_json::Value::Object(inner) if k == "param" || k == "rate_hz" => {
+            serde_json::Value::Object(inner) if k == "param" || k == "rate_hz" || k == "metric" => {
                 for (name, want) in inner {
                     out.insert(format!("{k}.{name}"), want.as_str().map_or_else(|| want.to_string(), str::to_string));
                 }
@@ -628,7 +681,7 @@ mod tests {
             faults: Vec<crate::run::faults::FaultSpec>,
         }
         let doc: Doc = toml::from_str(text).unwrap();
-        super::super::validate(&doc.steps, 600.0, None, &doc.faults, "builtin", text, std::path::Path::new("s.toml")).unwrap();
+        super::super::validate(&doc.steps, 600.0, None, &doc.faults, "builtin", true, text, std::path::Path::new("s.toml")).unwrap();
         StepRunner::new(&doc.steps)
     }
 
@@ -725,7 +778,7 @@ mod tests {
         r.observe(100_000, &VEHICLE, &report(0));
         r.poll(100_000);
         assert!(r.take_results().is_empty(), "still 0");
-        assert!(matches!(r.poll(1_000_000).as_slice(), [MavMessage::PARAM_REQUEST_READ(_)]), "asked again");
+        assert!(matches!(r.poll(1_000_000).as_slice(), [MavMessage::PARAM_SET(_)]), "a write not confirmed goes again");
         r.observe(1_100_000, &VEHICLE, &report(4));
         r.poll(1_100_000);
         assert_eq!(r.take_results()[0].verdict, StepVerdict::Passed);
@@ -809,6 +862,35 @@ mod tests {
         version.observe(30_000, &VEHICLE, &heartbeat(false, FlightMode::Hold));
         version.poll(30_000);
         assert_eq!(version.take_results()[0].verdict, StepVerdict::Passed);
+    }
+
+    #[test]
+    fn a_metric_expectation_reads_the_records_metrics_so_far_and_fails_saying_what_and_when() {
+        let text = "[[steps]]\naction = \"wait\"\nwithin_s = 5\nexpect = { metric = { tracking_efficiency = \">= 0.6\", crashed = false } }\n";
+        let mut r = runner(text);
+        assert!(r.wants_metrics(), "the first step, before it starts");
+        r.poll(0);
+        r.observe_metrics(100_000, crate::eval::Metrics::default());
+        r.poll(100_000);
+        assert!(r.take_results().is_empty(), "no detection yet: not measured");
+        r.observe_metrics(200_000, crate::eval::Metrics { tracking_efficiency: Some(0.4), ..Default::default() });
+        r.poll(200_000);
+        assert!(r.take_results().is_empty(), "0.4 is below 0.6");
+        r.observe_metrics(300_000, crate::eval::Metrics { tracking_efficiency: Some(0.75), ..Default::default() });
+        r.poll(300_000);
+        let passed = r.take_results();
+        assert_eq!(passed[0].verdict, StepVerdict::Passed, "{passed:?}");
+        assert_eq!(passed[0].seen["metric.tracking_efficiency"].value, "0.7500");
+        assert!(!r.wants_metrics(), "no step left that expects one");
+
+        let mut low = runner(text);
+        low.poll(0);
+        low.observe_metrics(1_500_000, crate::eval::Metrics { tracking_efficiency: Some(0.31), crashed: true, ..Default::default() });
+        low.poll(5_000_000);
+        let failed = low.take_results();
+        assert_eq!(failed[0].verdict, StepVerdict::Failed);
+        let words = failed[0].describe_failure();
+        assert!(words.contains("metric.tracking_efficiency: expected >= 0.6, last seen 0.3100 at 1.50 s") && words.contains("metric.crashed: expected false, last seen true"), "{words}");
     }
 
     #[test]
