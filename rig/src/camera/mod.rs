@@ -4,5 +4,6 @@ pub mod capture;
 pub mod cli;
 mod maps;
 pub mod render;
+mod sample;
 pub mod worker;
 pub mod tags;

@@ -1,10 +1,10 @@
 //! The downward camera's view: ground and pad textures mapped through the true camera
 //! and platform poses with the camera's lens distortion, then motion blur, lighting and
-//! sensor noise. OpenCV does the per-pixel sampling.
+//! sensor noise. The per-pixel sampling is OpenCV's remap, bit for bit, in `sample`.
 //!
 //! Both surfaces are planes, so each output pixel's texture coordinate is a homography
 //! of its undistorted viewing ray. The rays are computed once per camera; a frame costs
-//! two homography passes, two `remap`s and the effects.
+//! two homography passes, two bilinear samplings and the effects.
 
 use nalgebra::{Isometry3, Matrix3, Vector2, Vector3};
 use opencv::core::{self, Mat, Scalar, Size, CV_32F, CV_8U};
@@ -18,6 +18,7 @@ use vision_contract::pad::PadLayout;
 use vision_contract::stream::PixelFormat;
 
 use super::maps::fill_maps;
+use super::sample::{sample_row, Border, Texture};
 use super::tags;
 use crate::error::{Error, Result};
 
@@ -238,20 +239,18 @@ impl Renderer {
                 h_ground = shift * h_ground;
             }
             fill_maps(&self.half_rays, (w / 2) as usize, core::Rect::new(0, 0, w / 2, h / 2), &h_ground, &mut self.ground_maps, i16::MIN)?;
-            let [gxy, gf] = &self.ground_maps;
-            opencv::imgproc::remap(&self.ground_levels[ground_level], &mut self.ground_half, gxy, gf, opencv::imgproc::INTER_LINEAR, core::BORDER_REPLICATE, Scalar::all(0.0))
-                .map_err(cv)?;
+            let texture = &self.ground_levels[ground_level];
+            if self.ground_half.rows() != h / 2 || self.ground_half.cols() != w / 2 || self.ground_half.typ() != texture.typ() {
+                self.ground_half = Mat::new_rows_cols_with_default(h / 2, w / 2, texture.typ(), Scalar::all(0.0)).map_err(cv)?;
+            }
+            sample_region(texture, &self.ground_maps, &mut self.ground_half, core::Rect::new(0, 0, w / 2, h / 2), Border::Replicate)?;
             opencv::imgproc::resize(&self.ground_half, &mut self.frame, Size::new(w, h), 0.0, 0.0, opencv::imgproc::INTER_LINEAR).map_err(cv)?;
         } else if self.frame.rows() != h || self.frame.cols() != w || self.frame.typ() != self.pad_levels[0].typ() {
             self.frame = Mat::new_rows_cols_with_default(h, w, self.pad_levels[0].typ(), Scalar::all(0.0)).map_err(cv)?;
         }
         if let Some(roi) = pad_roi {
             fill_maps(&self.rays, w as usize, roi, &h_pad, &mut self.pad_maps, i16::MIN)?;
-            let pxy = Mat::roi(&self.pad_maps[0], roi).map_err(cv)?;
-            let pf = Mat::roi(&self.pad_maps[1], roi).map_err(cv)?;
-            let mut dst = Mat::roi_mut(&mut self.frame, roi).map_err(cv)?;
-            opencv::imgproc::remap(&self.pad_levels[pad_level], &mut dst, &pxy, &pf, opencv::imgproc::INTER_LINEAR, core::BORDER_TRANSPARENT, Scalar::all(0.0))
-                .map_err(cv)?;
+            sample_region(&self.pad_levels[pad_level], &self.pad_maps, &mut self.frame, roi, Border::Transparent)?;
         }
         // Blur, lighting and noise in one pass over the frame.
         let offset = if self.noise.is_empty() { 0 } else { self.rng.random_range(0..NOISE_SLACK) };
@@ -337,6 +336,23 @@ impl Renderer {
         }
         out
     }
+}
+
+/// Samples `texture` into `dst` inside `roi` through `maps` (both of `dst`'s size),
+/// as OpenCV's `remap` (INTER_LINEAR) would, bit for bit (see `sample`).
+fn sample_region(texture: &Mat, maps: &[Mat; 2], dst: &mut Mat, roi: core::Rect, border: Border) -> Result<()> {
+    let channels = texture.channels() as usize;
+    let (width, x0, n) = (dst.cols() as usize, roi.x as usize, roi.width as usize);
+    let texture = Texture { data: texture.data_bytes().map_err(cv)?, width: texture.cols() as usize, height: texture.rows() as usize, step: texture.cols() as usize * channels, channels };
+    let xy = maps[0].data_typed::<core::Vec2s>().map_err(cv)?;
+    let frac = maps[1].data_typed::<u16>().map_err(cv)?;
+    let out = dst.data_bytes_mut().map_err(cv)?;
+    for row in roi.y as usize..(roi.y + roi.height) as usize {
+        let span = row * width + x0..row * width + x0 + n;
+        let pixels = &mut out[span.start * channels..span.end * channels];
+        sample_row(&texture, &xy[span.clone()], &frac[span], pixels, border);
+    }
+    Ok(())
 }
 
 /// A frame as JPEG (quality 85), as the record keeps its images.
