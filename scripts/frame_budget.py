@@ -26,7 +26,8 @@ ROOT = Path(__file__).resolve().parent.parent
 # (thread, part, test on (dso, symbol)), first match wins; threads by perf's `comm`.
 PARTS = [
     ("camera", "render: ray maps (plane homographies)", lambda d, s: "maps::" in s),
-    ("camera", "render: remap and resize (OpenCV)", lambda d, s: "imgproc" in d),
+    ("camera", "render: bilinear sampling and 2x upscale (camera::sample)", lambda d, s: "sample::" in s),
+    ("camera", "render: OpenCV imgproc (none left in a frame; pyramids at start-up)", lambda d, s: "imgproc" in d),
     ("camera", "render: blur, lighting, noise", lambda d, s: "expose" in s),
     ("camera", "render: the rest (regions, pyramid level, OpenCV core)", lambda d, s: "Renderer::render" in s or "opencv_core" in d),
     ("camera", "JPEG for the record (every 10th frame)", lambda d, s: "jpeg" in d),

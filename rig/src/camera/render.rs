@@ -18,7 +18,7 @@ use vision_contract::pad::PadLayout;
 use vision_contract::stream::PixelFormat;
 
 use super::maps::fill_maps;
-use super::sample::{sample_row, Border, Texture};
+use super::sample::{sample_row, upsample_2x, Border, Texture};
 use super::tags;
 use crate::error::{Error, Result};
 
@@ -114,6 +114,8 @@ pub struct Renderer {
     ground_maps: [Mat; 2],
     pad_maps: [Mat; 2],
     ground_half: Mat,
+    /// Scratch for `upsample_2x`.
+    upsample_sums: Vec<u16>,
     frame: Mat,
     scratch: Mat,
     /// The lighting as a table of grey levels.
@@ -182,6 +184,7 @@ impl Renderer {
             ground_maps: [xy(w / 2, h / 2)?, frac(w / 2, h / 2)?],
             pad_maps: [xy(w, h)?, frac(w, h)?],
             ground_half: Mat::default(),
+            upsample_sums: Vec::new(),
             frame: Mat::default(),
             scratch: Mat::default(),
             lut: lighting_lut(&settings.lighting),
@@ -244,7 +247,10 @@ impl Renderer {
                 self.ground_half = Mat::new_rows_cols_with_default(h / 2, w / 2, texture.typ(), Scalar::all(0.0)).map_err(cv)?;
             }
             sample_region(texture, &self.ground_maps, &mut self.ground_half, core::Rect::new(0, 0, w / 2, h / 2), Border::Replicate)?;
-            opencv::imgproc::resize(&self.ground_half, &mut self.frame, Size::new(w, h), 0.0, 0.0, opencv::imgproc::INTER_LINEAR).map_err(cv)?;
+            if self.frame.rows() != h || self.frame.cols() != w || self.frame.typ() != texture.typ() {
+                self.frame = Mat::new_rows_cols_with_default(h, w, texture.typ(), Scalar::all(0.0)).map_err(cv)?;
+            }
+            upsample_2x(self.ground_half.data_bytes().map_err(cv)?, (w / 2) as usize, (h / 2) as usize, texture.channels() as usize, self.frame.data_bytes_mut().map_err(cv)?, &mut self.upsample_sums);
         } else if self.frame.rows() != h || self.frame.cols() != w || self.frame.typ() != self.pad_levels[0].typ() {
             self.frame = Mat::new_rows_cols_with_default(h, w, self.pad_levels[0].typ(), Scalar::all(0.0)).map_err(cv)?;
         }

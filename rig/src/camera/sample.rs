@@ -39,7 +39,7 @@ pub fn sample_row(texture: &Texture, xy: &[Vec2s], frac: &[u16], dst: &mut [u8],
     assert!(texture.width >= 1 && texture.height >= 1 && texture.data.len() >= (texture.height - 1) * texture.step + texture.width * texture.channels);
     let n = xy.len().min(frac.len()).min(dst.len() / texture.channels);
     #[cfg(target_arch = "x86_64")]
-    if texture.channels == 1 && std::is_x86_feature_detected!("avx2") {
+    if texture.channels == 1 && texture.width >= 2 && texture.height >= 2 && std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, checked just above.
         let done = unsafe { avx2::sample_row_mono(texture, &xy[..n], &frac[..n], &mut dst[..n], border) };
         sample_pixels(texture, &xy[done..n], &frac[done..n], &mut dst[done..n], border);
@@ -83,6 +83,61 @@ fn bilinear(v0: i32, v1: i32, v2: i32, v3: i32, fx: i32, fy: i32) -> u8 {
     ((r + 512) >> 10).clamp(0, 255) as u8
 }
 
+/// Doubles an image's width and height (`channels` bytes a pixel, rows without
+/// padding), as OpenCV's `resize` with INTER_LINEAR does, bit for bit. Output pixel 2i
+/// sits at input i - 1/4 and 2i + 1 at i + 1/4, so in each direction it takes 3/4 of its
+/// nearest input and 1/4 of the next nearest (clamped at the edges). OpenCV sums a row
+/// exactly (H = 3 near + far, in its scale of 2^9), but its vertical pass keeps the
+/// high halves of 16-bit products, which truncates each term: the output is
+/// (floor(3 H_near / 4) + floor(H_far / 4) + 2) / 4, rounded down; this is what it
+/// gives, checked against OpenCV 4.6 for widths 1 to 333, one and three channels.
+/// `sums` is scratch space, kept by the caller so that a frame allocates nothing.
+pub fn upsample_2x(src: &[u8], width: usize, height: usize, channels: usize, dst: &mut [u8], sums: &mut Vec<u16>) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        unsafe { upsample_2x_avx2(src, width, height, channels, dst, sums) };
+        return;
+    }
+    upsample_2x_rows(src, width, height, channels, dst, sums);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn upsample_2x_avx2(src: &[u8], width: usize, height: usize, channels: usize, dst: &mut [u8], sums: &mut Vec<u16>) {
+    upsample_2x_rows(src, width, height, channels, dst, sums)
+}
+
+#[inline(always)]
+fn upsample_2x_rows(src: &[u8], width: usize, height: usize, channels: usize, dst: &mut [u8], sums: &mut Vec<u16>) {
+    let (row, ch) = (width * channels, channels);
+    let out_row = 2 * row;
+    assert!(width >= 1 && height >= 1 && src.len() >= row * height && dst.len() >= 2 * out_row * height);
+    // Each input row's horizontal sums, once: 3 nearest + next nearest, per output byte.
+    sums.resize(out_row * height, 0);
+    for (y, line) in sums.chunks_exact_mut(out_row).enumerate() {
+        let input = &src[y * row..(y + 1) * row];
+        let at = |i: usize, c: usize| input[i * ch + c] as u16;
+        for i in 0..width {
+            let (left, right) = (i.saturating_sub(1), (i + 1).min(width - 1));
+            for c in 0..ch {
+                let mid = 3 * at(i, c);
+                line[2 * i * ch + c] = mid + at(left, c);
+                line[(2 * i + 1) * ch + c] = mid + at(right, c);
+            }
+        }
+    }
+    for out_y in 0..2 * height {
+        let near = out_y / 2;
+        let far = if out_y % 2 == 0 { near.saturating_sub(1) } else { (near + 1).min(height - 1) };
+        let (near_sums, far_sums) = (&sums[near * out_row..(near + 1) * out_row], &sums[far * out_row..(far + 1) * out_row]);
+        let out = &mut dst[out_y * out_row..(out_y + 1) * out_row];
+        for ((o, n), f) in out.iter_mut().zip(near_sums).zip(far_sums) {
+            *o = ((((3 * *n) >> 2) + (*f >> 2) + 2) >> 2) as u8;
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::*;
@@ -91,8 +146,8 @@ mod avx2 {
 
     use super::{Border, Texture};
 
-    /// Eight pixels at a time while all eight are inside the texture (the usual case),
-    /// a group with one outside by the portable path; returns how many pixels it did.
+    /// Eight pixels at a time; with Replicate, a group with a pixel outside the texture
+    /// goes by the portable path. Returns how many pixels it did.
     #[target_feature(enable = "avx2")]
     pub fn sample_row_mono(texture: &Texture, xy: &[Vec2s], frac: &[u16], dst: &mut [u8], border: Border) -> usize {
         let n = xy.len().min(frac.len()).min(dst.len());
@@ -114,12 +169,18 @@ mod avx2 {
                 _mm256_and_si256(_mm256_cmpgt_epi32(sx, minus_one), _mm256_cmpgt_epi32(w1, sx)),
                 _mm256_and_si256(_mm256_cmpgt_epi32(sy, minus_one), _mm256_cmpgt_epi32(h1, sy)),
             );
-            if _mm256_movemask_epi8(inside) != -1 {
+            let all = _mm256_movemask_epi8(inside);
+            if all == 0 && border == Border::Transparent {
+                j += 8;
+                continue;
+            }
+            if all != -1 && border == Border::Replicate {
                 super::sample_pixels(texture, &xy[j..j + 8], &frac[j..j + 8], &mut dst[j..j + 8], border);
                 j += 8;
                 continue;
             }
-            let offset = _mm256_add_epi32(_mm256_mullo_epi32(sy, step), sx);
+            // Lanes outside (Transparent only) read texel 0 and are not stored.
+            let offset = _mm256_and_si256(_mm256_add_epi32(_mm256_mullo_epi32(sy, step), sx), inside);
             // Four bytes from the top-left texel (v0 v1 in the low half), and four ending
             // at the bottom-right one (v2 v3 in the high half): both reads stay inside
             // the texture, since the top row is never the last and the bottom pair starts
@@ -143,8 +204,15 @@ mod avx2 {
             let out = _mm256_srai_epi32::<10>(_mm256_add_epi32(r, round));
             // Eight i32 in 0..=255 to eight bytes.
             let words = _mm_packus_epi32(_mm256_castsi256_si128(out), _mm256_extracti128_si256::<1>(out));
-            let bytes = _mm_packus_epi16(words, words);
-            // SAFETY: dst[j..j + 8] is 8 bytes inside the slice.
+            let mut bytes = _mm_packus_epi16(words, words);
+            // SAFETY (both): dst[j..j + 8] is 8 bytes inside the slice.
+            if all != -1 {
+                // The lanes' masks (0 or -1) narrowed the same way, to keep what was there.
+                let keep = _mm_packs_epi32(_mm256_castsi256_si128(inside), _mm256_extracti128_si256::<1>(inside));
+                let keep = _mm_packs_epi16(keep, keep);
+                let old = unsafe { _mm_loadl_epi64(dst.as_ptr().add(j) as *const __m128i) };
+                bytes = _mm_blendv_epi8(old, bytes, keep);
+            }
             unsafe { _mm_storel_epi64(dst.as_mut_ptr().add(j) as *mut __m128i, bytes) };
             j += 8;
         }
@@ -197,6 +265,28 @@ mod tests {
         }
     }
 
+    /// `upsample_2x` against OpenCV's `resize` (INTER_LINEAR, twice the size), one and
+    /// three channels, odd sizes and the smallest.
+    #[test]
+    fn upsampling_gives_the_same_bytes_as_opencvs_resize() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for &(w, h, ch) in &[(320usize, 240usize, 1usize), (37, 5, 1), (1, 1, 1), (2, 3, 1), (21, 13, 3)] {
+            let pixels: Vec<u8> = (0..w * h * ch).map(|i| if i % 7 == 0 { 255 } else { rng.random() }).collect();
+            let src = Mat::new_rows_cols_with_data(h as i32, (w * ch) as i32, &pixels).unwrap().reshape(ch as i32, h as i32).unwrap().try_clone().unwrap();
+            let mut want = Mat::default();
+            opencv::imgproc::resize(&src, &mut want, core::Size::new(2 * w as i32, 2 * h as i32), 0.0, 0.0, opencv::imgproc::INTER_LINEAR).unwrap();
+            let mut got = vec![0u8; 4 * w * h * ch];
+            upsample_2x(&pixels, w, h, ch, &mut got, &mut Vec::new());
+            let mut portable = vec![0u8; 4 * w * h * ch];
+            upsample_2x_rows(&pixels, w, h, ch, &mut portable, &mut Vec::new());
+            assert_eq!(got, portable, "{w}x{h}x{ch}: the paths differ");
+            let want = want.data_bytes().unwrap();
+            for i in 0..got.len() {
+                assert_eq!(got[i], want[i], "{w}x{h}x{ch}, byte {i} (row {}, column {})", i / (2 * w * ch), i % (2 * w * ch) / ch);
+            }
+        }
+    }
+
     /// The AVX2 path and the portable one agree where the AVX2 path runs.
     #[test]
     fn every_path_gives_the_same_bytes() {
@@ -205,20 +295,26 @@ mod tests {
         let texels: Vec<u8> = (0..tw * th).map(|_| rng.random()).collect();
         let t = Texture { data: &texels, width: tw, height: th, step: tw, channels: 1 };
         let n = 4099;
-        // Mostly inside, the corners included (the reads nearest the ends of the data).
+        // Mostly inside, the corners included (the reads nearest the ends of the data),
+        // and groups of eight all outside and partly outside.
         let xy: Vec<core::Vec2s> = (0..n)
             .map(|i| match i % 97 {
                 0 => core::Vec2s::from([tw as i16 - 2, th as i16 - 2]),
                 1 => core::Vec2s::from([0, 0]),
                 2 => core::Vec2s::from([tw as i16 - 1, 3]),
+                3 => core::Vec2s::from([-1, 7]),
+                40..=56 => core::Vec2s::from([i16::MIN, i16::MIN]),
+                60..=70 if i % 3 == 0 => core::Vec2s::from([5, th as i16 + 4]),
                 _ => core::Vec2s::from([rng.random_range(0..tw as i16 - 1), rng.random_range(0..th as i16 - 1)]),
             })
             .collect();
         let frac: Vec<u16> = (0..n).map(|_| rng.random_range(0..1024)).collect();
-        let mut fast = vec![5u8; n];
-        let mut portable = vec![5u8; n];
-        sample_row(&t, &xy, &frac, &mut fast, Border::Transparent);
-        sample_pixels(&t, &xy, &frac, &mut portable, Border::Transparent);
-        assert_eq!(fast, portable);
+        for border in [Border::Transparent, Border::Replicate] {
+            let mut fast = vec![5u8; n];
+            let mut portable = vec![5u8; n];
+            sample_row(&t, &xy, &frac, &mut fast, border);
+            sample_pixels(&t, &xy, &frac, &mut portable, border);
+            assert_eq!(fast, portable, "{border:?}");
+        }
     }
 }
