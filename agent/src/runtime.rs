@@ -89,7 +89,7 @@ impl Source {
                     let h = &f.header;
                     let mono = match h.pixel_format {
                         PixelFormat::None => None,
-                        PixelFormat::Mono8 => Some((pack(&f.pixels, h.width as usize, h.height as usize, h.stride as usize, 1), h.width as usize, h.height as usize)),
+                        PixelFormat::Mono8 => Some((pack(f.pixels, h.width as usize, h.height as usize, h.stride as usize, 1), h.width as usize, h.height as usize)),
                         PixelFormat::Bgr8 => Some((bgr_to_mono(&f.pixels, h.width as usize, h.height as usize, h.stride as usize), h.width as usize, h.height as usize)),
                     };
                     Next::Frame(Image { sequence: h.sequence, capture_time_us: h.capture_time_us, barrier: h.mavlink_barrier, mono, answer: true })
@@ -114,8 +114,14 @@ impl Source {
     }
 }
 
-fn pack(pixels: &[u8], width: usize, height: usize, stride: usize, channels: usize) -> Vec<u8> {
+/// The image without its rows' padding; rows without padding (the rig's frames) are
+/// handed on as they came, without a copy.
+fn pack(mut pixels: Vec<u8>, width: usize, height: usize, stride: usize, channels: usize) -> Vec<u8> {
     let row = width * channels;
+    if stride == row {
+        pixels.truncate(row * height);
+        return pixels;
+    }
     let mut out = Vec::with_capacity(row * height);
     for y in 0..height {
         out.extend_from_slice(&pixels[y * stride..y * stride + row]);

@@ -216,10 +216,24 @@ fn u64_at(b: &[u8], i: usize) -> u64 {
 
 /// Decodes messages from a byte stream fed in pieces of any size. After an error the
 /// stream is unusable: the peer broke the protocol.
+///
+/// A frame's pixels go into a vector of their own as soon as its header has been
+/// checked, and that vector becomes `Frame::pixels`: a reader that fills
+/// `append_target` in place (as `stream_io` does) copies each pixel once, from the
+/// kernel, instead of three times (read buffer, message buffer, frame).
 #[derive(Debug, Default)]
 pub struct Decoder {
     buf: Vec<u8>,
     start: usize,
+    /// The frame whose pixels are arriving; its envelope and header have left `buf`.
+    pending: Option<PendingFrame>,
+}
+
+#[derive(Debug)]
+struct PendingFrame {
+    header: FrameHeader,
+    pixels: Vec<u8>,
+    image_len: usize,
 }
 
 impl Decoder {
@@ -227,21 +241,47 @@ impl Decoder {
         Self::default()
     }
 
-    pub fn push(&mut self, bytes: &[u8]) {
+    pub fn push(&mut self, mut bytes: &[u8]) {
+        if let Some(p) = &mut self.pending {
+            let take = (p.image_len - p.pixels.len()).min(bytes.len());
+            p.pixels.extend_from_slice(&bytes[..take]);
+            bytes = &bytes[take..];
+        }
+        self.compact();
+        self.buf.extend_from_slice(bytes);
+    }
+
+    /// Where the next bytes of the stream go, to be appended in place, and how many at
+    /// most: the rest of a frame's pixels while they arrive (none beyond), else up to
+    /// `read_size` more. Append only; `next` then sees them.
+    pub fn append_target(&mut self, read_size: usize) -> (&mut Vec<u8>, usize) {
+        if self.pending.is_none() {
+            self.compact();
+            return (&mut self.buf, read_size.max(1));
+        }
+        let p = self.pending.as_mut().expect("checked just above");
+        let most = p.image_len - p.pixels.len();
+        (&mut p.pixels, most)
+    }
+
+    fn compact(&mut self) {
         if self.start > 0 && self.start == self.buf.len() {
             self.buf.clear();
             self.start = 0;
         }
-        self.buf.extend_from_slice(bytes);
     }
 
     /// Bytes received but not yet part of a whole message.
     pub fn buffered(&self) -> usize {
-        self.buf.len() - self.start
+        let pending = self.pending.as_ref().map_or(0, |p| ENVELOPE_LEN + FRAME_HEADER_LEN + p.pixels.len());
+        self.buf.len() - self.start + pending
     }
 
     /// Bytes still needed to finish the message in progress (at least 1 when empty).
     pub fn wanted(&self) -> usize {
+        if let Some(p) = &self.pending {
+            return (p.image_len - p.pixels.len()).max(1);
+        }
         let have = self.buffered();
         if have < ENVELOPE_LEN {
             return ENVELOPE_LEN - have;
@@ -253,6 +293,13 @@ impl Decoder {
 
     /// The next whole message, if the bytes so far hold one.
     pub fn next(&mut self) -> Result<Option<Message>, ProtocolError> {
+        if let Some(p) = &self.pending {
+            if p.pixels.len() < p.image_len {
+                return Ok(None);
+            }
+            let PendingFrame { header, pixels, .. } = self.pending.take().expect("pending");
+            return Ok(Some(Message::Frame(Frame { header, pixels })));
+        }
         let b = &self.buf[self.start..];
         if b.len() < ENVELOPE_LEN {
             // Check what we have of the magic early, to fail fast on garbage.
@@ -285,6 +332,15 @@ impl Decoder {
             let image_len = header.validate()?;
             if body_len != FRAME_HEADER_LEN + image_len {
                 return Err(ProtocolError::BadLength { kind: "frame", len: body_len, expected: format!("{} (header + stride * height)", FRAME_HEADER_LEN + image_len) });
+            }
+            if b.len() < ENVELOPE_LEN + body_len {
+                // The pixels so far move to the frame's own vector (everything after
+                // `start` is this frame's), and the rest arrive there.
+                let mut pixels = Vec::with_capacity(image_len);
+                pixels.extend_from_slice(&b[ENVELOPE_LEN + FRAME_HEADER_LEN..]);
+                self.buf.truncate(self.start);
+                self.pending = Some(PendingFrame { header, pixels, image_len });
+                return Ok(None);
             }
         } else if kind == KIND_FRAME && body_len < FRAME_HEADER_LEN {
             return Err(ProtocolError::BadLength { kind: "frame", len: body_len, expected: format!("at least {FRAME_HEADER_LEN}") });
@@ -388,6 +444,40 @@ mod tests {
             d.finish().unwrap();
             assert_eq!(got[0], Message::Frame(f.clone()));
             assert!(matches!(got[1], Message::Answer(Answer { sequence: 42, detected: true, last_mavlink_sequence: None, .. })));
+        }
+    }
+
+    /// Bytes appended in place (as `stream_io` reads them) decode as pushed ones do,
+    /// never past the frame's pixels, and the frame keeps the vector they went into.
+    #[test]
+    fn bytes_appended_in_place_decode_the_same() {
+        let (a, b) = (frame(PixelFormat::Mono8, 64, 48, 0), frame(PixelFormat::Bgr8, 33, 7, 5));
+        let mut bytes = Vec::new();
+        encode_frame(&a.header, &a.pixels, &mut bytes).unwrap();
+        encode_end(&End { reason: EndReason::Finished, message: "bye".into() }, &mut bytes);
+        encode_frame(&b.header, &b.pixels, &mut bytes).unwrap();
+        for read_size in [1, 7, 100, 5000] {
+            let mut d = Decoder::new();
+            let (mut got, mut fed, mut pointers) = (Vec::new(), 0, Vec::new());
+            while fed < bytes.len() {
+                let (target, most) = d.append_target(read_size);
+                assert!(most >= 1);
+                let n = most.min(bytes.len() - fed);
+                target.extend_from_slice(&bytes[fed..fed + n]);
+                pointers.push(target.as_ptr());
+                fed += n;
+                while let Some(m) = d.next().unwrap() {
+                    got.push(m);
+                }
+            }
+            d.finish().unwrap();
+            assert_eq!(got.len(), 3, "read size {read_size}");
+            assert_eq!(got[0], Message::Frame(a.clone()));
+            assert!(matches!(&got[1], Message::End(End { reason: EndReason::Finished, message }) if message == "bye"));
+            assert_eq!(got[2], Message::Frame(b.clone()));
+            // The first frame's pixels were filled in place: its vector is one a read went into.
+            let Message::Frame(first) = &got[0] else { unreachable!() };
+            assert!(read_size == 5000 || pointers.contains(&first.pixels.as_ptr()), "read size {read_size}: the pixels were copied");
         }
     }
 

@@ -252,8 +252,23 @@ pub struct FrameClient {
     reader: Reader,
     writer: Writer,
     decoder: Decoder,
-    buf: Vec<u8>,
     out: Vec<u8>,
+}
+
+/// The most the client reads at once outside a frame's pixels.
+const READ_SIZE: usize = 1 << 16;
+
+/// One read of at most `most` bytes appended to `target`, without zeroing the room
+/// first; 0 at the end of the stream.
+async fn read_appending(reader: &mut Reader, target: &mut Vec<u8>, most: usize) -> std::io::Result<usize> {
+    target.reserve(most);
+    let mut room = tokio::io::ReadBuf::uninit(&mut target.spare_capacity_mut()[..most]);
+    std::future::poll_fn(|cx| std::pin::Pin::new(&mut *reader).poll_read(cx, &mut room)).await?;
+    let n = room.filled().len();
+    // SAFETY: the reader initialised the first n bytes of the spare capacity (ReadBuf
+    // counts what it filled), and n <= most <= the capacity reserved above.
+    unsafe { target.set_len(target.len() + n) };
+    Ok(n)
 }
 
 impl FrameClient {
@@ -271,7 +286,7 @@ impl FrameClient {
                 (Box::new(r), Box::new(w))
             }
         };
-        Ok(Self { reader, writer, decoder: Decoder::new(), buf: vec![0u8; 1 << 16], out: Vec::with_capacity(64) })
+        Ok(Self { reader, writer, decoder: Decoder::new(), out: Vec::with_capacity(64) })
     }
 
     /// The next frame or the end of the stream. A connection closed without END, or
@@ -281,7 +296,9 @@ impl FrameClient {
             if let Some(m) = self.decoder.next()? {
                 return Ok(m);
             }
-            let n = self.reader.read(&mut self.buf).await.map_err(Error::Transport)?;
+            // Straight into the decoder: a frame's pixels land in the frame's own vector.
+            let (target, most) = self.decoder.append_target(READ_SIZE);
+            let n = read_appending(&mut self.reader, target, most).await.map_err(Error::Transport)?;
             if n == 0 {
                 self.decoder.finish()?;
                 return Err(Error::Transport(std::io::Error::new(
@@ -289,7 +306,6 @@ impl FrameClient {
                     "the rig closed the frame stream without an END",
                 )));
             }
-            self.decoder.push(&self.buf[..n]);
         }
     }
 
