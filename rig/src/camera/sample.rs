@@ -117,6 +117,10 @@ fn upsample_2x_rows(src: &[u8], width: usize, height: usize, channels: usize, ds
     sums.resize(out_row * height, 0);
     for (y, line) in sums.chunks_exact_mut(out_row).enumerate() {
         let input = &src[y * row..(y + 1) * row];
+        if ch == 1 && width >= 3 {
+            horizontal_sums_mono(input, line);
+            continue;
+        }
         let at = |i: usize, c: usize| input[i * ch + c] as u16;
         for i in 0..width {
             let (left, right) = (i.saturating_sub(1), (i + 1).min(width - 1));
@@ -127,6 +131,26 @@ fn upsample_2x_rows(src: &[u8], width: usize, height: usize, channels: usize, ds
             }
         }
     }
+    vertical_pass(&sums[..], out_row, height, dst);
+}
+
+/// `upsample_2x`'s horizontal sums of one mono row (at least 3 pixels): the edges
+/// clamp, the inside is the same sums without a branch, in pairs.
+#[inline(always)]
+fn horizontal_sums_mono(input: &[u8], line: &mut [u16]) {
+    let w = input.len();
+    line[0] = 4 * input[0] as u16;
+    line[2 * w - 1] = 4 * input[w - 1] as u16;
+    for (pair, inputs) in line[1..2 * w - 1].chunks_exact_mut(2).zip(input.windows(2)) {
+        // Output 2i + 1 (3 in[i] + in[i + 1]) and 2i + 2 (3 in[i + 1] + in[i]).
+        let (a, b) = (inputs[0] as u16, inputs[1] as u16);
+        pair[0] = 3 * a + b;
+        pair[1] = 3 * b + a;
+    }
+}
+
+#[inline(always)]
+fn vertical_pass(sums: &[u16], out_row: usize, height: usize, dst: &mut [u8]) {
     for out_y in 0..2 * height {
         let near = out_y / 2;
         let far = if out_y % 2 == 0 { near.saturating_sub(1) } else { (near + 1).min(height - 1) };
