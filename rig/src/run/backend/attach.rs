@@ -13,7 +13,7 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
-use super::{SideEnd, SideSummary, VehicleClock, VehicleSide};
+use super::{pose_stamp_ms, SideEnd, SideSummary, VehicleClock, VehicleSide};
 use crate::run::end::EndCause;
 use crate::run::log::Log;
 use crate::run::router::{Frames, From, Router, API_LINK, GCS_LINK};
@@ -267,13 +267,8 @@ impl PoseTimes {
     /// no time in PX4 (time_usec stays 0): it comes with the stamped telemetry of the
     /// same moment, whose time it takes.
     fn observe(&mut self, message: &MavMessage) {
-        let stamp_us = match message {
-            MavMessage::ATTITUDE(a) => a.time_boot_ms,
-            MavMessage::ATTITUDE_QUATERNION(a) => a.time_boot_ms,
-            MavMessage::LOCAL_POSITION_NED(p) => p.time_boot_ms,
-            _ => return,
-        };
-        let stamp_us = u64::from(stamp_us) * 1000;
+        let Some(stamp_ms) = pose_stamp_ms(message) else { return };
+        let stamp_us = u64::from(stamp_ms) * 1000;
         self.newest_us = Some(self.newest_us.map_or(stamp_us, |n| n.max(stamp_us)));
     }
 
@@ -452,11 +447,8 @@ pub(crate) async fn start(setup: &FlightSetup, address: &str, telemetry_timeout_
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mavlink::dialects::common::{ATTITUDE_DATA, HIL_STATE_QUATERNION_DATA};
-
-    fn attitude(time_boot_ms: u32) -> MavMessage {
-        MavMessage::ATTITUDE(ATTITUDE_DATA { time_boot_ms, ..Default::default() })
-    }
+    use super::super::tests::attitude;
+    use mavlink::dialects::common::HIL_STATE_QUATERNION_DATA;
 
     #[test]
     fn a_frame_carries_the_vehicles_time_of_the_pose_it_shows() {

@@ -83,6 +83,16 @@ pub(crate) trait VehicleSide {
     async fn finish(&mut self, t_ns: u64, log: &mut Log<'_>) -> Result<SideSummary>;
 }
 
+/// The vehicle's time (ms of its boot) a pose message carries; None for the rest.
+pub(crate) fn pose_stamp_ms(message: &MavMessage) -> Option<u32> {
+    match message {
+        MavMessage::ATTITUDE(a) => Some(a.time_boot_ms),
+        MavMessage::ATTITUDE_QUATERNION(a) => Some(a.time_boot_ms),
+        MavMessage::LOCAL_POSITION_NED(p) => Some(p.time_boot_ms),
+        _ => None,
+    }
+}
+
 /// The clock of a vehicle that keeps its own (a Pixhawk in HITL counts from its power-on,
 /// an attached vehicle from its boot): its pose messages' time_boot_ms against the rig's
 /// time of the step that uses them, so that frames carry the vehicle's time. Delivery
@@ -96,12 +106,7 @@ pub(crate) struct VehicleClock {
 impl VehicleClock {
     /// A message from the vehicle, taken at the rig's `rig_time_us`.
     pub fn observe(&mut self, message: &MavMessage, rig_time_us: u64) {
-        let stamp_ms = match message {
-            MavMessage::ATTITUDE(a) => a.time_boot_ms,
-            MavMessage::ATTITUDE_QUATERNION(a) => a.time_boot_ms,
-            MavMessage::LOCAL_POSITION_NED(p) => p.time_boot_ms,
-            _ => return,
-        };
+        let Some(stamp_ms) = pose_stamp_ms(message) else { return };
         let offset = i64::from(stamp_ms) * 1000 - rig_time_us as i64;
         self.offset_us = Some(self.offset_us.map_or(offset, |o| o.max(offset)));
     }
@@ -113,11 +118,12 @@ impl VehicleClock {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use mavlink::dialects::common::ATTITUDE_DATA;
 
-    fn attitude(time_boot_ms: u32) -> MavMessage {
+    /// A pose message stamped with the vehicle's `time_boot_ms`.
+    pub(crate) fn attitude(time_boot_ms: u32) -> MavMessage {
         MavMessage::ATTITUDE(ATTITUDE_DATA { time_boot_ms, ..Default::default() })
     }
 
