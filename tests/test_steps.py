@@ -192,6 +192,10 @@ def test_every_kind_of_expectation_can_fail(tmp_path, name, replace, wants):
         ('[[steps]]\naction = "wait"\nexpect = { metric = { tracking_eficiency = ">= 0.6" } }\n', ["steps[0].expect.metric.tracking_eficiency (line 9)", "tracking_efficiency, touchdown_error_m", "pad_losses"]),
         ('[[steps]]\naction = "wait"\nexpect = { metric = { crashed = ">= 1" } }\n', ["steps[0].expect.metric.crashed (line 9)", "true or false"]),
         ('[[steps]]\naction = "wait"\nexpect = { metric = { tracking_efficiency = ">= 0.6" } }\n', ["steps[0].expect.metric.tracking_efficiency (line 9)", "no [agent]"]),
+        # The agent's own steps: without [agent], or stopping/starting it twice.
+        ('[[steps]]\naction = "stop_agent"\n', ["steps[0].action (line 8)", "needs an [agent] table"]),
+        ('[agent]\n\n[[steps]]\naction = "stop_agent"\n\n[[steps]]\naction = "stop_agent"\n', ["steps[1].action (line 13)", "not running here"]),
+        ('[agent]\n\n[[steps]]\naction = "wait"\nhold_s = 1\n\n[[steps]]\naction = "start_agent"\n\n[[steps]]\naction = "start_agent"\n', ["steps[2].action (line 17)", "it is running here"]),
     ],
 )
 def test_bad_steps_are_refused_before_anything_runs(tmp_path, steps, wants):
@@ -307,20 +311,6 @@ def test_start_agent_after_a_wait_then_offboard(tmp_path):
     frames = records(e["file"], "/camera/frames")
     assert frames and min(f["delivered_time_s"] for f in frames) >= steps[1]["start_s"], frames[0]
     assert e["metrics"]["cause"] == "agent_finished" and e["metrics"]["landed_on_pad"], e["metrics"]
-
-
-def test_agent_steps_are_refused_without_an_agent_or_out_of_order(tmp_path):
-    for steps, wants in [
-        ('[[steps]]\naction = "stop_agent"\n', ["steps[0].action (line 8)", "needs an [agent] table"]),
-        ('[agent]\n\n[[steps]]\naction = "stop_agent"\n\n[[steps]]\naction = "stop_agent"\n', ["steps[1].action (line 13)", "not running here"]),
-        ('[agent]\n\n[[steps]]\naction = "wait"\nhold_s = 1\n\n[[steps]]\naction = "start_agent"\n\n[[steps]]\naction = "start_agent"\n', ["steps[2].action (line 17)", "it is running here"]),
-    ]:
-        path = tmp_path / "bad.toml"
-        path.write_text(f'name = "bad"\nduration_s = 30\n\n[camera]\nmodel = "{FIXTURES}/cameras/logitech-640x480.toml"\npad = "{FIXTURES}/pads/paper-pad.toml"\n{steps}')
-        r = rig_run(path, "--logs", tmp_path / "logs", timeout=60)
-        assert r.returncode == 2, r.stdout + r.stderr
-        assert "bad.toml" in r.stderr and all(w in r.stderr for w in wants), (steps, r.stderr)
-        assert not (tmp_path / "logs").exists(), "a bad scenario left files"
 
 
 def test_bench_test_runs_the_suite_over_a_pty_pixhawk(tmp_path):
