@@ -193,6 +193,10 @@ pub struct EstimatorConfig {
     /// A bundle pose still waiting for its telemetry this long after its capture is
     /// dropped: too old to say where the platform is.
     pub max_measurement_age_s: f64,
+    /// Where the vehicle's horizontal position, which places each bundle pose in NED,
+    /// comes from: `velocity` (the reported velocity integrated: the frame the
+    /// velocity setpoints act in) or `telemetry` (the reported position, the paper).
+    pub vehicle_position: crate::estimate::VehiclePosition,
 }
 
 impl Default for EstimatorConfig {
@@ -207,6 +211,7 @@ impl Default for EstimatorConfig {
             max_rejections: 6,
             max_telemetry_lag_s: 0.05,
             max_measurement_age_s: 0.6,
+            vehicle_position: crate::estimate::VehiclePosition::Velocity,
         }
     }
 }

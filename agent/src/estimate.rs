@@ -18,16 +18,47 @@ pub struct VehicleSample {
     pub telemetry_age_us: u64,
 }
 
+/// Where the vehicle's horizontal position comes from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum VehiclePosition {
+    /// LOCAL_POSITION_NED's position as the autopilot reports it (the paper).
+    #[default]
+    Telemetry,
+    /// LOCAL_POSITION_NED's velocity, integrated (its height stays the reported one).
+    /// The autopilot flies the velocity setpoints against its own velocity estimate; an
+    /// estimator whose velocity disagrees with its position (PX4's EKF2 on SIH's
+    /// sensors: 0.2-0.3 m/s for seconds) would leave the vehicle a standing 0.2-0.3 m
+    /// beside the pad, the bias over the position gain. Placed with the integrated
+    /// velocity, the pad moves in the frame the setpoints act in, and the bias cancels.
+    Velocity,
+}
+
+/// One LOCAL_POSITION_NED: the position reported, the velocity, and the position the
+/// agent uses (`VehiclePosition`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PositionSample {
+    reported: Vector3<f64>,
+    vel: Vector3<f64>,
+    pos: Vector3<f64>,
+}
+
 /// Recent ATTITUDE and LOCAL_POSITION_NED, for their values at a capture time.
 #[derive(Debug, Clone, Default)]
 pub struct VehicleTrack {
+    source: VehiclePosition,
     attitude: VecDeque<(u64, UnitQuaternion<f64>)>,
-    position: VecDeque<(u64, Vector3<f64>, Vector3<f64>)>,
+    position: VecDeque<(u64, PositionSample)>,
 }
 
 const HISTORY_US: u64 = 2_000_000;
 
 impl VehicleTrack {
+    /// An empty track whose horizontal position comes from `source`.
+    pub fn new(source: VehiclePosition) -> Self {
+        Self { source, ..Self::default() }
+    }
+
     pub fn push_attitude(&mut self, time_us: u64, roll: f64, pitch: f64, yaw: f64) {
         if ![roll, pitch, yaw].iter().all(|v| v.is_finite()) {
             return;
@@ -39,7 +70,29 @@ impl VehicleTrack {
         if !pos.iter().chain(vel.iter()).all(|v| v.is_finite()) {
             return;
         }
-        insert_in_time(&mut self.position, (time_us, pos, vel));
+        let sample = PositionSample { reported: pos, vel, pos };
+        let Some(at) = insert_in_time(&mut self.position, (time_us, sample)) else { return };
+        if self.source == VehiclePosition::Velocity {
+            // The first sample anchors the integral at its reported position. One older
+            // than every sample kept is integrated back from the next, so that nothing
+            // after it moves; any other goes on from the one before it, and the later
+            // ones after it again (a late sample lands in the middle).
+            if at == 0 {
+                if let Some(&(t1, next)) = self.position.get(1) {
+                    let (t0, first) = &mut self.position[0];
+                    let xy = next.pos.xy() - (first.vel.xy() + next.vel.xy()) * (0.5 * (t1 - *t0) as f64 * 1e-6);
+                    first.pos = Vector3::new(xy.x, xy.y, first.reported.z);
+                }
+                return;
+            }
+            for i in at..self.position.len() {
+                let (t0, a) = self.position[i - 1];
+                let (t1, b) = &mut self.position[i];
+                let dt = (*t1 - t0) as f64 * 1e-6;
+                let xy = a.pos.xy() + (a.vel.xy() + b.vel.xy()) * (0.5 * dt);
+                b.pos = Vector3::new(xy.x, xy.y, b.reported.z);
+            }
+        }
     }
 
     /// The vehicle at `time_us`: attitude slerped and position interpolated between the
@@ -52,10 +105,10 @@ impl VehicleTrack {
         let (pos, vel) = interpolate(
             &self.position,
             time_us,
-            |a, b, f| (a.1.lerp(&b.1, f), a.2.lerp(&b.2, f)),
-            |s| (s.1, s.2),
+            |a, b, f| (a.1.pos.lerp(&b.1.pos, f), a.1.vel.lerp(&b.1.vel, f)),
+            |s| (s.1.pos, s.1.vel),
         )?;
-        let (_, last_pos, last_vel) = *self.position.back()?;
+        let (_, PositionSample { pos: last_pos, vel: last_vel, .. }) = *self.position.back()?;
         let position_age_us = time_us.saturating_sub(self.position.back()?.0);
         let (pos, vel) = if position_age_us > 0 { (last_pos + last_vel * (position_age_us.min(MAX_EXTRAPOLATION_US) as f64 * 1e-6), last_vel) } else { (pos, vel) };
         let telemetry_age_us = self.age_at(time_us).unwrap_or(0);
@@ -88,17 +141,18 @@ pub const MAX_EXTRAPOLATION_US: u64 = 500_000;
 /// duplicates, samples come out of order or twice: a duplicate is dropped, a late one
 /// goes in its place. Only a clock that jumps back by more than the history (the
 /// vehicle rebooted) starts the history again.
-fn insert_in_time<S: Timed>(samples: &mut VecDeque<S>, sample: S) {
+/// Returns where it went, None for a duplicate.
+fn insert_in_time<S: Timed>(samples: &mut VecDeque<S>, sample: S) -> Option<usize> {
     let t = sample.time();
     match samples.back().map(|s| s.time()) {
         Some(last) if t + HISTORY_US < last => samples.clear(),
         Some(last) if t <= last => {
             let i = samples.partition_point(|s| s.time() < t);
             if samples.get(i).is_some_and(|s| s.time() == t) {
-                return;
+                return None;
             }
             samples.insert(i, sample);
-            return;
+            return Some(i);
         }
         _ => {}
     }
@@ -106,17 +160,13 @@ fn insert_in_time<S: Timed>(samples: &mut VecDeque<S>, sample: S) {
     while samples.front().is_some_and(|s| s.time() + HISTORY_US < t) {
         samples.pop_front();
     }
+    Some(samples.len() - 1)
 }
 
 trait Timed {
     fn time(&self) -> u64;
 }
 impl<T> Timed for (u64, T) {
-    fn time(&self) -> u64 {
-        self.0
-    }
-}
-impl<T, U> Timed for (u64, T, U) {
     fn time(&self) -> u64 {
         self.0
     }
@@ -471,6 +521,46 @@ mod tests {
         let s = track.at(1_005_000).unwrap();
         assert!((s.ned_from_body.euler_angles().2 - 0.1).abs() < 1e-9);
         assert!((s.pos_in_ned.x - 0.005).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_track_by_velocity_follows_the_velocity_not_a_position_that_disagrees() {
+        // The estimator reports 0.3 m/s east while its position stays put (PX4's EKF2
+        // on SIH's sensors): the velocity setpoints act on the velocity, so the track
+        // goes east; the height stays the reported one.
+        let mut by_velocity = VehicleTrack::new(VehiclePosition::Velocity);
+        let mut by_telemetry = VehicleTrack::default();
+        for i in 0..=10u64 {
+            let t = 1_000_000 + i * 100_000;
+            for track in [&mut by_velocity, &mut by_telemetry] {
+                track.push_attitude(t, 0.0, 0.0, 0.0);
+                track.push_position(t, Vector3::new(1.0, 2.0, -3.0 - 0.01 * i as f64), Vector3::new(0.0, 0.3, 0.0));
+            }
+        }
+        let end = by_velocity.at(2_000_000).unwrap();
+        assert!((end.pos_in_ned - Vector3::new(1.0, 2.3, -3.1)).norm() < 1e-9, "{end:?}");
+        assert!((by_telemetry.at(2_000_000).unwrap().pos_in_ned - Vector3::new(1.0, 2.0, -3.1)).norm() < 1e-9);
+        // Halfway between samples, interpolated as the reported positions are.
+        assert!((by_velocity.at(1_950_000).unwrap().pos_in_ned.y - 2.285).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_late_sample_by_velocity_goes_in_its_place_and_moves_what_follows() {
+        let mut track = VehicleTrack::new(VehiclePosition::Velocity);
+        track.push_attitude(0, 0.0, 0.0, 0.0);
+        let vel = |t: u64| Vector3::new(if (100_000..300_000).contains(&t) { 1.0 } else { 0.0 }, 0.0, 0.0);
+        for t in [100_000, 200_000, 400_000] {
+            track.push_position(t, Vector3::zeros(), vel(t));
+        }
+        // Without the sample at 0.3 s: 1.0 m/s to 0.2 s, then 0.5 m/s on average.
+        assert!((track.at(400_000).unwrap().pos_in_ned.x - 0.2).abs() < 1e-9);
+        track.push_position(300_000, Vector3::zeros(), vel(300_000));
+        assert!((track.at(300_000).unwrap().pos_in_ned.x - 0.15).abs() < 1e-9);
+        assert!((track.at(400_000).unwrap().pos_in_ned.x - 0.15).abs() < 1e-9);
+        // One older than all kept is placed back from the first: nothing after it moves.
+        track.push_position(0, Vector3::new(9.0, 0.0, 0.0), Vector3::new(1.0, 0.0, 0.0));
+        assert!((track.at(0).unwrap().pos_in_ned.x + 0.1).abs() < 1e-9);
+        assert!((track.at(400_000).unwrap().pos_in_ned.x - 0.15).abs() < 1e-9);
     }
 
     #[test]

@@ -408,7 +408,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
     let mut freeze = FreezeWatch::new(FREEZE_AFTER_US);
     let mut last_pose = None;
     let mut frozen_said = false;
-    let mut vehicle = VehicleState { track: VehicleTrack::default(), status: VehicleStatus::default() };
+    let mut vehicle = VehicleState { track: VehicleTrack::new(c.estimator.vehicle_position), status: VehicleStatus::default() };
     let mut last_heartbeat_sent: Option<u64> = None;
     let mut bad_frames = 0u32;
     let mut param_requests = 0u32;
