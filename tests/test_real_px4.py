@@ -133,8 +133,11 @@ touchdown_error_m = "< 0.25"
 
 
 @needs_px4
-@pytest.mark.xfail(strict=False, reason="not yet reliably green on real PX4 SIH: 2 of the last 4 runs passed on 2026-12-17 at a load of 6-7 (0 of 5 before the frame times, the fast armed state and the ground below the start were fixed) (the attach flight runs on the wall clock, so a loaded machine delays every frame); the others touched down 0.20-0.25 m from the centre across the track, or once on the ground after two aborted landings; the rule and the record are checked by the asserts below when it lands")
 def test_attach_lands_px4_sih_on_a_moving_pad_disarmed_on_pad(tmp_path):
+    """The flight runs on the wall clock (nothing holds SIH), so load delays frames:
+    11 of 11 runs landed on 2026-12-17, 5 of them with two CPU hogs at a load of 8-9
+    (0.04-0.20 m from the centre); before the agent placed the pad by its integrated
+    velocity (README "Fast platforms"), 2 of 4."""
     instance = free_px4_instance()
     px4 = Px4Sih(tmp_path / "px4", instance)
     try:
