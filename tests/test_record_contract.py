@@ -45,3 +45,22 @@ def test_the_python_example_in_topics_md_reads_a_real_record(still_pad_record):
     assert lines[-1].startswith("ended at ") and f": {end['cause']} ({end['detail']})" in lines[-1], r.stdout
     touchdowns = [c for c in records(still_pad_record, "/truth/contact") if c["kind"] == "touchdown"]
     assert len(lines) == len(touchdowns) + 1 and "touchdown on the pad" in r.stdout, r.stdout
+
+
+def test_rig_schema_prints_a_topics_schema_as_the_record_carries_it(still_pad_record):
+    """`rig schema /truth/state` and `rig schema rig.TruthState` print the schema the
+    record's channel carries (and schemas/topics/ holds); an unknown name exits 2
+    listing the topics."""
+    from mcap.reader import make_reader
+
+    with open(still_pad_record, "rb") as f:
+        summary = make_reader(f).get_summary()
+    [channel] = [c for c in summary.channels.values() if c.topic == "/truth/state"]
+    carried = json.loads(summary.schemas[channel.schema_id].data)
+    for name in ["/truth/state", "rig.TruthState"]:
+        r = subprocess.run([str(RIG), "schema", name], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout) == carried, name
+    assert json.loads((ROOT / "schemas/topics/rig.TruthState.json").read_text()) == carried
+    r = subprocess.run([str(RIG), "schema", "/truth/stat"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "/truth/stat" in r.stderr and "/truth/state" in r.stderr and "rig.TruthState" in r.stderr, r.stderr

@@ -57,8 +57,8 @@ enum Command {
     Sweep(SweepArgs),
     /// Print the JSON Schema of a file format (the copies in schemas/ are checked current).
     Schema {
-        /// Which format.
-        #[arg(value_parser = ["world", "pad", "camera", "scenario", "sweep"])]
+        /// Which format: a file (world, pad, camera, scenario, sweep), or a record's topic
+        /// by its name (/truth/state) or its schema's (rig.TruthState).
         name: String,
     },
 }
@@ -391,15 +391,26 @@ fn main() -> ExitCode {
         Command::HilClient(args) => run_hil_client(args),
         Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(Failure::of),
         Command::Schema { name } => {
+            use rig::record::topics::{schemas, Topic};
             let schema = match name.as_str() {
-                "pad" => vision_contract::pad::schema(),
-                "camera" => vision_contract::camera::schema(),
-                "scenario" => rig::scenario::schema(),
-                "sweep" => rig::sweep::schema(),
-                _ => rig::config::world_schema(),
+                "world" => Some(rig::config::world_schema()),
+                "pad" => Some(vision_contract::pad::schema()),
+                "camera" => Some(vision_contract::camera::schema()),
+                "scenario" => Some(rig::scenario::schema()),
+                "sweep" => Some(rig::sweep::schema()),
+                other => Topic::from_name(other).map(|t| t.schema()).or_else(|| schemas().into_iter().find(|(n, _)| *n == other).map(|(_, s)| s)),
             };
-            println!("{}", serde_json::to_string_pretty(&schema).unwrap_or_default());
-            Ok(ExitCode::SUCCESS)
+            match schema {
+                Some(schema) => {
+                    println!("{}", serde_json::to_string_pretty(&schema).unwrap_or_default());
+                    Ok(ExitCode::SUCCESS)
+                }
+                None => {
+                    let topics: Vec<&str> = Topic::ALL.iter().map(|t| t.name()).collect();
+                    let names: Vec<&str> = schemas().into_iter().map(|(n, _)| n).collect();
+                    Err(BadInput(anyhow::anyhow!("schema {name:?}: expected world, pad, camera, scenario or sweep, a topic ({}) or a topic's schema ({})", topics.join(", "), names.join(", "))))
+                }
+            }
         }
     };
     match result {
