@@ -57,7 +57,20 @@ const RC_MAVLINK: &str = "#!/bin/sh
 # programs), and no uXRCE-DDS client.
 # shellcheck disable=SC2154
 mavlink start -x -u $((14580+px4_instance)) -r 4000000 -f -m onboard -o $((14540+px4_instance))
-uxrce_dds_client stop
+# The onboard mode's streams that nobody in a run reads (the agent reads HEARTBEAT,
+# ATTITUDE, LOCAL_POSITION_NED, EXTENDED_SYS_STATE, PARAM_VALUE, COMMAND_ACK and
+# STATUSTEXT; the scenario's steps GLOBAL_POSITION_INT; the low-rate rest stays for a
+# ground station): about 180 messages a simulated second that PX4 need not build and
+# send, nor the rig record and forward. MAV_CMD_SET_MESSAGE_INTERVAL turns any back on.
+for stream in HIGHRES_IMU ATTITUDE_QUATERNION ODOMETRY ESC_INFO ESC_STATUS SERVO_OUTPUT_RAW_0 ATTITUDE_TARGET POSITION_TARGET_LOCAL_NED ALTITUDE DEBUG DEBUG_FLOAT_ARRAY DEBUG_VECT NAMED_VALUE_FLOAT
+do
+\tmavlink stream -r 0 -s $stream -u $((14580+px4_instance))
+done
+# In the background: the client is pinging its (absent) agent, and a stop waits for
+# that to time out, about 6 s of PX4's time; in the foreground it held up the rest of
+# rcS that long: the logger (the ULog missed the take-off) and PX4's answers to
+# parameter requests (which wait for the script's end).
+uxrce_dds_client stop &
 ";
 
 /// Writes the rig's rc overlay into `working_dir`, setting `params` (name, value)
@@ -275,6 +288,14 @@ mod tests {
         assert_eq!(starts.len(), 1, "{rc}");
         assert!(starts[0].contains("-u $((14580+px4_instance))") && starts[0].contains("-o $((14540+px4_instance))") && starts[0].contains("-m onboard"), "{rc}");
         assert!(!rc.contains("18570") && !rc.contains("14280") && !rc.contains("13030"), "{rc}");
-        assert!(rc.contains("uxrce_dds_client stop"), "{rc}");
+        assert!(rc.contains("uxrce_dds_client stop &"), "{rc}");
+        // The unread streams are off on the API link, those the agent and the steps
+        // read are left alone.
+        let off: Vec<&str> = rc.lines().find(|l| l.starts_with("for stream in")).expect("the streams turned off").split_whitespace().skip(3).collect();
+        assert!(off.contains(&"HIGHRES_IMU") && off.contains(&"ODOMETRY"), "{rc}");
+        for read in ["ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "EXTENDED_SYS_STATE", "HEARTBEAT", "SYS_STATUS", "GPS_RAW_INT"] {
+            assert!(!off.contains(&read), "{read} is read: {rc}");
+        }
+        assert!(rc.contains("mavlink stream -r 0 -s $stream -u $((14580+px4_instance))"), "{rc}");
     }
 }

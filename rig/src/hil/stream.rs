@@ -78,16 +78,36 @@ struct LinkCounts {
     max_overrun_us: u64,
 }
 
-/// Encodes the simulator's messages into `out` and records each with its frame.
-fn encode_recorded(encoder: &mut Encoder, rec: &mut Recorder, t_ns: u64, messages: Vec<MavMessage>, out: &mut Vec<u8>) -> Result<()> {
-    out.clear();
-    for message in messages {
-        let start = out.len();
-        let sequence = encoder.encode(&Outgoing { link: None, message: message.clone(), command_id_override: None }, out);
-        let header = mavlink::MavHeader { system_id: super::SYSTEM_ID as u32, component_id: super::COMPONENT_ID, sequence };
-        record_mavlink(rec, t_ns, Party::Simulator, Party::Px4, &Decoded::Message(header, message), &out[start..])?;
+/// The simulator's messages of one write, encoded into one buffer, each with its
+/// sequence and where its frame lies in the buffer (recorded once written).
+#[derive(Default)]
+struct Encoded {
+    bytes: Vec<u8>,
+    messages: Vec<(MavMessage, u8, std::ops::Range<usize>)>,
+}
+
+impl Encoded {
+    /// Encodes `messages` in place of what the buffer held.
+    fn encode(&mut self, encoder: &mut Encoder, messages: Vec<MavMessage>) {
+        self.bytes.clear();
+        self.messages.clear();
+        for message in messages {
+            let start = self.bytes.len();
+            let sequence = encoder.encode(&Outgoing { link: None, message: message.clone(), command_id_override: None }, &mut self.bytes);
+            self.messages.push((message, sequence, start..self.bytes.len()));
+        }
     }
-    Ok(())
+
+    /// Records each message with its frame, at `t_ns`. Called after the write, so that
+    /// in lockstep PX4 starts its step while the rig records (the record is the same).
+    /// `offset`: where the frames start in `bytes` (bytes for PX4 from elsewhere go first).
+    fn record(&mut self, rec: &mut Recorder, t_ns: u64, offset: usize) -> Result<()> {
+        for (message, sequence, range) in self.messages.drain(..) {
+            let header = mavlink::MavHeader { system_id: super::SYSTEM_ID as u32, component_id: super::COMPONENT_ID, sequence };
+            record_mavlink(rec, t_ns, Party::Simulator, Party::Px4, &Decoded::Message(header, message), &self.bytes[range.start + offset..range.end + offset])?;
+        }
+        Ok(())
+    }
 }
 
 const NOT_IN_HITL: &str = "the board is not in HITL mode: its HEARTBEAT lacks MAV_MODE_FLAG_HIL_ENABLED; set SYS_HITL = 1 and the airframe HIL Quadcopter X (SYS_AUTOSTART 1001), then reboot";
@@ -102,7 +122,7 @@ pub struct HilLink<S> {
     encoder: Encoder,
     frames_in: StreamDecoder,
     chunk: Vec<u8>,
-    outbuf: Vec<u8>,
+    outbuf: Encoded,
     counts: LinkCounts,
     hitl_checked: bool,
     started: Instant,
@@ -130,7 +150,7 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
             encoder: Encoder::new(super::SYSTEM_ID, super::COMPONENT_ID),
             frames_in: StreamDecoder::default(),
             chunk: vec![0u8; 4096],
-            outbuf: Vec::with_capacity(1024),
+            outbuf: Encoded { bytes: Vec::with_capacity(1024), messages: Vec::with_capacity(4) },
             counts: LinkCounts::default(),
             hitl_checked: !options.require_hitl,
             started: Instant::now(),
@@ -200,12 +220,16 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
         }
         let out = sim.step();
         let t_ns = sim.time_us() * 1000;
-        encode_recorded(&mut self.encoder, rec, t_ns, out, &mut self.outbuf)?;
-        if !self.to_px4.is_empty() {
-            self.outbuf.splice(0..0, self.to_px4.drain(..));
+        self.outbuf.encode(&mut self.encoder, out);
+        let queued = self.to_px4.len();
+        if queued > 0 {
+            self.outbuf.bytes.splice(0..0, self.to_px4.drain(..));
         }
-        match self.writer.write_all(&self.outbuf).await {
-            Ok(()) => self.counts.bytes_out += self.outbuf.len() as u64,
+        let written = self.writer.write_all(&self.outbuf.bytes).await;
+        // Recorded once sent: in lockstep PX4 computes its step meanwhile.
+        self.outbuf.record(rec, t_ns, queued)?;
+        match written {
+            Ok(()) => self.counts.bytes_out += self.outbuf.bytes.len() as u64,
             // PX4 gone shows up here or in the next read, whichever comes first: the
             // same end either way.
             Err(e) if is_closed(&e) => return Ok(Some((HilEnd::Px4Disconnected, format!("PX4 closed the link: {e}")))),
@@ -277,12 +301,14 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
             }
             replies.extend(sim.receive(m));
         }
-        encode_recorded(&mut self.encoder, rec, t_ns, replies, &mut self.outbuf)?;
-        if !self.outbuf.is_empty() {
-            if self.writer.write_all(&self.outbuf).await.is_err() {
+        self.outbuf.encode(&mut self.encoder, replies);
+        if !self.outbuf.bytes.is_empty() {
+            let written = self.writer.write_all(&self.outbuf.bytes).await;
+            self.outbuf.record(rec, t_ns, 0)?;
+            if written.is_err() {
                 return Ok(Some((HilEnd::Px4Disconnected, "PX4 closed the link".into())));
             }
-            self.counts.bytes_out += self.outbuf.len() as u64;
+            self.counts.bytes_out += self.outbuf.bytes.len() as u64;
         }
         Ok(None)
     }
