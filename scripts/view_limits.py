@@ -33,6 +33,7 @@ Errors (an unreadable file, a record without truth or frames) name the file and 
 import argparse
 import json
 import math
+import struct
 import sys
 import tomllib
 
@@ -79,7 +80,7 @@ def read_record(path):
                             body_from_camera = (quat_to_matrix(q["w"], q["x"], q["y"], q["z"]), np.array([p["x"], p["y"], p["z"]]))
             for a in reader.iter_attachments():
                 attachments[a.name] = a.data.decode()
-    except (OSError, McapError, ValueError, KeyError) as e:
+    except (OSError, McapError, ValueError, KeyError, struct.error) as e:
         raise RecordError(f"{path}: not a readable run record ({e})")
     for what, have in [("/truth/state", truth), ("/camera/frames", frames), ("the drone->camera transform on /tf", body_from_camera), ("the scenario.toml attachment", attachments.get("scenario.toml")), ("the camera.toml attachment", attachments.get("camera.toml"))]:
         if not have:

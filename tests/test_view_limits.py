@@ -53,7 +53,8 @@ def test_the_losses_of_a_fast_follow_run_are_found_and_explained_from_its_record
     assert len(figures["losses"]) == metrics["pad_losses"] >= 1, (figures["losses"], metrics)
     frames = records(path, "/camera/frames")
     for loss in figures["losses"]:
-        inside = [f for f in frames if loss["from_s"] < f["capture_time_s"] and (loss["to_s"] is None or f["capture_time_s"] < loss["to_s"])]
+        # The times are rounded to the millisecond; frames are 33 ms apart.
+        inside = [f for f in frames if loss["from_s"] + 0.001 < f["capture_time_s"] and (loss["to_s"] is None or f["capture_time_s"] < loss["to_s"] - 0.001)]
         assert inside and not any(f["detected"] for f in inside), loss
     # The rover passes under the vehicle at rest: the first loss, and the truth puts
     # the pad outside the camera's view when it happens.

@@ -290,6 +290,11 @@ pub struct GuidanceConfig {
     /// the touchdown wants the body, not the view, over the centre.
     pub view_full_height_m: f64,
     pub view_none_height_m: f64,
+    /// Beyond the first intercepting guidance: lead the view offset by the change in
+    /// the platform's acceleration the attitude's low-pass has not yet seen (a speed-up
+    /// or a turn tilts the vehicle that follows it at once, and the pad leaves a
+    /// fixed camera's view before the low-passed attitude says so).
+    pub view_accel_lead: bool,
     /// After a loss, follow the predicted path for this long at most with the
     /// platform's last acceleration, then with its last velocity. Every prediction
     /// (the lookahead's included) trusts the acceleration this long at most.
@@ -326,6 +331,29 @@ pub struct GuidanceConfig {
     /// speed above `behind_speed_mps` (the view grows with the height), up to
     /// `mission.search_height_m`.
     pub approach_height_per_mps: f64,
+    /// Beyond the paper: send the platform's estimated acceleration as the setpoint's
+    /// acceleration feed-forward (SET_POSITION_TARGET_LOCAL_NED afx/afy; PX4 and the
+    /// built-in vehicle add it to their velocity loop's output), at most this much
+    /// (m/s^2); the velocity lead `vehicle_lag_s` is then not added. 0: no
+    /// feed-forward, the lead only (the first intercepting guidance). In a turn the
+    /// lead alone left the vehicle 0.45 m outside a 4 m/s rover's 10 m arc. The
+    /// setpoint is in BODY_NED: the built-in vehicle turns its acceleration into NED
+    /// with the yaw, as its velocity; PX4 v1.16 with the whole attitude
+    /// (mavlink_receiver.cpp), so there a tilt of t adds a * sin(t) vertically, which
+    /// its height loop takes out (not flown on PX4).
+    pub accel_feedforward_max_mps2: f64,
+    /// The acceleration is fed forward in full while the filter's standard deviation
+    /// of it is under this (m/s^2), fading to none at twice this: a filter that has
+    /// just started on a pad passing under knows its acceleration poorly (10-14 m/s^2
+    /// of doubt in the fast follow test, 3.7 once tracking with a white-noise jerk of
+    /// 10 m/s^3). 0: in full always.
+    pub accel_feedforward_max_sigma_mps2: f64,
+    /// Beyond the paper: an error so large that closing it at the scheduled gain would
+    /// need more than this deceleration (m/s^2) to stop on the pad is closed at the
+    /// speed from which the vehicle can still stop at it (the square-root law): a
+    /// platform that passed under and is metres ahead is caught up with at the
+    /// vehicle's acceleration. 0: the linear gain at every distance.
+    pub close_accel_mps2: f64,
 }
 
 impl Default for GuidanceConfig {
@@ -348,6 +376,7 @@ impl Default for GuidanceConfig {
             view_tau_s: 1.0,
             view_full_height_m: 1.5,
             view_none_height_m: 0.4,
+            view_accel_lead: false,
             lost_accel_horizon_s: 1.0,
             chase_min_track_s: 0.1,
             chase_max_sigma_m: 10.0,
@@ -358,6 +387,9 @@ impl Default for GuidanceConfig {
             yaw_gain: 1.0,
             yaw_rate_max_radps: 0.6,
             approach_height_per_mps: 0.0,
+            accel_feedforward_max_mps2: 0.0,
+            accel_feedforward_max_sigma_mps2: 0.0,
+            close_accel_mps2: 0.0,
         }
     }
 }
@@ -464,6 +496,9 @@ impl AgentConfig {
             ("guidance.yaw_gain", self.guidance.yaw_gain),
             ("guidance.yaw_rate_max_radps", self.guidance.yaw_rate_max_radps),
             ("guidance.approach_height_per_mps", self.guidance.approach_height_per_mps),
+            ("guidance.accel_feedforward_max_mps2", self.guidance.accel_feedforward_max_mps2),
+            ("guidance.accel_feedforward_max_sigma_mps2", self.guidance.accel_feedforward_max_sigma_mps2),
+            ("guidance.close_accel_mps2", self.guidance.close_accel_mps2),
             ("gate.sigma", self.gate.sigma),
             ("gate.funnel_per_m", self.gate.funnel_per_m),
         ] {

@@ -286,6 +286,9 @@ pub struct PlatformEstimate {
     /// larger axis).
     pub pos_sigma_m: f64,
     pub vel_sigma_mps: f64,
+    /// Standard deviation of the acceleration, m/s^2 (the larger axis; 0 under the
+    /// constant-velocity model, whose acceleration is none by assumption).
+    pub accel_sigma_mps2: f64,
     /// How far the estimate lies beyond the last measurement folded in.
     pub since_measurement_s: f64,
 }
@@ -415,6 +418,7 @@ impl PadFilter {
             accel: Vector2::new(x[0][2], x[1][2]),
             pos_sigma_m: p[0][(0, 0)].max(p[1][(0, 0)]).max(0.0).sqrt(),
             vel_sigma_mps: p[0][(1, 1)].max(p[1][(1, 1)]).max(0.0).sqrt(),
+            accel_sigma_mps2: p[0][(2, 2)].max(p[1][(2, 2)]).max(0.0).sqrt(),
             since_measurement_s: time_us.saturating_sub(t0) as f64 * 1e-6,
         })
     }
@@ -452,6 +456,7 @@ impl PadFilter {
             accel: Vector2::zeros(),
             pos_sigma_m: pos_var(&p[0]).max(pos_var(&p[1])).max(0.0).sqrt(),
             vel_sigma_mps: at.vel_sigma_mps,
+            accel_sigma_mps2: at.accel_sigma_mps2,
             since_measurement_s: time_us.saturating_sub(t0) as f64 * 1e-6,
         })
     }

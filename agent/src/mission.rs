@@ -19,6 +19,8 @@ const TOUCHDOWN_SINK_MPS: f64 = 0.15;
 const TOUCHDOWN_HOLD_US: u64 = 300_000;
 /// Commands are repeated this often until the vehicle reports them done.
 const COMMAND_RETRY_US: u64 = 1_000_000;
+/// Standard gravity, m/s^2: the lean a horizontal acceleration takes is atan(a / g).
+const GRAVITY_MPS2: f64 = 9.80665;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stage {
@@ -89,8 +91,11 @@ pub enum Severity {
 pub enum Action {
     /// SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_BODY_NED: velocities forward, right,
     /// down (m/s) and the yaw rate (rad/s, clockwise seen from above; 0 but while the
-    /// intercepting guidance turns the camera along a fast platform's track).
-    VelocityBody { forward: f64, right: f64, down: f64, yaw_rate: f64 },
+    /// intercepting guidance turns the camera along a fast platform's track). `accel`,
+    /// when set, is the horizontal acceleration fed forward (m/s^2, forward and right):
+    /// the platform's own, so that the vehicle leans into a turn or a speed change as
+    /// the platform does instead of after its velocity has fallen behind.
+    VelocityBody { forward: f64, right: f64, down: f64, yaw_rate: f64, accel: Option<Vector2<f64>> },
     Arm,
     Disarm,
     /// Disarm even though the autopilot does not think it has landed (PX4's forced
@@ -166,6 +171,9 @@ pub struct Mission {
     /// The ground offset of the camera's view per metre of height (NED, horizontal),
     /// from the attitude, low-passed.
     view_slope: Vector2<f64>,
+    /// The same slope of the view a vehicle flying the platform's estimated
+    /// acceleration would have, low-passed as `view_slope` is.
+    accel_view_slope: Vector2<f64>,
     /// Hold already served in the stage a loss interrupted, credited when it resumes.
     hold_credit_s: f64,
     /// Landings abandoned below the commit height because the gate failed.
@@ -179,6 +187,8 @@ pub struct Mission {
     /// The yaw rate last commanded: the vehicle turns the body-frame velocity into NED
     /// with its yaw at receipt, which is this much further on than the frame's.
     last_yaw_rate: f64,
+    /// This frame's acceleration feed-forward (heading frame), when guidance gives one.
+    accel_feedforward: Option<Vector2<f64>>,
     outcome: Option<Outcome>,
 }
 
@@ -211,6 +221,7 @@ impl Mission {
             filter: config.estimator.filter(),
             integral: Vector2::zeros(),
             view_slope: Vector2::zeros(),
+            accel_view_slope: Vector2::zeros(),
             hold_credit_s: 0.0,
             aborts: 0,
             rejected: 0,
@@ -218,6 +229,7 @@ impl Mission {
             // axis to the body's right, the rig's camera mount without rotation).
             wide_axis_in_body_rad: std::f64::consts::FRAC_PI_2,
             last_yaw_rate: 0.0,
+            accel_feedforward: None,
             outcome: None,
         }
     }
@@ -438,18 +450,41 @@ impl Mission {
             let alpha = (dt / (g.view_tau_s + dt)).clamp(0.0, 1.0);
             self.view_slope += (slope - self.view_slope) * alpha;
         }
+        // The view the platform's acceleration will take the vehicle to, low-passed the
+        // same way: its change, not yet in the attitude's low-pass, leads it.
+        {
+            let alpha = (dt / (g.view_tau_s + dt)).clamp(0.0, 1.0);
+            self.accel_view_slope += (accel_view_slope(&platform.accel) - self.accel_view_slope) * alpha;
+        }
         let aim = self.aim_point(&vehicle_xy, platform, height);
         let error = aim - vehicle_xy;
         if integrate && g.ki > 0.0 {
             let limit = g.integral_limit_mps / g.ki;
             self.integral = (self.integral + error * dt).map(|v| v.clamp(-limit, limit));
         }
-        let mut v = platform.vel + platform.accel * g.vehicle_lag_s + error * self.scheduled_gain(height, speed) + self.integral * g.ki;
+        // The platform's acceleration goes out as the setpoint's own (the vehicle leans
+        // with the platform at once) or, without, as velocity lead over the vehicle's lag.
+        let fed_forward = g.accel_feedforward_max_mps2 > 0.0;
+        let lead = if fed_forward { Vector2::zeros() } else { platform.accel * g.vehicle_lag_s };
+        let closing = closing_velocity(&error, self.scheduled_gain(height, speed), g.close_accel_mps2);
+        let mut v = platform.vel + lead + closing + self.integral * g.ki;
         let limit = self.speed_limit(input);
         if v.norm() > limit {
             v *= limit / v.norm();
         }
-        (self.heading_from_ned(&vehicle) * Vector3::new(v.x, v.y, 0.0)).xy()
+        let heading_from_ned = self.heading_from_ned(&vehicle);
+        if fed_forward {
+            // A filter that has only just (re)started knows its acceleration poorly: a
+            // few frames of a pad passing under, fed forward, tilt the vehicle away
+            // from it. Fed forward in full while its doubt is under the limit, fading to
+            // none at twice that.
+            let limit = g.accel_feedforward_max_sigma_mps2;
+            let trust = if limit > 0.0 { (2.0 - platform.accel_sigma_mps2 / limit).clamp(0.0, 1.0) } else { 1.0 };
+            let a = platform.accel * trust;
+            let a = if a.norm() > g.accel_feedforward_max_mps2 { a * (g.accel_feedforward_max_mps2 / a.norm()) } else { a };
+            self.accel_feedforward = Some((heading_from_ned * Vector3::new(a.x, a.y, 0.0)).xy());
+        }
+        (heading_from_ned * Vector3::new(v.x, v.y, 0.0)).xy()
     }
 
     /// Where guidance wants the vehicle: over the pad, moved against the camera's view
@@ -459,7 +494,12 @@ impl Mission {
         let g = &self.config.guidance;
         let h = height.unwrap_or(0.0).max(0.0);
         let fade = ((h - g.view_none_height_m) / (g.view_full_height_m - g.view_none_height_m)).clamp(0.0, 1.0);
-        let view_offset = self.view_slope * h * g.view_centring * fade;
+        // The attitude's view, low-passed (a fast tilt fed back would chase itself);
+        // with `view_accel_lead`, plus what the platform's acceleration has changed
+        // since: a rover that speeds up or turns tilts the vehicle that follows it at
+        // once, before the low-pass knows.
+        let lead = if g.view_accel_lead { accel_view_slope(&platform.accel) - self.accel_view_slope } else { Vector2::zeros() };
+        let view_offset = (self.view_slope + lead) * h * g.view_centring * fade;
         let mut aim = platform.pos - view_offset;
         let speed = platform.vel.norm();
         if speed > g.behind_speed_mps && g.behind_m > 0.0 {
@@ -504,6 +544,8 @@ impl Mission {
     pub fn update(&mut self, input: &FrameInput) -> Vec<Action> {
         let mut out = Vec::new();
         let now = input.time_us;
+        // Set again by this frame's intercepting guidance, if it runs.
+        self.accel_feedforward = None;
         let dt = self.last_time_us.map_or(1.0 / 30.0, |t| now.saturating_sub(t) as f64 * 1e-6);
         self.last_time_us = Some(now);
         if self.outcome.is_some() {
@@ -765,7 +807,7 @@ impl Mission {
         if stream {
             self.last_horizontal = horizontal;
             self.last_yaw_rate = yaw_rate;
-            out.push(Action::VelocityBody { forward: horizontal.x, right: horizontal.y, down, yaw_rate });
+            out.push(Action::VelocityBody { forward: horizontal.x, right: horizontal.y, down, yaw_rate, accel: self.accel_feedforward });
             out.push(Action::Value("cmd_vx", horizontal.x));
             out.push(Action::Value("cmd_vy", horizontal.y));
             out.push(Action::Value("cmd_vz", down));
@@ -786,11 +828,34 @@ impl Mission {
             out.push(Action::Value("pad_vn", e.vel.x));
             out.push(Action::Value("pad_ve", e.vel.y));
             out.push(Action::Value("pad_sigma", e.pos_sigma_m));
+            out.push(Action::Value("pad_sig_a", e.accel_sigma_mps2));
         }
         out.push(Action::Value(vision_contract::telemetry::ABORTS_VALUE, self.aborts as f64));
         out.push(Action::Value("rejected", self.rejected as f64));
         out
     }
+}
+
+/// Where the camera's axis meets the ground per metre of height (NED, horizontal) on
+/// a vehicle flying the platform's acceleration `accel`: its thrust leans along the
+/// acceleration, its down axis (the camera's) against it, by atan(a / g).
+fn accel_view_slope(accel: &Vector2<f64>) -> Vector2<f64> {
+    -accel / GRAVITY_MPS2
+}
+
+/// The velocity that closes a position `error` at `gain` (1/s), and beyond the distance
+/// where that would ask more than `max_accel_mps2` to stop in time, at the speed from
+/// which the vehicle can still stop on the point at that deceleration (the square-root
+/// law of a double integrator, as ArduPilot's `sqrt_controller`): a platform metres
+/// ahead after it passed under is caught up with at the vehicle's acceleration, not at
+/// a gain tuned for centimetres. Continuous in the error and its slope. 0: linear only.
+fn closing_velocity(error: &Vector2<f64>, gain: f64, max_accel_mps2: f64) -> Vector2<f64> {
+    let distance = error.norm();
+    let linear_m = if gain > 0.0 { max_accel_mps2 / (gain * gain) } else { f64::INFINITY };
+    if max_accel_mps2 <= 0.0 || distance <= linear_m {
+        return error * gain;
+    }
+    error * ((2.0 * max_accel_mps2 * (distance - linear_m / 2.0)).sqrt() / distance)
 }
 
 #[cfg(test)]
@@ -868,7 +933,7 @@ mod tests {
                     Action::Arm => self.status.armed = true,
                     Action::SetOffboard => self.status.offboard = true,
                     Action::Disarm | Action::ForceDisarm => self.status.armed = false,
-                    Action::VelocityBody { forward, right, down, yaw_rate } => {
+                    Action::VelocityBody { forward, right, down, yaw_rate, .. } => {
                         let dt = FRAME_US as f64 * 1e-6;
                         self.height = (self.height - down * dt).max(0.0);
                         self.sink = if self.height > 0.0 { *down } else { 0.0 };
@@ -1304,5 +1369,119 @@ mod tests {
         mission.set_camera(&camera.body_from_camera(), camera.width, camera.height);
         let along_body = (mission.wide_axis_in_body_rad + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::PI) - std::f64::consts::FRAC_PI_2;
         assert!(along_body.abs() < 1e-9, "{}", mission.wide_axis_in_body_rad);
+    }
+
+    #[test]
+    fn a_large_error_is_closed_at_the_speed_the_vehicle_can_still_stop_from() {
+        let (gain, accel) = (1.5, 4.0);
+        // Linear up to a / kp^2 (1.78 m), and the same on either side of it.
+        let linear_m = accel / (gain * gain);
+        for d in [0.1, 1.0, linear_m] {
+            let v = closing_velocity(&Vector2::new(d, 0.0), gain, accel);
+            assert!((v.x - gain * d).abs() < 1e-9, "{d} m: {v}");
+        }
+        let just_past = closing_velocity(&Vector2::new(linear_m + 1e-6, 0.0), gain, accel);
+        assert!((just_past.x - gain * linear_m).abs() < 1e-4, "{just_past}");
+        // Far off: faster than linear would dare near the pad, slower than linear far
+        // off, and never faster than the vehicle could stop from in the distance left.
+        for d in [3.0, 6.0, 12.0] {
+            let v = closing_velocity(&Vector2::new(0.0, -d), gain, accel);
+            assert!(v.x == 0.0 && v.y < 0.0, "{v}");
+            assert!(v.norm() < gain * d && v.norm() * v.norm() / (2.0 * accel) <= d, "{d} m: {v}");
+        }
+        // Off (0) it is the gain at every distance.
+        assert_eq!(closing_velocity(&Vector2::new(12.0, 0.0), gain, 0.0), Vector2::new(18.0, 0.0));
+    }
+
+    /// A follow mission that has climbed over a still pad at the origin and follows it.
+    fn following_a_pad_below(mut config: AgentConfig) -> Sim {
+        config.mission.kind = MissionKind::Follow;
+        let mut sim = Sim::new(config);
+        sim.pad = Vector2::zeros();
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Follow, true, 1.0);
+        sim
+    }
+
+    /// Follows a pad at 1 m on a clockwise circle (north, then east) and returns the
+    /// last setpoint's acceleration (heading frame) and the centre's direction in it.
+    fn follow_circle(config: AgentConfig, speed: f64, radius: f64) -> (Option<Vector2<f64>>, Vector2<f64>) {
+        let mut sim = following_a_pad_below(config);
+        let centre = Vector2::new(0.0, radius);
+        let mut angle: f64 = 0.0;
+        let mut accel = None;
+        for _ in 0..450 {
+            angle += speed / radius * FRAME_US as f64 * 1e-6;
+            sim.pad = centre + Vector2::new(angle.sin(), -angle.cos()) * radius;
+            for a in sim.frame(true) {
+                if let Action::VelocityBody { accel: a, .. } = a {
+                    accel = a;
+                }
+            }
+        }
+        let to_centre = nalgebra::Rotation2::new(-sim.yaw) * (centre - sim.pad).normalize();
+        (accel, to_centre)
+    }
+
+    #[test]
+    fn the_platforms_acceleration_goes_out_with_the_setpoint_when_configured() {
+        // 4 m/s on a 10 m circle: 1.6 m/s^2 towards the centre.
+        let mut config = AgentConfig::default();
+        config.guidance.accel_feedforward_max_mps2 = 6.0;
+        let (accel, to_centre) = follow_circle(config.clone(), 4.0, 10.0);
+        let accel = accel.expect("an acceleration with the setpoint");
+        assert!((accel.norm() - 1.6).abs() < 0.25 && accel.normalize().dot(&to_centre) > 0.97, "{accel} against {to_centre}");
+        // Capped at the configured limit: 8 m/s on 10 m is 6.4 m/s^2.
+        config.guidance.accel_feedforward_max_mps2 = 3.0;
+        let (accel, _) = follow_circle(config, 8.0, 10.0);
+        assert!(accel.is_some_and(|a| a.norm() <= 3.0 + 1e-9), "{accel:?}");
+        // A filter that doubts its acceleration more than the limit (1 m/s^2 is under
+        // the jerk model's steady doubt) feeds forward less of it.
+        let mut doubting = AgentConfig::default();
+        doubting.guidance.accel_feedforward_max_mps2 = 6.0;
+        doubting.guidance.accel_feedforward_max_sigma_mps2 = 1.0;
+        let (faded, _) = follow_circle(doubting, 4.0, 10.0);
+        assert!(faded.is_some_and(|a| a.norm() < 1.6 - 0.25), "{faded:?}");
+        // Not by default, nor for the paper's PID.
+        assert_eq!(follow_circle(AgentConfig::default(), 4.0, 10.0).0, None);
+        let mut paper = AgentConfig::default();
+        paper.guidance.mode = GuidanceMode::Pid;
+        paper.guidance.accel_feedforward_max_mps2 = 6.0;
+        assert_eq!(follow_circle(paper, 4.0, 10.0).0, None);
+    }
+
+    /// The along-track gap (vehicle ahead: positive) 0.6 s and 6 s after a pad under a
+    /// vehicle following it at 1 m starts speeding up at 2 m/s^2 (to the north).
+    fn gap_after_speed_up(config: AgentConfig) -> (f64, f64) {
+        let mut sim = following_a_pad_below(config);
+        for _ in 0..60 {
+            sim.frame(true);
+        }
+        let (mut speed, mut gaps) = (0.0_f64, Vec::new());
+        for frame in 1..=180 {
+            let dt = FRAME_US as f64 * 1e-6;
+            speed = (speed + 2.0 * dt).min(6.0);
+            sim.pad.x += speed * dt;
+            sim.frame(true);
+            if frame == 18 || frame == 180 {
+                gaps.push(sim.pos.x - sim.pad.x);
+            }
+        }
+        (gaps[0], gaps[1])
+    }
+
+    #[test]
+    fn the_view_leads_a_speed_up_by_the_lean_it_will_take() {
+        // The vehicle that follows a rover speeding up at 2 m/s^2 leans 11.5 deg and its
+        // camera looks 0.2 m behind it at 1 m: the lead puts it ahead of the pad by a
+        // share of that (the offset fades below 1.5 m) as soon as the filter sees the
+        // acceleration, and gives it back as the low-passed attitude takes over (the
+        // test's vehicle never leans: the lead fades to none).
+        let mut config = AgentConfig::default();
+        config.guidance.view_accel_lead = true;
+        let (early, late) = gap_after_speed_up(config);
+        let (early_without, late_without) = gap_after_speed_up(AgentConfig::default());
+        assert!(early > early_without + 0.03, "ahead by {early:.3} m with the lead, {early_without:.3} m without");
+        assert!((late - late_without).abs() < 0.03, "{late:.3} m with the lead once the speed-up is old, {late_without:.3} m without");
     }
 }

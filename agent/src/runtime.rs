@@ -313,12 +313,22 @@ fn command(command: MavCmd, p: [f32; 7], target: (u8, u8)) -> MavMessage {
 fn to_mavlink(action: &Action, time_us: u64, target: (u8, u8)) -> Option<MavMessage> {
     let time_boot_ms = (time_us / 1000) as u32;
     Some(match action {
-        Action::VelocityBody { forward, right, down, yaw_rate } => {
+        Action::VelocityBody { forward, right, down, yaw_rate, accel } => {
             let mut sp = SET_POSITION_TARGET_LOCAL_NED_DATA::DEFAULT;
             sp.time_boot_ms = time_boot_ms;
             sp.coordinate_frame = MavFrame::MAV_FRAME_BODY_NED;
-            // Velocity and yaw rate; position, acceleration and yaw ignored.
-            sp.type_mask = PositionTargetTypemask::from_bits_truncate(0x05C7);
+            match accel {
+                // Velocity and yaw rate; position, acceleration and yaw ignored.
+                None => sp.type_mask = PositionTargetTypemask::from_bits_truncate(0x05C7),
+                // With the acceleration as feed-forward: all three axes, as PX4 drops a
+                // BODY_NED acceleration with any axis ignored; none vertical.
+                Some(a) => {
+                    sp.type_mask = PositionTargetTypemask::from_bits_truncate(0x0407);
+                    sp.afx = a.x as f32;
+                    sp.afy = a.y as f32;
+                    sp.afz = 0.0;
+                }
+            }
             sp.vx = *forward as f32;
             sp.vy = *right as f32;
             sp.vz = *down as f32;
