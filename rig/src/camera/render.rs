@@ -6,6 +6,8 @@
 //! of its undistorted viewing ray. The rays are computed once per camera; a frame costs
 //! two homography passes, two bilinear samplings and the effects.
 
+use std::sync::{Arc, Mutex};
+
 use nalgebra::{Isometry3, Matrix3, Vector2, Vector3};
 use opencv::core::{self, Mat, Scalar, Size, CV_32F, CV_8U};
 use opencv::prelude::*;
@@ -96,6 +98,115 @@ pub struct TagInView {
     pub in_view: bool,
 }
 
+/// The parts of a renderer that take nearly all of its building (about 0.25 s of CPU a
+/// run: the rays through the lens, the pad's and the ground's pyramids, the noise
+/// pattern), each depending only on what it is built from. A sweep builds a renderer
+/// per run from one camera, one pad and a few seeds, so the parts are kept per process
+/// (a few of each) and shared, read-only: a renderer made from them is the one built
+/// afresh, byte for byte, and its random stream starts where a fresh one's does.
+struct BuiltParts {
+    rays: Built<CameraModel, (Arc<Vec<[f32; 2]>>, Arc<Vec<[f32; 2]>>)>,
+    pad: Built<(PadLayout, i32), Arc<Vec<Mat>>>,
+    ground: Built<(u64, i32), Arc<Vec<Mat>>>,
+    /// By seed, sigma (its bits) and length: the pattern and the random stream after it.
+    noise: Built<(u64, u64, usize), (Arc<Vec<i8>>, ChaCha8Rng)>,
+}
+
+impl BuiltParts {
+    const fn new() -> Self {
+        Self { rays: Built::new(4), pad: Built::new(4), ground: Built::new(8), noise: Built::new(8) }
+    }
+}
+
+static BUILT: BuiltParts = BuiltParts::new();
+
+/// Up to `capacity` parts by the key they were built from, the least recently used
+/// dropped first.
+struct Built<K, V> {
+    capacity: usize,
+    entries: Mutex<Vec<(K, V)>>,
+}
+
+impl<K: PartialEq + Clone, V: Clone> Built<K, V> {
+    const fn new(capacity: usize) -> Self {
+        Self { capacity, entries: Mutex::new(Vec::new()) }
+    }
+
+    /// The part built from `key`, built now if it is not kept. It is built without the
+    /// lock held: two camera threads building different parts do not wait for each
+    /// other (two building the same one both build it, and one copy is kept).
+    fn get_or_build(&self, key: &K, build: impl FnOnce() -> Result<V>) -> Result<V> {
+        let lock = || self.entries.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        {
+            let mut entries = lock();
+            if let Some(i) = entries.iter().position(|(k, _)| k == key) {
+                let entry = entries.remove(i);
+                let value = entry.1.clone();
+                entries.push(entry);
+                return Ok(value);
+            }
+        }
+        let value = build()?;
+        let mut entries = lock();
+        if !entries.iter().any(|(k, _)| k == key) {
+            if entries.len() >= self.capacity {
+                entries.remove(0);
+            }
+            entries.push((key.clone(), value.clone()));
+        }
+        Ok(value)
+    }
+}
+
+/// Every output pixel's undistorted viewing ray, and those of the half-resolution grid
+/// the ground is rendered on.
+fn lens_rays(camera: &CameraModel) -> (Arc<Vec<[f32; 2]>>, Arc<Vec<[f32; 2]>>) {
+    let (w, h) = (camera.width as i32, camera.height as i32);
+    let ray = |u: f64, v: f64| {
+        let (x, y) = camera.undistort((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy);
+        [x as f32, y as f32]
+    };
+    let rays = (0..h).flat_map(|v| (0..w).map(move |u| (u, v))).map(|(u, v)| ray(u as f64, v as f64)).collect();
+    // Half-resolution pixel i sits at full-resolution 2i + 0.5 (cv::resize's mapping).
+    let half_rays = (0..h / 2)
+        .flat_map(|v| (0..w / 2).map(move |u| (u, v)))
+        .map(|(u, v)| ray(2.0 * u as f64 + 0.5, 2.0 * v as f64 + 0.5))
+        .collect();
+    (Arc::new(rays), Arc::new(half_rays))
+}
+
+/// The seeded ground's pyramid, each level with half a tile of wrapped border on every
+/// side: a view never needs remap's slow BORDER_WRAP path.
+fn padded_ground_levels(seed: u64, channels: i32) -> Result<Arc<Vec<Mat>>> {
+    let levels = pyramid(ground_texture(seed, channels)?, 6)?
+        .into_iter()
+        .map(|level| {
+            let b = level.cols() / 2;
+            let mut padded = Mat::default();
+            core::copy_make_border(&level, &mut padded, b, b, b, b, core::BORDER_WRAP, Scalar::all(0.0)).map(|_| padded)
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(cv)?;
+    Ok(Arc::new(levels))
+}
+
+/// The sensor noise drawn once (grey levels, sigma `noise_sigma`; none at 0), and the
+/// random stream after it, which picks each frame's offset into the pattern.
+fn noise_pattern(seed: u64, noise_sigma: f64, len: usize) -> (Arc<Vec<i8>>, ChaCha8Rng) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6e6f_6973_65);
+    let noise = if noise_sigma > 0.0 {
+        (0..len)
+            .map(|_| {
+                let n: f64 = rng.sample(StandardNormal);
+                (n * noise_sigma).round().clamp(-127.0, 127.0) as i8
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    (Arc::new(noise), rng)
+}
+
 fn cv(e: opencv::Error) -> Error {
     Error::Render(e.to_string())
 }
@@ -103,13 +214,13 @@ fn cv(e: opencv::Error) -> Error {
 pub struct Renderer {
     camera: CameraModel,
     /// Undistorted normalised coordinates of every output pixel, row-major.
-    pub(super) rays: Vec<[f32; 2]>,
+    pub(super) rays: Arc<Vec<[f32; 2]>>,
     /// The same for the half-resolution grid the ground is rendered on.
-    half_rays: Vec<[f32; 2]>,
-    pad_levels: Vec<Mat>,
+    half_rays: Arc<Vec<[f32; 2]>>,
+    pad_levels: Arc<Vec<Mat>>,
     pad_texels: i32,
     pad_size_m: f64,
-    ground_levels: Vec<Mat>,
+    ground_levels: Arc<Vec<Mat>>,
     /// Ground maps (half resolution), pad maps (full resolution).
     ground_maps: [Mat; 2],
     pad_maps: [Mat; 2],
@@ -120,12 +231,17 @@ pub struct Renderer {
     scratch: Mat,
     /// The lighting as a table of grey levels.
     lut: [u8; 256],
-    noise: Vec<i8>,
+    noise: Arc<Vec<i8>>,
     rng: ChaCha8Rng,
 }
 
 impl Renderer {
     pub fn new(camera: &CameraModel, layout: &PadLayout, settings: RenderSettings) -> Result<Self> {
+        Self::from_parts(camera, layout, settings, &BUILT)
+    }
+
+    /// A renderer whose parts are taken from `parts`, or built there.
+    fn from_parts(camera: &CameraModel, layout: &PadLayout, settings: RenderSettings, parts: &BuiltParts) -> Result<Self> {
         if settings.format == PixelFormat::None {
             return Err(Error::Render("a renderer needs a pixel format with pixels".into()));
         }
@@ -133,54 +249,25 @@ impl Renderer {
         if w % 2 != 0 || h % 2 != 0 {
             return Err(Error::Render(format!("{w}x{h}: the renderer needs an even width and height")));
         }
-        let ray = |u: f64, v: f64| {
-            let (x, y) = camera.undistort((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy);
-            [x as f32, y as f32]
-        };
-        let rays = (0..h).flat_map(|v| (0..w).map(move |u| (u, v))).map(|(u, v)| ray(u as f64, v as f64)).collect();
-        // Half-resolution pixel i sits at full-resolution 2i + 0.5 (cv::resize's mapping).
-        let half_rays = (0..h / 2)
-            .flat_map(|v| (0..w / 2).map(move |u| (u, v)))
-            .map(|(u, v)| ray(2.0 * u as f64 + 0.5, 2.0 * v as f64 + 0.5))
-            .collect();
         let channels = settings.format.channels() as i32;
         let pad_texels = ((layout.size_m * PAD_TEXELS_PER_M).round() as i32).max(8);
-        let pad = pad_texture(layout, pad_texels, channels)?;
-        let ground = ground_texture(settings.seed, channels)?;
+        let (rays, half_rays) = parts.rays.get_or_build(camera, || Ok(lens_rays(camera)))?;
+        let pad_levels = parts.pad.get_or_build(&(layout.clone(), channels), || Ok(Arc::new(pyramid(pad_texture(layout, pad_texels, channels)?, 8)?)))?;
+        let ground_levels = parts.ground.get_or_build(&(settings.seed, channels), || padded_ground_levels(settings.seed, channels))?;
+        let noise_len = (w * h * channels) as usize + NOISE_SLACK;
+        let (noise, rng) = parts.noise.get_or_build(&(settings.seed, settings.noise_sigma.to_bits(), noise_len), || Ok(noise_pattern(settings.seed, settings.noise_sigma, noise_len)))?;
         // Fixed-point maps as cv::convertMaps makes them: (x, y) in 16-bit integers and
         // the 5-bit fractions as an index into remap's interpolation table.
         let xy = |w, h| Mat::new_rows_cols_with_default(h, w, core::CV_16SC2, Scalar::all(0.0)).map_err(cv);
         let frac = |w, h| Mat::new_rows_cols_with_default(h, w, core::CV_16UC1, Scalar::all(0.0)).map_err(cv);
-        let mut rng = ChaCha8Rng::seed_from_u64(settings.seed ^ 0x6e6f_6973_65);
-        let noise_len = (w * h * channels) as usize + NOISE_SLACK;
-        let noise = if settings.noise_sigma > 0.0 {
-            (0..noise_len)
-                .map(|_| {
-                    let n: f64 = rng.sample(StandardNormal);
-                    (n * settings.noise_sigma).round().clamp(-127.0, 127.0) as i8
-                })
-                .collect()
-        } else {
-            Vec::new()
-        };
         Ok(Self {
             camera: camera.clone(),
             rays,
             half_rays,
-            pad_levels: pyramid(pad, 8)?,
+            pad_levels,
             pad_texels,
             pad_size_m: layout.size_m,
-            ground_levels: pyramid(ground, 6)?
-                .into_iter()
-                .map(|level| {
-                    // Half a tile of wrapped border on every side: a view never needs
-                    // remap's slow BORDER_WRAP path.
-                    let b = level.cols() / 2;
-                    let mut padded = Mat::default();
-                    core::copy_make_border(&level, &mut padded, b, b, b, b, core::BORDER_WRAP, Scalar::all(0.0)).map(|_| padded)
-                })
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(cv)?,
+            ground_levels,
             ground_maps: [xy(w / 2, h / 2)?, frac(w / 2, h / 2)?],
             pad_maps: [xy(w, h)?, frac(w, h)?],
             ground_half: Mat::default(),
@@ -666,6 +753,31 @@ mod tests {
         let mut c = Renderer::new(&camera(), &layout(), RenderSettings { seed: 6, ..settings }).unwrap();
         let fc = c.render(&above(2.0), &pad, Vector2::zeros()).unwrap().data_bytes().unwrap().to_vec();
         assert_ne!(fa, fc);
+    }
+
+    #[test]
+    fn a_renderer_from_kept_parts_renders_what_one_built_afresh_does() {
+        let pad = PadPose { centre_in_ned: Vector3::new(0.1, -0.05, 0.0), heading: 0.3 };
+        let settings = RenderSettings { noise_sigma: 3.0, seed: 11, ..Default::default() };
+        let kept = BuiltParts::new();
+        // The first builds every part; another seed in between, then the first's again,
+        // taken from what was kept.
+        let first = Renderer::from_parts(&camera(), &layout(), settings, &kept).unwrap();
+        let other = Renderer::from_parts(&camera(), &layout(), RenderSettings { seed: 12, ..settings }, &kept).unwrap();
+        let from_kept = Renderer::from_parts(&camera(), &layout(), settings, &kept).unwrap();
+        assert!(Arc::ptr_eq(&first.ground_levels, &from_kept.ground_levels) && Arc::ptr_eq(&first.noise, &from_kept.noise), "the seed's parts were built again");
+        assert!(Arc::ptr_eq(&first.rays, &other.rays) && Arc::ptr_eq(&first.pad_levels, &other.pad_levels), "the camera's and the pad's parts were built again");
+        assert!(!Arc::ptr_eq(&first.noise, &other.noise));
+        drop((first, other));
+        let mut afresh = Renderer::from_parts(&camera(), &layout(), settings, &BuiltParts::new()).unwrap();
+        let mut from_kept = from_kept;
+        // Several frames: each draws its noise offset from the renderer's random stream.
+        for (k, height) in [2.0, 1.5, 3.0, 0.8].into_iter().enumerate() {
+            let blur = Vector2::new(k as f64 * 1.5, 0.5);
+            let a = afresh.render(&above(height), &pad, blur).unwrap().data_bytes().unwrap().to_vec();
+            let b = from_kept.render(&above(height), &pad, blur).unwrap().data_bytes().unwrap().to_vec();
+            assert!(a == b, "frame {k} differs");
+        }
     }
 
     #[test]
