@@ -31,7 +31,7 @@ PARTS = [
     ("camera", "render: blur, lighting, noise", lambda d, s: "expose" in s),
     ("camera", "render: the rest (regions, pyramid level, OpenCV core)", lambda d, s: "Renderer::render" in s or "opencv_core" in d),
     ("camera", "JPEG for the record (every 10th frame)", lambda d, s: "jpeg" in d),
-    ("camera", "building the renderer (once a run: rays, textures, noise)", lambda d, s: d == "rig" and any(k in s for k in ("Renderer::new", "Iterator", "rand", "floor", "texture", "pyramid", "undistort", "Normal"))),
+    ("camera", "building the renderer (once a run: rays, textures, noise)", lambda d, s: d == "rig" and any(k in s for k in ("Renderer::new", "Renderer::from_parts", "lens_rays", "noise_pattern", "ground_levels", "Iterator", "rand", "floor", "texture", "pyramid", "undistort", "Normal"))),
     ("camera", "the camera thread's memory and kernel work", lambda d, s: True),
     ("loop", "physics and flight stack", lambda d, s: any(k in s for k in ("rig::vehicle", "rig::world", "rig::sensors", "nalgebra"))),
     ("loop", "MCAP write (JSON, zstd)", lambda d, s: any(k in s.lower() for k in ("zstd", "serde_json", "mcap", "rig::record", "base64"))),
