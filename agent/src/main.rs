@@ -138,7 +138,9 @@ fn fly(args: RunArgs) -> anyhow::Result<u8> {
         Some(path) => AgentConfig::load(path)?,
         None => AgentConfig::default(),
     };
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    // Named as the agent's, so a profile of a run (scripts/frame_budget.py, by thread
+    // name) does not count them with the rig's tokio workers.
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).thread_name("agent-rt").enable_all().build()?;
     let code = runtime.block_on(async move {
         let cancel = CancellationToken::new();
         let signal = cancel.clone();
