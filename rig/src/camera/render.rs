@@ -113,8 +113,12 @@ struct BuiltParts {
 }
 
 impl BuiltParts {
+    /// What this keeps at most, in mono8 at 640x480: two cameras' rays (3 MB each), two
+    /// pads' pyramids (14 MB for a 0.8 m pad), eight seeds' grounds (6 MB) and noise
+    /// (0.3 MB): about 80 MB. A sweep over more than eight seeds shares only the rays
+    /// and the pad: its seeds come round in turn, each after its parts were dropped.
     const fn new() -> Self {
-        Self { rays: Built::new(4), pad: Built::new(4), ground: Built::new(8), noise: Built::new(8) }
+        Self { rays: Built::new(2), pad: Built::new(2), ground: Built::new(8), noise: Built::new(8) }
     }
 }
 
