@@ -86,12 +86,36 @@ pub struct StepSpec {
 }
 
 /// The fault a `fault` step starts.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 #[serde(untagged)]
 pub enum StepFault {
     /// The index of a `[[faults]]` entry.
     Entry(usize),
     Inline(InlineFault),
+}
+
+/// By hand rather than untagged: serde's untagged enum says only "data did not match
+/// any variant"; this one says what was expected, or what in the table was wrong.
+impl<'de> Deserialize<'de> for StepFault {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct StepFaultVisitor;
+        impl<'de> serde::de::Visitor<'de> for StepFaultVisitor {
+            type Value = StepFault;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("the index of a [[faults]] entry (0, 1, ...) or a fault table { kind = ..., target = ..., params = { ... } }")
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<StepFault, E> {
+                usize::try_from(v).map(StepFault::Entry).map_err(|_| E::invalid_value(serde::de::Unexpected::Unsigned(v), &self))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<StepFault, E> {
+                usize::try_from(v).map(StepFault::Entry).map_err(|_| E::invalid_value(serde::de::Unexpected::Signed(v), &self))
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, map: A) -> Result<StepFault, A::Error> {
+                InlineFault::deserialize(serde::de::value::MapAccessDeserializer::new(map)).map(StepFault::Inline)
+            }
+        }
+        deserializer.deserialize_any(StepFaultVisitor)
+    }
 }
 
 /// A fault given in the step, as a `[[faults]]` entry without its time.
