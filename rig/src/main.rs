@@ -256,6 +256,10 @@ struct HilClientArgs {
     /// with --instance, as PX4 SITL sets it).
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=250))]
     system_id: Option<u8>,
+    /// Stop at this many seconds of simulated time, closing the link without a word,
+    /// as a flight stack that dies mid-flight (the same moment in every run).
+    #[arg(long)]
+    stop_after_sim_s: Option<f64>,
 }
 
 #[derive(Args)]
@@ -881,6 +885,12 @@ fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, Failure> {
         return Err(BadInput(anyhow::anyhow!("--clock-ahead-s {}: expected seconds, 0 or more", args.clock_ahead_s)));
     }
     client.clock_offset_us = (args.clock_ahead_s * 1e6) as u64;
+    if let Some(stop) = args.stop_after_sim_s {
+        if !(stop.is_finite() && stop > 0.0) {
+            return Err(BadInput(anyhow::anyhow!("--stop-after-sim-s {stop}: expected seconds above 0")));
+        }
+        client.stop_after_us = Some((stop * 1e6) as u64);
+    }
     let mut args = args;
     let mut first_peer = parse_peer(&args.api_peer, "api-peer")?;
     if let Some(i) = args.instance {
@@ -913,7 +923,11 @@ fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, Failure> {
         sim.set_nodelay(true).map_err(|e| Failure::of(e.into()))?;
         println!("connected {}", args.sim);
         rig::hil::client::run(&mut client, sim, Some((api, first_peer)), args.hitl, cancel).await.map_err(|e| Failure::of(e.into()))?;
-        println!("stopped");
+        if client.stopped {
+            println!("stopped at {} s of simulated time, as --stop-after-sim-s said", args.stop_after_sim_s.unwrap_or_default());
+        } else {
+            println!("stopped");
+        }
         Ok(ExitCode::SUCCESS)
     })
 }

@@ -30,11 +30,16 @@ pub struct HilClient {
     home: GeoOrigin,
     state: Option<HIL_STATE_QUATERNION_DATA>,
     origin_set: bool,
+    /// Stop answering and close the link at the first HIL_SENSOR of this simulated
+    /// time (µs): a flight stack dying mid-flight at the same moment of every run.
+    pub stop_after_us: Option<u64>,
+    /// The stop time has come.
+    pub stopped: bool,
 }
 
 impl HilClient {
     pub fn new(autopilot: Autopilot, home: GeoOrigin) -> Self {
-        Self { autopilot, clock_offset_us: 0, home, state: None, origin_set: false }
+        Self { autopilot, clock_offset_us: 0, home, state: None, origin_set: false, stop_after_us: None, stopped: false }
     }
 
     /// What PX4 sends first on the simulator link (a board in HITL mode says so).
@@ -64,6 +69,10 @@ impl HilClient {
         match message {
             MavMessage::HIL_STATE_QUATERNION(s) => {
                 self.state = Some(s.clone());
+                None
+            }
+            MavMessage::HIL_SENSOR(sensor) if self.stop_after_us.is_some_and(|t| sensor.time_usec >= t) => {
+                self.stopped = true;
                 None
             }
             MavMessage::HIL_SENSOR(sensor) => {
@@ -114,7 +123,11 @@ pub async fn run<S: AsyncRead + AsyncWrite>(client: &mut HilClient, sim: S, api:
                 let mut from_link = Vec::new();
                 for (d, _) in frames.push(&chunk[..n]) {
                     if let Decoded::Message(_, m) = d {
-                        if let Some(reply) = client.on_simulator_message(m) {
+                        let reply = client.on_simulator_message(m);
+                        if client.stopped {
+                            break;
+                        }
+                        if let Some(reply) = reply {
                             sim_encoder.encode(&Outgoing { link: None, message: reply, command_id_override: None }, &mut out);
                             continue;
                         }
@@ -122,6 +135,9 @@ pub async fn run<S: AsyncRead + AsyncWrite>(client: &mut HilClient, sim: S, api:
                     if socket.is_none() {
                         from_link.push(d.clone());
                     }
+                }
+                if client.stopped {
+                    break;
                 }
                 // A Pixhawk's link carries the ground's messages too.
                 for d in from_link {
