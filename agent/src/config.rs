@@ -209,7 +209,11 @@ impl Default for EstimatorConfig {
             position_noise_per_height: 0.005,
             gate_sigma: 5.0,
             max_rejections: 6,
-            max_telemetry_lag_s: 0.05,
+            // One period of the built-in vehicle's 30 Hz LOCAL_POSITION_NED, and a little:
+            // at 50 ms a link 20-50 ms late (faults-link-jitter-reorder-duplicate)
+            // placed most poses with an attitude held 37 ms, which the lean since threw
+            // 0.1-0.2 m at 4 m: the pad lost five times, 54 s to land, or not at all.
+            max_telemetry_lag_s: 0.034,
             max_measurement_age_s: 0.6,
             vehicle_position: crate::estimate::VehiclePosition::Velocity,
         }
