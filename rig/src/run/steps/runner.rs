@@ -39,6 +39,10 @@ struct Seen {
     home_amsl_m: Option<f64>,
     /// LOCAL_POSITION_NED, metres.
     position: Option<(u64, [f64; 3])>,
+    /// HOME_POSITION's place in the local frame (x, y, z), metres: PX4's local origin is
+    /// where its estimator started, which on PX4 SITL sat 0.7 m above the ground, so
+    /// positions are judged from home.
+    home_local: Option<[f64; 3]>,
     landed: Option<(u64, MavLandedState)>,
     params: BTreeMap<String, (u64, f64)>,
     /// Arrival times of the messages some step's rate expectation names.
@@ -222,6 +226,7 @@ impl StepRunner {
                 self.seen.home_amsl_m = Some(g.alt as f64 * 1e-3 - relative);
             }
             MavMessage::LOCAL_POSITION_NED(p) => self.seen.position = Some((t_us, [p.x as f64, p.y as f64, p.z as f64])),
+            MavMessage::HOME_POSITION(h) if [h.x, h.y, h.z].iter().all(|v| v.is_finite()) => self.seen.home_local = Some([h.x as f64, h.y as f64, h.z as f64]),
             MavMessage::EXTENDED_SYS_STATE(e) => self.seen.landed = Some((t_us, e.landed_state)),
             MavMessage::PARAM_VALUE(v) => {
                 self.seen.params.insert(param_name(&v.param_id), (t_us, param_value(v)));
@@ -407,7 +412,9 @@ impl StepRunner {
         }
         if let Some(want) = &e.position_ned_m {
             let (holds, value) = match seen.position {
-                Some((t, p)) => {
+                Some((t, local)) => {
+                    let home = seen.home_local.unwrap_or_default();
+                    let p = [local[0] - home[0], local[1] - home[1], local[2] - home[2]];
                     let d = ((p[0] - want.at[0]).powi(2) + (p[1] - want.at[1]).powi(2) + (p[2] - want.at[2]).powi(2)).sqrt();
                     (d <= want.within_m, seen_at(format!("[{:.2}, {:.2}, {:.2}] ({d:.2} m away)", p[0], p[1], p[2]), t))
                 }
@@ -928,6 +935,20 @@ mod tests {
         assert!(r.take_results().is_empty(), "0.9 m off");
         r.observe(6_000_000, &VEHICLE, &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA { x: 0.1, z: -3.95, ..Default::default() }));
         r.poll(6_000_000);
+        assert_eq!(r.take_results()[0].verdict, StepVerdict::Passed);
+    }
+
+    #[test]
+    fn a_position_is_judged_from_home_not_from_the_local_origin() {
+        // PX4 SITL: its estimator's origin 0.72 m above the ground, home there in the
+        // local frame; 4 m above home reads z = -4.72.
+        let mut r = runner("[[steps]]\naction = \"wait\"\nexpect = { position_ned_m = { at = [0, 0, -4], within_m = 0.3 } }\n");
+        r.poll(0);
+        r.observe(10_000, &VEHICLE, &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA { z: -4.72, ..Default::default() }));
+        r.poll(10_000);
+        assert!(r.take_results().is_empty(), "0.72 m off without home");
+        r.observe(20_000, &VEHICLE, &MavMessage::HOME_POSITION(HOME_POSITION_DATA { z: -0.72, ..Default::default() }));
+        r.poll(20_000);
         assert_eq!(r.take_results()[0].verdict, StepVerdict::Passed);
     }
 }
