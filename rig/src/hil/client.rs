@@ -123,11 +123,7 @@ pub async fn run<S: AsyncRead + AsyncWrite>(client: &mut HilClient, sim: S, api:
                 let mut from_link = Vec::new();
                 for (d, _) in frames.push(&chunk[..n]) {
                     if let Decoded::Message(_, m) = d {
-                        let reply = client.on_simulator_message(m);
-                        if client.stopped {
-                            break;
-                        }
-                        if let Some(reply) = reply {
+                        if let Some(reply) = client.on_simulator_message(m) {
                             sim_encoder.encode(&Outgoing { link: None, message: reply, command_id_override: None }, &mut out);
                             continue;
                         }
@@ -136,6 +132,8 @@ pub async fn run<S: AsyncRead + AsyncWrite>(client: &mut HilClient, sim: S, api:
                         from_link.push(d.clone());
                     }
                 }
+                // Stopped: it dies as PX4 would, with nothing more said (what came
+                // after the stop in this read has no reply either).
                 if client.stopped {
                     break;
                 }

@@ -116,6 +116,8 @@ pub(crate) struct Router {
     /// The scenario's steps speak as a ground station: the vehicle serves its GCS
     /// link even without a GCS socket, and what it sends there is kept for them.
     steps: bool,
+    /// The NAMED_VALUE_FLOATs towards the vehicle are recorded but not handed on.
+    named_values_held: bool,
     /// The vehicle's messages on its GCS link since `take_watched`, with their
     /// simulated time (µs), as the vehicle sent them (before any link fault).
     watched: Vec<(u64, MavHeader, MavMessage)>,
@@ -128,6 +130,9 @@ enum Sink {
     Link(usize),
     /// The vehicle side.
     Vehicle(From),
+    /// Recorded and counted as delivered, but passed on to nobody: the agent's
+    /// NAMED_VALUE_FLOATs to a vehicle side that leaves them out (`hold_named_values`).
+    Recorded,
 }
 
 impl Router {
@@ -166,8 +171,15 @@ impl Router {
                 .collect(),
             taken: 0,
             steps,
+            named_values_held: false,
             watched: Vec::new(),
         })
+    }
+
+    /// From now on the NAMED_VALUE_FLOATs on the legs to the vehicle are recorded but
+    /// not handed to the vehicle side (one that would only pass them on for nothing).
+    pub(crate) fn hold_named_values(&mut self) {
+        self.named_values_held = true;
     }
 
     /// Turns link fault `index` on or off on every direction it covers.
@@ -214,6 +226,12 @@ impl Router {
             d.counts.duplicated += fate.deliveries_us.len().saturating_sub(1) as u64;
         }
         let corrupted = fate.flip_bit.is_some();
+        if let Sink::Recorded = sink {
+            if !corrupted {
+                d.counts.delivered += fate.deliveries_us.len() as u64;
+            }
+            return Ok(());
+        }
         let mut sent_at_once = false;
         for at in fate.deliveries_us {
             if at <= now_us && !corrupted {
@@ -279,6 +297,7 @@ impl Router {
                         }
                     }
                     Sink::Vehicle(from) => deliver(from, &p.bytes),
+                    Sink::Recorded => {}
                 }
             }
         }
@@ -457,8 +476,12 @@ impl Router {
         let mut frames = std::mem::take(&mut self.frames);
         let mut stage = None;
         let (mut to_vehicle_now, mut to_other_now) = (Vec::new(), Vec::new());
+        let mut held = false;
         let last = frames.each(datagram, |d, raw| {
-            self.carry(to_vehicle, t_ns, d, raw, Sink::Vehicle(from), None, log, &mut to_vehicle_now)?;
+            let named_value = matches!(d, Decoded::Message(_, MavMessage::NAMED_VALUE_FLOAT(_)));
+            let sink = if self.named_values_held && named_value { Sink::Recorded } else { Sink::Vehicle(from) };
+            held |= matches!(sink, Sink::Recorded);
+            self.carry(to_vehicle, t_ns, d, raw, sink, None, log, &mut to_vehicle_now)?;
             if let (From::Agent, Decoded::Message(_, MavMessage::NAMED_VALUE_FLOAT(v))) = (from, d) {
                 if v.name.to_str().is_ok_and(|n| n.trim_end_matches('\0') == vision_contract::telemetry::STAGE_VALUE) {
                     stage = Some(f64::from(v.value));
@@ -471,7 +494,7 @@ impl Router {
         });
         self.frames = frames;
         let last = last?;
-        if self.directions[to_vehicle].model.is_empty() {
+        if self.directions[to_vehicle].model.is_empty() && !held {
             // Carried as it came (what `carry` gathered is the same frames).
             deliver(from, datagram);
         } else if !to_vehicle_now.is_empty() {
@@ -502,5 +525,59 @@ fn sink_of(dir: usize) -> Sink {
         GCS_TO_VEHICLE => Sink::Vehicle(From::Gcs),
         VEHICLE_TO_AGENT | GCS_TO_AGENT => Sink::Link(API_LINK),
         _ => Sink::Link(GCS_LINK),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::codec::Encoder;
+    use crate::vehicle::autopilot::Outgoing;
+    use mavlink::dialects::common::{HEARTBEAT_DATA, NAMED_VALUE_FLOAT_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA};
+
+    fn frame(encoder: &mut Encoder, message: MavMessage) -> Vec<u8> {
+        let mut bytes = Vec::new();
+        encoder.encode(&Outgoing { link: None, message, command_id_override: None }, &mut bytes);
+        bytes
+    }
+
+    #[tokio::test]
+    async fn held_named_values_are_recorded_but_not_handed_to_the_vehicle_and_the_rest_goes_as_it_came() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("router.mcap");
+        let mut rec = crate::record::Recorder::create(&path, BTreeMap::new()).unwrap();
+        let mut router = Router::bind(None, Some(1), Party::Px4, &[], 1, false).await.unwrap();
+        router.hold_named_values();
+        let mut agent = Encoder::new(AGENT_SYSTEM as u8, AGENT_COMPONENT);
+        let value = frame(&mut agent, MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA { time_boot_ms: 5, value: 1.5, name: "stage".into() }));
+        let setpoint = frame(&mut agent, MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA { vx: 1.0, ..Default::default() }));
+        let heartbeat = frame(&mut agent, MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()));
+        let mixed = [setpoint.clone(), value.clone(), heartbeat.clone()].concat();
+        let mut handed = Vec::new();
+        {
+            let mut log = Log { rec: &mut rec };
+            for datagram in [&value, &setpoint, &mixed] {
+                router.route(From::Agent, datagram, 1_000, &mut log, &mut |_, bytes| handed.push(bytes.to_vec())).unwrap();
+            }
+        }
+        assert_eq!(handed, vec![setpoint.clone(), [setpoint.clone(), heartbeat.clone()].concat()], "a datagram of a value alone is not handed on; the others in their order");
+        assert_eq!(router.agent_stage, Some(1.5), "the stage is still read from them");
+        let counts = &router.directions[AGENT_TO_VEHICLE].counts;
+        assert_eq!((counts.sent, counts.delivered), (5, 5), "held back is not lost: the leg's counts are as before");
+        rec.finish().unwrap();
+        let recorded = crate::record::read::read_file(&path).unwrap().messages.iter().filter(|m| &*m.topic == "/mavlink").count();
+        assert_eq!(recorded, 5, "every frame is in the record");
+    }
+
+    #[tokio::test]
+    async fn named_values_go_on_unless_held() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = crate::record::Recorder::create(&dir.path().join("router.mcap"), BTreeMap::new()).unwrap();
+        let mut router = Router::bind(None, Some(1), Party::Vehicle, &[], 1, false).await.unwrap();
+        let mut agent = Encoder::new(AGENT_SYSTEM as u8, AGENT_COMPONENT);
+        let value = frame(&mut agent, MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA { time_boot_ms: 5, value: 2.0, name: "stage".into() }));
+        let mut handed = Vec::new();
+        router.route(From::Agent, &value, 1_000, &mut Log { rec: &mut rec }, &mut |_, bytes| handed.push(bytes.to_vec())).unwrap();
+        assert_eq!(handed, vec![value]);
     }
 }

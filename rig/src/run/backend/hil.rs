@@ -23,7 +23,7 @@ use crate::error::Result;
 use crate::hil::px4::{localhost, Px4Process, OFFBOARD_LOCAL_PORT};
 use crate::hil::stream::{record_console, HilEnd, HilLink, HilOptions, LinkEnd};
 use crate::hil::HilSimulator;
-use crate::link::codec::{decode_with_ranges, Decoded, Encoder};
+use crate::link::codec::{Decoded, Encoder};
 use crate::record::record_mavlink;
 use crate::run::faults::vehicle::VehicleFaults;
 use crate::vehicle::autopilot::Outgoing;
@@ -63,42 +63,6 @@ pub struct HilSide<S> {
     frames: Frames,
     /// Encodes what the rig sends PX4 as a ground station (failure injection).
     injector: Encoder,
-    named_values: NamedValueFilter,
-}
-
-/// Takes the NAMED_VALUE_FLOATs out of what goes to PX4. The agent sends its debug
-/// values (about 340 a simulated second, each in a datagram of its own); PX4 v1.16
-/// only turns them into its `debug_key_value` topic, which no module reads and its
-/// logger leaves out (the debug profile, SDLOG_PROFILE bit 5, is off), so passing them
-/// on cost the rig a send and PX4 a receive each, for nothing.
-#[derive(Default)]
-struct NamedValueFilter {
-    decoded: Vec<Decoded>,
-    ranges: Vec<std::ops::Range<usize>>,
-    kept: Vec<u8>,
-}
-
-impl NamedValueFilter {
-    /// `bytes` without its NAMED_VALUE_FLOAT frames (empty when that was all), or None
-    /// when there are none, or when the bytes are not whole frames end to end (a
-    /// damaged frame goes on as it came, for PX4 to refuse).
-    fn without(&mut self, bytes: &[u8]) -> Option<&[u8]> {
-        self.decoded.clear();
-        self.ranges.clear();
-        decode_with_ranges(bytes, &mut self.decoded, &mut self.ranges);
-        let whole = self.ranges.iter().map(|r| r.len()).sum::<usize>() == bytes.len();
-        let named = |d: &Decoded| matches!(d, Decoded::Message(_, MavMessage::NAMED_VALUE_FLOAT(_)));
-        if !whole || !self.decoded.iter().any(named) {
-            return None;
-        }
-        self.kept.clear();
-        for (d, r) in self.decoded.iter().zip(&self.ranges) {
-            if !named(d) {
-                self.kept.extend_from_slice(&bytes[r.clone()]);
-            }
-        }
-        Some(&self.kept)
-    }
 }
 
 impl<S: AsyncRead + AsyncWrite> HilSide<S> {
@@ -139,7 +103,6 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
             buf: vec![0u8; 65_536],
             frames: Frames::default(),
             injector: Encoder::new(GCS_HEADER.system_id as u8, GCS_HEADER.component_id),
-            named_values: NamedValueFilter::default(),
         }
     }
 
@@ -253,14 +216,17 @@ impl<S: AsyncRead + AsyncWrite> VehicleSide for HilSide<S> {
         Ok(None)
     }
 
+    /// The agent sends its debug values (about 340 a simulated second, each in a
+    /// datagram of its own); PX4 v1.16 only turns them into its `debug_key_value`
+    /// topic, which no module reads and its logger leaves out (the debug profile,
+    /// SDLOG_PROFILE bit 5, is off), so passing them on cost the rig a send and PX4 a
+    /// receive each, for nothing. The record keeps them.
+    fn takes_named_values(&self) -> bool {
+        false
+    }
+
     fn receive(&mut self, _from: From, bytes: &[u8]) {
-        // On to PX4 as they came: its offboard port, or the Pixhawk's serial link;
-        // without the NAMED_VALUE_FLOATs (the record has them).
-        let bytes = match self.named_values.without(bytes) {
-            Some(kept) if kept.is_empty() => return,
-            Some(kept) => kept,
-            None => bytes,
-        };
+        // On to PX4 as they came: its offboard port, or the Pixhawk's serial link.
         match &self.offboard {
             Some(socket) => {
                 let _ = socket.try_send_to(bytes, self.px4_peer);
@@ -350,35 +316,4 @@ pub(crate) fn never_flown(sim: &SimConfig, wind_series: &[WindSample], rec: &mut
     Log { rec }.event(0, 4, &report.detail)?;
     record_run_end(rec, &report)?;
     Ok(report)
-}
-
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use mavlink::dialects::common::{HEARTBEAT_DATA, NAMED_VALUE_FLOAT_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA};
-
-    fn frame(encoder: &mut Encoder, message: MavMessage) -> Vec<u8> {
-        let mut bytes = Vec::new();
-        encoder.encode(&Outgoing { link: None, message, command_id_override: None }, &mut bytes);
-        bytes
-    }
-
-    #[test]
-    fn named_values_stay_out_of_what_goes_to_px4_and_the_rest_goes_as_it_came() {
-        let mut agent = Encoder::new(1, 191);
-        let value = frame(&mut agent, MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA { time_boot_ms: 5, value: 1.5, name: "stage".into() }));
-        let setpoint = frame(&mut agent, MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA { vx: 1.0, ..Default::default() }));
-        let heartbeat = frame(&mut agent, MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()));
-        let mut filter = NamedValueFilter::default();
-        assert_eq!(filter.without(&value), Some(&[][..]), "a datagram of a NAMED_VALUE_FLOAT alone is not sent");
-        assert_eq!(filter.without(&setpoint), None, "nothing to take out: sent as it came");
-        let mixed = [setpoint.clone(), value.clone(), heartbeat.clone()].concat();
-        assert_eq!(filter.without(&mixed), Some(&[setpoint.clone(), heartbeat.clone()].concat()[..]), "the others in their order");
-        // A damaged frame is not whole: everything goes on, for PX4 to refuse.
-        let mut damaged = [value.clone(), setpoint.clone()].concat();
-        let last = damaged.len() - 1;
-        damaged[last] ^= 0x40;
-        assert_eq!(filter.without(&damaged), None);
-    }
 }

@@ -68,6 +68,11 @@ pub(crate) trait VehicleSide {
     /// Advances the world one step; what the vehicle says goes to the `router`. Some
     /// when the vehicle is gone.
     async fn step(&mut self, router: &mut Router, log: &mut Log<'_>, cancel: &CancellationToken) -> Result<Option<SideEnd>>;
+    /// Whether the agent's NAMED_VALUE_FLOATs go on to the vehicle (the router
+    /// records them either way).
+    fn takes_named_values(&self) -> bool {
+        true
+    }
     /// MAVLink bytes from the agent (or a GCS), as the router delivers them.
     fn receive(&mut self, from: From, bytes: &[u8]);
     /// What the active sensor and vehicle faults do, from now on. A scenario's check
