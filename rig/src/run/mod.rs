@@ -141,6 +141,25 @@ pub async fn run_scenario_with(file: &PreparedRun, options: &RunOptions, cancel:
     run_scenario_to(file, options, &path, cancel, record).await
 }
 
+/// As `run_scenario_to`, on a thread of its own with a single-threaded runtime (what
+/// `run_many` and the benchmarks fly). The lockstep hands every step between the
+/// flight loop and the sockets it waits on; on one thread the task that waits is the
+/// one the socket wakes, where a shared runtime's workers pass it between them (the
+/// rig's CPU on real PX4: 56-57 -> 50-53 ms per simulated second). A panic in it
+/// comes back as the task's.
+pub async fn run_scenario_on_own_thread(run: PreparedRun, options: RunOptions, path: PathBuf, cancel: CancellationToken, record: bool) -> Result<Evaluation> {
+    let record_path = path.clone();
+    let flown = tokio::task::spawn_blocking(move || {
+        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| Error::io(&path, e))?;
+        runtime.block_on(run_scenario_to(&run, &options, &path, cancel, record))
+    });
+    match flown.await {
+        Ok(result) => result,
+        Err(e) if e.is_panic() => std::panic::resume_unwind(e.into_panic()),
+        Err(e) => Err(Error::io(&record_path, std::io::Error::other(format!("the run's thread did not finish: {e}")))),
+    }
+}
+
 /// As `run_scenario_with`, into the MCAP file given.
 pub async fn run_scenario_to(run: &PreparedRun, options: &RunOptions, path: &Path, cancel: CancellationToken, record: bool) -> Result<Evaluation> {
     let file = &run.file;
@@ -257,7 +276,8 @@ pub async fn flight_speed(file: &PreparedRun, options: &RunOptions, record: bool
 /// Runs a scenario and reads back its simulated duration and its `/run/end` (the
 /// flight's wall time and profile, for benchmarks).
 pub async fn flight_end(file: &PreparedRun, options: &RunOptions, record: bool) -> Result<(f64, topics::RunEnd)> {
-    let evaluation = run_scenario_with(file, options, CancellationToken::new(), record).await?;
+    let path = run_file(&options.logs_dir, &file.file.scenario, std::time::SystemTime::now());
+    let evaluation = run_scenario_on_own_thread(file.clone(), options.clone(), path, CancellationToken::new(), record).await?;
     let contents = crate::record::read::read_file_where(&evaluation.file, |topic| topic == Topic::RunEnd.name())?.undamaged(&evaluation.file)?;
     let end = contents
         .messages
@@ -293,9 +313,10 @@ pub async fn run_many<K>(runs: Vec<(K, PreparedRun, Option<PathBuf>)>, options: 
             progress.set_message(run.file.scenario.name.clone());
             // The file is named by the run's start, not the queue's.
             let path = path.unwrap_or_else(|| run_file(&options.logs_dir, &run.file.scenario, std::time::SystemTime::now()));
-            let result = run_scenario_to(&run, &options, &path, cancel, true).await;
+            let name = run.file.scenario.name.clone();
+            let result = run_scenario_on_own_thread(run, options, path.clone(), cancel, true).await;
             progress.inc(1);
-            Some(result.unwrap_or_else(|e| failed_evaluation(&path, &run.file.scenario.name, format!("rig error: {e}"))))
+            Some(result.unwrap_or_else(|e| failed_evaluation(&path, &name, format!("rig error: {e}"))))
         });
         slots.push((key, handle.id(), failed));
     }
