@@ -157,11 +157,32 @@ fn default_attach_address() -> String {
     "udpin:127.0.0.1:14540".into()
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 #[serde(untagged)]
 pub enum LightingChoice {
     Preset(LightingPreset),
     Custom(Lighting),
+}
+
+/// By hand rather than untagged: serde's untagged enum says only "data did not match
+/// any variant"; this one names the presets, or what in the table was wrong.
+impl<'de> Deserialize<'de> for LightingChoice {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct LightingVisitor;
+        impl<'de> serde::de::Visitor<'de> for LightingVisitor {
+            type Value = LightingChoice;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a preset (\"sunny\", \"overcast\", \"dusk\") or a table { gain = ..., contrast = ..., gamma = ... }")
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<LightingChoice, E> {
+                LightingPreset::deserialize(serde::de::value::StrDeserializer::<E>::new(v)).map(LightingChoice::Preset)
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, map: A) -> Result<LightingChoice, A::Error> {
+                Lighting::deserialize(serde::de::value::MapAccessDeserializer::new(map)).map(LightingChoice::Custom)
+            }
+        }
+        deserializer.deserialize_any(LightingVisitor)
+    }
 }
 
 impl Default for LightingChoice {
@@ -226,12 +247,33 @@ impl Default for RecordSection {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 #[serde(untagged)]
 pub enum Criterion {
     Flag(bool),
     /// "< 0.15", ">= 0.9", "== 0" ...
     Compare(String),
+}
+
+/// By hand rather than untagged: `crashed = 1` gets "expected true or false, or a
+/// comparison", not serde's "data did not match any variant".
+impl<'de> Deserialize<'de> for Criterion {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct CriterionVisitor;
+        impl<'de> serde::de::Visitor<'de> for CriterionVisitor {
+            type Value = Criterion;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("true or false (a flag metric), or a comparison in quotes such as \"< 0.15\"")
+            }
+            fn visit_bool<E: serde::de::Error>(self, v: bool) -> Result<Criterion, E> {
+                Ok(Criterion::Flag(v))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Criterion, E> {
+                Ok(Criterion::Compare(v.to_string()))
+            }
+        }
+        deserializer.deserialize_any(CriterionVisitor)
+    }
 }
 
 /// The metrics a criterion may name, and whether each is a flag.

@@ -42,11 +42,35 @@ pub struct SweepSpec {
     pub reference: Option<Reference>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, schemars::JsonSchema)]
 #[serde(untagged)]
 pub enum Seeds {
     Count(u64),
     List(Vec<u64>),
+}
+
+/// By hand rather than untagged: `seeds = -1` gets "expected a count of seeds or a list
+/// of them", not serde's "data did not match any variant".
+impl<'de> Deserialize<'de> for Seeds {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct SeedsVisitor;
+        impl<'de> serde::de::Visitor<'de> for SeedsVisitor {
+            type Value = Seeds;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a count of seeds (1, 2, ...) or a list of seeds [1, 7, ...], each 0 or more")
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Seeds, E> {
+                Ok(Seeds::Count(v))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Seeds, E> {
+                u64::try_from(v).map(Seeds::Count).map_err(|_| E::invalid_value(serde::de::Unexpected::Signed(v), &self))
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, seq: A) -> Result<Seeds, A::Error> {
+                Vec::<u64>::deserialize(serde::de::value::SeqAccessDeserializer::new(seq)).map(Seeds::List)
+            }
+        }
+        deserializer.deserialize_any(SeedsVisitor)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
