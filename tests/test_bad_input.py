@@ -83,10 +83,14 @@ def cases(tmp_path):
         "speed-1e9": (still_pad(**{"deck_height_m = 0.3": 'deck_height_m = 0.3\n\n[[platform.path]]\nkind = "straight"\nlength_m = 10\nspeed_mps = 1e9'}), ["platform.path[0].speed_mps", "0 to 50 m/s"]),
         "speed-nan": (still_pad(**{"deck_height_m = 0.3": 'deck_height_m = 0.3\n\n[[platform.path]]\nkind = "straight"\nlength_m = 10\nspeed_mps = nan'}), ["platform.path[0].speed_mps"]),
         "wind-inf": (still_pad(**{"[camera]": "[wind.steady]\nspeed_mps = inf\nfrom_deg = 0\n\n[camera]"}), ["wind.steady.speed_mps"]),
+        # Not serde's "data did not match any variant of untagged enum": what was expected.
+        "criterion-an-integer": (still_pad(**{"landed_on_pad = true": "landed_on_pad = 1"}), ["landed_on_pad = 1", "expected true or false", '"< 0.15"']),
+        "lighting-unknown-preset": (still_pad(**{"[camera]": '[camera]\nlighting = "disco"'}), ["lighting", "unknown variant `disco`", "`sunny`, `overcast`, `dusk`"]),
+        "lighting-a-number": (still_pad(**{"[camera]": "[camera]\nlighting = 3"}), ["lighting = 3", "a preset", "gain"]),
     }
 
 
-@pytest.mark.parametrize("case", ["missing-pad", "camera-is-a-folder", "overlapping-tags", "camera-fx-0", "bad-wind-row", "bad-agent-config", "bad-roi-margin", "speed-1e9", "speed-nan", "wind-inf"])
+@pytest.mark.parametrize("case", ["missing-pad", "camera-is-a-folder", "overlapping-tags", "camera-fx-0", "bad-wind-row", "bad-agent-config", "bad-roi-margin", "speed-1e9", "speed-nan", "wind-inf", "criterion-an-integer", "lighting-unknown-preset", "lighting-a-number"])
 def test_a_bad_named_file_or_value_exits_2_naming_it_with_nothing_run(tmp_path, case):
     text, named = cases(tmp_path)[case]
     scenario = tmp_path / f"{case}.toml"
@@ -214,3 +218,98 @@ def test_a_runtime_failure_exits_1_not_2(tmp_path):
         taken.close()
     assert r.returncode == 1, r.stdout + r.stderr
     assert str(port) in r.stderr, r.stderr
+
+
+def test_an_empty_folder_or_a_missing_file_is_named_once(tmp_path):
+    empty = tmp_path / "no-scenarios-here"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("not a scenario\n")
+    logs = tmp_path / "logs"
+    r = rig_run(empty, "--logs", logs, timeout=60)
+    assert r.returncode == 2 and str(empty) in r.stderr and "*.toml" in r.stderr, r.stderr
+    # The OS's reason once, not again after the library's message that ends with it.
+    r = rig_run(tmp_path / "missing.toml", "--logs", logs, timeout=60)
+    assert r.returncode == 2 and "missing.toml" in r.stderr, r.stderr
+    assert r.stderr.count("No such file or directory") == 1, r.stderr
+    assert not logs.exists()
+
+
+def flag_cases(tmp_path, scenario, good_record):
+    """name -> (rig arguments, what stderr names, files that must be as they were)."""
+    a_file = tmp_path / "a-file.txt"
+    a_file.write_text("kept\n")
+    earlier = tmp_path / "earlier.mcap"
+    earlier.write_bytes(b"an earlier record")
+    magic_only = tmp_path / "magic-only.mcap"
+    magic_only.write_bytes(good_record.read_bytes()[:8])
+    logs = tmp_path / "logs"
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(f'name = "s"\nbase = "{scenario}"\nseeds = 1\nmetrics = ["touchdown_error_m"]\n\n[[vary]]\npath = "duration_s"\nvalues = [30.0]\n')
+    serve = ["serve", "--addr", "127.0.0.1:0", "--token", "test-token-0123456789", "--scenarios", str(SCENARIOS)]
+    return {
+        "run-agent-missing": (["run", scenario, "--logs", logs, "--agent", tmp_path / "no-agent"], ["--agent", "no-agent", "no such file"]),
+        "run-agent-a-folder": (["run", scenario, "--logs", logs, "--agent", tmp_path], ["--agent", "a folder"]),
+        "run-junit-a-folder": (["run", scenario, "--logs", logs, "--junit", tmp_path], ["--junit", "a folder"]),
+        "run-junit-under-a-file": (["run", scenario, "--logs", logs, "--junit", a_file / "junit.xml"], ["--junit", "a-file.txt is a file"]),
+        "eval-junit-a-folder": (["eval", good_record, "--junit", tmp_path], ["--junit", "a folder"]),
+        "sweep-agent-missing": (["sweep", sweep, "--out", logs, "--agent", tmp_path / "no-agent"], ["--agent", "no such file"]),
+        "serve-logs-a-file": ([*serve, "--logs", a_file], ["--logs", "a-file.txt", "not a file"]),
+        "serve-agent-missing": ([*serve, "--logs", logs, "--agent", tmp_path / "no-agent"], ["--agent", "no such file"]),
+        "review-out-a-file": (["review", good_record, "--out", a_file], ["--out", "a-file.txt", "a file"]),
+        "review-not-a-run": (["review", magic_only, "--out", logs], ["magic-only.mcap", "no scenario.toml"]),
+        "hil-px4-missing": (["hil", "--px4", tmp_path / "no-px4", "--out", logs / "hil.mcap"], ["--px4", "no-px4", "no such file"]),
+        "hil-out-exists": (["hil", "--listen", "127.0.0.1:0", "--connect-timeout", "1", "--out", earlier], ["--out", "earlier.mcap", "not overwritten"]),
+        "bench-seconds-0": (["bench", "--only", "builtin_vehicle", "--seconds", "0"], ["--seconds 0", "positive"]),
+        "bench-seconds-nan": (["bench", "--only", "builtin_vehicle", "--seconds", "nan"], ["--seconds NaN", "positive"]),
+        "bench-only-empty": (["bench", "--only", ""], ["--only", "empty"]),
+        "bench-save-a-folder": (["bench", "--only", "builtin_vehicle", "--seconds", "1", "--save", tmp_path], ["--save", "a folder"]),
+    }
+
+
+@pytest.fixture(scope="module")
+def good_record(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("good")
+    r = rig_run(SCENARIOS / "still-pad.toml", "--logs", logs)
+    assert r.returncode == 0, r.stdout + r.stderr
+    [path] = logs.glob("*.mcap")
+    return path
+
+
+FLAG_CASES = ["run-agent-missing", "run-agent-a-folder", "run-junit-a-folder", "run-junit-under-a-file", "eval-junit-a-folder", "sweep-agent-missing", "serve-logs-a-file", "serve-agent-missing", "review-out-a-file", "review-not-a-run", "hil-px4-missing", "hil-out-exists", "bench-seconds-0", "bench-seconds-nan", "bench-only-empty", "bench-save-a-folder"]
+
+
+@pytest.mark.parametrize("case", FLAG_CASES)
+def test_a_bad_flag_exits_2_naming_it_before_anything_is_written(tmp_path, good_record, case):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(still_pad())
+    args, named = flag_cases(tmp_path, scenario, good_record)[case]
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    r = subprocess.run([str(RIG), *map(str, args)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, f"exit {r.returncode}\n{r.stdout}\n{r.stderr}"
+    for text in named:
+        assert text in r.stderr, f"{text!r} not in {r.stderr!r}"
+    after = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    assert after == before, f"written or changed: {sorted(set(after) ^ set(before)) or [p for p in after if after[p] != before.get(p)]}"
+
+
+def test_a_bad_sweep_cell_in_an_existing_folder_leaves_only_what_was_there(tmp_path):
+    scenario = tmp_path / "base.toml"
+    scenario.write_text(still_pad(**{"deck_height_m = 0.3": 'deck_height_m = 0.3\n\n[[platform.path]]\nkind = "straight"\nlength_m = 10\nspeed_mps = 1'}))
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(f'name = "too-fast"\nbase = "{scenario}"\nseeds = 1\nmetrics = ["touchdown_error_m"]\n\n[[vary]]\npath = "platform.path[0].speed_mps"\nvalues = [1e9]\n')
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("kept\n")
+    r = subprocess.run([str(RIG), "sweep", str(sweep), "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "speed_mps" in r.stderr, r.stdout + r.stderr
+    assert sorted(p.name for p in out.rglob("*")) == ["notes.txt"], list(out.rglob("*"))
+
+
+def test_a_negative_seed_count_says_what_seeds_may_be(tmp_path):
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(f'name = "s"\nbase = "{SCENARIOS / "still-pad.toml"}"\nseeds = -1\nmetrics = ["touchdown_error_m"]\n\n[[vary]]\npath = "duration_s"\nvalues = [30.0]\n')
+    out = tmp_path / "out"
+    r = subprocess.run([str(RIG), "sweep", str(sweep), "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "sweep.toml" in r.stderr and "seeds = -1" in r.stderr and "a count of seeds" in r.stderr and "untagged" not in r.stderr, r.stderr
+    assert not out.exists()

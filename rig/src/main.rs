@@ -420,13 +420,38 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(BadInput(e)) => {
-            eprintln!("rig: error: {e:#}");
+            eprintln!("rig: error: {}", describe(&e));
             ExitCode::from(2)
         }
         Err(Runtime(e)) => {
-            eprintln!("rig: error: {e:#}");
+            eprintln!("rig: error: {}", describe(&e));
             ExitCode::from(1)
         }
+    }
+}
+
+/// An error and its causes on one line, each cause said once: the library's errors
+/// already end with their source's text ("FILE: No such file or directory"), which
+/// anyhow's `{:#}` would repeat after them.
+fn describe(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let cause = cause.to_string();
+        if !text.ends_with(&cause) {
+            text = format!("{text}: {cause}");
+        }
+    }
+    text
+}
+
+/// The program `--agent` names, or the `agent` beside `rig`: a missing one (or a
+/// folder) is refused before any run starts, not found out by each run in turn.
+fn agent_program(flag: Option<&PathBuf>) -> Result<PathBuf, Failure> {
+    match flag {
+        Some(path) if path.is_dir() => Err(BadInput(anyhow::anyhow!("--agent {}: expected the agent program, but it is a folder", path.display()))),
+        Some(path) if !path.is_file() => Err(BadInput(anyhow::anyhow!("--agent {}: expected the agent program, but there is no such file", path.display()))),
+        Some(path) => Ok(path.clone()),
+        None => Ok(default_agent()),
     }
 }
 
@@ -509,6 +534,9 @@ fn report_evaluations(evaluations: &[rig::eval::Evaluation], json: bool, junit: 
         let xml = rig::junit::report(evaluations, std::time::SystemTime::now()).map_err(|e| Runtime(e.into()))?;
         // Whole or not at all: a CI step never reads a half-written report.
         let partial = path.with_extension("xml.partial");
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| Runtime(anyhow::anyhow!("{}: {e}", dir.display())))?;
+        }
         std::fs::write(&partial, xml).and_then(|()| std::fs::rename(&partial, path)).map_err(|e| Runtime(anyhow::anyhow!("{}: {e}", path.display())))?;
     }
     Ok(if evaluations.iter().all(|e| e.verdict.passed) { ExitCode::SUCCESS } else { ExitCode::from(1) })
@@ -531,7 +559,10 @@ fn run_scenarios(args: RunArgs) -> Result<ExitCode, Failure> {
         return Err(BadInput(anyhow::anyhow!("no scenario to run{}", args.filter.as_ref().map_or(String::new(), |f| format!(" matches --filter {f}")))));
     }
     rig::run::check_logs_dir(&args.logs, "--logs")?;
-    let options = rig::run::RunOptions { logs_dir: args.logs.clone(), realtime: args.realtime, gcs: args.gcs, default_agent: args.agent.clone().unwrap_or_else(default_agent), tap: None };
+    if let Some(junit) = &args.junit {
+        rig::run::check_output_file(junit, "--junit")?;
+    }
+    let options = rig::run::RunOptions { logs_dir: args.logs.clone(), realtime: args.realtime, gcs: args.gcs, default_agent: agent_program(args.agent.as_ref())?, tap: None };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| Runtime(e.into()))?;
     let outcomes = runtime.block_on(async {
         let cancel = CancellationToken::new();
@@ -569,6 +600,9 @@ fn run_bench_test(args: BenchTestArgs) -> Result<ExitCode, Failure> {
         return Err(BadInput(anyhow::anyhow!("--serial {}: no such device", args.serial.display())));
     }
     rig::run::check_logs_dir(&args.logs, "--logs")?;
+    if let Some(junit) = &args.junit {
+        rig::run::check_output_file(junit, "--junit")?;
+    }
     let mut runs = rig::run::steps::suite::pixhawk_suite(&args.serial, args.baud, true, &args.logs.join("bench-suite"))?;
     if let Some(f) = &args.filter {
         runs.retain(|r| r.file.scenario.name.contains(f.as_str()) || r.file.scenario.tags.iter().any(|t| t.contains(f.as_str())));
@@ -648,7 +682,10 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, Failure> {
     // Every cell is made and checked, with every file it names, before anything runs;
     // a bad one leaves no folder the sweep made.
     rig::run::check_logs_dir(&out, "--out")?;
+    let agent = agent_program(args.agent.as_ref())?;
     let made_out = !out.exists();
+    // Into a folder that exists already, a bad cell leaves no `cells/` it made there.
+    let made_cells = !out.join("cells").exists();
     let prepared: Result<Vec<Vec<rig::run::PreparedRun>>, rig::Error> = (0..sweep.cells.len())
         .map(|cell| sweep.materialize(cell, &out)?.into_iter().map(rig::run::PreparedRun::prepare).collect())
         .collect();
@@ -657,6 +694,8 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, Failure> {
         Err(e) => {
             if made_out {
                 let _ = std::fs::remove_dir_all(&out);
+            } else if made_cells {
+                let _ = std::fs::remove_dir_all(out.join("cells"));
             }
             return Err(e.into());
         }
@@ -674,7 +713,7 @@ fn run_sweep(args: SweepArgs) -> Result<ExitCode, Failure> {
         })
         .collect();
     eprintln!("rig: sweep {}: {} cells x {} seeds; {} runs here, {} at once; into {}", sweep.spec.name, sweep.cells.len(), sweep.seeds.len(), runs.len(), args.jobs, out.display());
-    let options = rig::run::RunOptions { logs_dir: out.join("runs"), realtime: false, gcs: None, default_agent: args.agent.clone().unwrap_or_else(default_agent), tap: None };
+    let options = rig::run::RunOptions { logs_dir: out.join("runs"), realtime: false, gcs: None, default_agent: agent, tap: None };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| Failure::of(e.into()))?;
     let started = std::time::Instant::now();
     let outcomes = runtime.block_on(async {
@@ -728,7 +767,9 @@ fn run_serve(args: ServeArgs) -> Result<ExitCode, Failure> {
     if !args.scenarios.is_dir() {
         return Err(BadInput(anyhow::anyhow!("--scenarios {}: expected a folder of scenario files", args.scenarios.display())));
     }
-    let config = rig::serve::ServeConfig { logs: args.logs, addr: args.addr, token: token.clone(), scenarios: args.scenarios, agent: args.agent.unwrap_or_else(default_agent) };
+    rig::run::check_logs_dir(&args.logs, "--logs")?;
+    let agent = agent_program(args.agent.as_ref())?;
+    let config = rig::serve::ServeConfig { logs: args.logs, addr: args.addr, token: token.clone(), scenarios: args.scenarios, agent };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| Failure::of(e.into()))?;
     runtime.block_on(async {
         let cancel = CancellationToken::new();
@@ -750,11 +791,30 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, Failure> {
             return Err(BadInput(anyhow::anyhow!("--{flag} {v}: expected a positive number of seconds")));
         }
     }
+    // The PX4 to start is the user's input: a missing one is refused before the record
+    // is made, not found out after the connect timeout.
+    let px4_bin = match (&args.px4, args.px4_from_env) {
+        (Some(p), _) => Some(p.clone()),
+        (None, true) => Some(std::env::var_os("PX4_SITL_BIN").map(PathBuf::from).ok_or_else(|| BadInput(anyhow::anyhow!("--px4-from-env: expected PX4_SITL_BIN to name the px4 binary, but it is not set")))?),
+        (None, false) => None,
+    };
+    if let Some(bin) = px4_bin.as_ref().filter(|b| !b.is_file()) {
+        let flag = if args.px4.is_some() { "--px4" } else { "PX4_SITL_BIN" };
+        let found = if bin.is_dir() { "it is a folder" } else { "there is no such file" };
+        return Err(BadInput(anyhow::anyhow!("{flag} {}: expected the px4 binary (build/px4_sitl_default/bin/px4), but {found}", bin.display())));
+    }
     let mut sim = rig::hil::HilSimulator::new(&config, &rig::sensors::SensorConfig::default()).map_err(|e| Failure::of(e.into()))?;
     let out = args.out.clone().unwrap_or_else(|| {
         let time = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string().replace(':', "");
         PathBuf::from("logs").join(format!("hil-{time}.mcap"))
     });
+    // An earlier record is never overwritten.
+    if out.is_dir() {
+        return Err(BadInput(anyhow::anyhow!("--out {}: expected the record's file name, but it is a folder", out.display())));
+    }
+    if out.exists() {
+        return Err(BadInput(anyhow::anyhow!("--out {}: expected a new file, but it exists (an earlier record is not overwritten)", out.display())));
+    }
     let mut metadata = std::collections::BTreeMap::new();
     metadata.insert("scenario".to_string(), "hil".to_string());
     metadata.insert("backend".to_string(), if args.serial.is_some() { "pixhawk" } else { "px4-sitl" }.to_string());
@@ -781,11 +841,6 @@ fn run_hil(args: HilArgs) -> Result<ExitCode, Failure> {
             println!("serial {} {}", path.display(), args.baud);
             return Ok(rig::hil::stream::run(&mut sim, port, &options, &mut rec, cancel).await?);
         }
-        let px4_bin = match (&args.px4, args.px4_from_env) {
-            (Some(p), _) => Some(p.clone()),
-            (None, true) => Some(std::env::var_os("PX4_SITL_BIN").map(PathBuf::from).ok_or_else(|| anyhow::anyhow!("--px4-from-env: PX4_SITL_BIN is not set"))?),
-            (None, false) => None,
-        };
         let listen = match &px4_bin {
             Some(_) => SocketAddr::from(([127, 0, 0, 1], 4560 + args.instance)),
             None => args.listen,
@@ -933,6 +988,9 @@ fn run_hil_client(args: HilClientArgs) -> Result<ExitCode, Failure> {
 }
 
 fn run_review(args: ReviewArgs) -> Result<ExitCode, Failure> {
+    if let Some(out) = args.out.as_ref().filter(|o| o.exists() && !o.is_dir()) {
+        return Err(BadInput(anyhow::anyhow!("--out {}: expected a folder for the report, but it is a file", out.display())));
+    }
     let report = rig::review::review(&args.file, args.out.as_deref(), None).map_err(|e| record_input(&args.file, e))?;
     let e = &report.evaluation;
     let verdict = if report.cut_short { "CUT SHORT" } else if e.verdict.passed { "PASS" } else { "FAIL" };
@@ -954,6 +1012,9 @@ fn run_eval(args: EvalArgs) -> Result<ExitCode, Failure> {
         Some(p) => Some(rig::scenario::Scenario::load(p).map_err(|e| Failure::of(e.into()))?),
         None => None,
     };
+    if let Some(junit) = &args.junit {
+        rig::run::check_output_file(junit, "--junit")?;
+    }
     // Each file on its own: a damaged or unreadable one is named on stderr and the
     // others are still judged; any bad file makes the status 2.
     let mut evaluations = Vec::new();
@@ -964,11 +1025,11 @@ fn run_eval(args: EvalArgs) -> Result<ExitCode, Failure> {
             // A record that cannot be read is named and the others still judged.
             Err(e) => match record_input(f, e) {
                 BadInput(e) => {
-                    eprintln!("rig: error: {e:#}");
+                    eprintln!("rig: error: {}", describe(&e));
                     bad += 1;
                 }
                 Runtime(e) => {
-                    eprintln!("rig: error: {e:#}");
+                    eprintln!("rig: error: {}", describe(&e));
                     runtime_failures += 1;
                 }
             },
@@ -999,6 +1060,15 @@ fn run_bench(args: BenchArgs) -> Result<ExitCode, Failure> {
     if let Some(pattern) = args.only.iter().find(|p| !rig::bench::suite::figure_names().any(|n| n.contains(p.as_str()))) {
         let names: Vec<_> = rig::bench::suite::figure_names().collect();
         return Err(BadInput(anyhow::anyhow!("--only {pattern}: no figure's name contains it; expected part of one of {}", names.join(", "))));
+    }
+    if let Some(pattern) = args.only.iter().find(|p| p.trim().is_empty()) {
+        return Err(BadInput(anyhow::anyhow!("--only {pattern:?}: expected part of a figure's name, not an empty one (which every name contains)")));
+    }
+    if !(args.seconds.is_finite() && args.seconds > 0.0) {
+        return Err(BadInput(anyhow::anyhow!("--seconds {}: expected a positive number of simulated seconds", args.seconds)));
+    }
+    if let Some(save) = &args.save {
+        rig::run::check_output_file(save, "--save")?;
     }
     // A bad --against file is refused before anything is measured.
     let against = args.against.as_deref().map(Saved::load).transpose().map_err(|e| Failure::of(e.into()))?;

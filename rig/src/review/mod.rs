@@ -281,8 +281,14 @@ fn page(d: &RunData, e: &Evaluation, moments: &[(data::Moment, Option<String>)],
 /// page links the record at `record_link` (default: where it is on disk).
 pub fn review(mcap: &Path, out: Option<&Path>, record_link: Option<&str>) -> Result<Report> {
     let d = data::read(mcap)?;
-    let evaluation = evaluate(mcap, None).or_else(|_| {
-        // Cut short before its scenario attachment: judge what there is, by nothing.
+    let evaluation = evaluate(mcap, None).or_else(|e| {
+        // Not a run's record at all (no `run` metadata, which every record starts
+        // with): nothing to report on, and said so rather than an empty report.
+        if d.metadata.is_empty() {
+            return Err(e);
+        }
+        // Cut short before its scenario attachment (a `rig hil` record has none):
+        // judge what there is, by nothing.
         let (metrics, _) = crate::eval::metrics(mcap)?;
         Ok::<_, Error>(Evaluation { file: mcap.to_path_buf(), scenario: d.metadata.get("scenario").cloned().unwrap_or_else(|| "unknown".into()), verdict: crate::eval::Verdict { passed: false, failures: vec!["the run was cut short: its record has no /run/end".into()] }, metrics, run: Default::default() })
     })?;

@@ -68,6 +68,9 @@ pub fn collect(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
         if p.is_dir() {
             let mut found = Vec::new();
             walk(p, &mut found)?;
+            if found.is_empty() {
+                return Err(Error::invalid(p, "(the folder)", "scenario files (*.toml) in it or in its subfolders, but it has none"));
+            }
             found.sort();
             out.extend(found);
         } else {
@@ -94,6 +97,26 @@ pub fn check_logs_dir(dir: &Path, flag: &str) -> Result<()> {
             None => return Ok(()),
         }
     }
+}
+
+/// Checks that a file the rig is to write (a JUnit report, a saved result) can be one,
+/// before anything runs: not a folder, and its folder exists or can be made (the nearest
+/// existing parent is a folder). Nothing is created here.
+pub fn check_output_file(path: &Path, flag: &str) -> Result<()> {
+    if path.is_dir() {
+        return Err(Error::invalid(path, flag, "a file to write, but it is a folder"));
+    }
+    let mut at = path.parent();
+    while let Some(dir) = at {
+        if dir.as_os_str().is_empty() || dir.is_dir() {
+            return Ok(());
+        }
+        if dir.exists() {
+            return Err(Error::invalid(path, flag, format!("a file to write, but {} is a file, not a folder", dir.display())));
+        }
+        at = dir.parent();
+    }
+    Ok(())
 }
 
 fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
