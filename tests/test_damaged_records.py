@@ -16,6 +16,7 @@ import urllib.error
 import urllib.request
 
 import pytest
+from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
 from conftest import RIG, ROOT, RigProcess
@@ -242,3 +243,65 @@ def test_a_rig_killed_at_any_early_moment_leaves_a_record_that_says_what_it_was(
         assert r.returncode == 1, r.stderr
         [evaluation] = json.loads(r.stdout)
         assert evaluation["scenario"] == "default-landing" and not evaluation["metrics"]["completed"]
+
+
+PX4_BIN = os.environ.get("PX4_SITL_BIN")
+
+
+def read_whole(path):
+    """Every record and every message of a record, with the independent reader, which
+    raises on anything short of a whole MCAP: (message count, footer count)."""
+    with open(path, "rb") as f:
+        footers = sum(type(r).__name__ == "Footer" for r in StreamReader(f, skip_magic=False).records)
+    with open(path, "rb") as f:
+        messages = sum(1 for _ in make_reader(f).iter_messages())
+    return messages, footers
+
+
+def highest_m(path):
+    """The drone's greatest height above take-off in what a growing record holds so far."""
+    ups = [-json.loads(data)["pose"]["position"]["z"] for topic, data in read_python(path)[2] if topic == "/truth/drone"]
+    return max(ups, default=0.0)
+
+
+def session_processes(session):
+    """What is left of the rig's session (its agent, its PX4), zombies aside."""
+    out = subprocess.run(["ps", "-o", "pid=,stat=,args=", "-s", str(session)], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if line.split()[1:2] != ["Z"] and line.strip()]
+
+
+@pytest.mark.parametrize("backend,how", [("builtin", "SIGINT"), ("builtin", "SIGTERM"), ("builtin", "agent-SIGKILL"), pytest.param("px4-sitl", "SIGINT", marks=pytest.mark.skipif(not PX4_BIN, reason="PX4_SITL_BIN is not set: no PX4 SITL binary on this machine"))])
+def test_a_run_interrupted_mid_flight_leaves_a_whole_record_and_no_process(tmp_path, backend, how):
+    scenario = SCENARIOS / "default.toml" if backend == "builtin" else ROOT / "fixtures/px4/moving-pad-wind.toml"
+    logs = tmp_path / "logs"
+    p = subprocess.Popen([str(RIG), "run", str(scenario), "--logs", str(logs), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        # Mid-flight: the drone 1 m up in the record so far (its chunks close every
+        # simulated second), read with the independent reader as the file grows.
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline and p.poll() is None and not any(highest_m(f) > 1.0 for f in logs.glob("*.mcap")):
+            time.sleep(0.2)
+        assert p.poll() is None, p.communicate()
+        if how == "agent-SIGKILL":
+            agents = subprocess.run(["pgrep", "-x", "-s", str(p.pid), "agent"], capture_output=True, text=True).stdout.split()
+            assert len(agents) == 1, agents
+            os.kill(int(agents[0]), signal.SIGKILL)
+        else:
+            p.send_signal(getattr(signal, how))
+        out, err = p.communicate(timeout=180)
+    finally:
+        if p.poll() is None:
+            kill_group(p)
+    # Documented: a run stopped by a signal, or whose agent crashed, fails: exit 1.
+    assert p.returncode == 1, err[-3000:]
+    [record] = logs.glob("*.mcap")
+    messages, footers = read_whole(record)
+    assert messages > 100 and footers == 1, (messages, footers)
+    [evaluation] = json.loads(out)
+    assert evaluation["metrics"]["cause"] == ("agent_crashed" if how == "agent-SIGKILL" else "interrupted"), evaluation["metrics"]
+    # Nothing of the run is left: the agent and PX4 ended with it (waited on, as the
+    # last of them may still be on its way out).
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and session_processes(p.pid):
+        time.sleep(0.1)
+    assert session_processes(p.pid) == [], session_processes(p.pid)
