@@ -86,11 +86,12 @@ def cases(tmp_path):
         # Not serde's "data did not match any variant of untagged enum": what was expected.
         "criterion-an-integer": (still_pad(**{"landed_on_pad = true": "landed_on_pad = 1"}), ["landed_on_pad = 1", "expected true or false", '"< 0.15"']),
         "lighting-unknown-preset": (still_pad(**{"[camera]": '[camera]\nlighting = "disco"'}), ["lighting", "unknown variant `disco`", "`sunny`, `overcast`, `dusk`"]),
+        "px4-binary-missing": (still_pad(**{"seed = 3": f'seed = 3\nbackend = {{ kind = "px4-sitl", px4 = "{tmp_path}/no-px4" }}'}), ["backend.px4", "no-px4", "no such file"]),
         "lighting-a-number": (still_pad(**{"[camera]": "[camera]\nlighting = 3"}), ["lighting = 3", "a preset", "gain"]),
     }
 
 
-@pytest.mark.parametrize("case", ["missing-pad", "camera-is-a-folder", "overlapping-tags", "camera-fx-0", "bad-wind-row", "bad-agent-config", "bad-roi-margin", "speed-1e9", "speed-nan", "wind-inf", "criterion-an-integer", "lighting-unknown-preset", "lighting-a-number"])
+@pytest.mark.parametrize("case", ["missing-pad", "camera-is-a-folder", "overlapping-tags", "camera-fx-0", "bad-wind-row", "bad-agent-config", "bad-roi-margin", "speed-1e9", "speed-nan", "wind-inf", "criterion-an-integer", "lighting-unknown-preset", "lighting-a-number", "px4-binary-missing"])
 def test_a_bad_named_file_or_value_exits_2_naming_it_with_nothing_run(tmp_path, case):
     text, named = cases(tmp_path)[case]
     scenario = tmp_path / f"{case}.toml"
@@ -245,6 +246,7 @@ def flag_cases(tmp_path, scenario, good_record):
     logs = tmp_path / "logs"
     sweep = tmp_path / "sweep.toml"
     sweep.write_text(f'name = "s"\nbase = "{scenario}"\nseeds = 1\nmetrics = ["touchdown_error_m"]\n\n[[vary]]\npath = "duration_s"\nvalues = [30.0]\n')
+    render = ["render", "--pad", FIXTURES / "pads/paper-pad.toml", "--camera", FIXTURES / "cameras/logitech-640x480.toml"]
     serve = ["serve", "--addr", "127.0.0.1:0", "--token", "test-token-0123456789", "--scenarios", str(SCENARIOS)]
     return {
         "run-agent-missing": (["run", scenario, "--logs", logs, "--agent", tmp_path / "no-agent"], ["--agent", "no-agent", "no such file"]),
@@ -263,6 +265,13 @@ def flag_cases(tmp_path, scenario, good_record):
         "bench-seconds-nan": (["bench", "--only", "builtin_vehicle", "--seconds", "nan"], ["--seconds NaN", "positive"]),
         "bench-only-empty": (["bench", "--only", ""], ["--only", "empty"]),
         "bench-save-a-folder": (["bench", "--only", "builtin_vehicle", "--seconds", "1", "--save", tmp_path], ["--save", "a folder"]),
+        "render-height-0": ([*render, "--height", "0", "--out", logs / "f.png"], ["--height 0", "0.01 to 200 m"]),
+        "render-height-1e308": ([*render, "--height", "1e308", "--out", logs / "f.png"], ["--height 1e308:", "0.01 to 200 m"]),
+        "render-blur-nan": ([*render, "--blur", "nan,0", "--out", logs / "f.png"], ["--blur NaN,0", "finite"]),
+        "render-out-not-png": ([*render, "--out", logs / "f.jpg"], ["--out", "f.jpg", "PNG"]),
+        "render-out-under-a-file": ([*render, "--out", a_file / "f.png"], ["--out", "a-file.txt is a file"]),
+        "render-frames-dir-a-file": ([*render, "--duration", "1", "--frames-dir", a_file], ["--frames-dir", "a-file.txt", "a file"]),
+        "render-duration-0": (["render", "--scenario", scenario, "--duration", "0", "--frames-dir", logs], ["--duration 0", "600 s"]),
     }
 
 
@@ -275,7 +284,7 @@ def good_record(tmp_path_factory):
     return path
 
 
-FLAG_CASES = ["run-agent-missing", "run-agent-a-folder", "run-junit-a-folder", "run-junit-under-a-file", "eval-junit-a-folder", "sweep-agent-missing", "serve-logs-a-file", "serve-agent-missing", "review-out-a-file", "review-not-a-run", "hil-px4-missing", "hil-out-exists", "bench-seconds-0", "bench-seconds-nan", "bench-only-empty", "bench-save-a-folder"]
+FLAG_CASES = ["run-agent-missing", "run-agent-a-folder", "run-junit-a-folder", "run-junit-under-a-file", "eval-junit-a-folder", "sweep-agent-missing", "serve-logs-a-file", "serve-agent-missing", "review-out-a-file", "review-not-a-run", "hil-px4-missing", "hil-out-exists", "bench-seconds-0", "bench-seconds-nan", "bench-only-empty", "bench-save-a-folder", "render-height-0", "render-height-1e308", "render-blur-nan", "render-out-not-png", "render-out-under-a-file", "render-frames-dir-a-file", "render-duration-0"]
 
 
 @pytest.mark.parametrize("case", FLAG_CASES)

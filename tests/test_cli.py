@@ -48,6 +48,12 @@ def test_bad_flags_exit_2():
     assert run("vehicle", "--speed", "-3", *EPHEMERAL).returncode == 2
     assert run("vehicle", "--api-peer", "nowhere", "--duration", "1").returncode == 2
     assert run("no-such-command").returncode == 2
+    # A duration that is not a positive number stopped the vehicle at once, exit 0.
+    for duration in ["0", "nan", "-1"]:
+        r = run("vehicle", *EPHEMERAL, f"--duration={duration}")
+        assert r.returncode == 2 and "--duration" in r.stderr and "positive" in r.stderr, (duration, r.stdout, r.stderr)
+    r = run("vehicle", *EPHEMERAL, "--wind-speed", "3", "--wind-from", "nan", "--duration", "1")
+    assert r.returncode == 2 and "--wind-from NaN" in r.stderr, r.stderr
 
 
 def test_bench_prints_name_value_unit():

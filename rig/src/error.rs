@@ -32,6 +32,10 @@ pub enum Error {
         field: String,
         expected: String,
     },
+    /// A command-line flag's value is out of range or unusable: bad input, named by the
+    /// flag as the user typed it.
+    #[error("{flag} {value}: expected {expected}")]
+    Flag { flag: String, value: String, expected: String },
     /// A row of a CSV data file is malformed.
     #[error("{file}: line {line}: {message}")]
     Csv {
@@ -64,7 +68,7 @@ impl Error {
     /// record unwritable, a peer gone) and it exits 1.
     pub fn is_bad_input(&self) -> bool {
         match self {
-            Error::Input { .. } | Error::Toml { .. } | Error::Invalid { .. } | Error::Csv { .. } => true,
+            Error::Input { .. } | Error::Toml { .. } | Error::Invalid { .. } | Error::Flag { .. } | Error::Csv { .. } => true,
             Error::Contract(e) => matches!(e, vision_contract::Error::Toml { .. } | vision_contract::Error::Invalid { .. } | vision_contract::Error::Io { .. }),
             Error::Io { .. } | Error::Record { .. } | Error::Render(_) | Error::Junit(_) | Error::Address { .. } => false,
         }
@@ -80,6 +84,16 @@ impl Error {
     /// A file the user named could not be read.
     pub fn input(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Self::Input { path: path.into(), source }
+    }
+
+    /// A flag's value is refused; a number is shown as typed (1e308, not 309 digits).
+    pub fn flag(flag: &str, value: impl std::fmt::Display, expected: impl Into<String>) -> Self {
+        let value = value.to_string();
+        let value = match value.parse::<f64>() {
+            Ok(v) if v.is_finite() && v.abs() >= 1e9 => format!("{v:e}"),
+            _ => value,
+        };
+        Self::Flag { flag: flag.into(), value, expected: expected.into() }
     }
 
     pub fn invalid(

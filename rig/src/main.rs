@@ -189,7 +189,7 @@ struct HilArgs {
     /// Simulated seconds to fly.
     #[arg(long, default_value_t = 30.0)]
     duration: f64,
-    /// The run's record (default: logs/hil-<UTC time>.mcap).
+    /// The run's record (default: logs/hil-<UTC time>.mcap); an existing file is refused, not overwritten.
     #[arg(long)]
     out: Option<PathBuf>,
     /// Seconds to wait for PX4 to connect.
@@ -479,6 +479,9 @@ fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, Failure> {
         if !(speed.is_finite() && (0.0..=60.0).contains(&speed)) {
             return Err(BadInput(anyhow::anyhow!("--wind-speed {speed}: expected 0 to 60 m/s")));
         }
+        if !(args.wind_from.is_finite() && args.wind_from.abs() <= 360.0) {
+            return Err(BadInput(anyhow::anyhow!("--wind-from {}: expected a bearing within +-360 degrees", args.wind_from)));
+        }
         config.wind.steady = Some(SteadyWind { speed_mps: speed, from_deg: args.wind_from });
     }
     if let Some(seed) = args.seed {
@@ -489,6 +492,11 @@ fn run_vehicle(args: VehicleArgs) -> Result<ExitCode, Failure> {
     }
     if !(args.speed.is_finite() && args.speed > 0.0) {
         return Err(BadInput(anyhow::anyhow!("--speed {}: expected a positive factor", args.speed)));
+    }
+    // Without --duration it runs until Ctrl-C; a given one that is not a positive
+    // number stopped it at once with exit 0.
+    if let Some(duration) = args.duration.filter(|d| !(d.is_finite() && *d > 0.0)) {
+        return Err(BadInput(anyhow::anyhow!("--duration {duration}: expected a positive number of simulated seconds")));
     }
     let links = vec![
         UdpLinkConfig { name: "api".into(), bind: args.api_bind, peer: parse_peer(&args.api_peer, "api-peer")?, profile: LinkProfile::Onboard },

@@ -11,6 +11,7 @@ use vision_contract::pad::PadLayout;
 use vision_contract::stream::PixelFormat;
 
 use super::render::{LightingPreset, PadPose, RenderSettings, Renderer};
+use crate::error::Error;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum FormatArg {
@@ -87,11 +88,29 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     let out = args.out.as_ref().expect("clap requires --out without --frames-dir");
     let layout = PadLayout::load(args.pad.as_ref().expect("clap requires --pad here"))?;
     let camera = CameraModel::load(args.camera.as_ref().expect("clap requires --camera here"))?;
+    // The flags are the user's input: refused with exit 2 (rig::Error::Flag) before
+    // anything is rendered or written.
     for (name, v) in [("--height", args.height), ("--x", args.x), ("--y", args.y), ("--yaw", args.yaw), ("--noise", args.noise), ("--deck-height", args.deck_height)] {
-        anyhow::ensure!(v.is_finite(), "{name} {v}: expected a finite number");
+        if !v.is_finite() {
+            return Err(Error::flag(name, v, "a finite number").into());
+        }
     }
-    anyhow::ensure!(args.height > 0.01 && args.height < 200.0, "--height {}: expected 0.01 to 200 m", args.height);
-    anyhow::ensure!((0.0..=100.0).contains(&args.noise), "--noise {}: expected 0 to 100 grey levels", args.noise);
+    if !(args.height > 0.01 && args.height < 200.0) {
+        return Err(Error::flag("--height", args.height, "0.01 to 200 m").into());
+    }
+    if !(0.0..=100.0).contains(&args.noise) {
+        return Err(Error::flag("--noise", args.noise, "0 to 100 grey levels").into());
+    }
+    if let Some((x, y)) = args.blur.filter(|(x, y)| !(x.is_finite() && y.is_finite() && x.abs() <= 1000.0 && y.abs() <= 1000.0)) {
+        return Err(Error::flag("--blur", format!("{x},{y}"), "DX,DY: finite pixels, each within +-1000").into());
+    }
+    if !out.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")) {
+        return Err(Error::flag("--out", out.display(), "a PNG file name (NAME.png)").into());
+    }
+    crate::run::check_output_file(out, "--out")?;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
     let mut renderer = Renderer::new(&camera, &layout, settings_of(args))?;
     let pad = PadPose { centre_in_ned: Vector3::new(0.0, 0.0, -args.deck_height), heading: 0.0 };
     // A level camera: the mount's orientation without its offset, at the given point.
@@ -152,8 +171,15 @@ fn render_flight(args: &RenderArgs, dir: &std::path::Path) -> anyhow::Result<()>
     use crate::vehicle::{script, BuiltinVehicle};
     use std::io::Write;
 
-    anyhow::ensure!(args.duration.is_finite() && args.duration > 0.0 && args.duration <= 600.0, "--duration {}: expected 0 to 600 s", args.duration);
-    anyhow::ensure!(args.height.is_finite() && (0.5..=100.0).contains(&args.height), "--height {}: expected 0.5 to 100 m for a flight", args.height);
+    if !(args.duration.is_finite() && args.duration > 0.0 && args.duration <= 600.0) {
+        return Err(Error::flag("--duration", args.duration, "above 0, at most 600 s").into());
+    }
+    if !(args.height.is_finite() && (0.5..=100.0).contains(&args.height)) {
+        return Err(Error::flag("--height", args.height, "0.5 to 100 m for a flight").into());
+    }
+    if dir.exists() && !dir.is_dir() {
+        return Err(Error::flag("--frames-dir", dir.display(), "a folder for the frames, but it is a file").into());
+    }
     let (layout, camera, config, settings) = match &args.scenario {
         Some(path) => {
             let s = crate::scenario::Scenario::load(path)?;
