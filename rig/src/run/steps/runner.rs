@@ -299,7 +299,7 @@ impl StepRunner {
         self.judge(now_us, &mut out);
         if let Some(s) = &mut self.stream {
             if now_us >= s.next_us {
-                out.push(setpoint(self.target, s, now_us));
+                out.push(setpoint(self.target, s, self.seen.home_local.unwrap_or_default(), now_us));
                 s.next_us = now_us + s.every_us;
             }
         }
@@ -642,8 +642,12 @@ fn param_request(target: (u8, u8), name: &str) -> MavMessage {
     MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA { param_index: -1, target_system: target.0, target_component: target.1, param_id: name.into() })
 }
 
+/// A local position is from home (as the steps' positions are judged), and sent in the
+/// vehicle's local frame: plus home's place there (`home_local`, HOME_POSITION's x, y, z;
+/// PX4 SITL's estimator origin can sit 0.7 m off the ground, so `[0, 0, -4]` sent as it
+/// is flew 3.3 m above home).
 #[allow(deprecated)]
-fn setpoint(target: (u8, u8), s: &Stream, now_us: u64) -> MavMessage {
+fn setpoint(target: (u8, u8), s: &Stream, home_local: [f64; 3], now_us: u64) -> MavMessage {
     // Bits set: ignored. Accelerations, yaw and yaw rate are never sent.
     let mut mask: u16 = 64 | 128 | 256 | 1024 | 2048;
     if s.position_m.is_none() {
@@ -652,7 +656,12 @@ fn setpoint(target: (u8, u8), s: &Stream, now_us: u64) -> MavMessage {
     if s.velocity_mps.is_none() {
         mask |= 8 | 16 | 32;
     }
-    let p = s.position_m.unwrap_or_default().map(|v| v as f32);
+    let origin = match s.frame {
+        SetpointFrame::LocalNed => home_local,
+        SetpointFrame::BodyNed => [0.0; 3],
+    };
+    let p = s.position_m.unwrap_or_default();
+    let p = [p[0] + origin[0], p[1] + origin[1], p[2] + origin[2]].map(|v| v as f32);
     let v = s.velocity_mps.unwrap_or_default().map(|v| v as f32);
     MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
         time_boot_ms: (now_us / 1000) as u32,
@@ -936,6 +945,17 @@ mod tests {
         r.observe(6_000_000, &VEHICLE, &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA { x: 0.1, z: -3.95, ..Default::default() }));
         r.poll(6_000_000);
         assert_eq!(r.take_results()[0].verdict, StepVerdict::Passed);
+    }
+
+    #[test]
+    fn a_local_setpoint_is_from_home_and_a_body_one_is_not() {
+        let mut r = runner("[[steps]]\naction = \"setpoint\"\nposition_m = [1, 2, -4]\nhold_s = 1\n\n[[steps]]\naction = \"setpoint\"\nframe = \"body_ned\"\nposition_m = [1, 0, 0]\nhold_s = 1\n");
+        let z_sent = |out: Vec<MavMessage>| out.into_iter().find_map(|m| if let MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) = m { Some((sp.x, sp.y, sp.z)) } else { None });
+        assert_eq!(z_sent(r.poll(0)), Some((1.0, 2.0, -4.0)), "home not known yet: as written");
+        r.observe(10_000, &VEHICLE, &MavMessage::HOME_POSITION(HOME_POSITION_DATA { x: 0.5, y: -0.25, z: -0.75, ..Default::default() }));
+        assert_eq!(z_sent(r.poll(500_000)), Some((1.5, 1.75, -4.75)), "4 m above home is 4.75 m above the local origin");
+        let last = (1_000_000..2_000_000u64).step_by(10_000).filter_map(|t| z_sent(r.poll(t))).last();
+        assert_eq!(last, Some((1.0, 0.0, 0.0)), "a body setpoint is the vehicle's own offset");
     }
 
     #[test]
