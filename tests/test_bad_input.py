@@ -233,6 +233,11 @@ def test_an_empty_folder_or_a_missing_file_is_named_once(tmp_path):
     assert r.returncode == 2 and "missing.toml" in r.stderr, r.stderr
     assert r.stderr.count("No such file or directory") == 1, r.stderr
     assert not logs.exists()
+    # The agent's own errors alike.
+    agent = ROOT / "target" / "release" / "agent"
+    r = subprocess.run([agent, "--pad", tmp_path / "no-pad.toml", "--mavlink", "udp://127.0.0.1:9", "--camera", "tcp://127.0.0.1:9"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no-pad.toml" in r.stderr, r.stderr
+    assert r.stderr.count("No such file or directory") == 1, r.stderr
 
 
 def flag_cases(tmp_path, scenario, good_record):

@@ -121,10 +121,16 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            eprintln!("agent: error: {e:#}");
+            eprintln!("agent: error: {}", describe(&e));
             ExitCode::from(2)
         }
     }
+}
+
+/// An error and its causes on one line, each said once: the library's errors end with
+/// their source's text already, which `{:#}` would say again.
+fn describe(e: &anyhow::Error) -> String {
+    e.chain().skip(1).map(|cause| cause.to_string()).fold(e.to_string(), |text, cause| if text.ends_with(&cause) { text } else { format!("{text}: {cause}") })
 }
 
 fn fly(args: RunArgs) -> anyhow::Result<u8> {
