@@ -67,12 +67,19 @@ pub(crate) async fn fly(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &
     Ok(report)
 }
 
-async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
-    let mut log = Log { rec };
-    let mut router = Router::bind(setup.gcs, side.vehicle_system(), side.speaker(), &setup.faults, setup.seed, !setup.steps.is_empty()).await?;
+/// The flight's router, for the side's vehicle and the scenario's link faults; with
+/// `steps`, the steps speak on the GCS link.
+async fn bind_router(setup: &FlightSetup, side: &impl VehicleSide, steps: bool) -> Result<Router> {
+    let mut router = Router::bind(setup.gcs, side.vehicle_system(), side.speaker(), &setup.faults, setup.seed, steps).await?;
     if !side.takes_named_values() {
         router.hold_named_values();
     }
+    Ok(router)
+}
+
+async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
+    let mut log = Log { rec };
+    let mut router = bind_router(setup, side, !setup.steps.is_empty()).await?;
     let mut steps = (!setup.steps.is_empty()).then(|| StepDriver::new(&setup.steps, &setup.step_faults));
     let mut schedule = Schedule::with_step_faults(&setup.faults, &setup.step_faults.iter().flatten().copied().collect::<Vec<_>>());
     let mut camera_faults = CameraFaults::new(setup.seed, setup.faults.iter().enumerate());
@@ -513,10 +520,7 @@ async fn start_agent(setup: &FlightSetup, server: &FrameServer, mavlink_port: u1
 /// without the camera.
 async fn fly_steps(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut Recorder, cancel: CancellationToken) -> Result<FlightReport> {
     let mut log = Log { rec };
-    let mut router = Router::bind(setup.gcs, side.vehicle_system(), side.speaker(), &setup.faults, setup.seed, true).await?;
-    if !side.takes_named_values() {
-        router.hold_named_values();
-    }
+    let mut router = bind_router(setup, side, true).await?;
     let mut driver = StepDriver::new(&setup.steps, &setup.step_faults);
     let mut schedule = Schedule::with_step_faults(&setup.faults, &setup.step_faults.iter().flatten().copied().collect::<Vec<_>>());
     log.event(0, 2, &format!("{} steps, no agent", setup.steps.len()))?;
