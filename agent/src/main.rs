@@ -144,9 +144,9 @@ fn fly(args: RunArgs) -> anyhow::Result<u8> {
         Some(path) => AgentConfig::load(path)?,
         None => AgentConfig::default(),
     };
-    // Named as the agent's, so a profile of a run (scripts/frame_budget.py, by thread
-    // name) does not count them with the rig's tokio workers.
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).thread_name("agent-rt").enable_all().build()?;
+    // One thread: the frame, the MAVLink messages before its barrier and the answer are
+    // one sequence, and handing them between worker threads cost more CPU than the work.
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let code = runtime.block_on(async move {
         let cancel = CancellationToken::new();
         let signal = cancel.clone();
