@@ -240,6 +240,33 @@ def test_an_empty_folder_or_a_missing_file_is_named_once(tmp_path):
     assert r.stderr.count("No such file or directory") == 1, r.stderr
 
 
+@pytest.mark.parametrize("camera,says", [
+    ("bogus://somewhere", "unknown scheme bogus://"),
+    ("v4l2://video0", "v4l2:///dev/videoN"),
+    ("gst:", "GStreamer pipeline"),
+    ("no-such-video.avi", "No such file or directory"),
+])
+def test_a_camera_the_agent_cannot_mean_exits_2_before_it_starts(tmp_path, camera, says):
+    """A camera URI that names nothing the agent can open is bad input (exit 2, the flag
+    and what was expected), not a camera lost in flight (exit 5)."""
+    agent = ROOT / "target" / "release" / "agent"
+    mavlink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mavlink.bind(("127.0.0.1", 0))
+    try:
+        r = subprocess.run(
+            [agent, "--mavlink", f"udpout:127.0.0.1:{mavlink.getsockname()[1]}", "--camera", camera,
+             "--pad", FIXTURES / "pads/paper-pad.toml", "--camera-model", FIXTURES / "cameras/logitech-640x480.toml"],
+            capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert r.returncode == 2, r.stderr
+        assert f"--camera {camera}" in r.stderr and says in r.stderr, r.stderr
+        # Refused before its MAVLink link said anything.
+        mavlink.setblocking(False)
+        with pytest.raises(BlockingIOError):
+            mavlink.recv(1024)
+    finally:
+        mavlink.close()
+
+
 def flag_cases(tmp_path, scenario, good_record):
     """name -> (rig arguments, what stderr names, files that must be as they were)."""
     a_file = tmp_path / "a-file.txt"

@@ -5,7 +5,8 @@
 //! ADDR is a rust-mavlink address (`udpin:0.0.0.0:14540` as on the drone, or
 //! `udpout:HOST:PORT`); URI is the rig's frame stream (`tcp://HOST:PORT`,
 //! `unix:///PATH`), a V4L2 device (`v4l2:///dev/video0`), a GStreamer pipeline
-//! (`gst:...`) or a video file. Exit status: `EXIT_STATUS` (from `agent::runtime`).
+//! (`gst:...`), a network stream OpenCV opens (`rtsp://...`) or a video file; any other
+//! URI is bad input (exit 2). Exit status: `EXIT_STATUS` (from `agent::runtime`).
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -52,7 +53,7 @@ struct RunArgs {
     /// MAVLink address of the vehicle.
     #[arg(long)]
     mavlink: Option<String>,
-    /// Camera URI.
+    /// Camera URI: tcp://HOST:PORT or unix:///PATH (the rig's frame stream), v4l2:///dev/videoN, gst:PIPELINE, rtsp://... or a video file.
     #[arg(long)]
     camera: Option<String>,
     /// Pad layout (TOML).

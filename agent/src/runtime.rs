@@ -72,7 +72,7 @@ enum Next {
 impl Source {
     async fn open(uri: &str, cancel: &CancellationToken) -> Result<Self> {
         if uri.starts_with("tcp://") || uri.starts_with("unix://") {
-            let endpoint: Endpoint = uri.parse().map_err(Error::Config)?;
+            let endpoint: Endpoint = uri.parse().map_err(|e| Error::Config(format!("--camera {e}")))?;
             return Ok(Source::Stream(FrameClient::connect(&endpoint).await?));
         }
         let (tx, rx) = mpsc::channel(2);
@@ -142,10 +142,47 @@ fn bgr_to_mono(pixels: &[u8], width: usize, height: usize, stride: usize) -> Vec
 
 /// OpenCV capture of a V4L2 device (`v4l2:///dev/videoN`), a GStreamer pipeline
 /// (`gst:PIPELINE`) or a video file (a path), on its own thread.
+/// Network streams OpenCV opens itself (through FFmpeg or GStreamer).
+const STREAM_SCHEMES: [&str; 6] = ["rtsp", "rtsps", "rtmp", "http", "https", "udp"];
+
+/// A camera URI the agent cannot mean is bad input, said before anything starts: a
+/// scheme nobody knows, a V4L2 address that names no device, a video file that is not
+/// there. A device or stream that is named rightly but will not open is the camera
+/// gone (exit 5), found when it is opened.
+fn check_capture_uri(uri: &str) -> std::result::Result<(), String> {
+    const EXPECTED: &str = "expected tcp://HOST:PORT, unix:///PATH, v4l2:///dev/videoN, gst:PIPELINE, rtsp:// (or another stream OpenCV opens) or a video file";
+    if let Some(device) = uri.strip_prefix("v4l2://") {
+        return match device.strip_prefix("/dev/video").map(str::parse::<u32>) {
+            Some(Ok(_)) => Ok(()),
+            _ => Err("expected v4l2:///dev/videoN (N a device number)".into()),
+        };
+    }
+    if let Some(pipeline) = uri.strip_prefix("gst:") {
+        return if pipeline.trim().is_empty() { Err("expected gst: followed by a GStreamer pipeline".into()) } else { Ok(()) };
+    }
+    if let Some((scheme, _)) = uri.split_once("://") {
+        return if STREAM_SCHEMES.contains(&scheme.to_ascii_lowercase().as_str()) { Ok(()) } else { Err(format!("unknown scheme {scheme}://; {EXPECTED}")) };
+    }
+    if uri.is_empty() {
+        return Err(EXPECTED.into());
+    }
+    let path = std::path::Path::new(uri);
+    // `frame%04d.png` is OpenCV's image sequence: the pattern is no file itself.
+    if uri.contains('%') {
+        return Ok(());
+    }
+    match std::fs::metadata(path) {
+        Ok(m) if m.is_file() => Ok(()),
+        Ok(_) => Err(format!("a folder, not a video file; {EXPECTED}")),
+        Err(e) => Err(format!("{e}; {EXPECTED}")),
+    }
+}
+
 fn capture_thread(uri: &str, tx: mpsc::Sender<std::result::Result<Image, String>>, cancel: CancellationToken) {
     use opencv::prelude::*;
     use opencv::videoio;
     let opened = if let Some(dev) = uri.strip_prefix("v4l2://") {
+        // `check_capture_uri` let only /dev/videoN through.
         let index = dev.trim_start_matches("/dev/video").parse::<i32>().unwrap_or(0);
         videoio::VideoCapture::new(index, videoio::CAP_V4L2)
     } else if let Some(pipeline) = uri.strip_prefix("gst:") {
@@ -386,6 +423,10 @@ fn heartbeat() -> MavMessage {
 
 /// Runs the agent until its mission ends; returns its exit status.
 pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
+    let uri = &options.camera;
+    if !(uri.starts_with("tcp://") || uri.starts_with("unix://")) {
+        check_capture_uri(uri).map_err(|why| Error::Config(format!("--camera {uri}: {why}")))?;
+    }
     let conn = mavlink::connect_async::<MavMessage>(&options.mavlink)
         .await
         .map_err(|e| Error::Config(format!("--mavlink {}: {e}", options.mavlink)))?;
@@ -593,6 +634,28 @@ async fn finish_camera_lost(mission: &mut Mission, link: &mut Link, now_us: u64)
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_camera_uri_the_agent_cannot_mean_is_refused_before_it_starts() {
+        let video = std::env::temp_dir().join(format!("agent-uri-test-{}.avi", std::process::id()));
+        std::fs::write(&video, b"not opened here").unwrap();
+        for good in ["v4l2:///dev/video0", "v4l2:///dev/video12", "gst:videotestsrc ! appsink", "rtsp://camera.local/stream", "frames/img_%04d.png", video.to_str().unwrap()] {
+            assert_eq!(check_capture_uri(good), Ok(()), "{good}");
+        }
+        let _ = std::fs::remove_file(&video);
+        for (bad, says) in [
+            ("bogus://x", "unknown scheme bogus://"),
+            ("v4l2://", "v4l2:///dev/videoN"),
+            ("v4l2:///dev/videoX", "v4l2:///dev/videoN"),
+            ("gst:", "GStreamer pipeline"),
+            ("", "expected tcp://"),
+            ("/no/such/video.avi", "No such file"),
+            ("/", "a folder"),
+        ] {
+            let why = check_capture_uri(bad).expect_err(bad);
+            assert!(why.contains(says), "{bad}: {why}");
+        }
+    }
 
     #[test]
     fn sequence_window() {
