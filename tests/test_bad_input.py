@@ -72,6 +72,8 @@ def cases(tmp_path):
     agent.write_text("[pid]\nmax_speed_mps = -3\n")
     roi = tmp_path / "roi.toml"
     roi.write_text("[detector]\nroi = true\nroi_margin_px = -8\n")
+    latin1 = tmp_path / "agent-latin1.toml"
+    latin1.write_bytes("# caf\u00e9\n[pid]\n".encode("latin-1"))
     return {
         "missing-pad": (still_pad(**{PAD: f'pad = "{tmp_path}/no-such-pad.toml"'}), ["no-such-pad.toml", "camera.pad (line"]),
         "camera-is-a-folder": (still_pad(**{CAMERA: f'model = "{folder}"'}), [str(folder), "camera.model (line", "folder"]),
@@ -88,10 +90,14 @@ def cases(tmp_path):
         "lighting-unknown-preset": (still_pad(**{"[camera]": '[camera]\nlighting = "disco"'}), ["lighting", "unknown variant `disco`", "`sunny`, `overcast`, `dusk`"]),
         "px4-binary-missing": (still_pad(**{"seed = 3": f'seed = 3\nbackend = {{ kind = "px4-sitl", px4 = "{tmp_path}/no-px4" }}'}), ["backend.px4", "no-px4", "no such file"]),
         "lighting-a-number": (still_pad(**{"[camera]": "[camera]\nlighting = 3"}), ["lighting = 3", "a preset", "gain"]),
+        # Not serde's "expected internally tagged enum Backend".
+        "backend-a-string": (still_pad(**{"seed = 3": 'seed = 3\nbackend = "px4-sitl"'}), ['backend = "px4-sitl"', "a table with a kind", 'kind = "px4-sitl"']),
+        # Not only "stream did not contain valid UTF-8": what was expected.
+        "agent-config-not-utf8": (still_pad(**{"[criteria]": f'[agent]\nconfig = "{latin1}"\n\n[criteria]'}), ["agent-latin1.toml", "agent.config (line", "not UTF-8 text"]),
     }
 
 
-@pytest.mark.parametrize("case", ["missing-pad", "camera-is-a-folder", "overlapping-tags", "camera-fx-0", "bad-wind-row", "bad-agent-config", "bad-roi-margin", "speed-1e9", "speed-nan", "wind-inf", "criterion-an-integer", "lighting-unknown-preset", "lighting-a-number", "px4-binary-missing"])
+@pytest.mark.parametrize("case", ["missing-pad", "camera-is-a-folder", "overlapping-tags", "camera-fx-0", "bad-wind-row", "bad-agent-config", "bad-roi-margin", "speed-1e9", "speed-nan", "wind-inf", "criterion-an-integer", "lighting-unknown-preset", "lighting-a-number", "px4-binary-missing", "backend-a-string", "agent-config-not-utf8"])
 def test_a_bad_named_file_or_value_exits_2_naming_it_with_nothing_run(tmp_path, case):
     text, named = cases(tmp_path)[case]
     scenario = tmp_path / f"{case}.toml"
@@ -103,6 +109,15 @@ def test_a_bad_named_file_or_value_exits_2_naming_it_with_nothing_run(tmp_path, 
     for text in named:
         assert text in r.stderr, f"{text!r} not in {r.stderr!r}"
     assert not logs.exists(), f"something was written: {list(logs.rglob('*'))}"
+
+
+def test_a_scenario_that_is_not_text_says_text_was_expected(tmp_path):
+    scenario = tmp_path / "latin1.toml"
+    scenario.write_bytes("name = \"caf\u00e9\"\n".encode("latin-1"))
+    logs = tmp_path / "logs"
+    r = rig_run(scenario, "--logs", logs, timeout=60)
+    assert r.returncode == 2 and "latin1.toml: expected a UTF-8 text file" in r.stderr, r.stderr
+    assert not logs.exists()
 
 
 def test_a_bad_file_third_in_a_folder_stops_the_whole_suite_before_it_starts(tmp_path):

@@ -432,7 +432,7 @@ impl Default for GateConfig {
 
 impl AgentConfig {
     pub fn load(path: &Path) -> crate::Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| crate::Error::Config(format!("{}: {e}", path.display())))?;
+        let text = std::fs::read_to_string(path).map_err(|e| crate::Error::Config(format!("{}: {}{e}", path.display(), vision_contract::error::text_hint(&e))))?;
         let config: AgentConfig = toml::from_str(&text).map_err(|e| crate::Error::Config(format!("{}: {e}", path.display())))?;
         config.validate(path)?;
         Ok(config)

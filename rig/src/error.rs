@@ -15,7 +15,7 @@ pub enum Error {
     },
     /// A file the user named (on the command line, or in a file they named) could not
     /// be read: bad input, unlike `Io`.
-    #[error("{path}: {source}")]
+    #[error("{path}: {}{source}", vision_contract::error::text_hint(.source))]
     Input {
         path: PathBuf,
         #[source]

@@ -29,7 +29,7 @@ pub struct Scenario {
     pub stop_with_platform: bool,
     #[serde(default)]
     pub seed: u64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "backend_table")]
     pub backend: Backend,
     #[serde(default)]
     pub vehicle: VehicleConfig,
@@ -119,6 +119,22 @@ pub enum Backend {
         #[schemars(range(min = 0, max = 3600))]
         telemetry_timeout_s: f64,
     },
+}
+
+/// `backend` is a table with a `kind`; a string there (`backend = "px4-sitl"`) would get
+/// serde's "expected internally tagged enum", which says nothing to a user.
+fn backend_table<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Backend, D::Error> {
+    struct TableVisitor;
+    impl<'de> serde::de::Visitor<'de> for TableVisitor {
+        type Value = Backend;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("a table with a kind, such as [backend] kind = \"px4-sitl\" (kinds: builtin, px4-sitl, pixhawk, attach)")
+        }
+        fn visit_map<A: serde::de::MapAccess<'de>>(self, map: A) -> Result<Backend, A::Error> {
+            Backend::deserialize(serde::de::value::MapAccessDeserializer::new(map))
+        }
+    }
+    deserializer.deserialize_any(TableVisitor)
 }
 
 impl Backend {

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{path}: {source}")]
+    #[error("{path}: {}{source}", text_hint(.source))]
     Io {
         path: PathBuf,
         #[source]
@@ -25,6 +25,12 @@ pub enum Error {
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Said before an I/O error of reading a file as text that is not UTF-8, whose own words
+/// ("stream did not contain valid UTF-8") do not say that text was expected.
+pub fn text_hint(e: &std::io::Error) -> &'static str {
+    if e.kind() == std::io::ErrorKind::InvalidData { "expected a UTF-8 text file: " } else { "" }
+}
 
 pub(crate) fn invalid(file: &std::path::Path, field: impl Into<String>, expected: impl Into<String>) -> Error {
     Error::Invalid { file: file.to_path_buf(), field: field.into(), expected: expected.into() }

@@ -73,7 +73,7 @@ struct CsvRow {
 
 /// Reads a wind CSV: header `t,north,east,down`, times strictly increasing, values finite.
 pub fn read_wind_csv(path: &Path) -> Result<Vec<WindSample>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::Csv { file: path.to_path_buf(), line: 1, message: e.to_string() })?;
+    let text = std::fs::read_to_string(path).map_err(|e| Error::Csv { file: path.to_path_buf(), line: 1, message: format!("{}{e}", vision_contract::error::text_hint(&e)) })?;
     parse_wind_csv(&text, path)
 }
 
