@@ -393,7 +393,7 @@ fn main() -> ExitCode {
         Command::Serve(args) => run_serve(args),
         Command::Hil(args) => run_hil(args),
         Command::HilClient(args) => run_hil_client(args),
-        Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(Failure::of),
+        Command::Render(args) => rig::camera::cli::run(&args).map(|()| ExitCode::SUCCESS).map_err(Failure::from),
         Command::Schema { name } => {
             use rig::record::topics::{schemas, Topic};
             let schema = match name.as_str() {

@@ -2,7 +2,6 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
 use clap::Args;
 use nalgebra::{Isometry3, UnitQuaternion, Vector2, Vector3};
 use serde_json::json;
@@ -11,7 +10,7 @@ use vision_contract::pad::PadLayout;
 use vision_contract::stream::PixelFormat;
 
 use super::render::{LightingPreset, PadPose, RenderSettings, Renderer};
-use crate::error::Error;
+use crate::error::{Error, Result};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum FormatArg {
@@ -81,7 +80,7 @@ fn parse_pair(s: &str) -> Result<(f64, f64), String> {
     Ok((a, b))
 }
 
-pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
+pub fn run(args: &RenderArgs) -> Result<()> {
     if let Some(dir) = &args.frames_dir {
         return render_flight(args, dir);
     }
@@ -92,20 +91,20 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
     // anything is rendered or written.
     for (name, v) in [("--height", args.height), ("--x", args.x), ("--y", args.y), ("--yaw", args.yaw), ("--noise", args.noise), ("--deck-height", args.deck_height)] {
         if !v.is_finite() {
-            return Err(Error::flag(name, v, "a finite number").into());
+            return Err(Error::flag(name, v, "a finite number"));
         }
     }
     if !(args.height > 0.01 && args.height < 200.0) {
-        return Err(Error::flag("--height", args.height, "0.01 to 200 m").into());
+        return Err(Error::flag("--height", args.height, "0.01 to 200 m"));
     }
     if !(0.0..=100.0).contains(&args.noise) {
-        return Err(Error::flag("--noise", args.noise, "0 to 100 grey levels").into());
+        return Err(Error::flag("--noise", args.noise, "0 to 100 grey levels"));
     }
     if let Some((x, y)) = args.blur.filter(|(x, y)| !(x.is_finite() && y.is_finite() && x.abs() <= 1000.0 && y.abs() <= 1000.0)) {
-        return Err(Error::flag("--blur", format!("{x},{y}"), "DX,DY: finite pixels, each within +-1000").into());
+        return Err(Error::flag("--blur", format!("{x},{y}"), "DX,DY: finite pixels, each within +-1000"));
     }
     if !out.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")) {
-        return Err(Error::flag("--out", out.display(), "a PNG file name (NAME.png)").into());
+        return Err(Error::flag("--out", out.display(), "a PNG file name (NAME.png)"));
     }
     crate::run::check_output_file(out, "--out")?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -140,15 +139,18 @@ pub fn run(args: &RenderArgs) -> anyhow::Result<()> {
             },
             "tags": tags,
         });
-        println!("{}", serde_json::to_string_pretty(&out)?);
+        println!("{}", serde_json::to_string_pretty(&out).expect("a JSON value prints"));
     }
     Ok(())
 }
 
-fn write_png(path: &std::path::Path, frame: &opencv::core::Mat) -> anyhow::Result<()> {
-    let ok = opencv::imgcodecs::imwrite(path, frame, &opencv::core::Vector::new()).with_context(|| format!("writing {}", path.display()))?;
-    anyhow::ensure!(ok, "{}: OpenCV could not write this file (use .png)", path.display());
-    Ok(())
+fn write_png(path: &std::path::Path, frame: &opencv::core::Mat) -> Result<()> {
+    let written = opencv::imgcodecs::imwrite(path, frame, &opencv::core::Vector::new());
+    match written {
+        Ok(true) => Ok(()),
+        Ok(false) => Err(Error::Render(format!("{}: OpenCV could not write this file (use .png)", path.display()))),
+        Err(e) => Err(Error::Render(format!("writing {}: {e}", path.display()))),
+    }
 }
 
 fn settings_of(args: &RenderArgs) -> RenderSettings {
@@ -165,20 +167,20 @@ fn settings_of(args: &RenderArgs) -> RenderSettings {
 
 /// Flies the built-in vehicle over the world and writes each camera frame, with a
 /// `frames.jsonl` of capture times and the tags in view.
-fn render_flight(args: &RenderArgs, dir: &std::path::Path) -> anyhow::Result<()> {
+fn render_flight(args: &RenderArgs, dir: &std::path::Path) -> Result<()> {
     use crate::config::SimConfig;
     use crate::vehicle::telemetry::LinkProfile;
     use crate::vehicle::{script, BuiltinVehicle};
     use std::io::Write;
 
     if !(args.duration.is_finite() && args.duration > 0.0 && args.duration <= 600.0) {
-        return Err(Error::flag("--duration", args.duration, "above 0, at most 600 s").into());
+        return Err(Error::flag("--duration", args.duration, "above 0, at most 600 s"));
     }
     if !(args.height.is_finite() && (0.5..=100.0).contains(&args.height)) {
-        return Err(Error::flag("--height", args.height, "0.5 to 100 m for a flight").into());
+        return Err(Error::flag("--height", args.height, "0.5 to 100 m for a flight"));
     }
     if dir.exists() && !dir.is_dir() {
-        return Err(Error::flag("--frames-dir", dir.display(), "a folder for the frames, but it is a file").into());
+        return Err(Error::flag("--frames-dir", dir.display(), "a folder for the frames, but it is a file"));
     }
     let (layout, camera, config, settings) = match &args.scenario {
         Some(path) => {
@@ -196,11 +198,12 @@ fn render_flight(args: &RenderArgs, dir: &std::path::Path) -> anyhow::Result<()>
             (PadLayout::load(pad)?, CameraModel::load(camera)?, config, settings_of(args))
         }
     };
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let mut vehicle = BuiltinVehicle::new(&config, &[LinkProfile::Onboard])?;
     let mut renderer = Renderer::new(&camera, &layout, settings)?;
     let mut timeline = super::capture::CameraTimeline::new(&camera);
-    let mut index = std::io::BufWriter::new(std::fs::File::create(dir.join("frames.jsonl")).with_context(|| format!("writing in {}", dir.display()))?);
+    let index_path = dir.join("frames.jsonl");
+    let mut index = std::io::BufWriter::new(std::fs::File::create(&index_path).map_err(|e| Error::io(&index_path, e))?);
     let end_us = (args.duration * 1e6) as u64;
     let mut commanded = false;
     while vehicle.time_us() < end_us {
@@ -227,9 +230,9 @@ fn render_flight(args: &RenderArgs, dir: &std::path::Path) -> anyhow::Result<()>
                 .map(|t| t.id)
                 .collect();
             let line = json!({ "index": exposure.index, "capture_time_us": exposure.mid_us, "file": name, "blur_px": [blur.x, blur.y], "tags_in_view": in_view });
-            writeln!(index, "{line}")?;
+            writeln!(index, "{line}").map_err(|e| Error::io(&index_path, e))?;
         }
     }
-    index.flush()?;
+    index.flush().map_err(|e| Error::io(&index_path, e))?;
     Ok(())
 }
