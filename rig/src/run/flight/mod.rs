@@ -7,23 +7,26 @@
 //! as the machine allows (or paced by the wall clock with `realtime`). Everything
 //! that crosses a wire, the true state and the agent's output go to the recorder.
 
+mod agent;
+mod answers;
+mod fault_changes;
+mod frames;
+mod records;
+
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use base64::Engine as _;
-use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use nalgebra::Isometry3;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
-use vision_contract::camera::CameraModel;
 use vision_contract::stream::{End, EndReason, FrameHeader, PixelFormat};
 use vision_contract::stream_io::{FrameServer, Offer};
 
 use super::backend::VehicleSide;
-use super::barrier::{FrameBarrier, Wait};
-use super::end::{agent_exit, record_run_end, EndCause, Ending, FlightReport};
+use super::end::{agent_exit, record_run_end, EndCause, FlightReport};
 use super::faults::camera::CameraFaults;
-use super::faults::vehicle::{inject_failure_params, VehicleFaults};
-use super::faults::{Change, Conditions, FaultKind, Part, Schedule};
+use super::faults::{Change, Schedule};
 use super::log::Log;
 use super::router::Router;
 use super::setup::FlightSetup;
@@ -34,22 +37,17 @@ use crate::camera::render::PadPose;
 use crate::camera::worker::{CameraWorker, FrameJob, RenderedFrame};
 use crate::error::{Error, Result};
 use crate::landing::LandingSample;
-use crate::process_group::ProcessGroup;
-use crate::record::topics::{self, CameraCalibration, CameraFrame, CameraFrameFault, CompressedImage, FaultEvent, FaultPhase, Contact, FlightProfile, FrameTransform, FrameTransforms, Pose, PoseInFrame, Quaternion, Time, TruthState, Vector3 as Vec3, Wind};
+use crate::record::topics::{CameraFrame, CameraFrameFault, CompressedImage, FlightProfile, Time, Wind};
 use crate::record::{Recorder, Topic};
+use agent::{record_lines, start_agent, Agent, AGENT_STOP_GRACE, CONSOLE_DRAIN_TIMEOUT};
+use answers::Waiter;
+use fault_changes::{apply_vehicle_fault, conditions, record_fault};
+use frames::jpeg_of;
+use records::{record_calibration, record_contacts, record_truth, CALIBRATION_EVERY_US, TRUTH_EVERY_US, WIND_EVERY_US};
 
 /// How long the world waits for an answer, or for the messages it names, before the
 /// agent counts as hung.
 pub const ANSWER_TIMEOUT: Duration = Duration::from_secs(5);
-/// An agent being ended gets this long after SIGTERM before its group is killed.
-const AGENT_STOP_GRACE: Duration = Duration::from_secs(2);
-/// How long the agent's pipes may stay open after its group ended (a helper that left
-/// the group) before its console is no longer read.
-const CONSOLE_DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
-/// How often the truth, the wind and the camera's calibration go into the record.
-const TRUTH_EVERY_US: u64 = 20_000;
-const WIND_EVERY_US: u64 = 100_000;
-const CALIBRATION_EVERY_US: u64 = 1_000_000;
 
 /// Flies the agent until it exits, hangs, the duration is over or `cancel` fires,
 /// recording everything, the run's end last; the MCAP is finished by the caller.
@@ -427,93 +425,6 @@ async fn fly_recorded(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mu
     Ok(report)
 }
 
-/// The agent's process while it flies: its process group, its console's readers and
-/// its frame stream.
-struct Agent {
-    child: tokio::process::Child,
-    group: ProcessGroup,
-    console: crate::console::Console,
-    frames: vision_contract::stream_io::FrameLink,
-}
-
-/// The agent's console lines so far, on `/agent/log`.
-fn record_lines(log: &mut Log, lines: &mut mpsc::UnboundedReceiver<String>, t_ns: u64) -> Result<()> {
-    while let Ok(line) = lines.try_recv() {
-        let line = crate::console::strip_ansi(&line);
-        log.rec.write(Topic::AgentLog, t_ns, &topics::Log::line(t_ns, log_level(&line), "agent", line))?;
-    }
-    Ok(())
-}
-
-/// Starts the agent at `t_ns` and waits for it to connect to the frame stream; how the
-/// flight ends when it does not (it could not start, exited first, or never connected).
-async fn start_agent(setup: &FlightSetup, server: &FrameServer, mavlink_port: u16, lines_tx: &mpsc::UnboundedSender<String>, lines: &mut mpsc::UnboundedReceiver<String>, log: &mut Log<'_>, t_ns: u64) -> Result<std::result::Result<Agent, Ending>> {
-    let (program, args) = setup.agent_command.split_first().ok_or_else(|| Error::Render("no agent command".into()))?;
-    let mut command = tokio::process::Command::new(program);
-    command
-        .args(args)
-        .arg("--mavlink")
-        .arg(format!("udpout:127.0.0.1:{mavlink_port}"))
-        .arg("--camera")
-        .arg(server.endpoint.to_string())
-        .arg("--pad")
-        .arg(&setup.layout_path)
-        .arg("--camera-model")
-        .arg(&setup.camera_path)
-        .env("NO_COLOR", "1")
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        // Its own process group: ending the agent ends the helpers it started too.
-        .process_group(0)
-        .kill_on_drop(true);
-    if let Some(config) = &setup.agent_config {
-        command.arg("--config").arg(config);
-    }
-    log.event(t_ns, 2, &format!("starting the agent: {}", setup.agent_command.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" ")))?;
-    let mut child = match command.spawn() {
-        Ok(c) => c,
-        Err(e) => {
-            let detail = format!("the agent could not start: {}: {e}", program.to_string_lossy());
-            log.event(t_ns, 4, &detail)?;
-            return Ok(Err((EndCause::AgentCrashed, detail, None)));
-        }
-    };
-    let group = ProcessGroup::of(&child);
-    let console = crate::console::forward_lines(&mut child, lines_tx.clone());
-    let frames = tokio::select! {
-        r = tokio::time::timeout(Duration::from_secs(10), server.accept()) => match r {
-            Ok(Ok(link)) => link,
-            Ok(Err(e)) => {
-                group.stop(&mut child, AGENT_STOP_GRACE).await;
-                console.drained(CONSOLE_DRAIN_TIMEOUT).await;
-                return Err(e.into());
-            }
-            Err(_) => {
-                group.stop(&mut child, AGENT_STOP_GRACE).await;
-                console.drained(CONSOLE_DRAIN_TIMEOUT).await;
-                record_lines(log, lines, t_ns)?;
-                let detail = "the agent never connected to the frame stream within 10 s".to_string();
-                log.event(t_ns, 4, &detail)?;
-                return Ok(Err((EndCause::AgentHung, detail, None)));
-            }
-        },
-        status = child.wait() => {
-            group.stop(&mut child, AGENT_STOP_GRACE).await;
-            console.drained(CONSOLE_DRAIN_TIMEOUT).await;
-            record_lines(log, lines, t_ns)?;
-            let code = status.ok().and_then(|s| s.code());
-            let detail = format!("the agent exited before connecting (status {code:?})");
-            log.event(t_ns, 4, &detail)?;
-            let cause = if code.is_some() { EndCause::AgentFailed } else { EndCause::AgentCrashed };
-            return Ok(Err((cause, detail, code)));
-        }
-    };
-    log.event(t_ns, 2, "the agent connected to the frame stream")?;
-    record_calibration(log, t_ns, &setup.camera)?;
-    Ok(Ok(Agent { child, group, console, frames }))
-}
-
 /// A flight of the scenario's steps alone, without an agent (a bench test): the world
 /// steps, the steps act and check as a ground station on the vehicle's GCS link, until
 /// every step has ended or the duration is over. Recorded as an agent's flight is,
@@ -596,74 +507,6 @@ async fn fly_steps(setup: &FlightSetup, side: &mut impl VehicleSide, rec: &mut R
     Ok(report)
 }
 
-/// The image of a frame a camera fault changed, as JPEG (the record's images show
-/// what the agent got).
-fn jpeg_of(pixels: &[u8], height: u32, channels: u32) -> Result<Vec<u8>> {
-    use opencv::core::{Mat, MatTraitConst};
-    let cv = |e: opencv::Error| Error::Render(e.to_string());
-    let flat = Mat::from_slice(pixels).map_err(cv)?;
-    let image = flat.reshape(channels as i32, height as i32).map_err(cv)?.try_clone().map_err(cv)?;
-    crate::camera::render::jpeg(&image)
-}
-
-/// What the faults' triggers look at now.
-fn conditions<'a>(side: &impl VehicleSide, router: &Router) -> Conditions<'a> {
-    let world = side.world();
-    let drone = &world.vehicle.state.pos_in_ned;
-    let pad = &world.platform.state.pad_centre_in_ned;
-    Conditions {
-        armed: side.armed(),
-        altitude_m: -drone.z,
-        agent_stage: router.agent_stage().map(vision_contract::telemetry::stage_name),
-        platform_distance_m: (drone.xy() - pad.xy()).norm(),
-    }
-}
-
-/// The touchdowns and the crash the contact tracker has seen since the last call, on
-/// `/truth/contact` and `/events` (`logged` and `crash_logged` say what went already).
-fn record_contacts(log: &mut Log, t_ns: u64, contact: &crate::world::contact::ContactTracker, logged: &mut usize, crash_logged: &mut bool) -> Result<()> {
-    for td in &contact.touchdowns[*logged..] {
-        log.rec.write(Topic::TruthContact, t_ns, &Contact::touchdown(td))?;
-        log.event(t_ns, 2, &format!("touchdown on the {:?} at {:.2} s, {:.2} m/s", td.surface, td.time_s, td.impact_speed_mps))?;
-    }
-    *logged = contact.touchdowns.len();
-    if let (Some((t, cause)), false) = (contact.crash, *crash_logged) {
-        *crash_logged = true;
-        log.rec.write(Topic::TruthContact, t_ns, &Contact::Crash { time_s: t, cause: cause.into() })?;
-        log.event(t_ns, 4, &format!("crash: {cause:?} at {t:.2} s"))?;
-    }
-    Ok(())
-}
-
-/// A sensor or vehicle fault starting or ending: the side gets what all the active
-/// ones add up to now, and PX4's own injection its command.
-fn apply_vehicle_fault(side: &mut impl VehicleSide, schedule: &Schedule, index: usize, active: bool, t_ns: u64, log: &mut Log) -> Result<()> {
-    let spec = &schedule.specs()[index];
-    if spec.kind.part().is_none_or(|p| p == Part::Camera) {
-        return Ok(());
-    }
-    if spec.kind == FaultKind::Px4Failure {
-        if let Some(params) = inject_failure_params(spec, active) {
-            side.inject_px4_failure(params, t_ns, log)?;
-        }
-        return Ok(());
-    }
-    let specs = schedule.specs();
-    side.set_vehicle_faults(&VehicleFaults::of((0..specs.len()).filter(|&i| schedule.is_active(i)).map(|i| &specs[i])));
-    Ok(())
-}
-
-/// A fault starting or ending, on `/faults` and `/events`.
-fn record_fault(log: &mut Log, t_ns: u64, schedule: &Schedule, index: usize, started: bool) -> Result<()> {
-    let spec = &schedule.specs()[index];
-    let params = serde_json::to_value(&spec.params).unwrap_or_default();
-    let reason = if started { schedule.reason(index).to_string() } else { format!("after {} s", spec.duration_s.unwrap_or(0.0)) };
-    let event = FaultEvent { time_s: t_ns as f64 * 1e-9, index, event: if started { FaultPhase::Start } else { FaultPhase::End }, kind: spec.kind.name(), target: spec.target.clone(), params: params.clone(), reason: reason.clone() };
-    log.rec.write(Topic::Faults, t_ns, &event)?;
-    let what = if started { "starts" } else { "ends" };
-    log.event(t_ns, 3, &format!("fault {index} ({} on {}) {what}: {reason}; {params}", event.kind, event.target))
-}
-
 /// Awaits `work`, adding the wall-clock seconds it took to `total` (the flight's profile).
 async fn timed<T>(total: &mut f64, work: impl std::future::Future<Output = T>) -> T {
     let started = Instant::now();
@@ -694,76 +537,6 @@ fn start_platform_on_event(setup: &FlightSetup, side: &mut impl VehicleSide, rou
     Ok(())
 }
 
-/// Waits, in lockstep, for a frame's answer and every MAVLink message it names, while
-/// delivering what the agent sends; records the frame.
-struct Waiter<'a, 'b, V> {
-    frames: &'a mut vision_contract::stream_io::FrameLink,
-    router: &'a mut Router,
-    side: &'a mut V,
-    log: &'a mut Log<'b>,
-    child: &'a mut tokio::process::Child,
-    group: ProcessGroup,
-    cancel: &'a CancellationToken,
-}
-
-/// How a wait ends the flight: its cause and how the flight ends (None: the agent
-/// closed its stream, the ordinary end of a finished agent).
-type WaitEnd = (EndCause, Option<Ending>);
-
-impl<V: VehicleSide> Waiter<'_, '_, V> {
-    /// None when the answer came; otherwise how the flight ends (the inner None: the
-    /// agent closed its stream, the ordinary end of a finished agent).
-    async fn answer(&mut self, header: &FrameHeader, mut record: CameraFrame, t_ns: u64, detected: &mut u64) -> Result<Option<WaitEnd>> {
-        // The barrier's clock is the wall clock from the start of this wait.
-        let started = tokio::time::Instant::now();
-        let mut barrier = FrameBarrier::new(header.sequence, Duration::ZERO, ANSWER_TIMEOUT);
-        let outcome = loop {
-            match barrier.poll(self.router.last_from_agent(), started.elapsed()) {
-                // The agent's last answer ends the flight here, the same in every run.
-                Wait::Released { last } => break last.then_some((EndCause::AgentFinished, None)),
-                Wait::Waiting => {}
-                Wait::TimedOut => {
-                    let detail = format!("the agent did not answer frame {} within {:?}", header.sequence, ANSWER_TIMEOUT);
-                    self.log.event(t_ns, 4, &detail)?;
-                    self.group.stop(self.child, AGENT_STOP_GRACE).await;
-                    break Some((EndCause::AgentHung, Some((EndCause::AgentHung, detail, None))));
-                }
-            }
-            tokio::select! {
-                answer = self.frames.next_answer(), if barrier.answered().is_none() => match answer {
-                    Some(Ok(a)) => {
-                        if barrier.answer(a) {
-                            record.answered = true;
-                            record.detected = a.detected;
-                            if a.detected {
-                                *detected += 1;
-                            }
-                        }
-                    }
-                    Some(Err(e)) => {
-                        let detail = format!("frame stream: {e}");
-                        self.log.event(t_ns, 4, &detail)?;
-                        break Some((EndCause::FrameStreamError, Some((EndCause::FrameStreamError, detail, None))));
-                    }
-                    // The agent closed its stream without a last answer: this frame
-                    // never reached it.
-                    None => return Ok(Some((EndCause::AgentFinished, None))),
-                },
-                r = self.router.recv_agent() => if let Ok(n) = r {
-                    let side = &mut *self.side;
-                    self.router.from_agent(n, t_ns, self.log, &mut |from, bytes| side.receive(from, bytes))?;
-                },
-                _ = tokio::time::sleep_until(started + barrier.deadline()) => {}
-                _ = self.cancel.cancelled() => {
-                    break Some((EndCause::Interrupted, Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None))));
-                }
-            }
-        };
-        self.log.rec.write(Topic::CameraFrames, t_ns, &record)?;
-        Ok(outcome)
-    }
-}
-
 #[allow(clippy::too_many_arguments)]
 fn report(side: &impl VehicleSide, samples: &[LandingSample], cause: EndCause, detail: String, agent_exit_code: Option<i32>, sent: u64, dropped: u64, detected: u64, timeouts: u64) -> FlightReport {
     let world = side.world();
@@ -775,72 +548,4 @@ fn report(side: &impl VehicleSide, samples: &[LandingSample], cause: EndCause, d
     report.lockstep_timeouts = timeouts;
     report.final_armed = side.armed();
     report
-}
-
-/// Records the world's truth now; the state recorded.
-fn record_truth(log: &mut Log, t_ns: u64, side: &impl VehicleSide, camera: &CameraModel) -> Result<TruthState> {
-    let world = side.world();
-    let s = &world.vehicle.state;
-    let p = &world.platform.state;
-    let q = s.ned_from_body;
-    let pad_q = UnitQuaternion::from_euler_angles(0.0, 0.0, p.heading);
-    let pose = |pos: &Vector3<f64>, q: &UnitQuaternion<f64>| PoseInFrame { timestamp: Time::from_ns(t_ns), frame_id: "ned".into(), pose: Pose { position: Vec3::of(pos), orientation: Quaternion::of(q) } };
-    log.rec.write(Topic::TruthDrone, t_ns, &pose(&s.pos_in_ned, &q))?;
-    log.rec.write(Topic::TruthPlatform, t_ns, &pose(&p.pad_centre_in_ned, &pad_q))?;
-    let cam = camera.body_from_camera();
-    let tf = |parent: &str, child: &str, pos: &Vector3<f64>, q: &UnitQuaternion<f64>| FrameTransform {
-        timestamp: Time::from_ns(t_ns),
-        parent_frame_id: parent.into(),
-        child_frame_id: child.into(),
-        translation: Vec3::of(pos),
-        rotation: Quaternion::of(q),
-    };
-    // ENU map -> NED: swap x and y, flip z (a half turn about the NE diagonal).
-    let enu_from_ned = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(0.0, std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2, 0.0));
-    log.rec.write(
-        Topic::Tf,
-        t_ns,
-        &FrameTransforms {
-            transforms: vec![
-                tf("map", "ned", &Vector3::zeros(), &enu_from_ned),
-                tf("ned", "drone", &s.pos_in_ned, &q),
-                tf("drone", "camera", &cam.translation.vector, &cam.rotation),
-                tf("ned", "platform", &p.pad_centre_in_ned, &pad_q),
-            ],
-        },
-    )?;
-    let state = TruthState::of(world, t_ns, side.armed(), &side.mode_name());
-    log.rec.write(Topic::TruthState, t_ns, &state)?;
-    Ok(state)
-}
-
-fn record_calibration(log: &mut Log, t_ns: u64, camera: &CameraModel) -> Result<()> {
-    let k = camera.k();
-    log.rec.write(
-        Topic::CameraCalibration,
-        t_ns,
-        &CameraCalibration {
-            timestamp: Time::from_ns(t_ns),
-            frame_id: "camera".into(),
-            width: camera.width,
-            height: camera.height,
-            distortion_model: "plumb_bob".into(),
-            d: camera.distortion_coefficients().to_vec(),
-            k: [k[(0, 0)], 0.0, k[(0, 2)], 0.0, k[(1, 1)], k[(1, 2)], 0.0, 0.0, 1.0],
-            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: [k[(0, 0)], 0.0, k[(0, 2)], 0.0, 0.0, k[(1, 1)], k[(1, 2)], 0.0, 0.0, 0.0, 1.0, 0.0],
-        },
-    )
-}
-
-fn log_level(line: &str) -> u8 {
-    if line.contains("ERROR") || line.contains("panicked") {
-        4
-    } else if line.contains("WARN") {
-        3
-    } else if line.contains("DEBUG") || line.contains("TRACE") {
-        1
-    } else {
-        2
-    }
 }
