@@ -1,6 +1,7 @@
 //! Answers in: the lockstep wait for a frame's answer and the MAVLink it names.
 
-use std::time::Duration;
+use std::ops::ControlFlow;
+use std::time::{Duration, Instant};
 
 use tokio_util::sync::CancellationToken;
 use vision_contract::stream::FrameHeader;
@@ -10,33 +11,59 @@ use super::super::barrier::{FrameBarrier, Wait};
 use super::super::end::{EndCause, Ending};
 use super::super::log::Log;
 use super::super::router::Router;
-use super::agent::AGENT_STOP_GRACE;
-use super::ANSWER_TIMEOUT;
+use super::agent::{Agent, AGENT_STOP_GRACE};
+use super::frames::FrameCounts;
+use super::{Flight, Next, ANSWER_TIMEOUT, INTERRUPTED};
 use crate::error::Result;
 use crate::process_group::ProcessGroup;
 use crate::record::topics::CameraFrame;
 use crate::record::Topic;
 
+/// Waits for the answer to the frame `header` while the flight goes on (`Waiter`): the
+/// wait counts in the profile as the agent's.
+pub(super) async fn await_answer<V: VehicleSide>(flight: &mut Flight<'_, V>, agent: &mut Agent, counts: &mut FrameCounts, header: &FrameHeader, record: CameraFrame, t_ns: u64) -> Result<Next> {
+    let started = Instant::now();
+    let next = await_last_answer(flight, agent, counts, header, record, t_ns).await;
+    flight.profile.agent_wait_s += started.elapsed().as_secs_f64();
+    next
+}
+
+/// Waits for the answer to the frame `header` (`Waiter`), a hang counted among the
+/// lockstep timeouts: Continue when it came, Break with how the flight ends otherwise.
+/// Called alone for the last frame, after the flight: its wait is not in the profile.
+pub(super) async fn await_last_answer<V: VehicleSide>(flight: &mut Flight<'_, V>, agent: &mut Agent, counts: &mut FrameCounts, header: &FrameHeader, record: CameraFrame, t_ns: u64) -> Result<Next> {
+    let mut waiter = Waiter { frames: &mut agent.frames, router: &mut flight.router, side: &mut *flight.side, log: &mut flight.log, child: &mut agent.child, group: agent.group, cancel: &flight.cancel };
+    match waiter.answer(header, record, t_ns, &mut counts.detected).await? {
+        None => Ok(ControlFlow::Continue(())),
+        Some((cause, ending)) => {
+            if cause == EndCause::AgentHung {
+                counts.timeouts += 1;
+            }
+            Ok(ControlFlow::Break(ending))
+        }
+    }
+}
+
 /// Waits, in lockstep, for a frame's answer and every MAVLink message it names, while
 /// delivering what the agent sends; records the frame.
-pub(super) struct Waiter<'a, 'b, V> {
-    pub(super) frames: &'a mut vision_contract::stream_io::FrameLink,
-    pub(super) router: &'a mut Router,
-    pub(super) side: &'a mut V,
-    pub(super) log: &'a mut Log<'b>,
-    pub(super) child: &'a mut tokio::process::Child,
-    pub(super) group: ProcessGroup,
-    pub(super) cancel: &'a CancellationToken,
+struct Waiter<'a, 'b, V> {
+    frames: &'a mut vision_contract::stream_io::FrameLink,
+    router: &'a mut Router,
+    side: &'a mut V,
+    log: &'a mut Log<'b>,
+    child: &'a mut tokio::process::Child,
+    group: ProcessGroup,
+    cancel: &'a CancellationToken,
 }
 
 /// How a wait ends the flight: its cause and how the flight ends (None: the agent
 /// closed its stream, the ordinary end of a finished agent).
-pub(super) type WaitEnd = (EndCause, Option<Ending>);
+type WaitEnd = (EndCause, Option<Ending>);
 
 impl<V: VehicleSide> Waiter<'_, '_, V> {
     /// None when the answer came; otherwise how the flight ends (the inner None: the
     /// agent closed its stream, the ordinary end of a finished agent).
-    pub(super) async fn answer(&mut self, header: &FrameHeader, mut record: CameraFrame, t_ns: u64, detected: &mut u64) -> Result<Option<WaitEnd>> {
+    async fn answer(&mut self, header: &FrameHeader, mut record: CameraFrame, t_ns: u64, detected: &mut u64) -> Result<Option<WaitEnd>> {
         // The barrier's clock is the wall clock from the start of this wait.
         let started = tokio::time::Instant::now();
         let mut barrier = FrameBarrier::new(header.sequence, Duration::ZERO, ANSWER_TIMEOUT);
@@ -78,7 +105,7 @@ impl<V: VehicleSide> Waiter<'_, '_, V> {
                 },
                 _ = tokio::time::sleep_until(started + barrier.deadline()) => {}
                 _ = self.cancel.cancelled() => {
-                    break Some((EndCause::Interrupted, Some((EndCause::Interrupted, "interrupted (Ctrl-C or SIGTERM)".into(), None))));
+                    break Some((EndCause::Interrupted, Some((EndCause::Interrupted, INTERRUPTED.into(), None))));
                 }
             }
         };

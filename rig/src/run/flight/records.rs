@@ -8,7 +8,30 @@ use super::super::backend::VehicleSide;
 use super::super::log::Log;
 use crate::error::Result;
 use crate::record::topics::{CameraCalibration, Contact, FrameTransform, FrameTransforms, Pose, PoseInFrame, Quaternion, Time, TruthState, Vector3 as Vec3};
+use crate::record::topics::Wind;
 use crate::record::Topic;
+use crate::landing::LandingSample;
+
+use super::Flight;
+
+impl<V: VehicleSide> Flight<'_, V> {
+    /// The truth now, and what the landing rule reads of it.
+    pub(super) fn record_truth(&mut self, t_ns: u64) -> Result<()> {
+        let state = record_truth(&mut self.log, t_ns, &*self.side, &self.setup.camera)?;
+        self.landing_samples.push(LandingSample::from(&state));
+        Ok(())
+    }
+
+    pub(super) fn record_wind(&mut self, t_ns: u64) -> Result<()> {
+        let w = self.side.world().air_vel_in_ned;
+        self.log.rec.write(Topic::Wind, t_ns, &Wind { time_s: t_ns as f64 * 1e-9, air_vel_ned: w.into() })
+    }
+
+    /// The touchdowns and the crash since the last step.
+    pub(super) fn record_contacts(&mut self, t_ns: u64) -> Result<()> {
+        record_contacts(&mut self.log, t_ns, &self.side.world().contact, &mut self.touchdowns_logged, &mut self.crash_logged)
+    }
+}
 
 /// How often the truth, the wind and the camera's calibration go into the record.
 pub(super) const TRUTH_EVERY_US: u64 = 20_000;
@@ -16,7 +39,7 @@ pub(super) const WIND_EVERY_US: u64 = 100_000;
 pub(super) const CALIBRATION_EVERY_US: u64 = 1_000_000;
 
 /// Records the world's truth now; the state recorded.
-pub(super) fn record_truth(log: &mut Log, t_ns: u64, side: &impl VehicleSide, camera: &CameraModel) -> Result<TruthState> {
+fn record_truth(log: &mut Log, t_ns: u64, side: &impl VehicleSide, camera: &CameraModel) -> Result<TruthState> {
     let world = side.world();
     let s = &world.vehicle.state;
     let p = &world.platform.state;
@@ -73,7 +96,7 @@ pub(super) fn record_calibration(log: &mut Log, t_ns: u64, camera: &CameraModel)
 
 /// The touchdowns and the crash the contact tracker has seen since the last call, on
 /// `/truth/contact` and `/events` (`logged` and `crash_logged` say what went already).
-pub(super) fn record_contacts(log: &mut Log, t_ns: u64, contact: &crate::world::contact::ContactTracker, logged: &mut usize, crash_logged: &mut bool) -> Result<()> {
+fn record_contacts(log: &mut Log, t_ns: u64, contact: &crate::world::contact::ContactTracker, logged: &mut usize, crash_logged: &mut bool) -> Result<()> {
     for td in &contact.touchdowns[*logged..] {
         log.rec.write(Topic::TruthContact, t_ns, &Contact::touchdown(td))?;
         log.event(t_ns, 2, &format!("touchdown on the {:?} at {:.2} s, {:.2} m/s", td.surface, td.time_s, td.impact_speed_mps))?;
