@@ -6,6 +6,12 @@
 //! so a flight against the built-in vehicle is deterministic for a seed and as fast
 //! as the machine allows (or paced by the wall clock with `realtime`). Everything
 //! that crosses a wire, the true state and the agent's output go to the recorder.
+//!
+//! Its parts, by seam: `with_agent` (an agent's flight: its step and its end) and
+//! `steps_alone` (a bench test's), both on `Flight` (here: the world's step, pacing,
+//! the clock, the report); `fault_changes` (faults starting and ending), `records`
+//! (truth, wind, calibration, contacts), `frames` (frames out), `answers` (answers
+//! in, the lockstep wait), `agent` (the agent's start, stop, lines and end).
 
 mod agent;
 mod answers;
@@ -83,7 +89,7 @@ struct Flight<'a, V> {
     end_us: u64,
     /// What the landing rule reads of every truth sample recorded (eval reads the same).
     landing_samples: Vec<LandingSample>,
-    /// The touchdowns and whether the crash went into the record already.
+    /// How many touchdowns, and whether the crash, went into the record already.
     touchdowns_logged: usize,
     crash_logged: bool,
     started: Instant,
