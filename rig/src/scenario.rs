@@ -138,6 +138,17 @@ fn backend_table<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Ba
 }
 
 impl Backend {
+    /// The `px4` binary a px4-sitl backend starts: its own `px4`, else PX4_SITL_BIN's;
+    /// and whether it came from the environment. None for other backends, or when
+    /// neither names one.
+    pub fn px4_binary(&self) -> Option<(PathBuf, bool)> {
+        match self {
+            Backend::Px4Sitl { px4: Some(p), .. } => Some((p.clone(), false)),
+            Backend::Px4Sitl { px4: None, .. } => std::env::var_os("PX4_SITL_BIN").map(|p| (PathBuf::from(p), true)),
+            _ => None,
+        }
+    }
+
     pub fn name(&self) -> &'static str {
         match self {
             Backend::Builtin => "builtin",
@@ -461,8 +472,8 @@ impl Scenario {
         let timeout_ok = |v: f64| v.is_finite() && v > 0.0 && v <= 3600.0;
         match &self.backend {
             Backend::Builtin => {}
-            Backend::Px4Sitl { px4, instance, connect_timeout_s, reply_timeout_s } => {
-                if px4.is_none() && std::env::var_os("PX4_SITL_BIN").is_none() {
+            Backend::Px4Sitl { instance, connect_timeout_s, reply_timeout_s, .. } => {
+                if self.backend.px4_binary().is_none() {
                     return bad("backend", "px4", "the path of PX4's `px4` binary (or PX4_SITL_BIN set in the environment)");
                 }
                 if instance.is_some_and(|i| i > crate::hil::px4::MAX_INSTANCE) {

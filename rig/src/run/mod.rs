@@ -270,9 +270,9 @@ async fn fly_backend(setup: &setup::FlightSetup, backend: &Backend, path: &Path,
             let mut side = backend::builtin::BuiltinSide::new(&setup.sim, setup.wind_series.clone(), setup.gcs.is_some() || !setup.steps.is_empty())?;
             flight::fly(setup, &mut side, rec, cancel).await
         }
-        Backend::Px4Sitl { px4, instance, connect_timeout_s, reply_timeout_s } => {
+        Backend::Px4Sitl { instance, connect_timeout_s, reply_timeout_s, .. } => {
             // Checked when the scenario was read: one of the two is there.
-            let bin = px4.clone().or_else(|| std::env::var_os("PX4_SITL_BIN").map(PathBuf::from)).unwrap_or_default();
+            let (bin, _) = backend.px4_binary().unwrap_or_default();
             match backend::px4_sitl::start(setup, &bin, *instance, *connect_timeout_s, *reply_timeout_s, path, rec, &cancel).await? {
                 Start::Ready(mut side) => flight::fly(setup, &mut side, rec, cancel).await,
                 Start::Ended(report) => Ok(report),

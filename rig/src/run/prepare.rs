@@ -69,15 +69,10 @@ impl PreparedRun {
         // The PX4 the backend starts: a missing one is found here, not after a record is
         // made and PX4 never connects. (A Pixhawk's serial port is looked for when the run
         // opens it: a board may be plugged in between.)
-        if let crate::scenario::Backend::Px4Sitl { px4, .. } = &s.backend {
-            let (bin, named) = match px4 {
-                Some(p) => (Some(p.clone()), String::new()),
-                None => (std::env::var_os("PX4_SITL_BIN").map(PathBuf::from), " (from PX4_SITL_BIN)".to_string()),
-            };
-            if let Some(bin) = bin.filter(|b| !b.is_file()) {
-                let found = if bin.is_dir() { "is a folder" } else { "no such file" };
-                return Err(Error::invalid(&file.path, field(&file, "backend", "px4"), format!("PX4's `px4` binary, but {}{named}: {found}", bin.display())));
-            }
+        if let Some((bin, from_env)) = s.backend.px4_binary().filter(|(b, _)| !b.is_file()) {
+            let found = if bin.is_dir() { "is a folder" } else { "no such file" };
+            let named = if from_env { " (from PX4_SITL_BIN)" } else { "" };
+            return Err(Error::invalid(&file.path, field(&file, "backend", "px4"), format!("PX4's `px4` binary, but {}{named}: {found}", bin.display())));
         }
         let wind_series = match &s.wind.csv {
             Some(csv) => {

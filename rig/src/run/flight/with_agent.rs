@@ -113,7 +113,7 @@ impl<V: VehicleSide> AgentFlight<'_, V> {
                 if let Some(ending) = self.agent.start(self.flight.setup, &mut self.flight.log, t_ns).await? {
                     return Ok(ControlFlow::Break(Some(ending)));
                 }
-            } else if let (false, Some(stopped)) = (start, self.agent.flying.take()) {
+            } else if !start && let Some(stopped) = self.agent.flying.take() {
                 self.frames.abandon(&mut self.flight.log, t_ns).await?;
                 self.agent.stop_by_step(stopped, step, &mut self.flight.log, &mut self.flight.profile, t_ns).await?;
             }
