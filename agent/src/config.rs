@@ -277,6 +277,19 @@ pub struct GuidanceConfig {
     /// (a biased pose, a vehicle that lags its setpoint in wind), and its limit (m/s).
     pub ki: f64,
     pub integral_limit_mps: f64,
+    /// Anti-windup (conditional integration): the integral takes in the error only
+    /// while it is under this (metres, to the aim point). A larger error is the
+    /// vehicle catching up or blown downwind, which the position gain closes; taken
+    /// in, it wound the integral up and the vehicle overshot, holding upwind of the
+    /// pad for seconds (PX4 SITL's fast-straight-2mps touched down 0.12-0.14 m off).
+    /// 0.3 from the fast fixtures and PX4 (README, "Fast platforms"): 0.2, 0.5 and
+    /// 1.0 landed fewer of them. 0: at any error (the first intercepting guidance).
+    pub integral_max_error_m: f64,
+    /// Anti-windup too: the integral does not grow while the velocity command, before
+    /// the speed limit clips it, is over the limit, unless the growth brings the command
+    /// back under it (the error points against the command). Off: it grows clipped
+    /// or not (the first intercepting guidance).
+    pub integral_hold_when_saturated: bool,
     /// Horizontal speed limit; the vehicle's MPC_XY_VEL_MAX (read over MAVLink)
     /// lowers it when the vehicle offers the parameter.
     pub max_speed_mps: f64,
@@ -378,6 +391,8 @@ impl Default for GuidanceConfig {
             kp_per_speed: 0.03,
             ki: 0.15,
             integral_limit_mps: 1.5,
+            integral_max_error_m: 0.3,
+            integral_hold_when_saturated: true,
             max_speed_mps: 14.0,
             behind_speed_mps: 3.0,
             behind_m: 1.5,
@@ -494,6 +509,7 @@ impl AgentConfig {
             ("guidance.kp_per_speed", self.guidance.kp_per_speed),
             ("guidance.ki", self.guidance.ki),
             ("guidance.integral_limit_mps", self.guidance.integral_limit_mps),
+            ("guidance.integral_max_error_m", self.guidance.integral_max_error_m),
             ("guidance.behind_speed_mps", self.guidance.behind_speed_mps),
             ("guidance.behind_m", self.guidance.behind_m),
             ("guidance.lost_accel_horizon_s", self.guidance.lost_accel_horizon_s),

@@ -189,6 +189,9 @@ pub struct Mission {
     last_yaw_rate: f64,
     /// This frame's acceleration feed-forward (heading frame), when guidance gives one.
     accel_feedforward: Option<Vector2<f64>>,
+    /// This frame's error to the intercepting guidance's aim point (NED), when it ran:
+    /// recorded beside the integral so that a record shows what wound it up.
+    aim_error: Option<Vector2<f64>>,
     outcome: Option<Outcome>,
 }
 
@@ -230,6 +233,7 @@ impl Mission {
             wide_axis_in_body_rad: std::f64::consts::FRAC_PI_2,
             last_yaw_rate: 0.0,
             accel_feedforward: None,
+            aim_error: None,
             outcome: None,
         }
     }
@@ -458,17 +462,21 @@ impl Mission {
         }
         let aim = self.aim_point(&vehicle_xy, platform, height);
         let error = aim - vehicle_xy;
-        if integrate && g.ki > 0.0 {
-            let limit = g.integral_limit_mps / g.ki;
-            self.integral = (self.integral + error * dt).map(|v| v.clamp(-limit, limit));
-        }
+        self.aim_error = Some(error);
         // The platform's acceleration goes out as the setpoint's own (the vehicle leans
         // with the platform at once) or, without, as velocity lead over the vehicle's lag.
         let fed_forward = g.accel_feedforward_max_mps2 > 0.0;
         let lead = if fed_forward { Vector2::zeros() } else { platform.accel * g.vehicle_lag_s };
         let closing = closing_velocity(&error, self.scheduled_gain(height, speed), g.close_accel_mps2);
-        let mut v = platform.vel + lead + closing + self.integral * g.ki;
         let limit = self.speed_limit(input);
+        // Whether the integral may take this frame's error in is judged on the command
+        // it has built so far, before the speed limit clips it.
+        let unclipped = platform.vel + lead + closing + self.integral * g.ki;
+        if integrate && g.ki > 0.0 && integral_may_grow(&g, &error, &unclipped, limit) {
+            let bound = g.integral_limit_mps / g.ki;
+            self.integral = (self.integral + error * dt).map(|v| v.clamp(-bound, bound));
+        }
+        let mut v = platform.vel + lead + closing + self.integral * g.ki;
         if v.norm() > limit {
             v *= limit / v.norm();
         }
@@ -546,6 +554,7 @@ impl Mission {
         let now = input.time_us;
         // Set again by this frame's intercepting guidance, if it runs.
         self.accel_feedforward = None;
+        self.aim_error = None;
         let dt = self.last_time_us.map_or(1.0 / 30.0, |t| now.saturating_sub(t) as f64 * 1e-6);
         self.last_time_us = Some(now);
         if self.outcome.is_some() {
@@ -832,6 +841,12 @@ impl Mission {
         }
         out.push(Action::Value(vision_contract::telemetry::ABORTS_VALUE, self.aborts as f64));
         out.push(Action::Value("rejected", self.rejected as f64));
+        if let Some(e) = self.aim_error {
+            // The intercepting guidance's error and its integral's term (m/s, NED).
+            out.push(Action::Value("aim_err", e.norm()));
+            out.push(Action::Value("int_vn", self.integral.x * self.config.guidance.ki));
+            out.push(Action::Value("int_ve", self.integral.y * self.config.guidance.ki));
+        }
         out
     }
 }
@@ -849,6 +864,20 @@ fn accel_view_slope(accel: &Vector2<f64>) -> Vector2<f64> {
 /// law of a double integrator, as ArduPilot's `sqrt_controller`): a platform metres
 /// ahead after it passed under is caught up with at the vehicle's acceleration, not at
 /// a gain tuned for centimetres. Continuous in the error and its slope. 0: linear only.
+/// Anti-windup by conditional integration: the intercepting guidance's integral takes in
+/// `error` (to the aim point) only while it is small (`integral_max_error_m`; a large
+/// one is closed by the position gain, and integrated it overshoots) and, with
+/// `integral_hold_when_saturated`, not while `command` (before the speed limit clips it)
+/// is over `speed_limit` unless the error points against it, so that the growth brings
+/// it back under.
+fn integral_may_grow(g: &crate::config::GuidanceConfig, error: &Vector2<f64>, command: &Vector2<f64>, speed_limit: f64) -> bool {
+    if g.integral_max_error_m > 0.0 && error.norm() > g.integral_max_error_m {
+        return false;
+    }
+    let saturated = command.norm() > speed_limit;
+    !(g.integral_hold_when_saturated && saturated && error.dot(command) >= 0.0)
+}
+
 fn closing_velocity(error: &Vector2<f64>, gain: f64, max_accel_mps2: f64) -> Vector2<f64> {
     let distance = error.norm();
     let linear_m = if gain > 0.0 { max_accel_mps2 / (gain * gain) } else { f64::INFINITY };
@@ -891,6 +920,8 @@ mod tests {
         log: Vec<Action>,
         /// How late the vehicle's telemetry is (the link's latency).
         telemetry_age_us: u64,
+        /// What the wind adds to the vehicle's velocity over its setpoint (NED, m/s).
+        drift: Vector2<f64>,
     }
 
     impl Sim {
@@ -907,6 +938,7 @@ mod tests {
                 status: VehicleStatus::default(),
                 log: Vec::new(),
                 telemetry_age_us: 0,
+                drift: Vector2::zeros(),
             }
         }
 
@@ -937,7 +969,7 @@ mod tests {
                         let dt = FRAME_US as f64 * 1e-6;
                         self.height = (self.height - down * dt).max(0.0);
                         self.sink = if self.height > 0.0 { *down } else { 0.0 };
-                        self.vel = nalgebra::Rotation2::new(self.yaw) * Vector2::new(*forward, *right);
+                        self.vel = nalgebra::Rotation2::new(self.yaw) * Vector2::new(*forward, *right) + self.drift;
                         self.yaw += yaw_rate * dt;
                         if self.height > 0.0 {
                             self.pos += self.vel * dt;
@@ -1201,6 +1233,95 @@ mod tests {
             }
         }
         assert!(fastest > 2.9 && fastest <= 3.0 + 1e-9, "fastest setpoint {fastest} m/s");
+    }
+
+    /// The intercepting guidance's integral term (m/s, NED).
+    fn integral_term(sim: &Sim) -> Vector2<f64> {
+        sim.mission.integral * sim.mission.config.guidance.ki
+    }
+
+    /// A pad running off at 5 m/s from a vehicle held to 3 m/s, the error rule off (any
+    /// error integrates): how much the integral term grows from the first setpoint at
+    /// the limit to the end, two seconds later.
+    fn integral_growth_at_the_speed_limit(hold_when_saturated: bool) -> f64 {
+        let mut config = AgentConfig::default();
+        config.guidance.integral_max_error_m = 0.0;
+        config.guidance.integral_hold_when_saturated = hold_when_saturated;
+        let mut sim = Sim::new(config);
+        sim.status.xy_speed_limit_mps = Some(3.0);
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.pad = sim.pos + Vector2::new(0.5, 0.0);
+        let mut at_limit = None;
+        for _ in 0..60 {
+            sim.pad.x += 5.0 * FRAME_US as f64 * 1e-6;
+            let out = sim.frame(true);
+            let clipped = out.iter().any(|a| matches!(a, Action::VelocityBody { forward, right, .. } if forward.hypot(*right) > 3.0 - 1e-9));
+            if clipped && at_limit.is_none() {
+                at_limit = Some(integral_term(&sim).norm());
+            }
+        }
+        let at_limit = at_limit.expect("no setpoint reached the speed limit");
+        integral_term(&sim).norm() - at_limit
+    }
+
+    #[test]
+    fn a_command_clipped_at_the_speed_limit_does_not_wind_the_integral_up() {
+        let held = integral_growth_at_the_speed_limit(true);
+        assert!(held.abs() < 1e-9, "the integral term grew {held:.3} m/s at the limit");
+        // Without the rule the error of a pad it cannot catch winds it up.
+        let free = integral_growth_at_the_speed_limit(false);
+        assert!(free > 0.3, "without the rule the integral term grew only {free:.3} m/s");
+    }
+
+    /// A still pad 3 m to the north of a vehicle searching at 4 m: how far past the pad
+    /// (north of it) the vehicle flies while it closes in.
+    fn overshoot_of_a_3_m_step(integral_max_error_m: f64) -> f64 {
+        let mut config = AgentConfig::default();
+        config.guidance.integral_max_error_m = integral_max_error_m;
+        let mut sim = Sim::new(config);
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.pad = sim.pos + Vector2::new(3.0, 0.0);
+        let mut past: f64 = 0.0;
+        for _ in 0..300 {
+            sim.frame(true);
+            past = past.max(sim.pos.x - sim.pad.x);
+        }
+        past
+    }
+
+    #[test]
+    fn a_large_error_is_closed_without_winding_the_integral_up() {
+        let held = overshoot_of_a_3_m_step(0.3);
+        let free = overshoot_of_a_3_m_step(0.0);
+        assert!(held < 0.1, "{held:.3} m past the pad with the error rule");
+        assert!(free > 2.0 * held && free > 0.1, "{free:.3} m past the pad without the rule ({held:.3} m with)");
+    }
+
+    /// The wind pushes the vehicle 0.2 m/s west: the position gain alone (1.33/s at the
+    /// 1 m follow height) leaves it 0.15 m downwind. Followed (not landed on) for 40 s,
+    /// the integral closes over kp/ki, 9 s. The integral term and the distance left.
+    fn in_a_steady_drift(integral_max_error_m: f64) -> (Vector2<f64>, f64) {
+        let mut config = AgentConfig::default();
+        config.mission.kind = MissionKind::Follow;
+        config.guidance.integral_max_error_m = integral_max_error_m;
+        let mut sim = Sim::new(config);
+        sim.drift = Vector2::new(0.0, -0.2);
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.pad = sim.pos;
+        for _ in 0..1200 {
+            sim.frame(true);
+        }
+        (integral_term(&sim), (sim.pos - sim.pad).norm())
+    }
+
+    #[test]
+    fn a_small_steady_error_is_integrated_away() {
+        let (term, off) = in_a_steady_drift(AgentConfig::default().guidance.integral_max_error_m);
+        assert!((term - Vector2::new(0.0, 0.2)).norm() < 0.03, "integral term {term:?} against a 0.2 m/s drift");
+        assert!(off < 0.05, "{off:.3} m from the pad");
+        // An error over the limit is not integrated: the drift holds the vehicle off.
+        let (term, off) = in_a_steady_drift(0.1);
+        assert!(term.norm() < 0.01 && off > 0.12, "integral term {term:?}, {off:.3} m from the pad with a 0.1 m limit");
     }
 
     #[test]
