@@ -280,15 +280,20 @@ pub struct GuidanceConfig {
     /// Anti-windup (conditional integration): the integral takes in the error only
     /// while it is under this (metres, to the aim point). A larger error is the
     /// vehicle catching up or blown downwind, which the position gain closes; taken
-    /// in, it wound the integral up and the vehicle overshot, holding upwind of the
-    /// pad for seconds (PX4 SITL's fast-straight-2mps touched down 0.12-0.14 m off).
-    /// 0.3 from the fast fixtures and PX4 (README, "Fast platforms"): 0.2, 0.5 and
-    /// 1.0 landed fewer of them. 0: at any error (the first intercepting guidance).
+    /// in, it winds the integral up and the vehicle overshoots, holding upwind of the
+    /// pad for seconds (PX4 SITL's fast-straight-2mps touched down 0.12-0.14 m off; at
+    /// 0.3 m 0.04-0.06 m). 0, the default: at any error. Off by default because on
+    /// the unseen seeds of fixtures/sweeps/fast-ladder.toml it landed fewer (21 of 30
+    /// at 0.3 m, 22 at 0.5 m, against 23): behind an 8 m/s rover the integral wound
+    /// up while catching up is what makes up the vehicle's drag along the track, and
+    /// without it 2 or 3 of the 6 runs at 8 m/s lost the pad for good (README, "Fast
+    /// platforms").
     pub integral_max_error_m: f64,
     /// Anti-windup too: the integral does not grow while the velocity command, before
     /// the speed limit clips it, is over the limit, unless the growth brings the command
-    /// back under it (the error points against the command). Off: it grows clipped
-    /// or not (the first intercepting guidance).
+    /// back under it (the error points against the command). Off by default, as the
+    /// first intercepting guidance: its 14 m/s limit (or the vehicle's MPC_XY_VEL_MAX)
+    /// is not reached in the fixtures, so it changes none of their runs.
     pub integral_hold_when_saturated: bool,
     /// Horizontal speed limit; the vehicle's MPC_XY_VEL_MAX (read over MAVLink)
     /// lowers it when the vehicle offers the parameter.
@@ -391,8 +396,8 @@ impl Default for GuidanceConfig {
             kp_per_speed: 0.03,
             ki: 0.15,
             integral_limit_mps: 1.5,
-            integral_max_error_m: 0.3,
-            integral_hold_when_saturated: true,
+            integral_max_error_m: 0.0,
+            integral_hold_when_saturated: false,
             max_speed_mps: 14.0,
             behind_speed_mps: 3.0,
             behind_m: 1.5,

@@ -1316,7 +1316,7 @@ mod tests {
 
     #[test]
     fn a_small_steady_error_is_integrated_away() {
-        let (term, off) = in_a_steady_drift(AgentConfig::default().guidance.integral_max_error_m);
+        let (term, off) = in_a_steady_drift(0.3);
         assert!((term - Vector2::new(0.0, 0.2)).norm() < 0.03, "integral term {term:?} against a 0.2 m/s drift");
         assert!(off < 0.05, "{off:.3} m from the pad");
         // An error over the limit is not integrated: the drift holds the vehicle off.
