@@ -469,14 +469,14 @@ impl Mission {
         let lead = if fed_forward { Vector2::zeros() } else { platform.accel * g.vehicle_lag_s };
         let closing = closing_velocity(&error, self.scheduled_gain(height, speed), g.close_accel_mps2);
         let limit = self.speed_limit(input);
+        let without_integral = platform.vel + lead + closing;
         // Whether the integral may take this frame's error in is judged on the command
         // it has built so far, before the speed limit clips it.
-        let unclipped = platform.vel + lead + closing + self.integral * g.ki;
-        if integrate && g.ki > 0.0 && integral_may_grow(&g, &error, &unclipped, limit) {
+        if integrate && g.ki > 0.0 && integral_may_grow(&g, &error, &(without_integral + self.integral * g.ki), limit) {
             let bound = g.integral_limit_mps / g.ki;
             self.integral = (self.integral + error * dt).map(|v| v.clamp(-bound, bound));
         }
-        let mut v = platform.vel + lead + closing + self.integral * g.ki;
+        let mut v = without_integral + self.integral * g.ki;
         if v.norm() > limit {
             v *= limit / v.norm();
         }

@@ -71,7 +71,7 @@ enum Next {
 
 impl Source {
     async fn open(uri: &str, cancel: &CancellationToken) -> Result<Self> {
-        if uri.starts_with("tcp://") || uri.starts_with("unix://") {
+        if is_frame_stream(uri) {
             let endpoint: Endpoint = uri.parse().map_err(|e| Error::Config(format!("--camera {e}")))?;
             return Ok(Source::Stream(FrameClient::connect(&endpoint).await?));
         }
@@ -142,6 +142,11 @@ fn bgr_to_mono(pixels: &[u8], width: usize, height: usize, stride: usize) -> Vec
 
 /// OpenCV capture of a V4L2 device (`v4l2:///dev/videoN`), a GStreamer pipeline
 /// (`gst:PIPELINE`) or a video file (a path), on its own thread.
+/// The rig's frame stream; any other camera URI is OpenCV's.
+fn is_frame_stream(uri: &str) -> bool {
+    uri.starts_with("tcp://") || uri.starts_with("unix://")
+}
+
 /// Network streams OpenCV opens itself (through FFmpeg or GStreamer).
 const STREAM_SCHEMES: [&str; 6] = ["rtsp", "rtsps", "rtmp", "http", "https", "udp"];
 
@@ -166,12 +171,11 @@ fn check_capture_uri(uri: &str) -> std::result::Result<(), String> {
     if uri.is_empty() {
         return Err(EXPECTED.into());
     }
-    let path = std::path::Path::new(uri);
     // `frame%04d.png` is OpenCV's image sequence: the pattern is no file itself.
     if uri.contains('%') {
         return Ok(());
     }
-    match std::fs::metadata(path) {
+    match std::fs::metadata(uri) {
         Ok(m) if m.is_file() => Ok(()),
         Ok(_) => Err(format!("a folder, not a video file; {EXPECTED}")),
         Err(e) => Err(format!("{e}; {EXPECTED}")),
@@ -424,7 +428,7 @@ fn heartbeat() -> MavMessage {
 /// Runs the agent until its mission ends; returns its exit status.
 pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
     let uri = &options.camera;
-    if !(uri.starts_with("tcp://") || uri.starts_with("unix://")) {
+    if !is_frame_stream(uri) {
         check_capture_uri(uri).map_err(|why| Error::Config(format!("--camera {uri}: {why}")))?;
     }
     let conn = mavlink::connect_async::<MavMessage>(&options.mavlink)
