@@ -210,6 +210,27 @@ def test_bad_steps_are_refused_before_anything_runs(tmp_path, steps, wants):
     assert not (tmp_path / "logs").exists(), "a bad scenario left files"
 
 
+def test_a_bench_test_starts_the_platform_on_its_event(tmp_path):
+    """`platform.start = { on = "armed" }` in a bench test (steps alone, no agent): the
+    steps arm the vehicle, and the rover drives off 1 s later, said in the record, as in
+    an agent's flight."""
+    path = bench_copy(tmp_path, "04-arm-disarm.toml", suffix="-platform")
+    text = path.read_text().replace("\n[[steps]]", '\n[platform]\nstart = { on = "armed", delay_s = 1.0 }\npath = [{ kind = "straight", length_m = 30.0, speed_mps = 0.5 }]\n\n[[steps]]', 1)
+    text = text.replace('action = "disarm"', 'action = "wait"\nhold_s = 2\nwithin_s = 5\nexpect = { armed = true }\n\n[[steps]]\naction = "disarm"')
+    path.write_text(text)
+    r = rig_run(path, "--logs", tmp_path / "logs", "--json")
+    [e] = json.loads(r.stdout)
+    assert r.returncode == 0 and e["verdict"]["passed"], r.stdout[-3000:] + r.stderr[-3000:]
+    armed_at = next(s["time_s"] for s in records(e["file"], "/truth/state") if s["armed"])
+    [event] = [m["message"] for m in records(e["file"], "/events") if m["message"].startswith("platform start:")]
+    assert "the vehicle armed" in event, event
+    departs = float(event.split("drives off at ")[1].split()[0])
+    assert abs(departs - armed_at - 1.0) < 0.1, (armed_at, event)
+    poses = [(p["timestamp"]["sec"] + p["timestamp"]["nsec"] * 1e-9, p["pose"]["position"]["x"]) for p in records(e["file"], "/truth/platform")]
+    moved_at = next(t for t, x in poses if x - poses[0][1] > 1e-4)
+    assert departs - 0.05 <= moved_at <= departs + 0.2, (departs, moved_at)
+
+
 def with_agent_and_steps(tmp_path, steps, name="both", replace=()):
     """fixtures/scenarios/still-pad.toml with [agent] and `steps` added (`replace` applied
     to it first, each must hit)."""

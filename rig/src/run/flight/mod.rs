@@ -170,6 +170,29 @@ impl<'a, V: VehicleSide> Flight<'a, V> {
         Ok(())
     }
 
+    /// Starts the platform when the scenario's start event has come (`platform.start`),
+    /// and says when in the record. A bench test's steps arm and fly the vehicle too,
+    /// so its platform starts as an agent's flight's does.
+    fn start_platform_on_event(&mut self, t_ns: u64) -> Result<()> {
+        use crate::world::platform::StartEvent;
+        let Some(start) = &self.setup.sim.platform.start else { return Ok(()) };
+        if self.side.world().platform.departs_at_s().is_some() {
+            return Ok(());
+        }
+        let (came, what) = match start.on {
+            StartEvent::Armed => (self.side.armed(), "the vehicle armed".to_string()),
+            StartEvent::Airborne => (self.side.world().last_contact.feet_in_contact == 0, "the vehicle left the ground".to_string()),
+            StartEvent::AgentStage => {
+                let stage = start.stage.as_deref().unwrap_or("");
+                (self.router.agent_stage().is_some_and(|code| vision_contract::telemetry::stage_name(code) == stage), format!("the agent reached {stage}"))
+            }
+        };
+        if let (true, Some(at)) = (came, came.then(|| self.side.world_mut().platform.start_event()).flatten()) {
+            self.log.event(t_ns, 2, &format!("platform start: {what} at {:.3} s; the rover drives off at {at:.3} s", t_ns as f64 * 1e-9))?;
+        }
+        Ok(())
+    }
+
     /// With `realtime`, sleeps while the world is ahead of the wall clock.
     async fn pace(&mut self) {
         if self.setup.realtime {

@@ -39,6 +39,7 @@ pub(super) async fn fly_steps(setup: &FlightSetup, side: &mut impl VehicleSide, 
         };
         flight.drive_steps(&mut driver, tick.now_us)?;
         flight.router.flush();
+        flight.start_platform_on_event(tick.t_ns())?;
         if tick.crossed(TRUTH_EVERY_US) {
             flight.record_truth(tick.t_ns())?;
         }

@@ -11,7 +11,6 @@ use tokio_util::sync::CancellationToken;
 use super::super::backend::VehicleSide;
 use super::super::end::{agent_exit, EndCause, Ending, FlightReport};
 use super::super::log::Log;
-use super::super::router::Router;
 use super::super::setup::FlightSetup;
 use super::super::steps::drive::StepDriver;
 use super::super::steps::Action as StepAction;
@@ -92,7 +91,7 @@ impl<V: VehicleSide> AgentFlight<'_, V> {
             }
         }
         self.armed_ever |= self.flight.side.armed();
-        start_platform_on_event(setup, &mut *self.flight.side, &self.flight.router, &mut self.flight.log, tick.t_ns())?;
+        self.flight.start_platform_on_event(tick.t_ns())?;
         self.record_world(tick)?;
         if let ControlFlow::Break(end) = self.frames.send_due(&mut self.flight, &mut self.agent.flying, tick.now_us).await? {
             return Ok(ControlFlow::Break(end));
@@ -204,26 +203,4 @@ impl<V: VehicleSide> AgentFlight<'_, V> {
             }
         }
     }
-}
-
-/// Starts the platform when the scenario's start event has come (`platform.start`),
-/// and says when in the record.
-fn start_platform_on_event(setup: &FlightSetup, side: &mut impl VehicleSide, router: &Router, log: &mut Log, t_ns: u64) -> Result<()> {
-    use crate::world::platform::StartEvent;
-    let Some(start) = &setup.sim.platform.start else { return Ok(()) };
-    if side.world().platform.departs_at_s().is_some() {
-        return Ok(());
-    }
-    let (came, what) = match start.on {
-        StartEvent::Armed => (side.armed(), "the vehicle armed".to_string()),
-        StartEvent::Airborne => (side.world().last_contact.feet_in_contact == 0, "the vehicle left the ground".to_string()),
-        StartEvent::AgentStage => {
-            let stage = start.stage.as_deref().unwrap_or("");
-            (router.agent_stage().is_some_and(|code| vision_contract::telemetry::stage_name(code) == stage), format!("the agent reached {stage}"))
-        }
-    };
-    if let (true, Some(at)) = (came, came.then(|| side.world_mut().platform.start_event()).flatten()) {
-        log.event(t_ns, 2, &format!("platform start: {what} at {:.3} s; the rover drives off at {at:.3} s", t_ns as f64 * 1e-9))?;
-    }
-    Ok(())
 }
