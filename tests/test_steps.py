@@ -84,7 +84,10 @@ def test_gps_loss_in_a_hover_fails_safe_to_descend_and_lands_on_the_builtin_vehi
     assert start["reason"].startswith(f"by step {fault_step['index'] + 1} ") and abs(start["time_s"] - fault_step["start_s"]) < 0.01, (start, fault_step)
     # The failsafe comes after EKF2_NOAID_TOUT (5 s) without aiding, not at once.
     seen = fault_step["seen"]["statustext"]
-    assert seen["value"] == "a match" and 4.5 <= seen["time_s"] - fault_step["start_s"] <= 7.0, fault_step
+    # The step says what it saw: the whole text, both chunks joined (a chunk is 50 bytes).
+    text = seen["value"].strip('"')
+    assert "switching to Descend" in text and len(text) > 50, seen
+    assert 4.5 <= seen["time_s"] - fault_step["start_s"] <= 7.0, fault_step
     assert [s["verdict"] for s in steps] == ["passed"] * len(steps)
 
 

@@ -23,15 +23,14 @@ use crate::record::Topic;
 /// wait counts in the profile as the agent's.
 pub(super) async fn await_answer<V: VehicleSide>(flight: &mut Flight<'_, V>, agent: &mut Agent, counts: &mut FrameCounts, header: &FrameHeader, record: CameraFrame, t_ns: u64) -> Result<Next> {
     let started = Instant::now();
-    let next = await_last_answer(flight, agent, counts, header, record, t_ns).await;
+    let next = wait_for_answer(flight, agent, counts, header, record, t_ns).await;
     flight.profile.agent_wait_s += started.elapsed().as_secs_f64();
     next
 }
 
 /// Waits for the answer to the frame `header` (`Waiter`), a hang counted among the
 /// lockstep timeouts: Continue when it came, Break with how the flight ends otherwise.
-/// Called alone for the last frame, after the flight: its wait is not in the profile.
-pub(super) async fn await_last_answer<V: VehicleSide>(flight: &mut Flight<'_, V>, agent: &mut Agent, counts: &mut FrameCounts, header: &FrameHeader, record: CameraFrame, t_ns: u64) -> Result<Next> {
+async fn wait_for_answer<V: VehicleSide>(flight: &mut Flight<'_, V>, agent: &mut Agent, counts: &mut FrameCounts, header: &FrameHeader, record: CameraFrame, t_ns: u64) -> Result<Next> {
     let mut waiter = Waiter { frames: &mut agent.frames, router: &mut flight.router, side: &mut *flight.side, log: &mut flight.log, child: &mut agent.child, group: agent.group, cancel: &flight.cancel };
     match waiter.answer(header, record, t_ns, &mut counts.detected).await? {
         None => Ok(ControlFlow::Continue(())),

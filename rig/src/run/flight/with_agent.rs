@@ -15,7 +15,7 @@ use super::super::setup::FlightSetup;
 use super::super::steps::drive::StepDriver;
 use super::super::steps::Action as StepAction;
 use super::agent::{AgentProcess, Exiting, AGENT_STOP_GRACE};
-use super::answers::await_last_answer;
+use super::answers::await_answer;
 use super::frames::{FrameCounts, FramesOut};
 use super::records::{record_calibration, CALIBRATION_EVERY_US, TRUTH_EVERY_US, WIND_EVERY_US};
 use super::{bind_router, report, steps_over, Flight, Next, Tick, INTERRUPTED};
@@ -146,10 +146,11 @@ impl<V: VehicleSide> AgentFlight<'_, V> {
     /// The end of the flight: the last frame's answer, what the router holds, the
     /// steps' end, the agent's (told, let exit or stopped), the report.
     async fn end(mut self, mut ended: Option<Ending>) -> Result<FlightReport> {
-        // The last frame's answer, when the flight ended with one outstanding.
+        // The last frame's answer, when the flight ended with one outstanding (pipelined);
+        // its wait is the agent's in the profile, as every other frame's.
         if let (Some((previous, record)), None, Some(a)) = (self.frames.pending.take(), &ended, self.agent.flying.as_mut()) {
             let t_ns = self.flight.side.time_us() * 1000;
-            if !a.frames.is_gone() && let ControlFlow::Break(end) = await_last_answer(&mut self.flight, a, &mut self.frames.counts, &previous, record, t_ns).await? {
+            if !a.frames.is_gone() && let ControlFlow::Break(end) = await_answer(&mut self.flight, a, &mut self.frames.counts, &previous, record, t_ns).await? {
                 ended = end;
             }
         }

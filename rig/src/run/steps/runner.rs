@@ -62,9 +62,10 @@ struct Running {
     sends: u32,
     last_sent_us: u64,
     ack: Option<(u64, MavResult)>,
-    /// The last STATUSTEXT since the step started, and the first that matched.
+    /// The last STATUSTEXT since the step started, and the first that matched (its time
+    /// and text: what the step's record says it saw).
     statustext: Option<(u64, String)>,
-    statustext_matched: Option<u64>,
+    statustext_matched: Option<(u64, String)>,
     /// The last message of the expected name since the step started, and the first
     /// whose fields matched.
     message: Option<(u64, String)>,
@@ -257,7 +258,7 @@ impl StepRunner {
         let spec = &self.specs[run.index];
         if let Some(text) = whole_text {
             if run.statustext_matched.is_none() && self.statustext[run.index].as_ref().is_some_and(|r| r.is_match(&text)) {
-                run.statustext_matched = Some(t_us);
+                run.statustext_matched = Some((t_us, text.clone()));
             }
             run.statustext = Some((t_us, text));
         }
@@ -454,8 +455,8 @@ impl StepRunner {
             out.push(Check { key: format!("rate_hz.{name}"), expected: want.clone(), holds, seen: value });
         }
         if let Some(want) = &e.statustext {
-            let value = match (run.statustext_matched, &run.statustext) {
-                (Some(t), _) => seen_at("a match".into(), t),
+            let value = match (&run.statustext_matched, &run.statustext) {
+                (Some((t, text)), _) => seen_at(format!("{text:?}"), *t),
                 (None, Some((t, text))) => seen_at(format!("{text:?}"), *t),
                 (None, None) => SeenValue { value: "no STATUSTEXT".into(), time_s: None },
             };
