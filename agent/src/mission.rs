@@ -319,6 +319,15 @@ impl Mission {
         }
     }
 
+    /// On the deck: the disarm goes now, and again (forced) only a retry period later if
+    /// the vehicle still says it is armed: its status comes a telemetry round trip after
+    /// the command, so the next frame's would still read armed.
+    fn touch_down(&mut self, disarm: Action, now: u64, out: &mut Vec<Action>) {
+        self.enter(Stage::Touchdown, now, out);
+        out.push(disarm);
+        self.last_command_us = Some(now);
+    }
+
     fn safe_end(&mut self, reason: SafeEndReason, now: u64, out: &mut Vec<Action>) {
         out.push(Action::Status(Severity::Critical, format!("agent: safe end: {reason:?}")));
         if reason != SafeEndReason::VehicleLost {
@@ -730,11 +739,9 @@ impl Mission {
                         // and once the vehicle has stopped sinking it is on the deck.
                         let abort = input.pad.is_some() && sinking && gate.is_some_and(|c| c.predicted_error_m > self.config.gate.abort_error_m + funnel);
                         if input.status.on_ground {
-                            self.enter(Stage::Touchdown, now, &mut out);
-                            out.push(Action::Disarm);
+                            self.touch_down(Action::Disarm, now, &mut out);
                         } else if stalled {
-                            self.enter(Stage::Touchdown, now, &mut out);
-                            out.push(Action::ForceDisarm);
+                            self.touch_down(Action::ForceDisarm, now, &mut out);
                         } else if abort {
                             // Never onto the deck's edge: climb back to the approach height
                             // and try again from there.
@@ -1019,6 +1026,26 @@ mod tests {
         assert_eq!(sim.mission.outcome(), Some(Outcome::Landed));
         assert!(sim.log.contains(&Action::Disarm) || sim.log.contains(&Action::ForceDisarm));
         assert!(!sim.status.armed);
+    }
+
+    #[test]
+    fn one_disarm_on_touchdown_then_a_forced_one_only_after_the_retry_period() {
+        let mut sim = Sim::new(AgentConfig::default());
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.run_until(Stage::Touchdown, true, 40.0);
+        let disarms = |log: &[Action]| log.iter().filter(|a| matches!(a, Action::Disarm | Action::ForceDisarm)).count();
+        assert_eq!(disarms(&sim.log), 1, "one disarm on touchdown");
+        // The vehicle's status says armed for a while yet (the telemetry's round trip).
+        let touchdown_at = sim.t;
+        let mut later = Vec::new();
+        while sim.t < touchdown_at + COMMAND_RETRY_US + FRAME_US {
+            sim.status.armed = true;
+            let t = sim.t;
+            later.extend(sim.frame(true).into_iter().filter(|a| matches!(a, Action::Disarm | Action::ForceDisarm)).map(|a| (t, a)));
+        }
+        assert_eq!(later.len(), 1, "{later:?}");
+        assert_eq!(later[0].1, Action::ForceDisarm);
+        assert!(later[0].0 + FRAME_US >= touchdown_at + COMMAND_RETRY_US, "retried {} us after touchdown", later[0].0 - touchdown_at);
     }
 
     #[test]
