@@ -71,7 +71,9 @@ def test_bench_prints_name_value_unit():
         assert real_px4.startswith("px4_sitl_real_flight_realtime_factor: skipped (PX4_SITL_BIN is not set"), real_px4
     factor = float(next(l for l in lines if l.startswith("builtin_vehicle_realtime_factor")).split()[1])
     assert factor > 0.0
-    for name in ["review_60s_run_s", "dashboard_list_1000_runs_ms", "dashboard_index_one_60s_run_s", "hil_loop_250hz_realtime_factor"]:
+    # The agent's figures: its start-up's CPU and `agent bench`'s, under the rig's names.
+    agent = ["agent_startup_cpu_ms", "agent_frame_to_setpoint_roi_median_ms", "agent_frame_to_setpoint_full_frame_median_ms", "agent_roi_over_full_frame_median_ratio", "agent_roi_over_full_frame_mean_ratio"]
+    for name in ["review_60s_run_s", "dashboard_list_1000_runs_ms", "dashboard_index_one_60s_run_s", "hil_loop_250hz_realtime_factor", *agent]:
         assert float(next(l for l in lines if l.startswith(name + ":")).split()[1]) > 0.0, name
 
 

@@ -48,12 +48,24 @@ pub fn own_cpu_s() -> Option<f64> {
     cpu_s("/proc/self/stat")
 }
 
+/// CPU seconds (user and system) of this process's children that have exited and been
+/// waited for, so far.
+pub fn waited_children_cpu_s() -> Option<f64> {
+    stat_seconds("/proc/self/stat", 13)
+}
+
 /// utime + stime of a /proc/PID/stat file, in seconds.
 fn cpu_s(stat_path: &str) -> Option<f64> {
+    stat_seconds(stat_path, 11)
+}
+
+/// Two clock-tick fields of a /proc/PID/stat file from `first` on (counted after the
+/// command name: 11 utime, 12 stime, 13 cutime, 14 cstime), summed, in seconds.
+fn stat_seconds(stat_path: &str, first: usize) -> Option<f64> {
     let stat = std::fs::read_to_string(stat_path).ok()?;
     // The fields after the command name, which is in parentheses and may hold spaces.
     let fields: Vec<&str> = stat.get(stat.rfind(')')? + 2..)?.split_whitespace().collect();
-    let ticks: u64 = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
+    let ticks: u64 = fields.get(first)?.parse::<u64>().ok()? + fields.get(first + 1)?.parse::<u64>().ok()?;
     let per_s = nix::unistd::sysconf(nix::unistd::SysconfVar::CLK_TCK).ok()??;
     Some(ticks as f64 / per_s as f64)
 }

@@ -70,6 +70,7 @@ const GROUPS: &[Group] = &[
         slow: false,
         measure: default_scenario,
     },
+    Group { names: &AGENT_FIGURES, slow: false, measure: agent },
     Group { names: &["paper_table_1_jobs2_s"], slow: true, measure: paper_table_1 },
 ];
 
@@ -222,6 +223,62 @@ fn default_scenario(context: &BenchContext, runtime: &tokio::runtime::Runtime) -
     ])
 }
 
+/// The agent's figures `rig bench` prints: its start-up's CPU, then, from `agent bench`
+/// (frame in to setpoint out over the fixture frames), the ones named after it here.
+const AGENT_FIGURES: [&str; 5] = [
+    "agent_startup_cpu_ms",
+    "agent_frame_to_setpoint_roi_median_ms",
+    "agent_frame_to_setpoint_full_frame_median_ms",
+    "agent_roi_over_full_frame_median_ratio",
+    "agent_roi_over_full_frame_mean_ratio",
+];
+/// How often the agent is started for its start-up figure.
+const AGENT_STARTS: u32 = 10;
+
+/// The agent beside this rig: its start-up's CPU (`agent --help`, the children's CPU as
+/// the kernel counts it, so a busy machine does not inflate it) and `agent bench`'s
+/// figures, run as a child.
+fn agent(context: &BenchContext, _: &tokio::runtime::Runtime) -> Result<Vec<Line>> {
+    let failed = |what: &str, detail: String| Error::io(&context.agent, std::io::Error::other(format!("`agent {what}`: {detail}")));
+    let before = crate::process_group::waited_children_cpu_s();
+    for _ in 0..AGENT_STARTS {
+        let status = std::process::Command::new(&context.agent).arg("--help").stdout(std::process::Stdio::null()).status().map_err(|e| Error::io(&context.agent, e))?;
+        if !status.success() {
+            return Err(failed("--help", format!("ended with {status}")));
+        }
+    }
+    let after = crate::process_group::waited_children_cpu_s();
+    let mut lines = vec![match before.zip(after) {
+        Some((before, after)) => Line::Figure(Figure { name: AGENT_FIGURES[0], value: (after - before) * 1e3 / f64::from(AGENT_STARTS), unit: "ms" }),
+        None => Line::Skipped { name: AGENT_FIGURES[0], why: "/proc/self/stat cannot be read here".into() },
+    }];
+    let output = std::process::Command::new(&context.agent).args(["bench", "--rounds", "3"]).output().map_err(|e| Error::io(&context.agent, e))?;
+    if !output.status.success() {
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        return Err(failed("bench", format!("ended with {}: {}", output.status, stderr.trim())));
+    }
+    let printed = String::from_utf8_lossy(&output.stdout);
+    for name in &AGENT_FIGURES[1..] {
+        let theirs = name.trim_start_matches("agent_");
+        let figure = agent_figure(&printed, theirs).ok_or_else(|| failed("bench", format!("printed no `{theirs}: VALUE UNIT` line")))?;
+        lines.push(Line::Figure(Figure { name, value: figure.0, unit: figure.1 }));
+    }
+    Ok(lines)
+}
+
+/// The value and unit of `agent bench`'s line `name: VALUE UNIT`; a ratio, which it
+/// prints without a unit, is in "x" here, as `--against` prints ratios.
+fn agent_figure(printed: &str, name: &str) -> Option<(f64, &'static str)> {
+    let rest = printed.lines().find_map(|l| l.strip_prefix(name)?.strip_prefix(": "))?;
+    let mut words = rest.split_whitespace();
+    let value: f64 = words.next()?.parse().ok()?;
+    match (words.next(), words.next()) {
+        (Some("ms"), None) => Some((value, "ms")),
+        (None, None) => Some((value, "x")),
+        _ => None,
+    }
+}
+
 /// The paper's Table 1 (90 recorded and evaluated runs) as `rig sweep --jobs 2`, timed
 /// from the outside.
 fn paper_table_1(context: &BenchContext, _: &tokio::runtime::Runtime) -> Result<Vec<Line>> {
@@ -244,4 +301,19 @@ fn paper_table_1(context: &BenchContext, _: &tokio::runtime::Runtime) -> Result<
         return Err(Error::io(&sweep, std::io::Error::other(format!("`rig sweep` ended with {status}"))));
     }
     Ok(vec![Line::Figure(Figure { name: "paper_table_1_jobs2_s", value: seconds, unit: "s" })])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::agent_figure;
+
+    #[test]
+    fn an_agent_figure_is_read_from_its_own_line_only() {
+        let printed = "frame_to_setpoint_roi_median_ms: 1.21 ms\nframe_to_setpoint_roi_median_ms_extra: 9 ms\nroi_over_full_frame_median_ratio: 0.587\nframe_to_setpoint_4m_median_ms: 2.47 ms full frame, 0.66 ms roi, ratio 0.266\n";
+        assert_eq!(agent_figure(printed, "frame_to_setpoint_roi_median_ms"), Some((1.21, "ms")));
+        assert_eq!(agent_figure(printed, "roi_over_full_frame_median_ratio"), Some((0.587, "x")));
+        // A line with more than a value and a unit is not a figure; a name not printed is none.
+        assert_eq!(agent_figure(printed, "frame_to_setpoint_4m_median_ms"), None);
+        assert_eq!(agent_figure(printed, "frame_to_setpoint_full_frame_median_ms"), None);
+    }
 }
