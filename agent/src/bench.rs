@@ -5,7 +5,6 @@ use std::path::Path;
 use std::time::Instant;
 
 use nalgebra::{UnitQuaternion, Vector3};
-use opencv::prelude::*;
 use serde::Serialize;
 use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
@@ -15,23 +14,14 @@ use crate::detect::SearchCounts;
 use crate::estimate::VehicleSample;
 use crate::mission::{Action, FrameInput, Mission, VehicleStatus};
 use crate::pipeline::FramePipeline;
-use crate::{Error, Result};
+use crate::Result;
 
 /// Frames of the drifting sequence made of each still frame (about a second at 30 fps).
 pub const DRIFT_FRAMES: usize = 32;
 
-/// Loads mono8 frames from image files.
+/// Loads mono8 frames from PNG files.
 pub fn load_frames(paths: &[&Path]) -> Result<Vec<Vec<u8>>> {
-    paths
-        .iter()
-        .map(|p| {
-            let m = opencv::imgcodecs::imread(p, opencv::imgcodecs::IMREAD_GRAYSCALE)?;
-            if m.empty() {
-                return Err(Error::Config(format!("{}: not an image", p.display())));
-            }
-            Ok(m.data_bytes()?.to_vec())
-        })
-        .collect()
+    paths.iter().map(|p| crate::image_file::read_png_mono8(p).map(|image| image.pixels)).collect()
 }
 
 /// A mono8 frame moved by whole pixels (`dx` right, `dy` down); the pixels that come in

@@ -7,6 +7,7 @@ pub mod config;
 pub mod detect;
 pub mod error;
 pub mod estimate;
+pub mod image_file;
 pub mod mission;
 pub mod pid;
 pub mod pipeline;

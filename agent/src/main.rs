@@ -16,9 +16,7 @@ use agent::config::AgentConfig;
 use agent::config::DetectorConfig;
 use agent::detect::TagDetector;
 use agent::pose::BundleEstimator;
-use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use opencv::prelude::*;
 use tokio_util::sync::CancellationToken;
 use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
@@ -73,7 +71,8 @@ struct RunArgs {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Detect the pad's tags in image files and print each bundle's pose as JSON.
+    /// Detect the pad's tags in PNG files and print each bundle's pose as JSON (colour
+    /// is made grey as OpenCV's `imread` makes it).
     Detect {
         #[arg(long)]
         pad: PathBuf,
@@ -180,14 +179,13 @@ fn detect(pad: &PathBuf, camera_model: &PathBuf, decimate: f32, images: &[PathBu
     let estimator = BundleEstimator::new(&layout, &camera)?;
     let mut results = Vec::new();
     for path in images {
-        let image = opencv::imgcodecs::imread(path, opencv::imgcodecs::IMREAD_GRAYSCALE).with_context(|| format!("{}: cannot read", path.display()))?;
-        anyhow::ensure!(!image.empty(), "{}: not an image OpenCV can read", path.display());
+        let image = agent::image_file::read_png_mono8(path)?;
         anyhow::ensure!(
-            image.cols() as u32 == camera.width && image.rows() as u32 == camera.height,
+            image.width as u32 == camera.width && image.height as u32 == camera.height,
             "{}: {}x{} pixels, but the camera model {} is {}x{}",
-            path.display(), image.cols(), image.rows(), camera_model.display(), camera.width, camera.height
+            path.display(), image.width, image.height, camera_model.display(), camera.width, camera.height
         );
-        let detections = detector.detect(image.data_bytes()?, image.cols() as usize, image.rows() as usize, image.cols() as usize)?;
+        let detections = detector.detect(&image.pixels, image.width, image.height, image.width)?;
         let bundles = estimator.estimate(&detections)?;
         let best = BundleEstimator::best(&bundles).map(|b| b.bundle.clone());
         results.push(serde_json::json!({ "image": path, "detections": detections, "bundles": bundles, "best": best }));
