@@ -60,8 +60,21 @@ struct Image {
 
 enum Source {
     Stream(FrameClient),
-    Capture(mpsc::Receiver<std::result::Result<Image, String>>),
+    /// The OpenCV camera, in the helper process beside the agent.
+    Camera(CameraHelper),
 }
+
+/// `agent-camera` (src/bin/agent-camera.rs): it opens an OpenCV camera and writes its
+/// frames to its standard output in the frame stream, so that the agent itself links
+/// neither OpenCV's videoio nor what that brings (GStreamer, FFmpeg: most of the
+/// agent's start-up, the README's "Performance").
+struct CameraHelper {
+    child: tokio::process::Child,
+    frames: FrameClient,
+}
+
+/// The camera helper's file name, looked for beside the agent's own executable.
+pub const CAMERA_HELPER: &str = "agent-camera";
 
 enum Next {
     Frame(Image),
@@ -70,38 +83,47 @@ enum Next {
 }
 
 impl Source {
-    async fn open(uri: &str, cancel: &CancellationToken) -> Result<Self> {
+    async fn open(uri: &str) -> Result<Self> {
         if is_frame_stream(uri) {
             let endpoint: Endpoint = uri.parse().map_err(|e| Error::Config(format!("--camera {e}")))?;
             return Ok(Source::Stream(FrameClient::connect(&endpoint).await?));
         }
-        let (tx, rx) = mpsc::channel(2);
-        let uri = uri.to_string();
-        let cancel = cancel.clone();
-        std::thread::spawn(move || capture_thread(&uri, tx, cancel));
-        Ok(Source::Capture(rx))
+        let path = std::env::current_exe().map_err(|e| Error::CameraHelper { path: CAMERA_HELPER.into(), source: e })?.with_file_name(CAMERA_HELPER);
+        let mut child = tokio::process::Command::new(&path)
+            .arg(uri)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::piped())
+            // Its OpenCV's and its own messages go where the agent's go.
+            .stderr(std::process::Stdio::inherit())
+            // `close` kills and awaits it on every way out; this covers a panic.
+            .kill_on_drop(true)
+            .spawn()
+            .map_err(|e| Error::CameraHelper { path: path.clone(), source: e })?;
+        let stdout = child.stdout.take().expect("the helper's standard output is piped");
+        Ok(Source::Camera(CameraHelper { child, frames: FrameClient::over(stdout, tokio::io::sink()) }))
     }
 
     async fn next(&mut self) -> Next {
         match self {
             Source::Stream(client) => match client.next().await {
-                Ok(Message::Frame(f)) => {
-                    let h = &f.header;
-                    let mono = match h.pixel_format {
-                        PixelFormat::None => None,
-                        PixelFormat::Mono8 => Some((pack(f.pixels, h.width as usize, h.height as usize, h.stride as usize, 1), h.width as usize, h.height as usize)),
-                        PixelFormat::Bgr8 => Some((bgr_to_mono(&f.pixels, h.width as usize, h.height as usize, h.stride as usize), h.width as usize, h.height as usize)),
-                    };
-                    Next::Frame(Image { sequence: h.sequence, capture_time_us: h.capture_time_us, barrier: h.mavlink_barrier, mono, answer: true })
-                }
+                Ok(Message::Frame(f)) => Next::Frame(image_of(f, true)),
                 Ok(Message::End(e)) => Next::End { finished: e.reason == EndReason::Finished, message: e.message },
                 Ok(Message::Answer(_)) => Next::Broken("the rig sent an answer".into()),
                 Err(e) => Next::Broken(e.to_string()),
             },
-            Source::Capture(rx) => match rx.recv().await {
-                Some(Ok(image)) => Next::Frame(image),
-                Some(Err(e)) => Next::Broken(e),
-                None => Next::End { finished: true, message: "end of video".into() },
+            // The helper's frames are not answered: nothing waits for them.
+            Source::Camera(camera) => match camera.frames.next().await {
+                Ok(Message::Frame(f)) => Next::Frame(image_of(f, false)),
+                Ok(Message::End(e)) if e.reason == EndReason::Finished => Next::End { finished: true, message: e.message },
+                // It could not open the camera, or could not convert a frame.
+                Ok(Message::End(e)) => Next::Broken(e.message),
+                Ok(Message::Answer(_)) => Next::Broken("the camera helper sent an answer".into()),
+                // Its output ended without END, or inside a message: the helper is gone,
+                // and so is the camera.
+                Err(e) => {
+                    let status = camera.stop().await;
+                    Next::Broken(format!("the camera helper {CAMERA_HELPER} ended ({status}) without ending its stream: {e}"))
+                }
             },
         }
     }
@@ -109,9 +131,39 @@ impl Source {
     async fn answer(&mut self, answer: &Answer) -> Result<()> {
         match self {
             Source::Stream(client) => client.answer(answer).await.map_err(Error::from),
-            Source::Capture(_) => Ok(()),
+            Source::Camera(_) => Ok(()),
         }
     }
+
+    /// Ends the camera helper, if any, and waits for it.
+    async fn close(&mut self) {
+        if let Source::Camera(camera) = self {
+            camera.stop().await;
+        }
+    }
+}
+
+impl CameraHelper {
+    /// Kills the helper (if it still runs) and waits for it: its exit status, said.
+    async fn stop(&mut self) -> String {
+        let _ = self.child.start_kill();
+        match self.child.wait().await {
+            Ok(status) => status.to_string(),
+            Err(e) => format!("its exit status unknown: {e}"),
+        }
+    }
+}
+
+/// A frame of the frame stream as the agent's image.
+fn image_of(f: vision_contract::stream::Frame, answer: bool) -> Image {
+    let h = &f.header;
+    let (width, height, stride) = (h.width as usize, h.height as usize, h.stride as usize);
+    let mono = match h.pixel_format {
+        PixelFormat::None => None,
+        PixelFormat::Mono8 => Some((pack(f.pixels, width, height, stride, 1), width, height)),
+        PixelFormat::Bgr8 => Some((bgr_to_mono(&f.pixels, width, height, stride), width, height)),
+    };
+    Image { sequence: h.sequence, capture_time_us: h.capture_time_us, barrier: h.mavlink_barrier, mono, answer }
 }
 
 /// The image without its rows' padding; rows without padding (the rig's frames) are
@@ -140,9 +192,7 @@ fn bgr_to_mono(pixels: &[u8], width: usize, height: usize, stride: usize) -> Vec
     out
 }
 
-/// OpenCV capture of a V4L2 device (`v4l2:///dev/videoN`), a GStreamer pipeline
-/// (`gst:PIPELINE`) or a video file (a path), on its own thread.
-/// The rig's frame stream; any other camera URI is OpenCV's.
+/// The rig's frame stream; any other camera URI is OpenCV's (the camera helper's).
 fn is_frame_stream(uri: &str) -> bool {
     uri.starts_with("tcp://") || uri.starts_with("unix://")
 }
@@ -179,60 +229,6 @@ fn check_capture_uri(uri: &str) -> std::result::Result<(), String> {
         Ok(m) if m.is_file() => Ok(()),
         Ok(_) => Err(format!("a folder, not a video file; {EXPECTED}")),
         Err(e) => Err(format!("{e}; {EXPECTED}")),
-    }
-}
-
-fn capture_thread(uri: &str, tx: mpsc::Sender<std::result::Result<Image, String>>, cancel: CancellationToken) {
-    use opencv::prelude::*;
-    use opencv::videoio;
-    let opened = if let Some(dev) = uri.strip_prefix("v4l2://") {
-        // `check_capture_uri` let only /dev/videoN through.
-        let index = dev.trim_start_matches("/dev/video").parse::<i32>().unwrap_or(0);
-        videoio::VideoCapture::new(index, videoio::CAP_V4L2)
-    } else if let Some(pipeline) = uri.strip_prefix("gst:") {
-        videoio::VideoCapture::from_file(pipeline, videoio::CAP_GSTREAMER)
-    } else {
-        videoio::VideoCapture::from_file(uri, videoio::CAP_ANY)
-    };
-    let mut cap = match opened {
-        Ok(c) if c.is_opened().unwrap_or(false) => c,
-        Ok(_) => {
-            let _ = tx.blocking_send(Err(format!("{uri}: OpenCV could not open this camera")));
-            return;
-        }
-        Err(e) => {
-            let _ = tx.blocking_send(Err(format!("{uri}: {e}")));
-            return;
-        }
-    };
-    let started = std::time::Instant::now();
-    let mut frame = opencv::core::Mat::default();
-    let mut grey = opencv::core::Mat::default();
-    let mut sequence = 0;
-    while !cancel.is_cancelled() {
-        match cap.read(&mut frame) {
-            Ok(true) if !frame.empty() => {}
-            _ => return,
-        }
-        // A file says where it is; a live camera's time is when the frame came.
-        let pos_ms = cap.get(videoio::CAP_PROP_POS_MSEC).unwrap_or(0.0);
-        let capture_time_us = if pos_ms > 0.0 { (pos_ms * 1000.0) as u64 } else { started.elapsed().as_micros() as u64 };
-        let converted = if frame.channels() == 3 {
-            opencv::imgproc::cvt_color(&frame, &mut grey, opencv::imgproc::COLOR_BGR2GRAY, 0).map(|_| &grey)
-        } else {
-            Ok(&frame)
-        };
-        let image = match converted.and_then(|m| m.data_bytes().map(|b| (b.to_vec(), m.cols() as usize, m.rows() as usize))) {
-            Ok(mono) => Image { sequence, capture_time_us, barrier: None, mono: Some(mono), answer: false },
-            Err(e) => {
-                let _ = tx.blocking_send(Err(e.to_string()));
-                return;
-            }
-        };
-        sequence += 1;
-        if tx.blocking_send(Ok(image)).is_err() {
-            return;
-        }
     }
 }
 
@@ -454,9 +450,10 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
         }
     });
     let mut link = Link { conn, sent: 0, incoming, last_vehicle_sequence: None, vehicle: VehiclePick::new(options.vehicle_system) };
-    let mut source = Source::open(&options.camera, &cancel).await?;
     let c = &options.config;
     let mut pipeline = FramePipeline::new(&options.layout, &options.camera_model, &c.detector)?;
+    // Opened last: from here every way out passes `source.close()` below.
+    let mut source = Source::open(&options.camera).await?;
     let mut mission = Mission::new(c);
     mission.set_camera(pipeline.body_from_camera(), options.camera_model.width, options.camera_model.height);
     let mut sightings = c.estimator.sighting_queue();
@@ -614,6 +611,7 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
         }
     }
     .await;
+    source.close().await;
     tracing::info!(
         "agent: bundle poses held back for late telemetry {}, dropped waiting for it {}; frames repeating the last image {}",
         sightings.delayed(), sightings.dropped(), freeze.repeat_count()

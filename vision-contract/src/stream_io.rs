@@ -289,6 +289,12 @@ impl FrameClient {
         Ok(Self { reader, writer, decoder: Decoder::new(), out: Vec::with_capacity(64) })
     }
 
+    /// A client over any byte stream: the agent's camera helper's pipe (its standard
+    /// output, answered into `tokio::io::sink()`).
+    pub fn over(reader: impl AsyncRead + Send + Unpin + 'static, writer: impl AsyncWrite + Send + Unpin + 'static) -> Self {
+        Self { reader: Box::new(reader), writer: Box::new(writer), decoder: Decoder::new(), out: Vec::with_capacity(64) }
+    }
+
     /// The next frame or the end of the stream. A connection closed without END, or
     /// inside a message, is an error.
     pub async fn next(&mut self) -> Result<Message> {
