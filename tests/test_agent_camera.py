@@ -72,6 +72,32 @@ def agent_with_a_network_camera(tmp_path):
     return p, (listener, connection, mavlink), helper
 
 
+def stream_mjpeg(connection, count):
+    """Answers the helper's HTTP request with `count` JPEGs of the fixture frames as a
+    multipart MJPEG stream (what an IP camera serves), then says nothing more."""
+    import cv2
+
+    jpegs = [cv2.imencode(".jpg", cv2.imread(str(ROOT / f"fixtures/frames/paper-pad-{h}.png"), cv2.IMREAD_GRAYSCALE))[1].tobytes() for h in ("4m", "2m", "1m", "0.5m")]
+    request = b""
+    while b"\r\n\r\n" not in request:
+        chunk = connection.recv(4096)
+        assert chunk, f"the helper closed before its request ended: {request!r}"
+        request += chunk
+    assert request.startswith(b"GET /camera.mjpg"), request
+    connection.sendall(b"HTTP/1.0 200 OK\r\nContent-Type: multipart/x-mixed-replace;boundary=frame\r\n\r\n")
+    for i in range(count):
+        jpeg = jpegs[i % len(jpegs)]
+        connection.sendall(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(jpeg) + jpeg + b"\r\n")
+
+
+def frames_searched(log):
+    """The frames the agent searched, from its last summary line."""
+    import re
+
+    [line] = [l for l in log.splitlines() if "frames searched in the window" in l]
+    return sum(int(n) for n in re.findall(r"(\d+)(?:,|$)", line.split("last tags", 1)[1]))
+
+
 def alive(pid):
     try:
         os.kill(pid, 0)
@@ -84,10 +110,16 @@ def alive(pid):
 def test_the_camera_helpers_exit_is_the_camera_gone(tmp_path):
     p, sockets, helper = agent_with_a_network_camera(tmp_path)
     try:
+        # 600 frames (43 MB): more than the kernel's socket buffers and FFmpeg's probe
+        # hold, so once they are all sent the helper has passed frames to the agent.
+        stream_mjpeg(sockets[1], 600)
         os.kill(helper, signal.SIGKILL)
         out, err = p.communicate(timeout=60)
         assert p.returncode == 5, err[-2000:]
-        assert "camera broken" in err and "agent-camera ended (signal: 9 (SIGKILL))" in err, err[-2000:]
+        # Killed between two frames ("its output closed") or inside one ("stream ended
+        # inside a message"): the camera is gone either way.
+        assert "camera broken: the camera helper agent-camera ended (signal: 9 (SIGKILL)) without ending its stream: " in err, err[-2000:]
+        assert frames_searched(err) > 0, err[-2000:]
         assert "panicked" not in err
     finally:
         p.kill()

@@ -122,7 +122,11 @@ impl Source {
                 // and so is the camera.
                 Err(e) => {
                     let status = camera.stop().await;
-                    Next::Broken(format!("the camera helper {CAMERA_HELPER} ended ({status}) without ending its stream: {e}"))
+                    let why = match e {
+                        vision_contract::Error::Transport(io) if io.kind() == std::io::ErrorKind::UnexpectedEof => "its output closed".to_string(),
+                        other => other.to_string(),
+                    };
+                    Next::Broken(format!("the camera helper {CAMERA_HELPER} ended ({status}) without ending its stream: {why}"))
                 }
             },
         }
