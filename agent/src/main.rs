@@ -6,7 +6,10 @@
 //! `udpout:HOST:PORT`); URI is the rig's frame stream (`tcp://HOST:PORT`,
 //! `unix:///PATH`), a V4L2 device (`v4l2:///dev/video0`), a GStreamer pipeline
 //! (`gst:...`), a network stream OpenCV opens (`rtsp://...`) or a video file; any other
-//! URI is bad input (exit 2). Exit status: `EXIT_STATUS` (from `agent::runtime`).
+//! URI is bad input (exit 2). OpenCV's cameras are opened by `agent-camera`, the helper
+//! installed beside this binary (src/bin/agent-camera.rs), so that this one links
+//! neither OpenCV's videoio nor its imgcodecs. Exit status: `EXIT_STATUS` (from
+//! `agent::runtime`).
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
