@@ -2,8 +2,10 @@
 //! Chunks are zstd and closed every simulated second, so a killed run stays readable
 //! up to its last chunk; the metadata and attachments are on disk before the file
 //! appears under its name, and the first chunk closes when the flight's time moves on.
+//! The messages are serialised here (the live view and the metrics so far read them)
+//! and written, chunked and compressed on the recorder thread (`writer`).
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
@@ -12,12 +14,14 @@ use crate::error::{Error, Result};
 
 pub mod read;
 pub mod topics;
+mod writer;
+
+use writer::{mcap_err, WriterThread};
 
 pub use topics::{Payload, Topic};
 
 pub struct Recorder {
-    writer: mcap::Writer<BufWriter<File>>,
-    channels: HashMap<Topic, u16>,
+    writer: WriterThread,
     sequence: u32,
     path: PathBuf,
     buf: Vec<u8>,
@@ -46,10 +50,6 @@ pub struct Tapped {
 }
 
 pub type Tap = tokio::sync::broadcast::Sender<Tapped>;
-
-fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> Error + '_ {
-    move |e| Error::Record { path: path.to_path_buf(), message: e.to_string() }
-}
 
 impl Recorder {
     /// A record with its `run` metadata and nothing else yet (see `create_with`).
@@ -82,7 +82,8 @@ impl Recorder {
         }
         writer.flush().map_err(mcap_err(path))?;
         std::fs::rename(&partial, path).map_err(|e| Error::io(path, e))?;
-        Ok(Self { writer, channels: HashMap::new(), sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, first_chunk_closed: false, last_time_ns: 0, enabled: true, tap: None, opened: std::time::Instant::now(), metadata, so_far: None })
+        let writer = WriterThread::start(writer, path)?;
+        Ok(Self { writer, sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, first_chunk_closed: false, last_time_ns: 0, enabled: true, tap: None, opened: std::time::Instant::now(), metadata, so_far: None })
     }
 
     /// Wall-clock seconds since the record was opened.
@@ -120,7 +121,7 @@ impl Recorder {
     /// A metadata record besides the `run` one written at the start (MCAP allows
     /// several; the `px4` one is written at the end, when PX4's log is known).
     pub fn write_metadata(&mut self, name: &str, metadata: BTreeMap<String, String>) -> Result<()> {
-        self.writer.write_metadata(&mcap::records::Metadata { name: name.into(), metadata }).map_err(mcap_err(&self.path))
+        self.writer.metadata(name, metadata)
     }
 
     /// The latest log time written so far (0 before any message).
@@ -129,20 +130,7 @@ impl Recorder {
     }
 
     pub fn attach(&mut self, name: &str, media_type: &str, data: &[u8]) -> Result<()> {
-        let attachment = mcap::Attachment { log_time: 0, create_time: 0, name: name.into(), media_type: media_type.into(), data: data.into() };
-        self.writer.attach(&attachment).map_err(mcap_err(&self.path))
-    }
-
-    fn channel(&mut self, topic: Topic) -> Result<u16> {
-        if let Some(&id) = self.channels.get(&topic) {
-            return Ok(id);
-        }
-        let path = self.path.clone();
-        let schema_json = serde_json::to_vec(&topic.schema()).map_err(|e| Error::Record { path: path.clone(), message: e.to_string() })?;
-        let schema = self.writer.add_schema(topic.schema_name(), "jsonschema", &schema_json).map_err(mcap_err(&path))?;
-        let id = self.writer.add_channel(schema, topic.name(), "json", &BTreeMap::new()).map_err(mcap_err(&path))?;
-        self.channels.insert(topic, id);
-        Ok(id)
+        self.writer.attachment(name, media_type, data)
     }
 
     /// Writes one message at `time_ns` of simulated time; `message` is the topic's
@@ -156,7 +144,6 @@ impl Recorder {
             return Ok(());
         }
         self.last_time_ns = self.last_time_ns.max(time_ns);
-        let channel_id = self.channel(topic)?;
         self.buf.clear();
         serde_json::to_writer(&mut self.buf, message).map_err(|e| Error::Record { path: self.path.clone(), message: e.to_string() })?;
         if let Some(so_far) = self.so_far.as_mut().filter(|_| crate::eval::SoFar::keeps(topic)) {
@@ -168,29 +155,24 @@ impl Recorder {
             }
         }
         self.sequence += 1;
-        let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: time_ns, publish_time: time_ns };
-        let path = self.path.clone();
         // The first chunk holds what is written before the flight's first step (at
         // t = 0: the agent's start, its connection, the camera's calibration); it is
         // closed as soon as time moves on, so a record killed in its first simulated
         // second still has them.
-        if time_ns > 0 && !self.first_chunk_closed {
-            self.first_chunk_closed = true;
-            self.writer.flush().map_err(mcap_err(&path))?;
-        }
-        self.writer.write_to_known_channel(&header, &self.buf).map_err(mcap_err(&path))?;
-        if time_ns >= self.last_flush_ns + 1_000_000_000 {
+        let flush_before = time_ns > 0 && !self.first_chunk_closed;
+        self.first_chunk_closed |= flush_before;
+        let flush_after = time_ns >= self.last_flush_ns + 1_000_000_000;
+        if flush_after {
             self.last_flush_ns = time_ns;
-            self.writer.flush().map_err(mcap_err(&path))?;
         }
-        Ok(())
+        self.writer.message(topic, self.sequence, time_ns, self.buf.clone(), flush_before, flush_after)
     }
 
-    /// Writes the summary and indexes and closes the file.
+    /// Writes the summary and indexes and closes the file (waiting for the recorder
+    /// thread to write everything before them).
     pub fn finish(mut self) -> Result<PathBuf> {
-        let path = self.path.clone();
-        self.writer.finish().map_err(mcap_err(&path))?;
-        Ok(path)
+        self.writer.finish()?;
+        Ok(self.path.clone())
     }
 }
 
