@@ -49,7 +49,6 @@ impl Window {
 pub struct TagDetector {
     detector: apriltag::Detector,
     settings: DetectorConfig,
-    image: Option<Image>,
 }
 
 impl TagDetector {
@@ -69,7 +68,7 @@ impl TagDetector {
             (*raw.as_ptr()).qtp.min_white_black_diff = settings.min_white_black_diff as i32;
             apriltag::Detector::from_raw(raw.as_ptr())
         };
-        Ok(Self { detector, settings, image: None })
+        Ok(Self { detector, settings })
     }
 
     /// Detects tags in a mono8 image.
@@ -87,19 +86,21 @@ impl TagDetector {
         if window.x0 >= window.x1 || window.y0 >= window.y1 || window.x1 > width || window.y1 > height {
             return Err(Error::BadWindow { window, width, height });
         }
-        let (w, h) = (window.width(), window.height());
-        let reuse = self.image.as_ref().is_some_and(|im| im.width() == w && im.height() == h);
-        if !reuse {
-            self.image = Some(Image::zeros_with_alignment(w, h, 1).map_err(|e| Error::Detector(e.to_string()))?);
-        }
-        let image = self.image.as_mut().expect("just made");
-        let dst_stride = image.stride();
-        let dst = image.as_slice_mut();
-        for row in 0..h {
-            let src = (window.y0 + row) * stride + window.x0;
-            dst[row * dst_stride..row * dst_stride + w].copy_from_slice(&pixels[src..src + w]);
-        }
-        let found = self.detector.detect(self.image.as_ref().expect("just made"));
+        // AprilTag reads the window where it is in the frame, through an image that
+        // borrows the frame's rows (no copy): its `image_u8_t` is a size, a stride and a
+        // pointer, and the detector only reads it (it would blur it in place only with a
+        // `quad_sigma` at decimation 1, which is never set here).
+        let mut view = apriltag_sys::image_u8_t {
+            width: window.width() as i32,
+            height: window.height() as i32,
+            stride: stride as i32,
+            buf: pixels[window.y0 * stride + window.x0..].as_ptr().cast_mut(),
+        };
+        // SAFETY: the view covers rows y0..y1 and columns x0..x1 of `pixels`, which the
+        // checks above keep inside it, and lives until `detect` returns; ManuallyDrop
+        // keeps `Image`'s drop from freeing the frame's memory as its own.
+        let image = std::mem::ManuallyDrop::new(unsafe { Image::from_raw(&mut view) });
+        let found = self.detector.detect(&image);
         // AprilTag puts pixel centres at +0.5; OpenCV, and everything here, at 0. The
         // window's corner moves its pixels back to the whole image's.
         let (dx, dy) = (window.x0 as f64 - 0.5, window.y0 as f64 - 0.5);
