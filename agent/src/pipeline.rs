@@ -91,19 +91,23 @@ impl FreezeWatch {
         Self { freeze_after_us, ..Self::default() }
     }
 
-    /// Compares `mono` with the image before it.
-    pub fn look(&mut self, mono: &[u8], capture_time_us: u64) -> Look {
-        if self.last.is_empty() || self.last.as_slice() != mono {
-            self.last.clear();
-            self.last.extend_from_slice(mono);
+    /// Compares `mono` with the image before it, and keeps it for the next (moved, not
+    /// copied: a frame's pixels are copied once, by the kernel); the image, for the
+    /// frame's detection. Noise makes the first pixels differ, so the comparison of
+    /// two real frames stops at once.
+    pub fn look(&mut self, mono: Vec<u8>, capture_time_us: u64) -> (Look, &[u8]) {
+        let look = if self.last.is_empty() || self.last != mono {
             self.unchanged_since_us = Some(capture_time_us);
             self.frozen = false;
-            return Look::New;
-        }
-        self.repeats += 1;
-        let since = *self.unchanged_since_us.get_or_insert(capture_time_us);
-        self.frozen = capture_time_us.saturating_sub(since) >= self.freeze_after_us;
-        if self.frozen { Look::Frozen } else { Look::Repeat }
+            Look::New
+        } else {
+            self.repeats += 1;
+            let since = *self.unchanged_since_us.get_or_insert(capture_time_us);
+            self.frozen = capture_time_us.saturating_sub(since) >= self.freeze_after_us;
+            if self.frozen { Look::Frozen } else { Look::Repeat }
+        };
+        self.last = mono;
+        (look, &self.last)
     }
 
     /// Whether the last image looked at was a frozen camera's.
@@ -127,15 +131,15 @@ mod tests {
         let a = vec![10u8; 64];
         let mut b = a.clone();
         b[37] = 11; // one pixel of noise is a new frame
-        assert_eq!(watch.look(&a, 0), Look::New);
-        assert_eq!(watch.look(&b, 33_333), Look::New);
+        assert_eq!(watch.look(a.clone(), 0).0, Look::New);
+        assert_eq!(watch.look(b.clone(), 33_333), (Look::New, b.as_slice()));
         // b again at 30 fps: a repeat for under 0.2 s after b came (six frames), then
         // frozen.
-        let looks: Vec<Look> = (2..=9u64).map(|i| watch.look(&b, i * 33_333)).collect();
+        let looks: Vec<Look> = (2..=9u64).map(|i| watch.look(b.clone(), i * 33_333).0).collect();
         assert_eq!(&looks[..6], &[Look::Repeat; 6], "{looks:?}");
         assert_eq!(&looks[6..], &[Look::Frozen; 2], "{looks:?}");
         assert!(watch.frozen());
-        assert_eq!(watch.look(&a, 10 * 33_333), Look::New);
+        assert_eq!(watch.look(a.clone(), 10 * 33_333).0, Look::New);
         assert!(!watch.frozen());
         assert_eq!(watch.repeat_count(), 8);
     }

@@ -530,8 +530,8 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
             let mut pad = None;
             let mut sighting = None;
             let mut detected = false;
-            if let Some((mono, width, height)) = &image.mono {
-                if *width as u32 != options.camera_model.width || *height as u32 != options.camera_model.height {
+            if let Some((mono, width, height)) = image.mono {
+                if width as u32 != options.camera_model.width || height as u32 != options.camera_model.height {
                     bad_frames += 1;
                     tracing::error!(
                         "agent: frame {}: {width}x{height} pixels, but the camera model is {}x{}",
@@ -540,16 +540,16 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
                 } else {
                     bad_frames = 0;
                     match freeze.look(mono, now_us) {
-                        Look::New => {
-                            last_pose = pipeline.camera_from_pad(mono, *width, *height)?;
+                        (Look::New, mono) => {
+                            last_pose = pipeline.camera_from_pad(mono, width, height)?;
                             sighting = last_pose.map(|camera_from_pad| Sighting { capture_time_us: now_us, camera_from_pad });
                         }
                         // The same image again, briefly: the pad is still in view (a
                         // camera without noise over a still scene, or an attached
                         // vehicle's pose not yet updated, gives the same image twice),
                         // but the old pose is no new measurement.
-                        Look::Repeat => {}
-                        Look::Frozen => {
+                        (Look::Repeat, _) => {}
+                        (Look::Frozen, _) => {
                             last_pose = None;
                             if !frozen_said {
                                 tracing::warn!("agent: frame {}: the image has not changed for {:.1} s: the camera is frozen; nothing is seen until it changes", image.sequence, FREEZE_AFTER_US as f64 * 1e-6);
