@@ -2,6 +2,7 @@
 
 pub mod capture;
 pub mod cli;
+mod expose;
 mod maps;
 pub mod render;
 mod sample;

@@ -19,8 +19,9 @@ use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
 use vision_contract::stream::PixelFormat;
 
-use super::maps::fill_maps;
-use super::sample::{sample_row, upsample_2x, Border, Texture};
+use super::expose::expose_frame;
+use super::maps::sample_through_rays;
+use super::sample::{upsample_2x, Border, Texture};
 use super::tags;
 use crate::error::{Error, Result};
 
@@ -225,12 +226,10 @@ pub struct Renderer {
     pad_texels: i32,
     pad_size_m: f64,
     ground_levels: Arc<Vec<Mat>>,
-    /// Ground maps (half resolution), pad maps (full resolution).
-    ground_maps: [Mat; 2],
-    pad_maps: [Mat; 2],
     ground_half: Mat,
-    /// Scratch for `upsample_2x`.
+    /// Scratch for `upsample_2x` and for `expose`'s blurred rows.
     upsample_sums: Vec<u16>,
+    blurred_row: Vec<u8>,
     frame: Mat,
     scratch: Mat,
     /// The lighting as a table of grey levels.
@@ -260,10 +259,6 @@ impl Renderer {
         let ground_levels = parts.ground.get_or_build(&(settings.seed, channels), || padded_ground_levels(settings.seed, channels))?;
         let noise_len = (w * h * channels) as usize + NOISE_SLACK;
         let (noise, rng) = parts.noise.get_or_build(&(settings.seed, settings.noise_sigma.to_bits(), noise_len), || Ok(noise_pattern(settings.seed, settings.noise_sigma, noise_len)))?;
-        // Fixed-point maps as cv::convertMaps makes them: (x, y) in 16-bit integers and
-        // the 5-bit fractions as an index into remap's interpolation table.
-        let xy = |w, h| Mat::new_rows_cols_with_default(h, w, core::CV_16SC2, Scalar::all(0.0)).map_err(cv);
-        let frac = |w, h| Mat::new_rows_cols_with_default(h, w, core::CV_16UC1, Scalar::all(0.0)).map_err(cv);
         Ok(Self {
             camera: camera.clone(),
             rays,
@@ -272,10 +267,9 @@ impl Renderer {
             pad_texels,
             pad_size_m: layout.size_m,
             ground_levels,
-            ground_maps: [xy(w / 2, h / 2)?, frac(w / 2, h / 2)?],
-            pad_maps: [xy(w, h)?, frac(w, h)?],
             ground_half: Mat::default(),
             upsample_sums: Vec::new(),
+            blurred_row: Vec::new(),
             frame: Mat::default(),
             scratch: Mat::default(),
             lut: lighting_lut(&settings.lighting),
@@ -332,12 +326,12 @@ impl Renderer {
                 let shift = Matrix3::new(1.0, 0.0, -shift_u, 0.0, 1.0, -shift_v, 0.0, 0.0, 1.0);
                 h_ground = shift * h_ground;
             }
-            fill_maps(&self.half_rays, (w / 2) as usize, core::Rect::new(0, 0, w / 2, h / 2), &h_ground, &mut self.ground_maps, i16::MIN)?;
             let texture = &self.ground_levels[ground_level];
             if self.ground_half.rows() != h / 2 || self.ground_half.cols() != w / 2 || self.ground_half.typ() != texture.typ() {
                 self.ground_half = Mat::new_rows_cols_with_default(h / 2, w / 2, texture.typ(), Scalar::all(0.0)).map_err(cv)?;
             }
-            sample_region(texture, &self.ground_maps, &mut self.ground_half, core::Rect::new(0, 0, w / 2, h / 2), Border::Replicate)?;
+            let half = core::Rect::new(0, 0, w / 2, h / 2);
+            sample_through_rays(&self.half_rays, (w / 2) as usize, half, &h_ground, &texture_of(texture)?, self.ground_half.data_bytes_mut().map_err(cv)?, Border::Replicate);
             if self.frame.rows() != h || self.frame.cols() != w || self.frame.typ() != texture.typ() {
                 self.frame = Mat::new_rows_cols_with_default(h, w, texture.typ(), Scalar::all(0.0)).map_err(cv)?;
             }
@@ -346,14 +340,14 @@ impl Renderer {
             self.frame = Mat::new_rows_cols_with_default(h, w, self.pad_levels[0].typ(), Scalar::all(0.0)).map_err(cv)?;
         }
         if let Some(roi) = pad_roi {
-            fill_maps(&self.rays, w as usize, roi, &h_pad, &mut self.pad_maps, i16::MIN)?;
-            sample_region(&self.pad_levels[pad_level], &self.pad_maps, &mut self.frame, roi, Border::Transparent)?;
+            let texture = texture_of(&self.pad_levels[pad_level])?;
+            sample_through_rays(&self.rays, w as usize, roi, &h_pad, &texture, self.frame.data_bytes_mut().map_err(cv)?, Border::Transparent);
         }
         // Blur, lighting and noise in one pass over the frame.
         let offset = if self.noise.is_empty() { 0 } else { self.rng.random_range(0..NOISE_SLACK) };
         let noise = if self.noise.is_empty() { &[][..] } else { &self.noise[offset..] };
         let blur = (blur_px.norm() > 0.5).then_some(blur_px);
-        expose(&self.frame, &mut self.scratch, blur, &self.lut, noise)?;
+        expose(&self.frame, &mut self.scratch, blur, &self.lut, noise, &mut self.blurred_row)?;
         std::mem::swap(&mut self.frame, &mut self.scratch);
         Ok(&self.frame)
     }
@@ -435,21 +429,10 @@ impl Renderer {
     }
 }
 
-/// Samples `texture` into `dst` inside `roi` through `maps` (both of `dst`'s size),
-/// as OpenCV's `remap` (INTER_LINEAR) would, bit for bit (see `sample`).
-fn sample_region(texture: &Mat, maps: &[Mat; 2], dst: &mut Mat, roi: core::Rect, border: Border) -> Result<()> {
+/// A texture's bytes for `sample` (rows without padding, as every texture here is made).
+fn texture_of(texture: &Mat) -> Result<Texture<'_>> {
     let channels = texture.channels() as usize;
-    let (width, x0, n) = (dst.cols() as usize, roi.x as usize, roi.width as usize);
-    let texture = Texture { data: texture.data_bytes().map_err(cv)?, width: texture.cols() as usize, height: texture.rows() as usize, step: texture.cols() as usize * channels, channels };
-    let xy = maps[0].data_typed::<core::Vec2s>().map_err(cv)?;
-    let frac = maps[1].data_typed::<u16>().map_err(cv)?;
-    let out = dst.data_bytes_mut().map_err(cv)?;
-    for row in roi.y as usize..(roi.y + roi.height) as usize {
-        let span = row * width + x0..row * width + x0 + n;
-        let pixels = &mut out[span.start * channels..span.end * channels];
-        sample_row(&texture, &xy[span.clone()], &frac[span], pixels, border);
-    }
-    Ok(())
+    Ok(Texture { data: texture.data_bytes().map_err(cv)?, width: texture.cols() as usize, height: texture.rows() as usize, step: texture.cols() as usize * channels, channels })
 }
 
 /// A frame as JPEG (quality 85), as the record keeps its images.
@@ -462,15 +445,13 @@ pub fn jpeg(frame: &Mat) -> Result<Vec<u8>> {
 }
 
 /// Longest smear rendered, pixels: beyond it a frame is only grey, and the cost grows
-/// with the length.
+/// with the length (`expose::MAX_SAMPLES` holds its samples).
 pub const MAX_BLUR_PX: f64 = 48.0;
 
-/// The sensor's last stages, from the sampled scene `src` into `dst` in one pass, a
-/// row at a time (so the sums stay in the cache): the motion blur, when given (the
-/// average of the frame shifted to evenly spaced points along it, one per pixel of
-/// travel, as a moving camera integrates over its exposure), then the lighting table,
-/// then the noise (`noise[i]` added to byte `i`; empty: none).
-fn expose(src: &Mat, dst: &mut Mat, blur: Option<Vector2<f64>>, lut: &[u8; 256], noise: &[i8]) -> Result<()> {
+/// The sensor's last stages, from the sampled scene `src` into `dst` (see `expose`):
+/// the motion blur, when given, then the lighting table, then the noise (`noise[i]`
+/// added to byte `i`; empty: none). `row` is scratch space for a blurred row.
+fn expose(src: &Mat, dst: &mut Mat, blur: Option<Vector2<f64>>, lut: &[u8; 256], noise: &[i8], row: &mut Vec<u8>) -> Result<()> {
     let (w, h, ch) = (src.cols() as usize, src.rows() as usize, src.channels() as usize);
     if dst.rows() != src.rows() || dst.cols() != src.cols() || dst.typ() != src.typ() {
         *dst = Mat::new_rows_cols_with_default(src.rows(), src.cols(), src.typ(), Scalar::all(0.0)).map_err(cv)?;
@@ -481,99 +462,17 @@ fn expose(src: &Mat, dst: &mut Mat, blur: Option<Vector2<f64>>, lut: &[u8; 256],
     let blur = blur.map(|d| if d.iter().all(|v| v.is_finite()) { d } else { Vector2::zeros() });
     // The shifts of the blur's samples (one per pixel of travel), outside the pixel
     // loops so that their float arithmetic is the same on every path.
-    let shifts: Option<Vec<(isize, isize)>> = blur.map(|d| {
+    let mut shifts = [(0isize, 0isize); super::expose::MAX_SAMPLES];
+    let shifts = blur.map(|d| {
         let samples = d.norm().ceil() as i32 + 1;
-        (0..samples)
-            .map(|i| {
-                let t = i as f64 / (samples - 1) as f64 - 0.5;
-                ((d.x * t).round() as isize, (d.y * t).round() as isize)
-            })
-            .collect()
+        for (i, shift) in shifts.iter_mut().take(samples as usize).enumerate() {
+            let t = i as f64 / (samples - 1) as f64 - 0.5;
+            *shift = ((d.x * t).round() as isize, (d.y * t).round() as isize);
+        }
+        &shifts[..samples as usize]
     });
-    let shifts = shifts.as_deref();
-    // Integer loops only, so AVX2's wider lanes (where the CPU has them) give the same bytes.
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, checked just above.
-        unsafe { expose_pixels_avx2(data, out, (w, h, ch), shifts, lut, noise) };
-        return Ok(());
-    }
-    expose_pixels(data, out, (w, h, ch), shifts, lut, noise);
+    expose_frame(data, out, (w, h, ch), shifts, lut, noise, row);
     Ok(())
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn expose_pixels_avx2(data: &[u8], out: &mut [u8], size: (usize, usize, usize), shifts: Option<&[(isize, isize)]>, lut: &[u8; 256], noise: &[i8]) {
-    expose_pixels(data, out, size, shifts, lut, noise)
-}
-
-/// `expose`'s loops over the pixels (`size`: width, height, channels).
-#[inline(always)]
-fn expose_pixels(data: &[u8], out: &mut [u8], (w, h, ch): (usize, usize, usize), shifts: Option<&[(isize, isize)]>, lut: &[u8; 256], noise: &[i8]) {
-    let row_len = w * ch;
-    let noise_of = |y: usize| noise.get(y * row_len..(y + 1) * row_len);
-    let Some(shifts) = shifts else {
-        for y in 0..h {
-            let (src_row, out_row) = (&data[y * row_len..(y + 1) * row_len], &mut out[y * row_len..(y + 1) * row_len]);
-            for (o, s) in out_row.iter_mut().zip(src_row) {
-                *o = lut[*s as usize];
-            }
-            if let Some(n) = noise_of(y) {
-                add_noise(out_row, n);
-            }
-        }
-        return;
-    };
-    // Divide by the sample count with a fixed-point reciprocal.
-    let n = shifts.len() as u32;
-    let reciprocal = (1u32 << 16).div_ceil(n);
-    let (mut acc, mut blurred) = (vec![0u16; row_len], vec![0u8; row_len]);
-    for y in 0..h {
-        acc.fill(0);
-        for &(ox, oy) in shifts {
-            let sy = (y as isize + oy).clamp(0, h as isize - 1) as usize;
-            let src_row = &data[sy * row_len..(sy + 1) * row_len];
-            // Interior columns in one run; the edges clamp.
-            let lo = (-ox).clamp(0, w as isize) as usize;
-            let hi = (w as isize - ox).clamp(0, w as isize) as usize;
-            for x in 0..lo {
-                for c in 0..ch {
-                    acc[x * ch + c] += src_row[c] as u16;
-                }
-            }
-            if hi > lo {
-                let shifted = &src_row[((lo as isize + ox) as usize) * ch..((hi as isize + ox) as usize) * ch];
-                for (a, s) in acc[lo * ch..hi * ch].iter_mut().zip(shifted) {
-                    *a += *s as u16;
-                }
-            }
-            for x in hi..w {
-                for c in 0..ch {
-                    acc[x * ch + c] += src_row[(w - 1) * ch + c] as u16;
-                }
-            }
-        }
-        // The average first (a loop the compiler vectorises), then the table (one load
-        // a pixel, which no vector does).
-        for (b, a) in blurred.iter_mut().zip(&acc) {
-            *b = (((*a as u32 + n / 2) * reciprocal) >> 16).min(255) as u8;
-        }
-        let out_row = &mut out[y * row_len..(y + 1) * row_len];
-        for (o, b) in out_row.iter_mut().zip(&blurred) {
-            *o = lut[*b as usize];
-        }
-        if let Some(n) = noise_of(y) {
-            add_noise(out_row, n);
-        }
-    }
-}
-
-#[inline(always)]
-fn add_noise(row: &mut [u8], noise: &[i8]) {
-    for (p, n) in row.iter_mut().zip(noise) {
-        *p = p.saturating_add_signed(*n);
-    }
 }
 
 /// Maps a viewing ray in the camera frame (x, y, 1) to homogeneous world (x, y) on the

@@ -49,7 +49,7 @@ pub fn sample_row(texture: &Texture, xy: &[Vec2s], frac: &[u16], dst: &mut [u8],
 }
 
 /// The portable path, a pixel at a time.
-fn sample_pixels(texture: &Texture, xy: &[Vec2s], frac: &[u16], dst: &mut [u8], border: Border) {
+pub(super) fn sample_pixels(texture: &Texture, xy: &[Vec2s], frac: &[u16], dst: &mut [u8], border: Border) {
     let (w, h, step, ch) = (texture.width, texture.height, texture.step, texture.channels);
     let data = texture.data;
     for (i, (p, f)) in xy.iter().zip(frac).enumerate() {
@@ -163,7 +163,7 @@ fn vertical_pass(sums: &[u16], out_row: usize, height: usize, dst: &mut [u8]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
+pub(super) mod avx2 {
     use std::arch::x86_64::*;
 
     use opencv::core::Vec2s;
@@ -176,71 +176,100 @@ mod avx2 {
     pub fn sample_row_mono(texture: &Texture, xy: &[Vec2s], frac: &[u16], dst: &mut [u8], border: Border) -> usize {
         let n = xy.len().min(frac.len()).min(dst.len());
         let lanes = n / 8 * 8;
-        let data = texture.data;
-        // Texture sizes beyond i32 do not occur (textures are a few thousand texels a side).
-        let (w1, h1) = (_mm256_set1_epi32(texture.width as i32 - 1), _mm256_set1_epi32(texture.height as i32 - 1));
-        let step = _mm256_set1_epi32(texture.step as i32);
-        let minus_one = _mm256_set1_epi32(-1);
-        let (low5, byte, thirty_two, round) = (_mm256_set1_epi32(31), _mm256_set1_epi32(0xff), _mm256_set1_epi32(32), _mm256_set1_epi32(512));
+        let kernel = Mono::new(texture);
+        let low5 = _mm256_set1_epi32(31);
         let mut j = 0;
         while j < lanes {
             // SAFETY: j + 8 <= n: xy[j..j + 8] is 32 bytes and frac[j..j + 8] 16 bytes in their slices.
             let (pairs, f) = unsafe { (_mm256_loadu_si256(xy.as_ptr().add(j) as *const __m256i), _mm_loadu_si128(frac.as_ptr().add(j) as *const __m128i)) };
             let sx = _mm256_srai_epi32::<16>(_mm256_slli_epi32::<16>(pairs));
             let sy = _mm256_srai_epi32::<16>(pairs);
+            let f = _mm256_cvtepu16_epi32(f);
+            let (fx, fy) = (_mm256_and_si256(f, low5), _mm256_and_si256(_mm256_srli_epi32::<5>(f), low5));
+            // SAFETY: dst[j..j + 8] is 8 bytes inside the slice.
+            if !unsafe { kernel.sample8(sx, sy, fx, fy, dst.as_mut_ptr().add(j), border) } {
+                super::sample_pixels(texture, &xy[j..j + 8], &frac[j..j + 8], &mut dst[j..j + 8], border);
+            }
+            j += 8;
+        }
+        lanes
+    }
+
+    /// A mono texture's bilinear sampling, eight pixels at a time.
+    pub struct Mono<'a> {
+        data: &'a [u8],
+        w1: __m256i,
+        h1: __m256i,
+        step: __m256i,
+    }
+
+    impl<'a> Mono<'a> {
+        /// A texture of at least 2 x 2 texels, one channel.
+        #[target_feature(enable = "avx2")]
+        pub fn new(texture: &Texture<'a>) -> Self {
+            assert!(texture.channels == 1 && texture.width >= 2 && texture.height >= 2);
+            // Texture sizes beyond i32 do not occur (textures are a few thousand texels a side).
+            Self { data: texture.data, w1: _mm256_set1_epi32(texture.width as i32 - 1), h1: _mm256_set1_epi32(texture.height as i32 - 1), step: _mm256_set1_epi32(texture.step as i32) }
+        }
+
+        /// Samples eight pixels at texels (sx, sy) (i32 lanes) and fractions (fx, fy)
+        /// (0..32) into `dst[..8]`, as `sample_pixels` does. Returns false, having
+        /// written nothing, for a Replicate group with a pixel whose neighbourhood leaves
+        /// the texture (the portable path does those).
+        ///
+        /// # Safety
+        /// `dst` is valid for writing 8 bytes.
+        #[target_feature(enable = "avx2")]
+        #[inline]
+        pub unsafe fn sample8(&self, sx: __m256i, sy: __m256i, fx: __m256i, fy: __m256i, dst: *mut u8, border: Border) -> bool {
+            let minus_one = _mm256_set1_epi32(-1);
+            let (byte, thirty_two, round) = (_mm256_set1_epi32(0xff), _mm256_set1_epi32(32), _mm256_set1_epi32(512));
             // 0 <= sx < width - 1 and 0 <= sy < height - 1, in every lane.
             let inside = _mm256_and_si256(
-                _mm256_and_si256(_mm256_cmpgt_epi32(sx, minus_one), _mm256_cmpgt_epi32(w1, sx)),
-                _mm256_and_si256(_mm256_cmpgt_epi32(sy, minus_one), _mm256_cmpgt_epi32(h1, sy)),
+                _mm256_and_si256(_mm256_cmpgt_epi32(sx, minus_one), _mm256_cmpgt_epi32(self.w1, sx)),
+                _mm256_and_si256(_mm256_cmpgt_epi32(sy, minus_one), _mm256_cmpgt_epi32(self.h1, sy)),
             );
             let all = _mm256_movemask_epi8(inside);
             if all == 0 && border == Border::Transparent {
-                j += 8;
-                continue;
+                return true;
             }
             if all != -1 && border == Border::Replicate {
-                super::sample_pixels(texture, &xy[j..j + 8], &frac[j..j + 8], &mut dst[j..j + 8], border);
-                j += 8;
-                continue;
+                return false;
             }
             // Lanes outside (Transparent only) read texel 0 and are not stored.
-            let offset = _mm256_and_si256(_mm256_add_epi32(_mm256_mullo_epi32(sy, step), sx), inside);
+            let offset = _mm256_and_si256(_mm256_add_epi32(_mm256_mullo_epi32(sy, self.step), sx), inside);
             // Four bytes from the top-left texel (v0 v1 in the low half), and four ending
             // at the bottom-right one (v2 v3 in the high half): both reads stay inside
             // the texture, since the top row is never the last and the bottom pair starts
             // at least two bytes into its row.
             // SAFETY: for an inside pixel offset + 3 <= (height - 2) step + width + 1 and
             // offset + step - 2 >= 0, offset + step + 1 <= (height - 1) step + width - 1,
-            // both within data (asserted by the caller to hold (height - 1) step + width).
+            // both within data (asserted by `sample_row` to hold (height - 1) step + width).
             let (top, bottom) = unsafe {
-                let base = data.as_ptr() as *const i32;
-                (_mm256_i32gather_epi32::<1>(base, offset), _mm256_i32gather_epi32::<1>(base, _mm256_add_epi32(offset, _mm256_sub_epi32(step, _mm256_set1_epi32(2)))))
+                let base = self.data.as_ptr() as *const i32;
+                (_mm256_i32gather_epi32::<1>(base, offset), _mm256_i32gather_epi32::<1>(base, _mm256_add_epi32(offset, _mm256_sub_epi32(self.step, _mm256_set1_epi32(2)))))
             };
             let v0 = _mm256_and_si256(top, byte);
             let v1 = _mm256_and_si256(_mm256_srli_epi32::<8>(top), byte);
             let v2 = _mm256_and_si256(_mm256_srli_epi32::<16>(bottom), byte);
             let v3 = _mm256_srli_epi32::<24>(bottom);
-            let f = _mm256_cvtepu16_epi32(f);
-            let fx = _mm256_and_si256(f, low5);
-            let fy = _mm256_and_si256(_mm256_srli_epi32::<5>(f), low5);
             let lerp = |a: __m256i, b: __m256i, t: __m256i| _mm256_add_epi32(_mm256_mullo_epi32(a, thirty_two), _mm256_mullo_epi32(_mm256_sub_epi32(b, a), t));
             let r = lerp(lerp(v0, v1, fx), lerp(v2, v3, fx), fy);
             let out = _mm256_srai_epi32::<10>(_mm256_add_epi32(r, round));
             // Eight i32 in 0..=255 to eight bytes.
             let words = _mm_packus_epi32(_mm256_castsi256_si128(out), _mm256_extracti128_si256::<1>(out));
             let mut bytes = _mm_packus_epi16(words, words);
-            // SAFETY (both): dst[j..j + 8] is 8 bytes inside the slice.
+            // SAFETY (both): the caller's dst[..8].
             if all != -1 {
                 // The lanes' masks (0 or -1) narrowed the same way, to keep what was there.
                 let keep = _mm_packs_epi32(_mm256_castsi256_si128(inside), _mm256_extracti128_si256::<1>(inside));
                 let keep = _mm_packs_epi16(keep, keep);
-                let old = unsafe { _mm_loadl_epi64(dst.as_ptr().add(j) as *const __m128i) };
+                let old = unsafe { _mm_loadl_epi64(dst as *const __m128i) };
                 bytes = _mm_blendv_epi8(old, bytes, keep);
             }
-            unsafe { _mm_storel_epi64(dst.as_mut_ptr().add(j) as *mut __m128i, bytes) };
-            j += 8;
+            unsafe { _mm_storel_epi64(dst as *mut __m128i, bytes) };
+            true
         }
-        lanes
     }
 }
 
