@@ -12,7 +12,7 @@
 //! machine.
 
 use nalgebra::Matrix3;
-use opencv::core::{self, Vec2s};
+use opencv::core::Vec2s;
 
 use super::sample::{sample_row, Border, Texture};
 
@@ -20,16 +20,16 @@ use super::sample::{sample_row, Border, Texture};
 const OUTSIDE: i16 = i16::MIN;
 
 /// Samples `texture` into `dst` (rows of `width` pixels, the texture's channels each)
-/// inside `roi`, through homography `hm` of the rays (row-major, rows of `width`): the
-/// bytes `sample_row` gives through the rays' maps.
-pub fn sample_through_rays(rays: &[[f32; 2]], width: usize, roi: core::Rect, hm: &Matrix3<f64>, texture: &Texture, dst: &mut [u8], border: Border) {
+/// at the pixels of `spans` (a row and its columns), through homography `hm` of the
+/// rays (row-major, rows of `width`): the bytes `sample_row` gives through the rays'
+/// maps.
+pub fn sample_through_rays(rays: &[[f32; 2]], width: usize, spans: impl Iterator<Item = (usize, std::ops::Range<usize>)>, hm: &Matrix3<f64>, texture: &Texture, dst: &mut [u8], border: Border) {
     let h: [f32; 9] = std::array::from_fn(|i| hm[(i / 3, i % 3)] as f32);
     let ch = texture.channels;
-    let (x0, n) = (roi.x as usize, roi.width as usize);
     #[cfg(target_arch = "x86_64")]
     let avx2 = ch == 1 && texture.width >= 2 && texture.height >= 2 && std::is_x86_feature_detected!("avx2");
-    for row in roi.y as usize..(roi.y + roi.height) as usize {
-        let span = row * width + x0..row * width + x0 + n;
+    for (row, columns) in spans {
+        let span = row * width + columns.start..row * width + columns.end;
         let (rays, out) = (&rays[span.clone()], &mut dst[span.start * ch..span.end * ch]);
         #[cfg(target_arch = "x86_64")]
         if avx2 {
@@ -101,7 +101,6 @@ mod avx2 {
     #[target_feature(enable = "avx2")]
     pub fn sample_row_mono(texture: &Texture, rays: &[[f32; 2]], h: &[f32; 9], dst: &mut [u8], border: Border) {
         let n = rays.len().min(dst.len());
-        let lanes = n / 8 * 8;
         let kernel = Mono::new(texture);
         let k = |i: usize| _mm256_set1_ps(h[i]);
         let (h0, h1, h2, h3, h4, h5, h6, h7, h8) = (k(0), k(1), k(2), k(3), k(4), k(5), k(6), k(7), k(8));
@@ -115,8 +114,16 @@ mod avx2 {
             // t - (t > x): the comparison's mask is -1 where true.
             _mm256_add_epi32(t, _mm256_castps_si256(_mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_cvtepi32_ps(t), x)))
         };
-        let mut j = 0;
-        while j < lanes {
+        if n < 8 {
+            return super::sample_row_through_maps(texture, &rays[..n], h, &mut dst[..n], border);
+        }
+        // The last eight end at the row's end, overlapping the eight before: their
+        // pixels get the same bytes again (Transparent blends with what the first
+        // time wrote, which is the same).
+        let mut next = 0;
+        loop {
+            let j = next.min(n - 8);
+            next += 8;
             // x0 y0 .. x3 y3 | x4 y4 .. x7 y7, deinterleaved into pixel order.
             // SAFETY: j + 8 <= n, so the 16 floats of rays[j..j + 8] are in the slice.
             let (a, b) = unsafe {
@@ -142,9 +149,10 @@ mod avx2 {
             if !unsafe { kernel.sample8(sx, sy, fx, fy, dst.as_mut_ptr().add(j), border) } {
                 super::sample_row_through_maps(texture, &rays[j..j + 8], h, &mut dst[j..j + 8], border);
             }
-            j += 8;
+            if j + 8 == n {
+                return;
+            }
         }
-        super::sample_row_through_maps(texture, &rays[lanes..n], h, &mut dst[lanes..n], border);
     }
 }
 
@@ -152,7 +160,7 @@ mod avx2 {
 mod tests {
     use super::*;
     use nalgebra::{Isometry3, UnitQuaternion, Vector3};
-    use opencv::core::{Mat, Scalar};
+    use opencv::core::{self, Mat, Scalar};
     use opencv::prelude::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
@@ -250,7 +258,8 @@ mod tests {
                     let inside = |i: usize| (roi.x..roi.x + roi.width).contains(&((i % w) as i32)) && (roi.y..roi.y + roi.height).contains(&((i / w) as i32));
                     let want: Vec<u8> = (0..w * h * ch).map(|b| if inside(b / ch) { remapped[b] } else { 77 }).collect();
                     let mut got = vec![77u8; w * h * ch];
-                    sample_through_rays(&rays, w, roi, &hm, &texture, &mut got, border);
+                    let spans = (roi.y as usize..(roi.y + roi.height) as usize).map(|row| (row, roi.x as usize..(roi.x + roi.width) as usize));
+                    sample_through_rays(&rays, w, spans, &hm, &texture, &mut got, border);
                     let mut portable = vec![77u8; w * h * ch];
                     for row in roi.y as usize..(roi.y + roi.height) as usize {
                         let span = row * w + roi.x as usize..row * w + (roi.x + roi.width) as usize;

@@ -230,6 +230,11 @@ pub struct Renderer {
     /// Scratch for `upsample_2x` and for `expose`'s blurred rows.
     upsample_sums: Vec<u16>,
     blurred_row: Vec<u8>,
+    /// Scratch for the columns of each row of the pad's region that can show it.
+    pad_spans: Vec<std::ops::Range<usize>>,
+    /// Every row of the pad's region whole, as the spans' test compares.
+    #[cfg(test)]
+    whole_pad_rows: bool,
     frame: Mat,
     scratch: Mat,
     /// The lighting as a table of grey levels.
@@ -270,6 +275,9 @@ impl Renderer {
             ground_half: Mat::default(),
             upsample_sums: Vec::new(),
             blurred_row: Vec::new(),
+            pad_spans: Vec::new(),
+            #[cfg(test)]
+            whole_pad_rows: false,
             frame: Mat::default(),
             scratch: Mat::default(),
             lut: lighting_lut(&settings.lighting),
@@ -330,8 +338,8 @@ impl Renderer {
             if self.ground_half.rows() != h / 2 || self.ground_half.cols() != w / 2 || self.ground_half.typ() != texture.typ() {
                 self.ground_half = Mat::new_rows_cols_with_default(h / 2, w / 2, texture.typ(), Scalar::all(0.0)).map_err(cv)?;
             }
-            let half = core::Rect::new(0, 0, w / 2, h / 2);
-            sample_through_rays(&self.half_rays, (w / 2) as usize, half, &h_ground, &texture_of(texture)?, self.ground_half.data_bytes_mut().map_err(cv)?, Border::Replicate);
+            let whole = (0..(h / 2) as usize).map(|row| (row, 0..(w / 2) as usize));
+            sample_through_rays(&self.half_rays, (w / 2) as usize, whole, &h_ground, &texture_of(texture)?, self.ground_half.data_bytes_mut().map_err(cv)?, Border::Replicate);
             if self.frame.rows() != h || self.frame.cols() != w || self.frame.typ() != texture.typ() {
                 self.frame = Mat::new_rows_cols_with_default(h, w, texture.typ(), Scalar::all(0.0)).map_err(cv)?;
             }
@@ -340,8 +348,12 @@ impl Renderer {
             self.frame = Mat::new_rows_cols_with_default(h, w, self.pad_levels[0].typ(), Scalar::all(0.0)).map_err(cv)?;
         }
         if let Some(roi) = pad_roi {
+            // Only the columns of each row that can show the pad: the rest of the
+            // region's rectangle would be sampled only to be left as it was.
+            self.pad_row_spans(ned_from_camera, pad, roi);
             let texture = texture_of(&self.pad_levels[pad_level])?;
-            sample_through_rays(&self.rays, w as usize, roi, &h_pad, &texture, self.frame.data_bytes_mut().map_err(cv)?, Border::Transparent);
+            let spans = self.pad_spans.iter().enumerate().map(|(k, span)| (roi.y as usize + k, span.clone()));
+            sample_through_rays(&self.rays, w as usize, spans, &h_pad, &texture, self.frame.data_bytes_mut().map_err(cv)?, Border::Transparent);
         }
         // Blur, lighting and noise in one pass over the frame.
         let offset = if self.noise.is_empty() { 0 } else { self.rng.random_range(0..NOISE_SLACK) };
@@ -381,6 +393,78 @@ impl Renderer {
         let x1 = (hi.x + 3.0).ceil().min(w);
         let y1 = (hi.y + 3.0).ceil().min(h);
         (x1 > x0 && y1 > y0).then(|| core::Rect::new(x0 as i32, y0 as i32, (x1 - x0) as i32, (y1 - y0) as i32))
+    }
+
+    /// Into `pad_spans`, each row of `roi` narrowed to the columns that can show the
+    /// pad: the pad's outline projected through the lens (16 points a side: the lens
+    /// bends no edge by more than a fraction of a pixel between two), each edge swept over
+    /// the rows it crosses and `SPAN_BAND_ROWS` on either side, widened by
+    /// `SPAN_MARGIN_PX`. A pixel that sees the pad lies inside the outline (its ray is
+    /// the pixel undistorted), so it is inside its row's span: the frame is the one the
+    /// whole rectangle gives. Every row whole where the outline does not project.
+    fn pad_row_spans(&mut self, ned_from_camera: &Isometry3<f64>, pad: &PadPose, roi: core::Rect) {
+        const SIDE_POINTS: usize = 16;
+        const SPAN_BAND_ROWS: f64 = 3.0;
+        const SPAN_MARGIN_PX: f64 = 6.0;
+        let (x0, x1) = (roi.x as usize, (roi.x + roi.width) as usize);
+        let (y0, rows) = (roi.y as f64, roi.height as usize);
+        self.pad_spans.clear();
+        #[cfg(test)]
+        if self.whole_pad_rows {
+            return self.pad_spans.resize(rows, x0..x1);
+        }
+        let camera_from_ned = ned_from_camera.inverse();
+        let ned_from_pad = Isometry3::new(pad.centre_in_ned, Vector3::z() * pad.heading);
+        let half = self.pad_size_m / 2.0;
+        let corners = [(-half, -half), (-half, half), (half, half), (half, -half)];
+        let mut outline = [Vector2::zeros(); 4 * SIDE_POINTS + 1];
+        let mut widest_r2 = 0.0f64;
+        for (k, point) in outline.iter_mut().enumerate() {
+            let (side, t) = ((k / SIDE_POINTS) % 4, (k % SIDE_POINTS) as f64 / SIDE_POINTS as f64);
+            let (a, b) = (corners[side], corners[(side + 1) % 4]);
+            let p = camera_from_ned * (ned_from_pad * nalgebra::Point3::new(a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t, 0.0));
+            match (p.z > 1e-3).then(|| self.camera.project(&p.coords)).flatten() {
+                Some(px) if px.iter().all(|v| v.is_finite()) => *point = px,
+                _ => return self.pad_spans.resize(rows, x0..x1),
+            }
+            widest_r2 = widest_r2.max((p.x * p.x + p.y * p.y) / (p.z * p.z));
+        }
+        // The outline bounds what the pixels see only where the lens keeps the order of
+        // radii (a barrel lens folds back far off axis: a pad just under the camera
+        // reaches there): d(r (1 + k1 r^2 + k2 r^4 + k3 r^6)) / dr well above 0 out to
+        // the widest point.
+        let d = &self.camera.distortion;
+        if !(0..=16).all(|i| {
+            let r2 = widest_r2 * i as f64 / 16.0;
+            1.0 + r2 * (3.0 * d.k1 + r2 * (5.0 * d.k2 + r2 * 7.0 * d.k3)) > 0.5
+        }) {
+            return self.pad_spans.resize(rows, x0..x1);
+        }
+        self.pad_spans.resize(rows, usize::MAX..0);
+        // Rows and columns rounded outwards by truncation and one more (the baseline
+        // x86-64 target's floor and ceil are library calls, hundreds of them a frame).
+        let outwards = |v: f64, below: bool| if below { v as isize - 1 } else { v as isize + 1 };
+        for edge in outline.windows(2) {
+            let (a, b) = (edge[0], edge[1]);
+            let (low, high) = (a.y.min(b.y), a.y.max(b.y));
+            let first = outwards(low - SPAN_BAND_ROWS - y0, true).max(0);
+            let last = outwards(high + SPAN_BAND_ROWS - y0, false).min(rows as isize - 1);
+            for k in first..=last {
+                // The edge's points within the band about row k.
+                let row = y0 + k as f64;
+                let (from, to) = ((row - SPAN_BAND_ROWS).max(low), (row + SPAN_BAND_ROWS).min(high));
+                let (xa, xb) = if high - low < 1e-9 { (a.x, b.x) } else { (a.x + (b.x - a.x) * (from - a.y) / (b.y - a.y), a.x + (b.x - a.x) * (to - a.y) / (b.y - a.y)) };
+                let lo = outwards(xa.min(xb) - SPAN_MARGIN_PX, true).clamp(x0 as isize, x1 as isize) as usize;
+                let hi = outwards(xa.max(xb) + SPAN_MARGIN_PX, false).clamp(x0 as isize, x1 as isize) as usize;
+                let span = &mut self.pad_spans[k as usize];
+                *span = span.start.min(lo)..span.end.max(hi);
+            }
+        }
+        for span in &mut self.pad_spans {
+            if span.start >= span.end {
+                *span = x0..x0;
+            }
+        }
     }
 
     /// Whether the four corners of the frame all see the pad.
@@ -604,6 +688,7 @@ fn lighting_lut(l: &Lighting) -> [u8; 256] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::UnitQuaternion;
     use vision_contract::camera::{Distortion, Mount};
     use vision_contract::pad::{Bundle, TagFamily, TagPlacement};
 
@@ -681,6 +766,41 @@ mod tests {
             let b = from_kept.render(&above(height), &pad, blur).unwrap().data_bytes().unwrap().to_vec();
             assert!(a == b, "frame {k} differs");
         }
+    }
+
+    /// Frames with the pad's row spans are the frames the pad's whole region gives:
+    /// level, tilted and yawed views, the pad at the frame's edges and close, through
+    /// the test camera and a wide one with the fixture webcam's distortion.
+    #[test]
+    fn the_pads_row_spans_leave_every_frame_as_the_whole_region_gives_it() {
+        let wide = CameraModel { fx: 160.0, fy: 160.0, distortion: Distortion { k1: -0.06, k2: 0.012, p1: 0.0005, p2: -0.0003, k3: 0.0 }, ..camera() };
+        let settings = RenderSettings { noise_sigma: 2.0, seed: 3, ..Default::default() };
+        let mut narrowed = 0;
+        for cam in [camera(), wide] {
+            for &(x, y, height, roll, pitch, yaw, heading) in &[
+                (0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0),
+                (0.1, -0.05, 1.6, 0.03, -0.05, 0.4, 0.2),
+                (0.5, 0.3, 1.2, 0.2, -0.3, 1.1, 0.7),
+                (-0.7, 0.9, 2.5, -0.25, 0.35, -2.0, 2.4),
+                (0.05, 0.0, 0.45, 0.1, 0.1, 0.78, 0.0),
+                (1.6, -1.2, 1.0, 0.0, 0.6, 0.3, -0.5),
+            ] {
+                let ned_from_camera = Isometry3::from_parts(Vector3::new(x, y, -height).into(), UnitQuaternion::from_euler_angles(roll, pitch, yaw) * cam.body_from_camera().rotation);
+                let pad = PadPose { centre_in_ned: Vector3::new(0.0, 0.0, -0.3), heading };
+                let mut spans = Renderer::new(&cam, &layout(), settings).unwrap();
+                let mut whole = Renderer::new(&cam, &layout(), settings).unwrap();
+                whole.whole_pad_rows = true;
+                for blur in [Vector2::zeros(), Vector2::new(4.0, -2.0)] {
+                    let a = spans.render(&ned_from_camera, &pad, blur).unwrap().data_bytes().unwrap().to_vec();
+                    let b = whole.render(&ned_from_camera, &pad, blur).unwrap().data_bytes().unwrap().to_vec();
+                    assert!(a == b, "{} at {x} {y} {height} {roll} {pitch} {yaw}, pad heading {heading}: the frames differ", cam.fx);
+                }
+                if let Some(roi) = spans.pad_region(&ned_from_camera, &pad) {
+                    narrowed += (spans.pad_spans.iter().map(|s| s.len()).sum::<usize>() < (roi.width * roi.height) as usize) as usize;
+                }
+            }
+        }
+        assert!(narrowed >= 6, "the spans narrowed only {narrowed} regions");
     }
 
     #[test]
