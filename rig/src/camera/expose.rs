@@ -6,8 +6,8 @@
 //! each byte's sum is divided by the sample count with a fixed-point reciprocal,
 //! ((sum + n / 2) * ceil(2^16 / n)) >> 16. The lighting is a table of grey levels, then
 //! `noise[i]` is added to byte `i` (saturating). Integer arithmetic only, so the AVX2
-//! path, thirty-two bytes at a time with the sums in registers and the table
-//! read by gathers, gives the same bytes as the portable one.
+//! path, the blur thirty-two bytes at a time with the sums in registers, gives the same
+//! bytes as the portable one.
 
 /// The most samples a blur takes: `render::MAX_BLUR_PX` (48) pixels of travel, one per
 /// pixel and one more.
@@ -152,8 +152,6 @@ mod avx2 {
     pub fn expose_rows(data: &[u8], out: &mut [u8], size: (usize, usize, usize), blur: Option<&Blur>, lut: &[u8; 256], noise: &[i8], blurred: &mut [u8]) {
         let (w, h, ch) = size;
         let row_len = w * ch;
-        // The table widened for the gathers, which read 32 bits a lane.
-        let lut32: [i32; 256] = std::array::from_fn(|i| lut[i] as i32);
         for y in 0..h {
             let row = y * row_len..(y + 1) * row_len;
             let src: &[u8] = match blur {
@@ -164,7 +162,9 @@ mod avx2 {
                 }
                 None => &data[row.clone()],
             };
-            light_row(src, &mut out[row.clone()], &lut32, lut, noise.get(row));
+            // The table a byte at a time: AVX2 gathers of it took fewer instructions but
+            // more CPU time on the AMD machine this was measured on (perf, cpu-clock).
+            super::light_bytes(src, &mut out[row.clone()], lut, noise.get(row));
         }
     }
 
@@ -212,45 +212,6 @@ mod avx2 {
                 return;
             }
             b += 32;
-        }
-    }
-
-    /// `light_bytes`, thirty-two bytes at a time: four gathers of eight table entries,
-    /// packed back to bytes in order; the noise added with signed saturation about 128,
-    /// which is u8 + i8 clamped to 0..=255.
-    #[target_feature(enable = "avx2")]
-    fn light_row(src: &[u8], dst: &mut [u8], lut32: &[i32; 256], lut: &[u8; 256], noise: Option<&[i8]>) {
-        let n = src.len().min(dst.len()).min(noise.map_or(usize::MAX, |n| n.len()));
-        if n < 32 {
-            return super::light_bytes(&src[..n], &mut dst[..n], lut, noise);
-        }
-        let flip = _mm256_set1_epi8(-128);
-        let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
-        // The last thirty-two bytes end at the row's end, overlapping the ones before
-        // (from `src` again: the same bytes).
-        let mut i = 0;
-        loop {
-            let i0 = i.min(n - 32);
-            // SAFETY: i0 + 32 <= n: the 32 bytes of src, dst and noise at i0 are inside
-            // their slices; the gathers' indices are bytes, inside the 256 entries.
-            unsafe {
-                let p = src.as_ptr().add(i0);
-                let gather = |k: usize| _mm256_i32gather_epi32::<4>(lut32.as_ptr(), _mm256_cvtepu8_epi32(_mm_loadl_epi64(p.add(8 * k) as *const __m128i)));
-                // packs work within 128-bit halves: the dwords come out as bytes
-                // 0-3 8-11 16-19 24-27 4-7 12-15 20-23 28-31, put back by `order`.
-                let low = _mm256_packus_epi32(gather(0), gather(1));
-                let high = _mm256_packus_epi32(gather(2), gather(3));
-                let mut lit = _mm256_permutevar8x32_epi32(_mm256_packus_epi16(low, high), order);
-                if let Some(noise) = noise {
-                    let noise = _mm256_loadu_si256(noise.as_ptr().add(i0) as *const __m256i);
-                    lit = _mm256_xor_si256(_mm256_adds_epi8(_mm256_xor_si256(lit, flip), noise), flip);
-                }
-                _mm256_storeu_si256(dst.as_mut_ptr().add(i0) as *mut __m256i, lit);
-            }
-            if i0 + 32 == n {
-                return;
-            }
-            i += 32;
         }
     }
 }
