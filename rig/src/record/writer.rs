@@ -4,6 +4,9 @@
 //! writes, in batches (a wake-up of the thread per message cost more than the
 //! compression it moves); a full queue makes the flight wait, so nothing is ever
 //! dropped, and the file is the one the same calls would write inline, byte for byte.
+//! A write that closes a chunk waits until the thread has the chunk on disk, so what a
+//! kill leaves after it returns is what it left when the flight wrote the file itself:
+//! every chunk closed so far.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -15,7 +18,7 @@ use std::thread::JoinHandle;
 use super::Topic;
 use crate::error::{Error, Result};
 
-/// Writes handed over at once; a chunk's close, metadata and attachments go at once.
+/// Writes handed over at once; a write that closes a chunk goes at once.
 const BATCH: usize = 256;
 /// How many batches may wait for the thread: a few simulated seconds of a flight
 /// (about a thousand messages a second), a few MB at most.
@@ -38,7 +41,10 @@ pub(super) fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> Error + '_ {
 
 /// The flight's end of the recorder thread.
 pub(super) struct WriterThread {
-    queue: Option<mpsc::SyncSender<Vec<Write>>>,
+    /// Batches, each with whether the flight waits until it is on disk.
+    queue: Option<mpsc::SyncSender<(Vec<Write>, bool)>>,
+    /// The thread's word that a batch waited for is on disk.
+    on_disk: mpsc::Receiver<()>,
     batch: Vec<Write>,
     thread: Option<JoinHandle<Result<()>>>,
     path: PathBuf,
@@ -48,9 +54,10 @@ impl WriterThread {
     /// Starts the thread that owns `writer` from now on.
     pub(super) fn start(writer: McapWriter, path: &Path) -> Result<Self> {
         let (queue, writes) = mpsc::sync_channel(QUEUE);
+        let (written, on_disk) = mpsc::sync_channel(1);
         let owned = path.to_path_buf();
-        let thread = std::thread::Builder::new().name("recorder".into()).spawn(move || write_all(writer, &owned, writes)).map_err(|e| Error::io(path, e))?;
-        Ok(Self { queue: Some(queue), batch: Vec::with_capacity(BATCH), thread: Some(thread), path: path.to_path_buf() })
+        let thread = std::thread::Builder::new().name("recorder".into()).spawn(move || write_all(writer, &owned, writes, written)).map_err(|e| Error::io(path, e))?;
+        Ok(Self { queue: Some(queue), on_disk, batch: Vec::with_capacity(BATCH), thread: Some(thread), path: path.to_path_buf() })
     }
 
     pub(super) fn message(&mut self, topic: Topic, sequence: u32, time_ns: u64, data: Vec<u8>, flush_before: bool, flush_after: bool) -> Result<()> {
@@ -58,27 +65,32 @@ impl WriterThread {
     }
 
     pub(super) fn metadata(&mut self, name: &str, metadata: BTreeMap<String, String>) -> Result<()> {
-        self.send(Write::Metadata { name: name.into(), metadata }, true)
+        self.send(Write::Metadata { name: name.into(), metadata }, false)
     }
 
     pub(super) fn attachment(&mut self, name: &str, media_type: &str, data: &[u8]) -> Result<()> {
-        self.send(Write::Attachment { name: name.into(), media_type: media_type.into(), data: data.to_vec() }, true)
+        self.send(Write::Attachment { name: name.into(), media_type: media_type.into(), data: data.to_vec() }, false)
     }
 
-    /// Adds a write to the batch, and hands the batch to the thread when it is full or
-    /// `now`, waiting while its queue is full. A thread that has stopped stopped on an
-    /// error: that error, once; after it, that the record failed.
+    /// Adds a write to the batch, and hands the batch to the thread when it is full, or
+    /// at once and waiting until it is on disk with `now`; waits while the queue is
+    /// full. A thread that has stopped stopped on an error: that error, once; after it,
+    /// that the record failed.
     fn send(&mut self, write: Write, now: bool) -> Result<()> {
         if self.queue.is_none() {
             return Err(self.stopped());
         }
         self.batch.push(write);
-        if now || self.batch.len() >= BATCH { self.hand_over() } else { Ok(()) }
+        if now || self.batch.len() >= BATCH { self.hand_over(now) } else { Ok(()) }
     }
 
-    fn hand_over(&mut self) -> Result<()> {
+    fn hand_over(&mut self, wait: bool) -> Result<()> {
         let Some(queue) = &self.queue else { return Err(self.stopped()) };
-        if self.batch.is_empty() || queue.send(std::mem::replace(&mut self.batch, Vec::with_capacity(BATCH))).is_ok() {
+        if self.batch.is_empty() {
+            return Ok(());
+        }
+        let handed = queue.send((std::mem::replace(&mut self.batch, Vec::with_capacity(BATCH)), wait)).is_ok();
+        if handed && (!wait || self.on_disk.recv().is_ok()) {
             return Ok(());
         }
         self.queue = None;
@@ -89,7 +101,7 @@ impl WriterThread {
     /// what is left, the summary and the indexes: the file is complete when this
     /// returns Ok.
     pub(super) fn finish(&mut self) -> Result<()> {
-        self.hand_over()?;
+        self.hand_over(false)?;
         self.queue = None;
         self.join()
     }
@@ -118,38 +130,51 @@ impl Drop for WriterThread {
 
 /// The thread: every write in order, then the file finished (also when the flight's
 /// end of the queue was dropped). The first error stops it.
-fn write_all(mut writer: McapWriter, path: &Path, batches: mpsc::Receiver<Vec<Write>>) -> Result<()> {
+fn write_all(mut writer: McapWriter, path: &Path, batches: mpsc::Receiver<(Vec<Write>, bool)>, on_disk: mpsc::SyncSender<()>) -> Result<()> {
     let err = mcap_err(path);
     let mut channels: HashMap<Topic, u16> = HashMap::new();
-    for write in batches.into_iter().flatten() {
-        match write {
-            Write::Message { topic, sequence, time_ns, data, flush_before, flush_after } => {
-                let channel_id = match channels.get(&topic) {
-                    Some(&id) => id,
-                    None => {
-                        let schema_json = serde_json::to_vec(&topic.schema()).map_err(|e| Error::Record { path: path.to_path_buf(), message: e.to_string() })?;
-                        let schema = writer.add_schema(topic.schema_name(), "jsonschema", &schema_json).map_err(&err)?;
-                        let id = writer.add_channel(schema, topic.name(), "json", &BTreeMap::new()).map_err(&err)?;
-                        channels.insert(topic, id);
-                        id
-                    }
-                };
-                if flush_before {
-                    writer.flush().map_err(&err)?;
-                }
-                let header = mcap::records::MessageHeader { channel_id, sequence, log_time: time_ns, publish_time: time_ns };
-                writer.write_to_known_channel(&header, &data).map_err(&err)?;
-                if flush_after {
-                    writer.flush().map_err(&err)?;
-                }
-            }
-            Write::Metadata { name, metadata } => writer.write_metadata(&mcap::records::Metadata { name, metadata }).map_err(&err)?,
-            Write::Attachment { name, media_type, data } => {
-                writer.attach(&mcap::Attachment { log_time: 0, create_time: 0, name, media_type, data: data.into() }).map_err(&err)?;
-            }
+    for (batch, waited_for) in batches {
+        for write in batch {
+            write_one(&mut writer, path, &mut channels, write)?;
+        }
+        // The batch ended with a chunk's close, which flushed it to the file.
+        if waited_for {
+            let _ = on_disk.send(());
         }
     }
     writer.finish().map(drop).map_err(&err)
+}
+
+/// One write, a channel added for its topic the first time.
+fn write_one(writer: &mut McapWriter, path: &Path, channels: &mut HashMap<Topic, u16>, write: Write) -> Result<()> {
+    let err = mcap_err(path);
+    match write {
+        Write::Message { topic, sequence, time_ns, data, flush_before, flush_after } => {
+            let channel_id = match channels.get(&topic) {
+                Some(&id) => id,
+                None => {
+                    let schema_json = serde_json::to_vec(&topic.schema()).map_err(|e| Error::Record { path: path.to_path_buf(), message: e.to_string() })?;
+                    let schema = writer.add_schema(topic.schema_name(), "jsonschema", &schema_json).map_err(&err)?;
+                    let id = writer.add_channel(schema, topic.name(), "json", &BTreeMap::new()).map_err(&err)?;
+                    channels.insert(topic, id);
+                    id
+                }
+            };
+            if flush_before {
+                writer.flush().map_err(&err)?;
+            }
+            let header = mcap::records::MessageHeader { channel_id, sequence, log_time: time_ns, publish_time: time_ns };
+            writer.write_to_known_channel(&header, &data).map_err(&err)?;
+            if flush_after {
+                writer.flush().map_err(&err)?;
+            }
+        }
+        Write::Metadata { name, metadata } => writer.write_metadata(&mcap::records::Metadata { name, metadata }).map_err(&err)?,
+        Write::Attachment { name, media_type, data } => {
+            writer.attach(&mcap::Attachment { log_time: 0, create_time: 0, name, media_type, data: data.into() }).map_err(&err)?;
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
