@@ -24,7 +24,6 @@ pub struct Recorder {
     writer: WriterThread,
     sequence: u32,
     path: PathBuf,
-    buf: Vec<u8>,
     last_flush_ns: u64,
     first_chunk_closed: bool,
     /// The latest log time written, so that the run's end never comes before it.
@@ -83,7 +82,7 @@ impl Recorder {
         writer.flush().map_err(mcap_err(path))?;
         std::fs::rename(&partial, path).map_err(|e| Error::io(path, e))?;
         let writer = WriterThread::start(writer, path)?;
-        Ok(Self { writer, sequence: 0, path: path.to_path_buf(), buf: Vec::with_capacity(4096), last_flush_ns: 0, first_chunk_closed: false, last_time_ns: 0, enabled: true, tap: None, opened: std::time::Instant::now(), metadata, so_far: None })
+        Ok(Self { writer, sequence: 0, path: path.to_path_buf(), last_flush_ns: 0, first_chunk_closed: false, last_time_ns: 0, enabled: true, tap: None, opened: std::time::Instant::now(), metadata, so_far: None })
     }
 
     /// Wall-clock seconds since the record was opened.
@@ -144,14 +143,15 @@ impl Recorder {
             return Ok(());
         }
         self.last_time_ns = self.last_time_ns.max(time_ns);
-        self.buf.clear();
-        serde_json::to_writer(&mut self.buf, message).map_err(|e| Error::Record { path: self.path.clone(), message: e.to_string() })?;
+        // Serialised into the vector the recorder thread takes: no copy of it.
+        let mut data = Vec::with_capacity(256);
+        serde_json::to_writer(&mut data, message).map_err(|e| Error::Record { path: self.path.clone(), message: e.to_string() })?;
         if let Some(so_far) = self.so_far.as_mut().filter(|_| crate::eval::SoFar::keeps(topic)) {
-            so_far.take(topic, time_ns, &self.buf).map_err(|message| Error::Record { path: self.path.clone(), message })?;
+            so_far.take(topic, time_ns, &data).map_err(|message| Error::Record { path: self.path.clone(), message })?;
         }
         if let Some(tap) = &self.tap {
             if tap.receiver_count() > 0 && topic != Topic::Mavlink {
-                let _ = tap.send(Tapped { topic, time_ns, json: self.buf.as_slice().into() });
+                let _ = tap.send(Tapped { topic, time_ns, json: data.as_slice().into() });
             }
         }
         self.sequence += 1;
@@ -165,7 +165,7 @@ impl Recorder {
         if flush_after {
             self.last_flush_ns = time_ns;
         }
-        self.writer.message(topic, self.sequence, time_ns, self.buf.clone(), flush_before, flush_after)
+        self.writer.message(topic, self.sequence, time_ns, data, flush_before, flush_after)
     }
 
     /// Writes the summary and indexes and closes the file (waiting for the recorder
