@@ -153,15 +153,21 @@ fn fly(args: RunArgs) -> anyhow::Result<u8> {
     let code = runtime.block_on(async move {
         let cancel = CancellationToken::new();
         let signal = cancel.clone();
-        tokio::spawn(async move {
+        // Cancels the run on SIGINT or SIGTERM; told to end (the same token) when the run
+        // ends on its own, and awaited either way.
+        let signals = tokio::spawn(async move {
             let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
             tokio::select! {
+                _ = signal.cancelled() => {}
                 _ = tokio::signal::ctrl_c() => {}
                 _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
             }
             signal.cancel();
         });
-        agent::runtime::run(agent::runtime::Options { mavlink, camera, layout, camera_model, config, vehicle_system }, cancel).await
+        let code = agent::runtime::run(agent::runtime::Options { mavlink, camera, layout, camera_model, config, vehicle_system }, cancel.clone()).await;
+        cancel.cancel();
+        let _ = signals.await;
+        code
     });
     match code {
         Ok(code) => Ok(code),

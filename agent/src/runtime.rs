@@ -425,7 +425,8 @@ fn heartbeat() -> MavMessage {
     })
 }
 
-/// Runs the agent until its mission ends; returns its exit status.
+/// Runs the agent until its mission ends; returns its exit status. The MAVLink reader
+/// it starts is stopped and awaited on every way out.
 pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
     let uri = &options.camera;
     if !is_frame_stream(uri) {
@@ -436,23 +437,51 @@ pub async fn run(options: Options, cancel: CancellationToken) -> Result<u8> {
         .map_err(|e| Error::Config(format!("--mavlink {}: {e}", options.mavlink)))?;
     let conn = Arc::new(conn);
     let (tx, incoming) = mpsc::channel(4096);
-    let reader = conn.clone();
-    let reader_cancel = cancel.clone();
-    tokio::spawn(async move {
-        loop {
-            tokio::select! {
-                _ = reader_cancel.cancelled() => return,
-                r = reader.recv() => match r {
-                    Ok(m) => if tx.send(m).await.is_err() { return },
-                    Err(mavlink::error::MessageReadError::Io(e)) if e.kind() != std::io::ErrorKind::WouldBlock => {
-                        tracing::warn!("MAVLink link: {e}");
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                    }
-                    Err(_) => {}
-                },
+    let reader_stop = cancel.child_token();
+    let reader = tokio::spawn(read_mavlink(conn.clone(), tx, reader_stop.clone()));
+    let code = fly(options, conn, incoming, cancel).await;
+    reader_stop.cancel();
+    if let Err(e) = reader.await {
+        tracing::error!("agent: the MAVLink reader failed: {e}");
+    }
+    code
+}
+
+/// Passes every message that comes on the link to `tx` until `stop` (or until nobody
+/// listens); a full queue is waited on, but never past `stop`.
+async fn read_mavlink<C: AsyncMavConnection<MavMessage>>(conn: Arc<C>, tx: mpsc::Sender<(MavHeader, MavMessage)>, stop: CancellationToken) {
+    loop {
+        let received = tokio::select! {
+            _ = stop.cancelled() => return,
+            r = conn.recv() => r,
+        };
+        match received {
+            Ok(m) => {
+                tokio::select! {
+                    _ = stop.cancelled() => return,
+                    sent = tx.send(m) => if sent.is_err() { return },
+                }
             }
+            Err(mavlink::error::MessageReadError::Io(e)) if e.kind() != std::io::ErrorKind::WouldBlock => {
+                tracing::warn!("MAVLink link: {e}");
+                tokio::select! {
+                    _ = stop.cancelled() => return,
+                    _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+                }
+            }
+            Err(_) => {}
         }
-    });
+    }
+}
+
+/// The agent's flight: its camera, pipeline and mission, frame by frame, until the
+/// mission ends.
+async fn fly(
+    options: Options,
+    conn: Arc<mavlink::AsyncConnection<MavMessage>>,
+    incoming: mpsc::Receiver<(MavHeader, MavMessage)>,
+    cancel: CancellationToken,
+) -> Result<u8> {
     let mut link = Link { conn, sent: 0, incoming, last_vehicle_sequence: None, vehicle: VehiclePick::new(options.vehicle_system) };
     let c = &options.config;
     let mut pipeline = FramePipeline::new(&options.layout, &options.camera_model, &c.detector)?;
@@ -661,6 +690,37 @@ mod tests {
             let why = check_capture_uri(bad).expect_err(bad);
             assert!(why.contains(says), "{bad}: {why}");
         }
+    }
+
+    /// The defect this guards: the reader waited on a full queue outside its stop, so a
+    /// flight that ended with the queue full left it waiting for good.
+    #[tokio::test]
+    async fn the_mavlink_reader_stops_when_told_even_waiting_on_a_full_queue() {
+        let peer = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let conn = Arc::new(mavlink::connect_async::<MavMessage>(&format!("udpout:{}", peer.local_addr().unwrap())).await.unwrap());
+        conn.send(&MavHeader::default(), &heartbeat()).await.unwrap();
+        let mut buf = [0u8; 300];
+        let (_, agent_addr) = peer.recv_from(&mut buf).unwrap();
+        let mut datagram = Vec::new();
+        mavlink::write_v2_msg(&mut datagram, MavHeader::default(), &heartbeat()).unwrap();
+        for _ in 0..3 {
+            peer.send_to(&datagram, agent_addr).unwrap();
+        }
+        let (tx, rx) = mpsc::channel(1);
+        let stop = CancellationToken::new();
+        let reader = tokio::spawn(read_mavlink(conn, tx, stop.clone()));
+        // One message queued, the next one received and waiting for room.
+        tokio::time::timeout(Duration::from_secs(30), async {
+            while rx.len() < 1 {
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+        })
+        .await
+        .expect("the first message never reached the queue");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        stop.cancel();
+        tokio::time::timeout(Duration::from_secs(30), reader).await.expect("the reader did not stop").unwrap();
+        drop(rx);
     }
 
     #[test]
