@@ -338,6 +338,19 @@ pub struct GuidanceConfig {
     pub chase_min_track_s: f64,
     pub chase_max_sigma_m: f64,
     pub chase_max_vel_sigma_mps: f64,
+    /// Beyond the paper: behind a platform faster than `behind_speed_mps`, the chase
+    /// creeps ahead of the prediction along the track, faster by
+    /// `chase_creep_accel_mps2` more each second since the loss, up to
+    /// `chase_creep_max_mps` (`chase_creep_accel_mps2` 0: off, the default). A vehicle
+    /// leaning into a fast chase looks behind itself, and a pad lost in a speed-up is
+    /// further on than the velocity at the loss says; overtaking the prediction brings
+    /// either into view. Off: it loses the pad for good less often but does not land
+    /// more on every grid (README "Fast platforms").
+    /// The creep starts this long after the loss: a pad lost for a moment is found
+    /// again where the prediction says.
+    pub chase_creep_after_s: f64,
+    pub chase_creep_accel_mps2: f64,
+    pub chase_creep_max_mps: f64,
     /// Resume an interrupted stage where it was when the pad is found again, without
     /// waiting out its 2-second hold once more.
     pub resume_without_hold: bool,
@@ -410,6 +423,9 @@ impl Default for GuidanceConfig {
             chase_min_track_s: 0.1,
             chase_max_sigma_m: 10.0,
             chase_max_vel_sigma_mps: 2.0,
+            chase_creep_after_s: 0.0,
+            chase_creep_accel_mps2: 0.0,
+            chase_creep_max_mps: 3.0,
             resume_without_hold: true,
             yaw_along_track: false,
             yaw_min_speed_mps: 1.5,
@@ -519,6 +535,9 @@ impl AgentConfig {
             ("guidance.behind_m", self.guidance.behind_m),
             ("guidance.lost_accel_horizon_s", self.guidance.lost_accel_horizon_s),
             ("guidance.chase_min_track_s", self.guidance.chase_min_track_s),
+            ("guidance.chase_creep_after_s", self.guidance.chase_creep_after_s),
+            ("guidance.chase_creep_accel_mps2", self.guidance.chase_creep_accel_mps2),
+            ("guidance.chase_creep_max_mps", self.guidance.chase_creep_max_mps),
             ("guidance.view_centring", self.guidance.view_centring),
             ("guidance.view_tau_s", self.guidance.view_tau_s),
             ("guidance.view_none_height_m", self.guidance.view_none_height_m),

@@ -7,7 +7,7 @@
 
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
 
-use crate::config::{AgentConfig, GuidanceMode, MissionKind};
+use crate::config::{AgentConfig, GuidanceConfig, GuidanceMode, MissionKind};
 use crate::estimate::{Fold, Measurement, PadFilter, PadRelative, PlatformEstimate, VehicleSample};
 use crate::pid::{Pid, PidGains};
 
@@ -204,6 +204,24 @@ pub struct GateCheck {
     /// plus the configured standard deviations of the estimate.
     pub predicted_error_m: f64,
     pub time_to_touchdown_s: f64,
+}
+
+/// The chase's prediction moved ahead along the track by the creep since
+/// `chase_creep_after_s` after the loss (`chase_creep_accel_mps2`, up to
+/// `chase_creep_max_mps`): the surplus speed ramps up, the lead is its integral.
+fn creep_ahead(g: &GuidanceConfig, mut platform: PlatformEstimate, lost_s: f64) -> PlatformEstimate {
+    let speed = platform.vel.norm();
+    let (a, max) = (g.chase_creep_accel_mps2, g.chase_creep_max_mps);
+    if a <= 0.0 || max <= 0.0 || speed <= g.behind_speed_mps {
+        return platform;
+    }
+    let along = platform.vel / speed;
+    let ramp_s = max / a;
+    let t = (lost_s - g.chase_creep_after_s).max(0.0);
+    let (surplus, lead) = if t < ramp_s { (a * t, 0.5 * a * t * t) } else { (max, 0.5 * a * ramp_s * ramp_s + max * (t - ramp_s)) };
+    platform.pos += along * lead;
+    platform.vel += along * surplus;
+    platform
 }
 
 impl Mission {
@@ -777,7 +795,8 @@ impl Mission {
                 horizontal = match (intercepting, ahead, last_measured) {
                     (true, Some(platform), _) if velocity_known && platform.pos_sigma_m <= g.chase_max_sigma_m => {
                         self.hold_xy = None;
-                        self.intercept(input, &platform, height, dt, false)
+                        let ahead = creep_ahead(g, platform, since_stage_s);
+                        self.intercept(input, &ahead, height, dt, false)
                     }
                     (true, _, Some(last)) if !velocity_known => {
                         // Its velocity unknown, the platform is sought where it was last
@@ -907,6 +926,32 @@ mod tests {
         assert_eq!(Stage::Lost.name(), "LOST");
         assert_eq!(Stage::SafeEnd.name(), "SAFE_END");
         assert_eq!(vision_contract::telemetry::stage_name(Stage::Descend.code()), "DESCEND");
+    }
+
+    #[test]
+    fn the_chase_creeps_ahead_of_a_fast_platform_along_its_track_and_no_further_than_its_cap() {
+        let g = GuidanceConfig { chase_creep_after_s: 1.0, chase_creep_accel_mps2: 1.0, chase_creep_max_mps: 3.0, ..GuidanceConfig::default() };
+        let at = |speed: f64| PlatformEstimate {
+            pos: Vector2::new(10.0, 5.0),
+            vel: Vector2::new(0.6, 0.8) * speed,
+            accel: Vector2::zeros(),
+            pos_sigma_m: 1.0,
+            vel_sigma_mps: 0.1,
+            accel_sigma_mps2: 0.1,
+            since_measurement_s: 0.0,
+        };
+        let along = Vector2::new(0.6, 0.8);
+        // From 1 s after the loss, ramping: 2 s later 2 m/s more and 2 m ahead; capped
+        // at 3 m/s from 3 s on.
+        let p = creep_ahead(&g, at(8.0), 3.0);
+        assert!((p.vel - along * 10.0).norm() < 1e-9 && (p.pos - (Vector2::new(10.0, 5.0) + along * 2.0)).norm() < 1e-9, "{p:?}");
+        let p = creep_ahead(&g, at(8.0), 6.0);
+        assert!((p.vel - along * 11.0).norm() < 1e-9 && (p.pos - (Vector2::new(10.0, 5.0) + along * (4.5 + 6.0))).norm() < 1e-9, "{p:?}");
+        // Not in the first second, not behind a slow platform, not when off.
+        assert_eq!(creep_ahead(&g, at(8.0), 0.9).pos, Vector2::new(10.0, 5.0));
+        assert_eq!(creep_ahead(&g, at(2.0), 5.0).vel, at(2.0).vel);
+        let off = GuidanceConfig { chase_creep_accel_mps2: 0.0, ..g.clone() };
+        assert_eq!(creep_ahead(&off, at(8.0), 5.0).pos, Vector2::new(10.0, 5.0));
     }
 
     /// A scripted world: the vehicle does what it is told (its height follows the
