@@ -338,17 +338,16 @@ pub struct GuidanceConfig {
     pub chase_min_track_s: f64,
     pub chase_max_sigma_m: f64,
     pub chase_max_vel_sigma_mps: f64,
+    /// The creep below starts this long after the loss: a pad lost for a moment is
+    /// found again where the prediction says.
+    pub chase_creep_after_s: f64,
     /// Beyond the paper: behind a platform faster than `behind_speed_mps`, the chase
     /// creeps ahead of the prediction along the track, faster by
-    /// `chase_creep_accel_mps2` more each second since the loss, up to
-    /// `chase_creep_max_mps` (`chase_creep_accel_mps2` 0: off, the default). A vehicle
-    /// leaning into a fast chase looks behind itself, and a pad lost in a speed-up is
-    /// further on than the velocity at the loss says; overtaking the prediction brings
-    /// either into view. Off: it loses the pad for good less often but does not land
-    /// more on every grid (README "Fast platforms").
-    /// The creep starts this long after the loss: a pad lost for a moment is found
-    /// again where the prediction says.
-    pub chase_creep_after_s: f64,
+    /// `chase_creep_accel_mps2` more each second, up to `chase_creep_max_mps`; off at an
+    /// acceleration of 0, the default. A vehicle leaning into a fast chase looks behind itself, and a pad
+    /// lost in a speed-up is further on than the velocity at the loss says; overtaking
+    /// the prediction brings either into view. Off: it loses the pad for good less
+    /// often but does not land more on every grid (README "Fast platforms").
     pub chase_creep_accel_mps2: f64,
     pub chase_creep_max_mps: f64,
     /// Resume an interrupted stage where it was when the pad is found again, without

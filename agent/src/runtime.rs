@@ -697,6 +697,7 @@ mod tests {
     #[tokio::test]
     async fn the_mavlink_reader_stops_when_told_even_waiting_on_a_full_queue() {
         let peer = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        peer.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
         let conn = Arc::new(mavlink::connect_async::<MavMessage>(&format!("udpout:{}", peer.local_addr().unwrap())).await.unwrap());
         conn.send(&MavHeader::default(), &heartbeat()).await.unwrap();
         let mut buf = [0u8; 300];
