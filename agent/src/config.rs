@@ -343,11 +343,12 @@ pub struct GuidanceConfig {
     pub chase_creep_after_s: f64,
     /// Beyond the paper: behind a platform faster than `behind_speed_mps`, the chase
     /// creeps ahead of the prediction along the track, faster by
-    /// `chase_creep_accel_mps2` more each second, up to `chase_creep_max_mps`; off at an
-    /// acceleration of 0, the default. A vehicle leaning into a fast chase looks behind itself, and a pad
-    /// lost in a speed-up is further on than the velocity at the loss says; overtaking
-    /// the prediction brings either into view. Off: it loses the pad for good less
-    /// often but does not land more on every grid (README "Fast platforms").
+    /// `chase_creep_accel_mps2` more each second (1 by default; 0 is off), up to
+    /// `chase_creep_max_mps`. A vehicle leaning into a fast chase looks behind itself,
+    /// and a pad lost in a speed-up is further on than the velocity at the loss says;
+    /// overtaking the prediction brings either into view. With the airframe's drag and
+    /// the touchdown sense of session 14 it lands at least as often as off on every
+    /// grid measured, and loses the pad for good far less (README "Fast platforms").
     pub chase_creep_accel_mps2: f64,
     pub chase_creep_max_mps: f64,
     /// Resume an interrupted stage where it was when the pad is found again, without
@@ -393,6 +394,14 @@ pub struct GuidanceConfig {
     /// platform that passed under and is metres ahead is caught up with at the
     /// vehicle's acceleration. 0: the linear gain at every distance.
     pub close_accel_mps2: f64,
+    /// Beyond the paper: trim out the vehicle's shortfall against the commanded
+    /// velocity by integrating it (the command of each frame against the velocity at
+    /// the next) with this time constant (s), up to `velocity_trim_max_mps`; 0: off.
+    /// An autopilot holds its drag at speed with a slow integrator (PX4's
+    /// MPC_XY_VEL_I_ACC: 4.5 s against its P), so behind an 8 m/s platform the vehicle
+    /// flies 0.3-0.4 m/s short for seconds and the descent drifts back over the deck.
+    pub velocity_trim_tau_s: f64,
+    pub velocity_trim_max_mps: f64,
 }
 
 impl Default for GuidanceConfig {
@@ -423,7 +432,7 @@ impl Default for GuidanceConfig {
             chase_max_sigma_m: 10.0,
             chase_max_vel_sigma_mps: 2.0,
             chase_creep_after_s: 0.0,
-            chase_creep_accel_mps2: 0.0,
+            chase_creep_accel_mps2: 1.0,
             chase_creep_max_mps: 3.0,
             resume_without_hold: true,
             yaw_along_track: false,
@@ -434,6 +443,8 @@ impl Default for GuidanceConfig {
             accel_feedforward_max_mps2: 0.0,
             accel_feedforward_max_sigma_mps2: 0.0,
             close_accel_mps2: 0.0,
+            velocity_trim_tau_s: 0.0,
+            velocity_trim_max_mps: 1.0,
         }
     }
 }
@@ -547,6 +558,8 @@ impl AgentConfig {
             ("guidance.accel_feedforward_max_mps2", self.guidance.accel_feedforward_max_mps2),
             ("guidance.accel_feedforward_max_sigma_mps2", self.guidance.accel_feedforward_max_sigma_mps2),
             ("guidance.close_accel_mps2", self.guidance.close_accel_mps2),
+            ("guidance.velocity_trim_tau_s", self.guidance.velocity_trim_tau_s),
+            ("guidance.velocity_trim_max_mps", self.guidance.velocity_trim_max_mps),
             ("gate.sigma", self.gate.sigma),
             ("gate.funnel_per_m", self.gate.funnel_per_m),
         ] {

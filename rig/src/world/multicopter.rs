@@ -51,6 +51,15 @@ pub struct Airframe {
     pub drag_linear: Vector3<f64>,
     /// Quadratic drag against the air along north, east and down, N per (m/s)^2.
     pub drag_quadratic: Vector3<f64>,
+    /// The share of the horizontal drag the spinning rotors make (their H-force, in
+    /// the rotor discs' plane), the rest being the body's. Rotor drag needs spinning
+    /// rotors: it is whole at `rotor_drag_full_thrust_share` of the total maximum
+    /// thrust and above (every armed flight: PX4's MPC_THR_MIN is 0.12) and fades
+    /// with the rotors' speed (the square root of thrust) below, to none once they
+    /// stop. A disarmed airframe on the deck of an 8 m/s rover then feels the body's
+    /// drag, not a flying quad's.
+    pub rotor_drag_share: f64,
+    pub rotor_drag_full_thrust_share: f64,
     /// Rotational damping, N m per rad/s.
     pub angular_damping: f64,
     /// Landing-gear contact points in the body frame (z down from the centre of mass).
@@ -80,6 +89,11 @@ impl Airframe {
             // Horizontal: about 20 degrees of tilt holds against 8 m/s of wind.
             // Vertical: a terminal speed near 20 m/s.
             drag_quadratic: Vector3::new(0.15, 0.15, 0.06),
+            // The body's share a quarter to a third: a 2.5 kg quad with its battery
+            // shows the air about 0.05-0.1 m^2 of flat plate (2-4 N at 8 m/s, against
+            // the 11.6 N of the flying drag above).
+            rotor_drag_share: 0.7,
+            rotor_drag_full_thrust_share: 0.1,
             angular_damping: 0.01,
             feet_in_body: [
                 Vector3::new(0.12, 0.16, 0.12),
@@ -92,6 +106,15 @@ impl Airframe {
 
     pub fn weight_n(&self) -> f64 {
         self.mass_kg * GRAVITY_MPS2
+    }
+
+    /// What share of the horizontal drag acts at this total rotor thrust: all of it
+    /// from `rotor_drag_full_thrust_share` of the maximum up, the body's alone with the
+    /// rotors stopped.
+    pub fn horizontal_drag_scale(&self, thrust_total_n: f64) -> f64 {
+        let full_n = self.rotor_drag_full_thrust_share * 4.0 * self.max_thrust_per_rotor_n;
+        let spin = if full_n > 0.0 { (thrust_total_n.max(0.0) / full_n).sqrt().min(1.0) } else { 1.0 };
+        1.0 - self.rotor_drag_share * (1.0 - spin)
     }
 }
 
@@ -190,8 +213,11 @@ impl Multicopter {
         let s = &mut self.state;
         let body_from_ned = s.ned_from_body.inverse();
         let air_rel_in_ned = s.vel_in_ned - air_vel_in_ned;
-        let drag_in_ned = -(af.drag_linear.component_mul(&air_rel_in_ned)
+        let mut drag_in_ned = -(af.drag_linear.component_mul(&air_rel_in_ned)
             + af.drag_quadratic.component_mul(&air_rel_in_ned.abs().component_mul(&air_rel_in_ned)));
+        let horizontal_drag_scale = af.horizontal_drag_scale(thrust_total);
+        drag_in_ned.x *= horizontal_drag_scale;
+        drag_in_ned.y *= horizontal_drag_scale;
         let thrust_in_body = Vector3::new(0.0, 0.0, -thrust_total);
         let non_gravity_in_body = thrust_in_body + body_from_ned * (drag_in_ned + contact_force_in_ned);
         self.specific_force_in_body = non_gravity_in_body / af.mass_kg;
@@ -250,5 +276,25 @@ mod tests {
         }
         let vz = mc.state.vel_in_ned.z;
         assert!(vz > 12.0 && vz < 25.0, "terminal speed {vz}");
+    }
+
+    #[test]
+    fn stopped_rotors_leave_the_body_s_horizontal_drag_and_flight_keeps_all_of_it() {
+        let af = Airframe::iris();
+        let max_total = 4.0 * af.max_thrust_per_rotor_n;
+        assert_eq!(af.horizontal_drag_scale(0.12 * max_total), 1.0, "MPC_THR_MIN and up: flying drag");
+        assert_eq!(af.horizontal_drag_scale(af.weight_n()), 1.0);
+        assert!((af.horizontal_drag_scale(0.0) - 0.3).abs() < 1e-12);
+        // In an 8 m/s airflow: a disarmed airframe drifts downwind with a third of the
+        // acceleration of one whose rotors spin.
+        let air = Vector3::new(8.0, 0.0, 0.0);
+        let push = |command: f64| {
+            let mut mc = Multicopter::new(af.clone(), BodyState::at_rest(Vector3::new(0.0, 0.0, -100.0), 0.0));
+            mc.rotor_thrust_n = [command * af.max_thrust_per_rotor_n; 4];
+            mc.step(0.001, &[command; 4], &air, &Vector3::zeros(), &Vector3::zeros());
+            mc.state.vel_in_ned.x / 0.001
+        };
+        let (stopped, spinning) = (push(0.0), push(0.5));
+        assert!(spinning > 4.0 && (stopped / spinning - 0.3).abs() < 0.01, "{stopped:.2} against {spinning:.2} m/s^2");
     }
 }
