@@ -29,12 +29,10 @@ impl VelocityTrim {
             return Vector2::zeros();
         }
         if let Some((then_us, last)) = self.last_command {
-            let dt = now_us.saturating_sub(then_us) as f64 * 1e-6;
-            if now_us > then_us && now_us - then_us <= COMMAND_STALE_US && may_grow {
-                self.trim += (last - vehicle_vel) * (dt / tau_s);
-                if self.trim.norm() > max_mps {
-                    self.trim *= max_mps / self.trim.norm();
-                }
+            let elapsed_us = now_us.saturating_sub(then_us);
+            if elapsed_us > 0 && elapsed_us <= COMMAND_STALE_US && may_grow {
+                self.trim += (last - vehicle_vel) * (elapsed_us as f64 * 1e-6 / tau_s);
+                self.trim = self.trim.cap_magnitude(max_mps);
             }
         }
         self.last_command = Some((now_us, *command));

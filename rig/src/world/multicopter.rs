@@ -112,7 +112,7 @@ impl Airframe {
     /// from `rotor_drag_full_thrust_share` of the maximum up, the body's alone with the
     /// rotors stopped.
     pub fn horizontal_drag_scale(&self, thrust_total_n: f64) -> f64 {
-        let full_n = self.rotor_drag_full_thrust_share * 4.0 * self.max_thrust_per_rotor_n;
+        let full_n = self.rotor_drag_full_thrust_share * self.rotors.len() as f64 * self.max_thrust_per_rotor_n;
         let spin = if full_n > 0.0 { (thrust_total_n.max(0.0) / full_n).sqrt().min(1.0) } else { 1.0 };
         1.0 - self.rotor_drag_share * (1.0 - spin)
     }
