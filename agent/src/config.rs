@@ -402,6 +402,18 @@ pub struct GuidanceConfig {
     /// flies 0.3-0.4 m/s short for seconds and the descent drifts back over the deck.
     pub velocity_trim_tau_s: f64,
     pub velocity_trim_max_mps: f64,
+    /// Beyond the paper: the shortfall now (this frame's command against the vehicle's
+    /// velocity) fed back at this gain on top of the command, at most
+    /// `velocity_trim_max_mps`: the vehicle's velocity loop made this much stiffer
+    /// against a gust's change in drag, which its integrator takes seconds to meet.
+    /// 0: off. On (2, low-passed over 0.3 s) since session 15: at 8 m/s over 20
+    /// unseen seeds it took the landings within 10 cm from 11 to 20 of 20 in calm air
+    /// and from 2 to 12 of 20 in 15-30 km/h gusts (README, "Fast platforms"); a cap of
+    /// 2 m/s, a gain of 3 or a low-pass of 0.1 s landed fewer.
+    pub velocity_shortfall_gain: f64,
+    /// The low-pass (s) on the shortfall fed back: without it, on a vehicle that flies
+    /// its setpoint at once, a gain over 1 sets the setpoints ringing.
+    pub velocity_shortfall_tau_s: f64,
 }
 
 impl Default for GuidanceConfig {
@@ -445,6 +457,8 @@ impl Default for GuidanceConfig {
             close_accel_mps2: 0.0,
             velocity_trim_tau_s: 0.0,
             velocity_trim_max_mps: 1.0,
+            velocity_shortfall_gain: 2.0,
+            velocity_shortfall_tau_s: 0.3,
         }
     }
 }
@@ -560,6 +574,8 @@ impl AgentConfig {
             ("guidance.close_accel_mps2", self.guidance.close_accel_mps2),
             ("guidance.velocity_trim_tau_s", self.guidance.velocity_trim_tau_s),
             ("guidance.velocity_trim_max_mps", self.guidance.velocity_trim_max_mps),
+            ("guidance.velocity_shortfall_gain", self.guidance.velocity_shortfall_gain),
+            ("guidance.velocity_shortfall_tau_s", self.guidance.velocity_shortfall_tau_s),
             ("gate.sigma", self.gate.sigma),
             ("gate.funnel_per_m", self.gate.funnel_per_m),
         ] {

@@ -14,7 +14,7 @@ use crate::pid::{Pid, PidGains};
 mod touchdown;
 mod velocity_trim;
 use touchdown::TouchdownSense;
-use velocity_trim::VelocityTrim;
+use velocity_trim::{ShortfallFeedback, VelocityTrim};
 
 /// A missed detection shorter than this is not a loss: one noisy frame does not reset
 /// the paper's 2-second counters.
@@ -168,6 +168,7 @@ pub struct Mission {
     touchdown: TouchdownSense,
     /// What the vehicle falls short of the commanded velocity by, added back.
     velocity_trim: VelocityTrim,
+    shortfall_feedback: ShortfallFeedback,
     pid: [Pid; 2],
     filter: PadFilter,
     /// The intercepting guidance's integral of the position error (local NED, m s).
@@ -243,6 +244,7 @@ impl Mission {
             hold_xy: None,
             touchdown: TouchdownSense::default(),
             velocity_trim: VelocityTrim::default(),
+            shortfall_feedback: ShortfallFeedback::default(),
             pid: [Pid::default(), Pid::default()],
             filter: config.estimator.filter(),
             integral: Vector2::zeros(),
@@ -514,6 +516,7 @@ impl Mission {
         let mut v = without_integral + self.integral * g.ki;
         let may_grow = (v + self.velocity_trim.trim()).norm() < limit;
         v += self.velocity_trim.update(input.time_us, g.velocity_trim_tau_s, g.velocity_trim_max_mps, &vehicle.vel_in_ned.xy(), &v, may_grow);
+        v += self.shortfall_feedback.update(input.time_us, g.velocity_shortfall_tau_s, g.velocity_shortfall_gain, g.velocity_trim_max_mps, &vehicle.vel_in_ned.xy(), &v);
         if v.norm() > limit {
             v *= limit / v.norm();
         }

@@ -459,6 +459,9 @@ fn in_a_steady_drift(integral_max_error_m: f64) -> (Vector2<f64>, f64) {
     let mut config = AgentConfig::default();
     config.mission.kind = MissionKind::Follow;
     config.guidance.integral_max_error_m = integral_max_error_m;
+    // The integral alone against the drift: the shortfall fed back would cut it to a
+    // third, under the error rule's limit.
+    config.guidance.velocity_shortfall_gain = 0.0;
     let mut sim = Sim::new(config);
     sim.drift = Vector2::new(0.0, -0.2);
     sim.run_until(Stage::Search, false, 20.0);

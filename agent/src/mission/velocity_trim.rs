@@ -4,7 +4,10 @@
 //! behind an 8 m/s platform the vehicle flies 0.3-0.4 m/s short of the command for
 //! seconds at a time, and the last metre of the descent drifts back over the deck
 //! while the agent sees the error and asks for more. The trim integrates the
-//! shortfall (the command of the frame before against the velocity now) and adds it.
+//! shortfall (the command of the frame before against the velocity now) and adds it;
+//! `ShortfallFeedback` adds the shortfall, low-passed, at a gain, which meets a gust's
+//! change in drag within a fraction of a second instead of over the trim's time
+//! constant.
 
 use nalgebra::Vector2;
 
@@ -44,6 +47,38 @@ impl VelocityTrim {
     }
 }
 
+/// The shortfall (the command against the vehicle's velocity), low-passed and fed back
+/// at a gain: the vehicle's velocity loop made 1 + gain times as stiff against a
+/// steady shortfall. The low-pass keeps it stable on a vehicle that flies its setpoint
+/// at once, where the shortfall is only the command's own change: fed back
+/// unfiltered at a gain over 1, each frame would undo the last one more than in full.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ShortfallFeedback {
+    low_passed: Vector2<f64>,
+    last_us: Option<u64>,
+}
+
+impl ShortfallFeedback {
+    /// This frame's feedback (to add to `command`), at most `max_mps`. A gap of more
+    /// than a frame or two without guidance starts the low-pass afresh.
+    pub fn update(&mut self, now_us: u64, tau_s: f64, gain: f64, max_mps: f64, vehicle_vel: &Vector2<f64>, command: &Vector2<f64>) -> Vector2<f64> {
+        if gain <= 0.0 {
+            return Vector2::zeros();
+        }
+        let shortfall = command - vehicle_vel;
+        match self.last_us.map(|then| now_us.saturating_sub(then)) {
+            Some(elapsed_us) if elapsed_us > 0 && elapsed_us <= COMMAND_STALE_US => {
+                let dt = elapsed_us as f64 * 1e-6;
+                self.low_passed += (shortfall - self.low_passed) * (dt / (tau_s.max(0.0) + dt));
+            }
+            Some(0) => {}
+            _ => self.low_passed = Vector2::zeros(),
+        }
+        self.last_us = Some(now_us);
+        (self.low_passed * gain).cap_magnitude(max_mps)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -71,6 +106,45 @@ mod tests {
         assert!((trim.trim() - Vector2::new(0.4, 0.05)).norm() < 0.01, "trim {:?}", trim.trim());
         let (vel, trim) = fly(0.0, 20.0);
         assert!((vel.x - 7.6).abs() < 0.01 && trim.trim() == Vector2::zeros());
+    }
+
+    #[test]
+    fn the_shortfall_fed_back_cuts_a_steady_one_by_one_plus_the_gain_and_is_capped() {
+        let want = Vector2::new(8.0, 1.0);
+        let drag = Vector2::new(0.4, 0.05);
+        // A vehicle that goes a share of the way to its setpoint each frame, less drag.
+        let fly = |gain: f64| {
+            let (mut feedback, mut vel) = (ShortfallFeedback::default(), Vector2::zeros());
+            for k in 0..600 {
+                let sent = want + feedback.update(k * FRAME_US, 0.3, gain, 1.0, &vel, &want);
+                vel += (sent - drag - vel) * 0.2;
+            }
+            want - vel
+        };
+        assert!((fly(0.0) - drag).norm() < 1e-9);
+        assert!((fly(1.0) - drag / 2.0).norm() < 1e-6, "short by {:?}", fly(1.0));
+        assert!((fly(2.0) - drag / 3.0).norm() < 1e-6, "short by {:?}", fly(2.0));
+        let mut capped = ShortfallFeedback::default();
+        let mut out = Vector2::zeros();
+        for k in 0..100 {
+            out = capped.update(k * FRAME_US, 0.3, 2.0, 1.0, &Vector2::zeros(), &want);
+        }
+        assert!((out.norm() - 1.0).abs() < 1e-12 && out.x > 0.0, "{out:?}");
+    }
+
+    #[test]
+    fn on_a_vehicle_that_flies_its_setpoint_at_once_the_feedback_dies_away() {
+        // Each frame's shortfall is only the command's change; a step in the command
+        // must not set the setpoints ringing.
+        let mut feedback = ShortfallFeedback::default();
+        let mut flown = Vector2::zeros();
+        let mut sent = Vector2::zeros();
+        for k in 0..150 {
+            let want = if k < 10 { Vector2::zeros() } else { Vector2::new(3.0, 0.0) };
+            sent = want + feedback.update(k * FRAME_US, 0.3, 2.0, 1.0, &flown, &want);
+            flown = sent;
+        }
+        assert!((sent - Vector2::new(3.0, 0.0)).norm() < 1e-3, "still {sent:?} after 4.7 s");
     }
 
     #[test]
