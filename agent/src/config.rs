@@ -414,6 +414,9 @@ pub struct GuidanceConfig {
     /// The low-pass (s) on the shortfall fed back: without it, on a vehicle that flies
     /// its setpoint at once, a gain over 1 sets the setpoints ringing.
     pub velocity_shortfall_tau_s: f64,
+    /// No shortfall is fed back on telemetry older than this (s): a velocity that late
+    /// in the loop sets the vehicle swinging about the pad.
+    pub velocity_shortfall_max_telemetry_age_s: f64,
 }
 
 impl Default for GuidanceConfig {
@@ -459,6 +462,7 @@ impl Default for GuidanceConfig {
             velocity_trim_max_mps: 1.0,
             velocity_shortfall_gain: 2.0,
             velocity_shortfall_tau_s: 0.3,
+            velocity_shortfall_max_telemetry_age_s: 0.1,
         }
     }
 }
@@ -576,6 +580,7 @@ impl AgentConfig {
             ("guidance.velocity_trim_max_mps", self.guidance.velocity_trim_max_mps),
             ("guidance.velocity_shortfall_gain", self.guidance.velocity_shortfall_gain),
             ("guidance.velocity_shortfall_tau_s", self.guidance.velocity_shortfall_tau_s),
+            ("guidance.velocity_shortfall_max_telemetry_age_s", self.guidance.velocity_shortfall_max_telemetry_age_s),
             ("gate.sigma", self.gate.sigma),
             ("gate.funnel_per_m", self.gate.funnel_per_m),
         ] {

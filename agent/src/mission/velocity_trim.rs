@@ -11,6 +11,9 @@
 
 use nalgebra::Vector2;
 
+use crate::config::GuidanceConfig;
+use crate::estimate::VehicleSample;
+
 #[derive(Debug, Clone, Copy, Default)]
 pub struct VelocityTrim {
     trim: Vector2<f64>,
@@ -52,6 +55,8 @@ impl VelocityTrim {
 /// steady shortfall. The low-pass keeps it stable on a vehicle that flies its setpoint
 /// at once, where the shortfall is only the command's own change: fed back
 /// unfiltered at a gain over 1, each frame would undo the last one more than in full.
+/// Velocity from late telemetry is not fed back: 200 ms of link latency in the loop
+/// set the vehicle swinging a metre about the pad (`faults-agent-link-loss`).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ShortfallFeedback {
     low_passed: Vector2<f64>,
@@ -59,29 +64,41 @@ pub struct ShortfallFeedback {
 }
 
 impl ShortfallFeedback {
-    /// This frame's feedback (to add to `command`), at most `max_mps`. A gap of more
-    /// than a frame or two without guidance starts the low-pass afresh.
-    pub fn update(&mut self, now_us: u64, tau_s: f64, gain: f64, max_mps: f64, vehicle_vel: &Vector2<f64>, command: &Vector2<f64>) -> Vector2<f64> {
-        if gain <= 0.0 {
+    /// This frame's feedback (to add to `command`, local NED), at most
+    /// `velocity_trim_max_mps`. Late telemetry, or a gap of more than a frame or two
+    /// without guidance, starts the low-pass afresh.
+    pub fn update(&mut self, g: &GuidanceConfig, now_us: u64, vehicle: &VehicleSample, command: &Vector2<f64>) -> Vector2<f64> {
+        let late = vehicle.telemetry_age_us as f64 * 1e-6 > g.velocity_shortfall_max_telemetry_age_s;
+        if g.velocity_shortfall_gain <= 0.0 || late {
+            *self = Self::default();
             return Vector2::zeros();
         }
-        let shortfall = command - vehicle_vel;
+        let shortfall = command - vehicle.vel_in_ned.xy();
         match self.last_us.map(|then| now_us.saturating_sub(then)) {
             Some(elapsed_us) if elapsed_us > 0 && elapsed_us <= COMMAND_STALE_US => {
                 let dt = elapsed_us as f64 * 1e-6;
-                self.low_passed += (shortfall - self.low_passed) * (dt / (tau_s.max(0.0) + dt));
+                self.low_passed += (shortfall - self.low_passed) * (dt / (g.velocity_shortfall_tau_s.max(0.0) + dt));
             }
             Some(0) => {}
             _ => self.low_passed = Vector2::zeros(),
         }
         self.last_us = Some(now_us);
-        (self.low_passed * gain).cap_magnitude(max_mps)
+        (self.low_passed * g.velocity_shortfall_gain).cap_magnitude(g.velocity_trim_max_mps)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    fn vehicle(vel: &Vector2<f64>, telemetry_age_us: u64) -> VehicleSample {
+        VehicleSample { time_us: 0, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::zeros(), vel_in_ned: Vector3::new(vel.x, vel.y, 0.0), telemetry_age_us }
+    }
+
+    fn gain(gain: f64) -> GuidanceConfig {
+        GuidanceConfig { velocity_shortfall_gain: gain, velocity_shortfall_tau_s: 0.3, velocity_trim_max_mps: 1.0, ..GuidanceConfig::default() }
+    }
 
     const FRAME_US: u64 = 33_333;
 
@@ -113,10 +130,10 @@ mod tests {
         let want = Vector2::new(8.0, 1.0);
         let drag = Vector2::new(0.4, 0.05);
         // A vehicle that goes a share of the way to its setpoint each frame, less drag.
-        let fly = |gain: f64| {
+        let fly = |g: f64| {
             let (mut feedback, mut vel) = (ShortfallFeedback::default(), Vector2::zeros());
             for k in 0..600 {
-                let sent = want + feedback.update(k * FRAME_US, 0.3, gain, 1.0, &vel, &want);
+                let sent = want + feedback.update(&gain(g), k * FRAME_US, &vehicle(&vel, 0), &want);
                 vel += (sent - drag - vel) * 0.2;
             }
             want - vel
@@ -127,9 +144,12 @@ mod tests {
         let mut capped = ShortfallFeedback::default();
         let mut out = Vector2::zeros();
         for k in 0..100 {
-            out = capped.update(k * FRAME_US, 0.3, 2.0, 1.0, &Vector2::zeros(), &want);
+            out = capped.update(&gain(2.0), k * FRAME_US, &vehicle(&Vector2::zeros(), 0), &want);
         }
         assert!((out.norm() - 1.0).abs() < 1e-12 && out.x > 0.0, "{out:?}");
+        // On telemetry older than the limit (0.1 s by default) there is none.
+        let late = capped.update(&gain(2.0), 100 * FRAME_US, &vehicle(&Vector2::zeros(), 200_000), &want);
+        assert_eq!(late, Vector2::zeros());
     }
 
     #[test]
@@ -141,7 +161,7 @@ mod tests {
         let mut sent = Vector2::zeros();
         for k in 0..150 {
             let want = if k < 10 { Vector2::zeros() } else { Vector2::new(3.0, 0.0) };
-            sent = want + feedback.update(k * FRAME_US, 0.3, 2.0, 1.0, &flown, &want);
+            sent = want + feedback.update(&gain(2.0), k * FRAME_US, &vehicle(&flown, 0), &want);
             flown = sent;
         }
         assert!((sent - Vector2::new(3.0, 0.0)).norm() < 1e-3, "still {sent:?} after 4.7 s");
