@@ -317,6 +317,18 @@ pub struct GuidanceConfig {
     /// the touchdown wants the body, not the view, over the centre.
     pub view_full_height_m: f64,
     pub view_none_height_m: f64,
+    /// The fade eases in and out (a smoothstep, not a straight line), so that the
+    /// offset stops moving where it ends: ended along a straight line, the vehicle
+    /// still drifting back over the deck as the offset shrinks overshoots behind the
+    /// centre (calm air at 8 m/s: touchdowns 3.5 cm behind on average, 19 of 20 seeds
+    /// behind).
+    pub view_fade_smooth: bool,
+    /// Feed the view offset's rate of change (its fade with the sink rate) forward with
+    /// the platform's velocity, so that the vehicle follows the shrinking offset
+    /// without a lag. Both on since session 16: the built-in ladder 23 → 28 of 30
+    /// within 10 cm, calm 8 m/s 20 of 20 at 0.038 m (was 0.044); in gusts within the
+    /// grids' spread (README, "Fast platforms").
+    pub view_rate_feedforward: bool,
     /// Beyond the first intercepting guidance: lead the view offset by the change in
     /// the platform's acceleration the attitude's low-pass has not yet seen (a speed-up
     /// or a turn tilts the vehicle that follows it at once, and the pad leaves a
@@ -417,6 +429,14 @@ pub struct GuidanceConfig {
     /// No shortfall is fed back on telemetry older than this (s): a velocity that late
     /// in the loop sets the vehicle swinging about the pad.
     pub velocity_shortfall_max_telemetry_age_s: f64,
+    /// Beyond the paper: a disturbance observer. The vehicle's velocity is modelled as
+    /// following the setpoint sent with `vehicle_velocity_tau_s` (its velocity loop:
+    /// 1 / MPC_XY_VEL_P_ACC); the acceleration that model does not explain (a gust's
+    /// drag, turbulence), low-passed over this time constant (s), is taken out of the
+    /// next setpoint, at most `velocity_trim_max_mps`. Unlike the shortfall it does not
+    /// answer the vehicle's own lag behind a changing command. 0: off.
+    pub disturbance_tau_s: f64,
+    pub vehicle_velocity_tau_s: f64,
 }
 
 impl Default for GuidanceConfig {
@@ -441,6 +461,8 @@ impl Default for GuidanceConfig {
             view_tau_s: 1.0,
             view_full_height_m: 1.5,
             view_none_height_m: 0.4,
+            view_fade_smooth: true,
+            view_rate_feedforward: true,
             view_accel_lead: false,
             lost_accel_horizon_s: 1.0,
             chase_min_track_s: 0.1,
@@ -463,6 +485,8 @@ impl Default for GuidanceConfig {
             velocity_shortfall_gain: 2.0,
             velocity_shortfall_tau_s: 0.3,
             velocity_shortfall_max_telemetry_age_s: 0.1,
+            disturbance_tau_s: 0.0,
+            vehicle_velocity_tau_s: 0.55,
         }
     }
 }
@@ -533,6 +557,7 @@ impl AgentConfig {
             ("guidance.kp_low", self.guidance.kp_low),
             ("guidance.high_height_m", self.guidance.high_height_m),
             ("guidance.max_speed_mps", self.guidance.max_speed_mps),
+            ("guidance.vehicle_velocity_tau_s", self.guidance.vehicle_velocity_tau_s),
             ("gate.max_error_m", self.gate.max_error_m),
             ("gate.abort_error_m", self.gate.abort_error_m),
         ];
@@ -581,6 +606,7 @@ impl AgentConfig {
             ("guidance.velocity_shortfall_gain", self.guidance.velocity_shortfall_gain),
             ("guidance.velocity_shortfall_tau_s", self.guidance.velocity_shortfall_tau_s),
             ("guidance.velocity_shortfall_max_telemetry_age_s", self.guidance.velocity_shortfall_max_telemetry_age_s),
+            ("guidance.disturbance_tau_s", self.guidance.disturbance_tau_s),
             ("gate.sigma", self.gate.sigma),
             ("gate.funnel_per_m", self.gate.funnel_per_m),
         ] {

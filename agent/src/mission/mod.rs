@@ -14,7 +14,7 @@ use crate::pid::{Pid, PidGains};
 mod touchdown;
 mod velocity_trim;
 use touchdown::TouchdownSense;
-use velocity_trim::{ShortfallFeedback, VelocityTrim};
+use velocity_trim::{DisturbanceObserver, ShortfallFeedback, VelocityTrim};
 
 /// A missed detection shorter than this is not a loss: one noisy frame does not reset
 /// the paper's 2-second counters.
@@ -169,6 +169,7 @@ pub struct Mission {
     /// What the vehicle falls short of the commanded velocity by, added back.
     velocity_trim: VelocityTrim,
     shortfall_feedback: ShortfallFeedback,
+    disturbance: DisturbanceObserver,
     pid: [Pid; 2],
     filter: PadFilter,
     /// The intercepting guidance's integral of the position error (local NED, m s).
@@ -245,6 +246,7 @@ impl Mission {
             touchdown: TouchdownSense::default(),
             velocity_trim: VelocityTrim::default(),
             shortfall_feedback: ShortfallFeedback::default(),
+            disturbance: DisturbanceObserver::default(),
             pid: [Pid::default(), Pid::default()],
             filter: config.estimator.filter(),
             integral: Vector2::zeros(),
@@ -506,7 +508,14 @@ impl Mission {
         let lead = if fed_forward { Vector2::zeros() } else { platform.accel * g.vehicle_lag_s };
         let closing = closing_velocity(&error, self.scheduled_gain(height, speed), g.close_accel_mps2);
         let limit = self.speed_limit(input);
-        let without_integral = platform.vel + lead + closing;
+        // The offset shrinks as the vehicle sinks; the aim point moves with it.
+        let view_rate = if g.view_rate_feedforward {
+            let (_, per_m) = self.view_faded_height(height);
+            self.view_slope_now(platform) * (per_m * vehicle.vel_in_ned.z)
+        } else {
+            Vector2::zeros()
+        };
+        let without_integral = platform.vel + view_rate + lead + closing;
         // Whether the integral may take this frame's error in is judged on the command
         // it has built so far, before the speed limit clips it.
         if integrate && g.ki > 0.0 && integral_may_grow(&g, &error, &(without_integral + self.integral * g.ki), limit) {
@@ -517,9 +526,11 @@ impl Mission {
         let may_grow = (v + self.velocity_trim.trim()).norm() < limit;
         v += self.velocity_trim.update(input.time_us, g.velocity_trim_tau_s, g.velocity_trim_max_mps, &vehicle.vel_in_ned.xy(), &v, may_grow);
         v += self.shortfall_feedback.update(&g, input.time_us, &vehicle, &v);
+        v += self.disturbance.update(&g, input.time_us, &vehicle);
         if v.norm() > limit {
             v *= limit / v.norm();
         }
+        self.disturbance.sent(&v);
         let heading_from_ned = self.heading_from_ned(&vehicle);
         if fed_forward {
             // A filter that has only just (re)started knows its acceleration poorly: a
@@ -540,15 +551,8 @@ impl Mission {
     /// while off its track, back along it.
     fn aim_point(&self, vehicle_xy: &Vector2<f64>, platform: &PlatformEstimate, height: Option<f64>) -> Vector2<f64> {
         let g = &self.config.guidance;
-        let h = height.unwrap_or(0.0).max(0.0);
-        let fade = ((h - g.view_none_height_m) / (g.view_full_height_m - g.view_none_height_m)).clamp(0.0, 1.0);
-        // The attitude's view, low-passed (a fast tilt fed back would chase itself);
-        // with `view_accel_lead`, plus what the platform's acceleration has changed
-        // since: a rover that speeds up or turns tilts the vehicle that follows it at
-        // once, before the low-pass knows.
-        let lead = if g.view_accel_lead { accel_view_slope(&platform.accel) - self.accel_view_slope } else { Vector2::zeros() };
-        let view_offset = (self.view_slope + lead) * h * g.view_centring * fade;
-        let mut aim = platform.pos - view_offset;
+        let (faded_height, _) = self.view_faded_height(height);
+        let mut aim = platform.pos - self.view_slope_now(platform) * faded_height;
         let speed = platform.vel.norm();
         if speed > g.behind_speed_mps && g.behind_m > 0.0 {
             let along = platform.vel / speed;
@@ -557,6 +561,31 @@ impl Mission {
             aim -= along * (g.behind_m * (off_track / g.behind_m).min(1.0));
         }
         aim
+    }
+
+    /// The height the view offset is scaled by (the height, faded to none low down, times
+    /// `view_centring`) and its rate per metre of height.
+    fn view_faded_height(&self, height: Option<f64>) -> (f64, f64) {
+        let g = &self.config.guidance;
+        let h = height.unwrap_or(0.0).max(0.0);
+        let band = g.view_full_height_m - g.view_none_height_m;
+        let s = ((h - g.view_none_height_m) / band).clamp(0.0, 1.0);
+        let inside = s > 0.0 && s < 1.0;
+        let (fade, fade_per_m) = if g.view_fade_smooth {
+            (s * s * (3.0 - 2.0 * s), if inside { 6.0 * s * (1.0 - s) / band } else { 0.0 })
+        } else {
+            (s, if inside { 1.0 / band } else { 0.0 })
+        };
+        (h * fade * g.view_centring, (fade + h * fade_per_m) * g.view_centring)
+    }
+
+    /// Where the camera looks per metre of height: the attitude's view, low-passed (a
+    /// fast tilt fed back would chase itself); with `view_accel_lead`, plus what the
+    /// platform's acceleration has changed since: a rover that speeds up or turns tilts
+    /// the vehicle that follows it at once, before the low-pass knows.
+    fn view_slope_now(&self, platform: &PlatformEstimate) -> Vector2<f64> {
+        let lead = if self.config.guidance.view_accel_lead { accel_view_slope(&platform.accel) - self.accel_view_slope } else { Vector2::zeros() };
+        self.view_slope + lead
     }
 
     /// The platform at the time this frame's setpoint acts. The acceleration is trusted

@@ -763,3 +763,30 @@ fn the_view_leads_a_speed_up_by_the_lean_it_will_take() {
     assert!(early > early_without + 0.03, "ahead by {early:.3} m with the lead, {early_without:.3} m without");
     assert!((late - late_without).abs() < 0.03, "{late:.3} m with the lead once the speed-up is old, {late_without:.3} m without");
 }
+
+/// The view offset's height (`view_faded_height`) and its rate per metre, linear and
+/// smooth: the rate fed forward is the height's own slope, and the smooth fade ends
+/// with no slope, so the aim point stops moving where the offset ends.
+#[test]
+fn the_view_offset_fades_with_the_height_and_its_rate_is_its_slope() {
+    for smooth in [false, true] {
+        let mut config = AgentConfig::default();
+        config.guidance.view_fade_smooth = smooth;
+        let mission = Mission::new(&config);
+        let (none, full) = (config.guidance.view_none_height_m, config.guidance.view_full_height_m);
+        assert_eq!(mission.view_faded_height(Some(none - 0.1)), (0.0, 0.0));
+        assert_eq!(mission.view_faded_height(Some(full + 1.0)), (full + 1.0, 1.0));
+        for k in 1..20 {
+            let h = none + (full - none) * k as f64 / 20.0;
+            let (g, per_m) = mission.view_faded_height(Some(h));
+            let slope = (mission.view_faded_height(Some(h + 1e-6)).0 - mission.view_faded_height(Some(h - 1e-6)).0) / 2e-6;
+            assert!(g > 0.0 && g < h && (per_m - slope).abs() < 1e-5, "smooth {smooth} at {h}: {g} {per_m} against {slope}");
+        }
+        let (_, at_end) = mission.view_faded_height(Some(none + 1e-4));
+        if smooth {
+            assert!(at_end < 1e-3, "the smooth fade ends moving at {at_end} per m");
+        } else {
+            assert!((at_end - none / (full - none)).abs() < 1e-3, "{at_end}");
+        }
+    }
+}

@@ -87,6 +87,53 @@ impl ShortfallFeedback {
     }
 }
 
+/// The acceleration the vehicle's velocity model does not explain, taken out of the
+/// setpoint (`disturbance_tau_s`). The model: the velocity closes on the setpoint sent
+/// with `vehicle_velocity_tau_s`, `dv/dt = (sent - v) / tau + d`; `d` is estimated from
+/// successive velocities and low-passed, and `-tau * d` added to the next setpoint
+/// cancels it in that model. A step in the command, followed as the model says, moves
+/// no estimate, where the shortfall would answer it; a gust's drag does.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DisturbanceObserver {
+    estimate: Vector2<f64>,
+    /// The vehicle's velocity at the last frame and the setpoint (local NED, all
+    /// compensation in, after the speed limit) sent then.
+    last: Option<(u64, Vector2<f64>, Vector2<f64>)>,
+}
+
+impl DisturbanceObserver {
+    /// The compensation to add to this frame's command, from the vehicle's velocity now
+    /// against the setpoint sent last frame (see `sent`). Late telemetry or a gap
+    /// starts the estimate afresh.
+    pub fn update(&mut self, g: &GuidanceConfig, now_us: u64, vehicle: &VehicleSample) -> Vector2<f64> {
+        let late = vehicle.telemetry_age_us as f64 * 1e-6 > g.velocity_shortfall_max_telemetry_age_s;
+        if g.disturbance_tau_s <= 0.0 || late {
+            *self = Self::default();
+            return Vector2::zeros();
+        }
+        let vel = vehicle.vel_in_ned.xy();
+        match self.last {
+            Some((then_us, last_vel, sent)) if now_us > then_us && now_us - then_us <= COMMAND_STALE_US => {
+                let dt = (now_us - then_us) as f64 * 1e-6;
+                let unexplained = (vel - last_vel) / dt - (sent - last_vel) / g.vehicle_velocity_tau_s;
+                self.estimate += (unexplained - self.estimate) * (dt / (g.disturbance_tau_s + dt));
+            }
+            Some((then_us, ..)) if now_us == then_us => {}
+            _ => self.estimate = Vector2::zeros(),
+        }
+        // Until `sent` says what went out, this frame's velocity with no setpoint.
+        self.last = Some((now_us, vel, vel));
+        (-self.estimate * g.vehicle_velocity_tau_s).cap_magnitude(g.velocity_trim_max_mps)
+    }
+
+    /// The setpoint this frame sent (local NED), compensation and limit included.
+    pub fn sent(&mut self, setpoint: &Vector2<f64>) {
+        if let Some((_, _, sent)) = &mut self.last {
+            *sent = *setpoint;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -165,6 +212,43 @@ mod tests {
             flown = sent;
         }
         assert!((sent - Vector2::new(3.0, 0.0)).norm() < 1e-3, "still {sent:?} after 4.7 s");
+    }
+
+    /// A vehicle whose velocity closes on the setpoint sent with a 0.55 s time constant
+    /// (the observer's model), pushed by `push(t)` m/s^2; the observer on or off.
+    fn fly_observed(tau_s: f64, want: impl Fn(f64) -> Vector2<f64>, push: impl Fn(f64) -> Vector2<f64>) -> Vec<(Vector2<f64>, Vector2<f64>)> {
+        let g = GuidanceConfig { disturbance_tau_s: tau_s, velocity_shortfall_gain: 0.0, ..GuidanceConfig::default() };
+        let (mut observer, mut vel) = (DisturbanceObserver::default(), Vector2::zeros());
+        let dt = FRAME_US as f64 * 1e-6;
+        (0..300u64)
+            .map(|k| {
+                let t = k as f64 * dt;
+                let command = want(t);
+                let sent = command + observer.update(&g, k * FRAME_US, &vehicle(&vel, 0));
+                observer.sent(&sent);
+                vel += ((sent - vel) / g.vehicle_velocity_tau_s + push(t)) * dt;
+                (vel, sent - command)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_observer_takes_out_a_steady_push_and_leaves_a_step_alone() {
+        let want = |_| Vector2::new(8.0, 0.0);
+        let drag = |_| Vector2::new(-0.8, 0.3);
+        let (unobserved, _) = *fly_observed(0.0, want, drag).last().unwrap();
+        assert!((unobserved - Vector2::new(7.56, 0.165)).norm() < 0.01, "without: {unobserved:?}");
+        let (observed, compensation) = *fly_observed(0.3, want, drag).last().unwrap();
+        assert!((observed - want(0.0)).norm() < 0.01, "flies {observed:?}");
+        assert!((compensation - Vector2::new(0.44, -0.165)).norm() < 0.01, "{compensation:?}");
+        // A step in the command, flown as the model says: nothing to take out.
+        let step = |t: f64| if t < 1.0 { Vector2::zeros() } else { Vector2::new(3.0, -1.0) };
+        let worst = fly_observed(0.3, step, |_| Vector2::zeros()).iter().map(|(_, c)| c.norm()).fold(0.0, f64::max);
+        assert!(worst < 1e-9, "answered the step with {worst} m/s");
+        // Late telemetry: none.
+        let g = GuidanceConfig { disturbance_tau_s: 0.3, ..GuidanceConfig::default() };
+        let mut observer = DisturbanceObserver::default();
+        assert_eq!(observer.update(&g, 0, &vehicle(&Vector2::new(1.0, 0.0), 200_000)), Vector2::zeros());
     }
 
     #[test]
