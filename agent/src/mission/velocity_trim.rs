@@ -103,8 +103,9 @@ pub struct DisturbanceObserver {
 
 impl DisturbanceObserver {
     /// The compensation to add to this frame's command, from the vehicle's velocity now
-    /// against the setpoint sent last frame (see `sent`). Late telemetry or a gap
-    /// starts the estimate afresh.
+    /// against the setpoint sent last frame (see `sent`). Telemetry later than the
+    /// shortfall's limit (`velocity_shortfall_max_telemetry_age_s`) or a gap starts the
+    /// estimate afresh.
     pub fn update(&mut self, g: &GuidanceConfig, now_us: u64, vehicle: &VehicleSample) -> Vector2<f64> {
         let late = vehicle.telemetry_age_us as f64 * 1e-6 > g.velocity_shortfall_max_telemetry_age_s;
         if g.disturbance_tau_s <= 0.0 || late {
