@@ -50,6 +50,13 @@ impl VelocityTrim {
     }
 }
 
+/// Whether the vehicle's velocity is too old to feed back (more than
+/// `velocity_shortfall_max_telemetry_age_s`): a velocity that late in the loop sets the
+/// vehicle swinging about the pad.
+fn too_late_to_feed_back(g: &GuidanceConfig, vehicle: &VehicleSample) -> bool {
+    vehicle.telemetry_age_us as f64 * 1e-6 > g.velocity_shortfall_max_telemetry_age_s
+}
+
 /// The shortfall (the command against the vehicle's velocity), low-passed and fed back
 /// at a gain: the vehicle's velocity loop made 1 + gain times as stiff against a
 /// steady shortfall. The low-pass keeps it stable on a vehicle that flies its setpoint
@@ -68,7 +75,7 @@ impl ShortfallFeedback {
     /// `velocity_trim_max_mps`. Late telemetry, or a gap of more than a frame or two
     /// without guidance, starts the low-pass afresh.
     pub fn update(&mut self, g: &GuidanceConfig, now_us: u64, vehicle: &VehicleSample, command: &Vector2<f64>) -> Vector2<f64> {
-        let late = vehicle.telemetry_age_us as f64 * 1e-6 > g.velocity_shortfall_max_telemetry_age_s;
+        let late = too_late_to_feed_back(g, vehicle);
         if g.velocity_shortfall_gain <= 0.0 || late {
             *self = Self::default();
             return Vector2::zeros();
@@ -107,7 +114,7 @@ impl DisturbanceObserver {
     /// shortfall's limit (`velocity_shortfall_max_telemetry_age_s`) or a gap starts the
     /// estimate afresh.
     pub fn update(&mut self, g: &GuidanceConfig, now_us: u64, vehicle: &VehicleSample) -> Vector2<f64> {
-        let late = vehicle.telemetry_age_us as f64 * 1e-6 > g.velocity_shortfall_max_telemetry_age_s;
+        let late = too_late_to_feed_back(g, vehicle);
         if g.disturbance_tau_s <= 0.0 || late {
             *self = Self::default();
             return Vector2::zeros();
