@@ -429,6 +429,22 @@ pub struct GuidanceConfig {
     /// No shortfall is fed back on telemetry older than this (s): a velocity that late
     /// in the loop sets the vehicle swinging about the pad.
     pub velocity_shortfall_max_telemetry_age_s: f64,
+    /// On a slow platform the shortfall is the command of this long ago (s) against the
+    /// velocity now, about the vehicle's own lag in following it (the built-in
+    /// vehicle's best fit: 0.5 s). Against the command now, the command's own change,
+    /// which the vehicle has not yet had time to follow, counts as shortfall; fed back at
+    /// a gain, that leads the vehicle's velocity, and with 100 ms more in the loop (a
+    /// slow link, an attached vehicle on a loaded machine) the vehicle swung ±0.25 m
+    /// about a still pad and lost it low down: 0 of 3 seeds landed, against 3 of 3 with
+    /// the lag up to 200 ms. Behind a fast platform in gusts that lead helps, so the lag
+    /// fades out with the platform's speed (`velocity_shortfall_lag_until_mps`); even
+    /// so, 12 of 40 gust seeds at 8 m/s land within 10 cm with it, 19 without (the runs
+    /// part over the still pad in the gusts, before the platform moves).
+    /// docs/fast-platforms.md, "The shortfall and the loop's delay".
+    pub velocity_shortfall_lag_s: f64,
+    /// The platform speed (m/s) at which that lag has faded to none, linearly from a
+    /// still platform; 0 keeps it at every speed.
+    pub velocity_shortfall_lag_until_mps: f64,
     /// Beyond the paper: a disturbance observer. The vehicle's velocity is modelled as
     /// following the setpoint sent with `vehicle_velocity_tau_s` (its velocity loop:
     /// 1 / MPC_XY_VEL_P_ACC); the acceleration that model does not explain (a gust's
@@ -485,6 +501,8 @@ impl Default for GuidanceConfig {
             velocity_shortfall_gain: 2.0,
             velocity_shortfall_tau_s: 0.3,
             velocity_shortfall_max_telemetry_age_s: 0.1,
+            velocity_shortfall_lag_s: 0.5,
+            velocity_shortfall_lag_until_mps: 3.0,
             disturbance_tau_s: 0.0,
             vehicle_velocity_tau_s: 0.55,
         }
@@ -606,6 +624,8 @@ impl AgentConfig {
             ("guidance.velocity_shortfall_gain", self.guidance.velocity_shortfall_gain),
             ("guidance.velocity_shortfall_tau_s", self.guidance.velocity_shortfall_tau_s),
             ("guidance.velocity_shortfall_max_telemetry_age_s", self.guidance.velocity_shortfall_max_telemetry_age_s),
+            ("guidance.velocity_shortfall_lag_s", self.guidance.velocity_shortfall_lag_s),
+            ("guidance.velocity_shortfall_lag_until_mps", self.guidance.velocity_shortfall_lag_until_mps),
             ("guidance.disturbance_tau_s", self.guidance.disturbance_tau_s),
             ("gate.sigma", self.gate.sigma),
             ("gate.funnel_per_m", self.gate.funnel_per_m),

@@ -525,7 +525,7 @@ impl Mission {
         let mut v = without_integral + self.integral * g.ki;
         let may_grow = (v + self.velocity_trim.trim()).norm() < limit;
         v += self.velocity_trim.update(input.time_us, g.velocity_trim_tau_s, g.velocity_trim_max_mps, &vehicle.vel_in_ned.xy(), &v, may_grow);
-        v += self.shortfall_feedback.update(&g, input.time_us, &vehicle, &v);
+        v += self.shortfall_feedback.update(&g, input.time_us, &vehicle, &v, speed);
         v += self.disturbance.update(&g, input.time_us, &vehicle);
         if v.norm() > limit {
             v *= limit / v.norm();

@@ -756,10 +756,14 @@ fn the_view_leads_a_speed_up_by_the_lean_it_will_take() {
     // share of that (the offset fades below 1.5 m) as soon as the filter sees the
     // acceleration, and gives it back as the low-passed attitude takes over (the
     // test's vehicle never leans: the lead fades to none).
-    let mut config = AgentConfig::default();
+    // The shortfall measured against the lagged command (on a slow platform) answers the
+    // speed-up later: off, so that only the lead differs.
+    let mut without = AgentConfig::default();
+    without.guidance.velocity_shortfall_lag_s = 0.0;
+    let mut config = without.clone();
     config.guidance.view_accel_lead = true;
     let (early, late) = gap_after_speed_up(config);
-    let (early_without, late_without) = gap_after_speed_up(AgentConfig::default());
+    let (early_without, late_without) = gap_after_speed_up(without);
     assert!(early > early_without + 0.03, "ahead by {early:.3} m with the lead, {early_without:.3} m without");
     assert!((late - late_without).abs() < 0.03, "{late:.3} m with the lead once the speed-up is old, {late_without:.3} m without");
 }

@@ -9,6 +9,8 @@
 //! change in drag within a fraction of a second instead of over the trim's time
 //! constant.
 
+use std::collections::VecDeque;
+
 use nalgebra::Vector2;
 
 use crate::config::GuidanceConfig;
@@ -64,34 +66,60 @@ fn too_late_to_feed_back(g: &GuidanceConfig, vehicle: &VehicleSample) -> bool {
 /// unfiltered at a gain over 1, each frame would undo the last one more than in full.
 /// Velocity from late telemetry is not fed back: 200 ms of link latency in the loop
 /// set the vehicle swinging a metre about the pad (`faults-agent-link-loss`).
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct ShortfallFeedback {
     low_passed: Vector2<f64>,
     last_us: Option<u64>,
+    /// The commands of the last `velocity_shortfall_lag_s` and a frame (time, local NED).
+    commands: VecDeque<(u64, Vector2<f64>)>,
 }
 
 impl ShortfallFeedback {
     /// This frame's feedback (to add to `command`, local NED), at most
-    /// `velocity_trim_max_mps`. Late telemetry, or a gap of more than a frame or two
+    /// `velocity_trim_max_mps`: the command of `shortfall_lag_s` ago against the
+    /// vehicle's velocity now. Late telemetry, or a gap of more than a frame or two
     /// without guidance, starts the low-pass afresh.
-    pub fn update(&mut self, g: &GuidanceConfig, now_us: u64, vehicle: &VehicleSample, command: &Vector2<f64>) -> Vector2<f64> {
+    pub fn update(&mut self, g: &GuidanceConfig, now_us: u64, vehicle: &VehicleSample, command: &Vector2<f64>, platform_speed_mps: f64) -> Vector2<f64> {
         let late = too_late_to_feed_back(g, vehicle);
         if g.velocity_shortfall_gain <= 0.0 || late {
             *self = Self::default();
             return Vector2::zeros();
         }
-        let shortfall = command - vehicle.vel_in_ned.xy();
-        match self.last_us.map(|then| now_us.saturating_sub(then)) {
-            Some(elapsed_us) if elapsed_us > 0 && elapsed_us <= COMMAND_STALE_US => {
-                let dt = elapsed_us as f64 * 1e-6;
-                self.low_passed += (shortfall - self.low_passed) * (dt / (g.velocity_shortfall_tau_s.max(0.0) + dt));
-            }
-            Some(0) => {}
-            _ => self.low_passed = Vector2::zeros(),
+        let lag_us = (shortfall_lag_s(g, platform_speed_mps) * 1e6) as u64;
+        self.commands.push_back((now_us, *command));
+        while self.commands.get(1).is_some_and(|&(t, _)| t + lag_us <= now_us) {
+            self.commands.pop_front();
+        }
+        let lagged = command_at(&self.commands, now_us.saturating_sub(lag_us));
+        let elapsed_us = self.last_us.map(|then| now_us.saturating_sub(then));
+        let fresh = !matches!(elapsed_us, Some(e) if e <= COMMAND_STALE_US);
+        if fresh {
+            // Afresh: the commands before the gap are not what the vehicle flies.
+            self.low_passed = Vector2::zeros();
+            self.commands.retain(|&(t, _)| t == now_us);
+        }
+        let dt = elapsed_us.unwrap_or(0) as f64 * 1e-6;
+        let shortfall = lagged - vehicle.vel_in_ned.xy();
+        if !fresh && dt > 0.0 {
+            self.low_passed += (shortfall - self.low_passed) * (dt / (g.velocity_shortfall_tau_s.max(0.0) + dt));
         }
         self.last_us = Some(now_us);
         (self.low_passed * g.velocity_shortfall_gain).cap_magnitude(g.velocity_trim_max_mps)
     }
+}
+
+/// How long ago the command the shortfall is measured against was sent (s): the
+/// configured lag on a still platform, fading to none at `velocity_shortfall_lag_until_mps`.
+fn shortfall_lag_s(g: &GuidanceConfig, platform_speed_mps: f64) -> f64 {
+    let until = g.velocity_shortfall_lag_until_mps;
+    let slow = if until > 0.0 { (1.0 - platform_speed_mps / until).clamp(0.0, 1.0) } else { 1.0 };
+    g.velocity_shortfall_lag_s * slow
+}
+
+/// The command in force at `time_us` (held between frames), the oldest kept before them.
+fn command_at(commands: &VecDeque<(u64, Vector2<f64>)>, time_us: u64) -> Vector2<f64> {
+    let after = commands.partition_point(|&(t, _)| t <= time_us);
+    commands.get(after.saturating_sub(1)).map_or_else(Vector2::zeros, |&(_, c)| c)
 }
 
 /// The acceleration the vehicle's velocity model does not explain, taken out of the
@@ -156,6 +184,8 @@ mod tests {
     }
 
     const FRAME_US: u64 = 33_333;
+    /// A platform fast enough that the shortfall's lag has faded out.
+    const FAST: f64 = 8.0;
 
     /// A vehicle whose velocity goes a share of the way to the command each frame and
     /// loses `drag` m/s of it: a velocity loop without enough integral.
@@ -188,7 +218,7 @@ mod tests {
         let fly = |g: f64| {
             let (mut feedback, mut vel) = (ShortfallFeedback::default(), Vector2::zeros());
             for k in 0..600 {
-                let sent = want + feedback.update(&gain(g), k * FRAME_US, &vehicle(&vel, 0), &want);
+                let sent = want + feedback.update(&gain(g), k * FRAME_US, &vehicle(&vel, 0), &want, FAST);
                 vel += (sent - drag - vel) * 0.2;
             }
             want - vel
@@ -199,11 +229,11 @@ mod tests {
         let mut capped = ShortfallFeedback::default();
         let mut out = Vector2::zeros();
         for k in 0..100 {
-            out = capped.update(&gain(2.0), k * FRAME_US, &vehicle(&Vector2::zeros(), 0), &want);
+            out = capped.update(&gain(2.0), k * FRAME_US, &vehicle(&Vector2::zeros(), 0), &want, FAST);
         }
         assert!((out.norm() - 1.0).abs() < 1e-12 && out.x > 0.0, "{out:?}");
         // On telemetry older than the limit (0.1 s by default) there is none.
-        let late = capped.update(&gain(2.0), 100 * FRAME_US, &vehicle(&Vector2::zeros(), 200_000), &want);
+        let late = capped.update(&gain(2.0), 100 * FRAME_US, &vehicle(&Vector2::zeros(), 200_000), &want, FAST);
         assert_eq!(late, Vector2::zeros());
     }
 
@@ -216,10 +246,37 @@ mod tests {
         let mut sent = Vector2::zeros();
         for k in 0..150 {
             let want = if k < 10 { Vector2::zeros() } else { Vector2::new(3.0, 0.0) };
-            sent = want + feedback.update(&gain(2.0), k * FRAME_US, &vehicle(&flown, 0), &want);
+            sent = want + feedback.update(&gain(2.0), k * FRAME_US, &vehicle(&flown, 0), &want, FAST);
             flown = sent;
         }
         assert!((sent - Vector2::new(3.0, 0.0)).norm() < 1e-3, "still {sent:?} after 4.7 s");
+    }
+
+    #[test]
+    fn on_a_slow_platform_the_shortfall_is_the_lagged_command_against_the_velocity() {
+        let g = gain(2.0);
+        assert_eq!(shortfall_lag_s(&g, 0.0), 0.5);
+        assert!((shortfall_lag_s(&g, 1.5) - 0.25).abs() < 1e-12);
+        assert_eq!(shortfall_lag_s(&g, 3.0), 0.0);
+        assert_eq!(shortfall_lag_s(&GuidanceConfig { velocity_shortfall_lag_until_mps: 0.0, ..g.clone() }, 9.0), 0.5);
+        // A velocity that follows the command 0.5 s late, short by `drag` (the
+        // feedback itself left out of it): on a still platform a step in the command is
+        // no shortfall and the drag is; behind a fast one the step counts in full.
+        let drag = Vector2::new(0.3, 0.0);
+        let frames_late = (0.5e6 / FRAME_US as f64).ceil() as u64;
+        let want = |k: u64| if k < 120 { Vector2::zeros() } else { Vector2::new(2.0, 0.0) };
+        let fly = |speed: f64| {
+            let mut feedback = ShortfallFeedback::default();
+            (0..240u64).map(|k| feedback.update(&g, k * FRAME_US, &vehicle(&(want(k.saturating_sub(frames_late)) - drag), 0), &want(k), speed)).collect::<Vec<_>>()
+        };
+        let answer = |extras: &[Vector2<f64>]| extras[120..150].iter().map(|e| (e - extras[119]).norm()).fold(0.0, f64::max);
+        let (still, fast) = (fly(0.0), fly(FAST));
+        assert!(answer(&still) < 1e-3, "a still platform answered the step with {} m/s", answer(&still));
+        // Up to the cap (1 m/s) from the drag's 0.6.
+        assert!(answer(&fast) > 0.39, "behind a fast platform the step is answered: {} m/s", answer(&fast));
+        for extras in [&still, &fast] {
+            assert!((extras[239] - drag * 2.0).norm() < 1e-3, "the drag is fed back at the gain: {:?}", extras[239]);
+        }
     }
 
     /// A vehicle whose velocity closes on the setpoint sent with a 0.55 s time constant
