@@ -490,15 +490,11 @@ impl Mission {
         let axis = vehicle.ned_from_body * Vector3::z();
         if axis.z > 0.5 {
             let slope = axis.xy() / axis.z;
-            let alpha = (dt / (g.view_tau_s + dt)).clamp(0.0, 1.0);
-            self.view_slope += (slope - self.view_slope) * alpha;
+            self.view_slope += (slope - self.view_slope) * low_pass_share(dt, g.view_tau_s);
         }
         // The view the platform's acceleration will take the vehicle to, low-passed the
         // same way: its change, not yet in the attitude's low-pass, leads it.
-        {
-            let alpha = (dt / (g.view_tau_s + dt)).clamp(0.0, 1.0);
-            self.accel_view_slope += (accel_view_slope(&platform.accel) - self.accel_view_slope) * alpha;
-        }
+        self.accel_view_slope += (accel_view_slope(&platform.accel) - self.accel_view_slope) * low_pass_share(dt, g.view_tau_s);
         let aim = self.aim_point(&vehicle_xy, platform, height);
         let error = aim - vehicle_xy;
         self.aim_error = Some(error);
@@ -923,6 +919,15 @@ impl Mission {
 /// Where the camera's axis meets the ground per metre of height (NED, horizontal) on
 /// a vehicle flying the platform's acceleration `accel`: its thrust leans along the
 /// acceleration, its down axis (the camera's) against it, by atan(a / g).
+/// The share of the way a first-order low-pass with time constant `tau_s` moves
+/// towards its input over `dt_s`: none over no time, all of it with no time constant.
+fn low_pass_share(dt_s: f64, tau_s: f64) -> f64 {
+    if dt_s <= 0.0 {
+        return 0.0;
+    }
+    (dt_s / (tau_s.max(0.0) + dt_s)).clamp(0.0, 1.0)
+}
+
 fn accel_view_slope(accel: &Vector2<f64>) -> Vector2<f64> {
     -accel / GRAVITY_MPS2
 }

@@ -13,6 +13,7 @@ use std::collections::VecDeque;
 
 use nalgebra::Vector2;
 
+use super::low_pass_share;
 use crate::config::GuidanceConfig;
 use crate::estimate::VehicleSample;
 
@@ -101,7 +102,7 @@ impl ShortfallFeedback {
         let dt = elapsed_us.unwrap_or(0) as f64 * 1e-6;
         let shortfall = lagged - vehicle.vel_in_ned.xy();
         if !fresh && dt > 0.0 {
-            self.low_passed += (shortfall - self.low_passed) * (dt / (g.velocity_shortfall_tau_s.max(0.0) + dt));
+            self.low_passed += (shortfall - self.low_passed) * low_pass_share(dt, g.velocity_shortfall_tau_s);
         }
         self.last_us = Some(now_us);
         (self.low_passed * g.velocity_shortfall_gain).cap_magnitude(g.velocity_trim_max_mps)
@@ -152,7 +153,7 @@ impl DisturbanceObserver {
             Some((then_us, last_vel, sent)) if now_us > then_us && now_us - then_us <= COMMAND_STALE_US => {
                 let dt = (now_us - then_us) as f64 * 1e-6;
                 let unexplained = (vel - last_vel) / dt - (sent - last_vel) / g.vehicle_velocity_tau_s;
-                self.estimate += (unexplained - self.estimate) * (dt / (g.disturbance_tau_s + dt));
+                self.estimate += (unexplained - self.estimate) * low_pass_share(dt, g.disturbance_tau_s);
             }
             Some((then_us, ..)) if now_us == then_us => {}
             _ => self.estimate = Vector2::zeros(),
