@@ -916,9 +916,6 @@ impl Mission {
     }
 }
 
-/// Where the camera's axis meets the ground per metre of height (NED, horizontal) on
-/// a vehicle flying the platform's acceleration `accel`: its thrust leans along the
-/// acceleration, its down axis (the camera's) against it, by atan(a / g).
 /// The share of the way a first-order low-pass with time constant `tau_s` moves
 /// towards its input over `dt_s`: none over no time, all of it with no time constant.
 fn low_pass_share(dt_s: f64, tau_s: f64) -> f64 {
@@ -928,6 +925,9 @@ fn low_pass_share(dt_s: f64, tau_s: f64) -> f64 {
     (dt_s / (tau_s.max(0.0) + dt_s)).clamp(0.0, 1.0)
 }
 
+/// Where the camera's axis meets the ground per metre of height (NED, horizontal) on
+/// a vehicle flying the platform's acceleration `accel`: its thrust leans along the
+/// acceleration, its down axis (the camera's) against it, by atan(a / g).
 fn accel_view_slope(accel: &Vector2<f64>) -> Vector2<f64> {
     -accel / GRAVITY_MPS2
 }

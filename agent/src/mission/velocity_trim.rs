@@ -86,22 +86,21 @@ impl ShortfallFeedback {
             *self = Self::default();
             return Vector2::zeros();
         }
-        let lag_us = (shortfall_lag_s(g, platform_speed_mps) * 1e6) as u64;
-        self.commands.push_back((now_us, *command));
-        while self.commands.get(1).is_some_and(|&(t, _)| t + lag_us <= now_us) {
-            self.commands.pop_front();
-        }
-        let lagged = command_at(&self.commands, now_us.saturating_sub(lag_us));
         let elapsed_us = self.last_us.map(|then| now_us.saturating_sub(then));
         let fresh = !matches!(elapsed_us, Some(e) if e <= COMMAND_STALE_US);
         if fresh {
             // Afresh: the commands before the gap are not what the vehicle flies.
             self.low_passed = Vector2::zeros();
-            self.commands.retain(|&(t, _)| t == now_us);
+            self.commands.clear();
         }
-        let dt = elapsed_us.unwrap_or(0) as f64 * 1e-6;
-        let shortfall = lagged - vehicle.vel_in_ned.xy();
-        if !fresh && dt > 0.0 {
+        let lag_us = (shortfall_lag_s(g, platform_speed_mps) * 1e6) as u64;
+        self.commands.push_back((now_us, *command));
+        while self.commands.get(1).is_some_and(|&(t, _)| t + lag_us <= now_us) {
+            self.commands.pop_front();
+        }
+        if !fresh {
+            let dt = elapsed_us.unwrap_or(0) as f64 * 1e-6;
+            let shortfall = command_at(&self.commands, now_us.saturating_sub(lag_us)) - vehicle.vel_in_ned.xy();
             self.low_passed += (shortfall - self.low_passed) * low_pass_share(dt, g.velocity_shortfall_tau_s);
         }
         self.last_us = Some(now_us);
