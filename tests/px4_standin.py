@@ -32,6 +32,7 @@ def main():
     p.add_argument("--silent-after", type=int, default=0, help="stop answering after this many sensors (PX4 frozen)")
     p.add_argument("--hitl", action=argparse.BooleanOptionalAction, default=True, help="heartbeat says HIL_ENABLED")
     p.add_argument("--throttle", type=float, default=0.5, help="motor command once armed")
+    p.add_argument("--mode-when-armed", default="", help="MAIN.SUB: once armed, the heartbeat's custom_mode (a Pixhawk's serial link carries one; PX4 SITL's simulator link does not)")
     args = p.parse_args()
 
     if args.kind == "tcp":
@@ -51,6 +52,8 @@ def main():
         send = lambda b: os.write(fd, b)
         recv = lambda: os.read(fd, 65536)
 
+    main_mode, _, sub_mode = args.mode_when_armed.partition(".")
+    armed_custom_mode = (int(main_mode) << 16 | int(sub_mode or 0) << 24) if main_mode else 0
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     mav.robust_parsing = True
     base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink2.MAV_MODE_FLAG_HIL_ENABLED if args.hitl else 0)
@@ -147,7 +150,8 @@ def main():
                 send(mav.hil_actuator_controls_encode(m.time_usec, controls, mode, 1).pack(mav))
                 answered += 1
                 if answered % 250 == 0:
-                    send(mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, base_mode | (mavlink2.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), 0, mavlink2.MAV_STATE_ACTIVE).pack(mav))
+                    custom = armed_custom_mode if armed else 0
+                    send(mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, base_mode | (mavlink2.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0), custom, mavlink2.MAV_STATE_ACTIVE).pack(mav))
     wall = time.monotonic() - t_wall0
     span_s = (times[-1] - times[0]) * 1e-6 if len(times) > 1 else 0.0
     summary = {

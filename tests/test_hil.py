@@ -111,7 +111,7 @@ def test_the_serial_path_over_a_pty_is_paced_by_the_wall_clock(tmp_path):
         rig = hil(tmp_path, "--serial", name, "--baud", "921600", "--duration", "2")
         rig.wait_for_line("serial ")
         started = time.monotonic()
-        s = standin("fd", master, "--sensors", "100000", pass_fds=[master])
+        s = standin("fd", master, "--sensors", "100000", "--mode-when-armed", "4.2", pass_fds=[master])
         assert rig.proc.wait(timeout=60) == 0, rig.report()
         summary = json.loads(s.stdout)
         assert summary["problems"] == [], summary["problems"]
@@ -121,6 +121,10 @@ def test_the_serial_path_over_a_pty_is_paced_by_the_wall_clock(tmp_path):
         ended = rig.wait_for_line("ended ")
         assert "serial link load" in ended and "overruns" in ended
         assert run_end(tmp_path / "hil.mcap")["hil"]["link_load"] > 0
+        # A board's heartbeat carries its flight mode, and the record follows it: what
+        # the actuator controls say until then, AUTO.TAKEOFF from its armed heartbeat.
+        modes = [s["mode"] for s in records(tmp_path / "hil.mcap", "/truth/state")]
+        assert modes[0] == "DISARMED" and modes[-1] == "AUTO.TAKEOFF", sorted(set(modes))
     finally:
         os.close(master)
 

@@ -16,6 +16,7 @@ use crate::link::codec::{Decoded, Encoder, StreamDecoder};
 use crate::record::topics::{self, Party, RunEnd, TruthState};
 use crate::record::{record_mavlink, Recorder, Topic};
 use crate::vehicle::autopilot::Outgoing;
+use crate::vehicle::modes::px4_mode_name;
 
 #[derive(Debug, Clone)]
 pub struct HilOptions {
@@ -135,6 +136,10 @@ pub struct HilLink<S> {
     forwarded: Option<Vec<(Decoded, Vec<u8>)>>,
     /// Frames for PX4 from elsewhere (the agent), written before the next sensors.
     to_px4: Vec<u8>,
+    /// The flight mode the autopilot's HEARTBEAT last gave, where the link carries
+    /// one: a Pixhawk's serial link does; PX4 SITL's simulator link sends
+    /// `custom_mode` 0 without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.
+    mode: Option<String>,
 }
 
 /// How the link ended, and why in words.
@@ -158,6 +163,7 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
             last_heard: Instant::now(),
             forwarded: None,
             to_px4: Vec::new(),
+            mode: None,
         }
     }
 
@@ -169,6 +175,11 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
 
     pub fn take_forwarded(&mut self) -> Vec<(Decoded, Vec<u8>)> {
         self.forwarded.as_mut().map(std::mem::take).unwrap_or_default()
+    }
+
+    /// The flight mode PX4 last reported on this link, if it reports one here.
+    pub fn mode(&self) -> Option<&str> {
+        self.mode.as_deref()
     }
 
     /// MAVLink for PX4 from elsewhere, sent with the next sensors.
@@ -293,10 +304,15 @@ impl<S: AsyncRead + AsyncWrite> HilLink<S> {
                 _ => record_mavlink(rec, t_ns, Party::Px4, Party::Simulator, d, raw)?,
             }
             let Decoded::Message(h, m) = d else { continue };
-            if let (false, 1, MavMessage::HEARTBEAT(hb)) = (self.hitl_checked, h.component_id, m) {
-                self.hitl_checked = true;
-                if !hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_HIL_ENABLED) {
-                    return Ok(Some((HilEnd::NotInHitlMode, NOT_IN_HITL.into())));
+            if let (1, MavMessage::HEARTBEAT(hb)) = (h.component_id, m) {
+                if !self.hitl_checked {
+                    self.hitl_checked = true;
+                    if !hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_HIL_ENABLED) {
+                        return Ok(Some((HilEnd::NotInHitlMode, NOT_IN_HITL.into())));
+                    }
+                }
+                if hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) && hb.custom_mode != 0 {
+                    self.mode = Some(px4_mode_name(hb.custom_mode));
                 }
             }
             replies.extend(sim.receive(m));
@@ -354,7 +370,9 @@ pub async fn run_with_console<S: AsyncRead + AsyncWrite>(
             }
         }
         if periods % TRUTH_EVERY_PERIODS == 0 {
-            rec.write(Topic::TruthState, t_ns, &TruthState::of(&sim.world, t_ns, sim.armed(), if sim.armed() { "ARMED" } else { "DISARMED" }))?;
+            // Without a mode on the link, what the actuator controls say.
+            let mode = link.mode().unwrap_or(if sim.armed() { "ARMED" } else { "DISARMED" });
+            rec.write(Topic::TruthState, t_ns, &TruthState::of(&sim.world, t_ns, sim.armed(), mode))?;
         }
     }
 }

@@ -89,9 +89,52 @@ impl FlightMode {
     }
 }
 
+/// A HEARTBEAT's `custom_mode` by PX4's name for it: every mode PX4 reports (its
+/// `px4_custom_mode.h`), the ones the built-in vehicle does not fly included, so a
+/// record of a real PX4 names its mission or acro flight too; `custom N` otherwise.
+pub fn px4_mode_name(custom_mode: u32) -> String {
+    let (main, sub) = ((custom_mode >> 16) as u8, (custom_mode >> 24) as u8);
+    let name = match (main, sub) {
+        (1, _) => "MANUAL",
+        (2, _) => "ALTCTL",
+        (3, 1) => "POSCTL.ORBIT",
+        (3, 2) => "POSCTL.SLOW",
+        (3, _) => "POSCTL",
+        (4, 1) => "AUTO.READY",
+        (4, 2) => "AUTO.TAKEOFF",
+        (4, 3) => "AUTO.LOITER",
+        (4, 4) => "AUTO.MISSION",
+        (4, 5) => "AUTO.RTL",
+        (4, 6) => "AUTO.LAND",
+        (4, 8) => "AUTO.FOLLOW_TARGET",
+        (4, 9) => "AUTO.PRECLAND",
+        (4, 10) => "AUTO.VTOL_TAKEOFF",
+        (4, n @ 11..=18) => return format!("AUTO.EXTERNAL{}", n - 10),
+        (5, _) => "ACRO",
+        (6, _) => "OFFBOARD",
+        (7, _) => "STABILIZED",
+        (8, _) => "RATTITUDE",
+        (10, _) => "TERMINATION",
+        _ => return format!("custom {custom_mode}"),
+    };
+    name.to_string()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_flown_mode_has_the_name_px4_gives_it_and_the_others_too() {
+        for m in [FlightMode::Manual, FlightMode::Altctl, FlightMode::Posctl, FlightMode::Offboard, FlightMode::Stabilized, FlightMode::Takeoff, FlightMode::Hold, FlightMode::Rtl, FlightMode::Land, FlightMode::Precland, FlightMode::Descend] {
+            assert_eq!(px4_mode_name(m.custom_mode()), m.name());
+        }
+        assert_eq!(px4_mode_name(4 << 16 | 4 << 24), "AUTO.MISSION");
+        assert_eq!(px4_mode_name(4 << 16 | 12 << 24), "AUTO.EXTERNAL2");
+        assert_eq!(px4_mode_name(5 << 16), "ACRO");
+        assert_eq!(px4_mode_name(0), "custom 0");
+        assert_eq!(px4_mode_name(4 << 16 | 7 << 24), format!("custom {}", 4 << 16 | 7 << 24));
+    }
 
     #[test]
     fn custom_modes_match_px4() {

@@ -23,7 +23,7 @@ use crate::link::codec::{Decoded, Encoder};
 use crate::record::topics::Party;
 use crate::record::Recorder;
 use crate::vehicle::autopilot::{GeoOrigin, Outgoing};
-use crate::vehicle::modes::FlightMode;
+use crate::vehicle::modes::px4_mode_name;
 use crate::world::multicopter::{Airframe, BodyState};
 use crate::world::wind::{Wind, WindConfig};
 use crate::world::World;
@@ -187,7 +187,7 @@ impl AttachSide {
             MavMessage::HIL_ACTUATOR_CONTROLS(c) => self.armed = c.mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED),
             MavMessage::HEARTBEAT(hb) => {
                 self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-                self.mode = FlightMode::from_custom_mode(hb.custom_mode).map_or_else(|| format!("custom {}", hb.custom_mode), |m| m.name().to_string());
+                self.mode = px4_mode_name(hb.custom_mode);
             }
             MavMessage::EXTENDED_SYS_STATE(s) => {
                 // PX4's height estimate settles by tens of centimetres in its first

@@ -34,7 +34,7 @@ use crate::run::end::{record_run_end, EndCause, FlightReport};
 use crate::run::log::Log;
 use crate::run::router::{Frames, From, Router, API_LINK, GCS_LINK};
 use crate::sensors::SensorConfig;
-use crate::vehicle::modes::FlightMode;
+use crate::vehicle::modes::px4_mode_name;
 use crate::world::wind::WindSample;
 use crate::world::World;
 
@@ -117,7 +117,7 @@ impl<S: AsyncRead + AsyncWrite> HilSide<S> {
             if router.is_vehicle(h) {
                 if let MavMessage::HEARTBEAT(hb) = m {
                     self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-                    self.mode = FlightMode::from_custom_mode(hb.custom_mode).map_or_else(|| format!("custom {}", hb.custom_mode), |m| m.name().to_string());
+                    self.mode = px4_mode_name(hb.custom_mode);
                 }
                 if let Some(clock) = self.clock.as_mut() {
                     clock.observe(m, self.sim.time_us());

@@ -14,7 +14,7 @@ use regex::Regex;
 use super::{enum_name, mav_cmd, mav_result, mode_by_name, result_name, Action, NumberCheck, ParamNumber, SetpointFrame, StepSpec, RATE_WINDOW_S};
 use crate::record::topics::{SeenValue, StepResult, StepVerdict};
 use crate::scenario::{parse_comparison, Criterion};
-use crate::vehicle::modes::FlightMode;
+use crate::vehicle::modes::px4_mode_name;
 
 /// A command unacknowledged this long is sent again (as QGroundControl and MAVSDK do),
 /// at most `COMMAND_SENDS` times in all.
@@ -127,11 +127,6 @@ fn seen_at(value: String, t_us: u64) -> SeenValue {
 
 fn never() -> SeenValue {
     SeenValue { value: "nothing".into(), time_s: None }
-}
-
-/// A PX4 mode's name from a HEARTBEAT's custom_mode.
-pub fn mode_name(custom_mode: u32) -> String {
-    FlightMode::from_custom_mode(custom_mode).map_or_else(|| format!("custom_mode {custom_mode}"), |m| m.name().to_string())
 }
 
 /// A PARAM_VALUE's value: PX4 sends integers byte-wise in the float's bits.
@@ -398,7 +393,7 @@ impl StepRunner {
         }
         if let Some(want) = &e.mode {
             let (holds, value) = match seen.heartbeat {
-                Some((t, _, custom)) => (mode_name(custom) == *want, seen_at(mode_name(custom), t)),
+                Some((t, _, custom)) => (px4_mode_name(custom) == *want, seen_at(px4_mode_name(custom), t)),
                 None => (false, never()),
             };
             out.push(Check { key: "mode".into(), expected: want.clone(), holds, seen: value });
