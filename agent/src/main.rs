@@ -124,17 +124,12 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            eprintln!("agent: error: {}", describe(&e));
+            eprintln!("agent: error: {}", vision_contract::error::one_line(e.as_ref()));
             ExitCode::from(2)
         }
     }
 }
 
-/// An error and its causes on one line, each said once: the library's errors end with
-/// their source's text already, which `{:#}` would say again.
-fn describe(e: &anyhow::Error) -> String {
-    e.chain().skip(1).map(|cause| cause.to_string()).fold(e.to_string(), |text, cause| if text.ends_with(&cause) { text } else { format!("{text}: {cause}") })
-}
 
 fn fly(args: RunArgs) -> anyhow::Result<u8> {
     let missing = |flag: &str| anyhow::anyhow!("{flag} is required (see agent --help)");

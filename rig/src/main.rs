@@ -420,29 +420,16 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(BadInput(e)) => {
-            eprintln!("rig: error: {}", describe(&e));
+            eprintln!("rig: error: {}", vision_contract::error::one_line(e.as_ref()));
             ExitCode::from(2)
         }
         Err(Runtime(e)) => {
-            eprintln!("rig: error: {}", describe(&e));
+            eprintln!("rig: error: {}", vision_contract::error::one_line(e.as_ref()));
             ExitCode::from(1)
         }
     }
 }
 
-/// An error and its causes on one line, each cause said once: the library's errors
-/// already end with their source's text ("FILE: No such file or directory"), which
-/// anyhow's `{:#}` would repeat after them.
-fn describe(e: &anyhow::Error) -> String {
-    let mut text = e.to_string();
-    for cause in e.chain().skip(1) {
-        let cause = cause.to_string();
-        if !text.ends_with(&cause) {
-            text = format!("{text}: {cause}");
-        }
-    }
-    text
-}
 
 /// The program `--agent` names, or the `agent` beside `rig`: a missing one (or a
 /// folder) is refused before any run starts, not found out by each run in turn.
@@ -1033,11 +1020,11 @@ fn run_eval(args: EvalArgs) -> Result<ExitCode, Failure> {
             // A record that cannot be read is named and the others still judged.
             Err(e) => match record_input(f, e) {
                 BadInput(e) => {
-                    eprintln!("rig: error: {}", describe(&e));
+                    eprintln!("rig: error: {}", vision_contract::error::one_line(e.as_ref()));
                     bad += 1;
                 }
                 Runtime(e) => {
-                    eprintln!("rig: error: {}", describe(&e));
+                    eprintln!("rig: error: {}", vision_contract::error::one_line(e.as_ref()));
                     runtime_failures += 1;
                 }
             },

@@ -44,3 +44,36 @@ pub(crate) fn load_toml<T: serde::de::DeserializeOwned>(path: &std::path::Path) 
 pub(crate) fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, path: &std::path::Path) -> Result<T> {
     toml::from_str(text).map_err(|e| Error::Toml { file: path.to_path_buf(), message: e.to_string() })
 }
+
+/// An error and its causes on one line, each cause said once: the crates' errors end
+/// with their source's text already ("FILE: No such file or directory"), which
+/// anyhow's `{:#}` would say again. Both binaries print their last error with it.
+pub fn one_line(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut text = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let said = c.to_string();
+        if !text.ends_with(&said) {
+            text = format!("{text}: {said}");
+        }
+        cause = c.source();
+    }
+    text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("{0}: reading")]
+    struct Outer(#[source] std::io::Error);
+
+    #[test]
+    fn each_cause_is_said_once_and_the_new_ones_are_added() {
+        let io = || std::io::Error::new(std::io::ErrorKind::NotFound, "No such file or directory");
+        let repeats = Error::Io { path: "a.toml".into(), source: io() };
+        assert_eq!(one_line(&repeats), "a.toml: No such file or directory");
+        assert_eq!(one_line(&Outer(io())), "No such file or directory: reading: No such file or directory");
+    }
+}
