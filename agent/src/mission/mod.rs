@@ -198,6 +198,9 @@ pub struct Mission {
     /// This frame's error to the intercepting guidance's aim point (NED), when it ran:
     /// recorded beside the integral so that a record shows what wound it up.
     aim_error: Option<Vector2<f64>>,
+    /// This frame's shortfall feedback and disturbance observer terms (NED, m/s), when
+    /// the intercepting guidance ran: recorded, so a record shows what each added.
+    feedback_terms: Option<(Vector2<f64>, Vector2<f64>)>,
     outcome: Option<Outcome>,
 }
 
@@ -261,6 +264,7 @@ impl Mission {
             last_yaw_rate: 0.0,
             accel_feedforward: None,
             aim_error: None,
+            feedback_terms: None,
             outcome: None,
         }
     }
@@ -521,8 +525,10 @@ impl Mission {
         let mut v = without_integral + self.integral * g.ki;
         let may_grow = (v + self.velocity_trim.trim()).norm() < limit;
         v += self.velocity_trim.update(input.time_us, g.velocity_trim_tau_s, g.velocity_trim_max_mps, &vehicle.vel_in_ned.xy(), &v, may_grow);
-        v += self.shortfall_feedback.update(&g, input.time_us, &vehicle, &v, speed);
-        v += self.disturbance.update(&g, input.time_us, &vehicle);
+        let shortfall = self.shortfall_feedback.update(&g, input.time_us, &vehicle, &v, speed);
+        let disturbance = self.disturbance.update(&g, input.time_us, &vehicle);
+        v += shortfall + disturbance;
+        self.feedback_terms = Some((shortfall, disturbance));
         if v.norm() > limit {
             v *= limit / v.norm();
         }
@@ -620,6 +626,7 @@ impl Mission {
         // Set again by this frame's intercepting guidance, if it runs.
         self.accel_feedforward = None;
         self.aim_error = None;
+        self.feedback_terms = None;
         let dt = self.last_time_us.map_or(1.0 / 30.0, |t| now.saturating_sub(t) as f64 * 1e-6);
         self.last_time_us = Some(now);
         if self.outcome.is_some() {
@@ -910,6 +917,16 @@ impl Mission {
             if self.config.guidance.velocity_trim_tau_s > 0.0 {
                 out.push(Action::Value("trim_vn", self.velocity_trim.trim().x));
                 out.push(Action::Value("trim_ve", self.velocity_trim.trim().y));
+            }
+        }
+        if let Some((shortfall, disturbance)) = self.feedback_terms {
+            if self.config.guidance.velocity_shortfall_gain > 0.0 {
+                out.push(Action::Value("sf_vn", shortfall.x));
+                out.push(Action::Value("sf_ve", shortfall.y));
+            }
+            if self.config.guidance.disturbance_tau_s > 0.0 {
+                out.push(Action::Value("dob_vn", disturbance.x));
+                out.push(Action::Value("dob_ve", disturbance.y));
             }
         }
         out

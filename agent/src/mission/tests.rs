@@ -472,6 +472,41 @@ fn in_a_steady_drift(integral_max_error_m: f64) -> (Vector2<f64>, f64) {
     (integral_term(&sim), (sim.pos - sim.pad).norm())
 }
 
+/// The last value of `name` the mission sent (NAMED_VALUE_FLOAT).
+fn last_value(sim: &Sim, name: &str) -> Option<f64> {
+    sim.log.iter().rev().find_map(|a| match a {
+        Action::Value(n, v) if *n == name => Some(*v),
+        _ => None,
+    })
+}
+
+#[test]
+fn the_shortfall_fed_back_is_recorded_and_the_observer_only_when_it_is_on() {
+    let follow_in_drift = |config: AgentConfig| {
+        let mut sim = Sim::new(config);
+        sim.drift = Vector2::new(0.0, -0.2);
+        sim.run_until(Stage::Search, false, 20.0);
+        sim.pad = sim.pos;
+        for _ in 0..300 {
+            sim.frame(true);
+        }
+        sim
+    };
+    let mut config = AgentConfig::default();
+    config.mission.kind = MissionKind::Follow;
+    let sim = follow_in_drift(config.clone());
+    // The wind takes 0.2 m/s west off what the vehicle is told: the feedback adds east.
+    let east = last_value(&sim, "sf_ve").expect("no shortfall recorded");
+    assert!(east > 0.05 && last_value(&sim, "sf_vn").is_some_and(|n| n.abs() < 0.05), "sf_ve {east}");
+    assert_eq!(last_value(&sim, "dob_ve"), None, "the observer is off by default");
+
+    config.guidance.velocity_shortfall_gain = 0.0;
+    config.guidance.disturbance_tau_s = 0.3;
+    let sim = follow_in_drift(config);
+    assert_eq!(last_value(&sim, "sf_ve"), None, "no shortfall with its gain at 0");
+    assert!(last_value(&sim, "dob_ve").is_some(), "the observer's term is recorded when it is on");
+}
+
 #[test]
 fn a_small_steady_error_is_integrated_away() {
     let (term, off) = in_a_steady_drift(0.3);
