@@ -5,4 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 cargo test --workspace --release
+# The criterion benchmarks, each run once as a test: a benchmark that no longer builds
+# or panics is a rerun command in the README that does not work.
+cargo test --workspace --release --bench '*'
 .venv/bin/python -m pytest tests -v -rs

@@ -9,7 +9,7 @@ use agent::estimate::VehicleSample;
 use agent::mission::{FrameInput, Mission, VehicleStatus};
 use agent::pipeline::FramePipeline;
 use criterion::{criterion_group, criterion_main, Criterion};
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use vision_contract::camera::CameraModel;
 use vision_contract::pad::PadLayout;
 
@@ -32,10 +32,10 @@ fn bench(c: &mut Criterion) {
         c.bench_function(&name, |b| {
             b.iter(|| {
                 t += 33_333;
-                let vehicle = VehicleSample { time_us: t, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::new(0.0, 0.0, -2.0), vel_in_ned: Vector3::zeros() };
-                let status = VehicleStatus { last_heartbeat_us: Some(t), armed: true, offboard: true, on_ground: false };
+                let vehicle = VehicleSample { time_us: t, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::new(0.0, 0.0, -2.0), vel_in_ned: Vector3::zeros(), telemetry_age_us: 0, local_from_agent_xy: Vector2::zeros() };
+                let status = VehicleStatus { last_heartbeat_us: Some(t), armed: true, offboard: true, on_ground: false, xy_speed_limit_mps: None };
                 let pad = pipeline.process(&frame, 640, 480, Some(&vehicle)).unwrap();
-                mission.update(&FrameInput { time_us: t, status, vehicle: Some(vehicle), pad })
+                mission.update(&FrameInput::in_time(t, status, Some(vehicle), pad))
             })
         });
     }

@@ -121,7 +121,7 @@ pub fn frame_to_setpoint(layout: &PadLayout, camera: &CameraModel, frames: &[Vec
         for lane in &mut lanes {
             for frame in frames {
                 t_us += 33_333;
-                let vehicle = VehicleSample { time_us: t_us, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::new(0.0, 0.0, -2.0), vel_in_ned: Vector3::zeros(), telemetry_age_us: 0 };
+                let vehicle = VehicleSample { time_us: t_us, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::new(0.0, 0.0, -2.0), vel_in_ned: Vector3::zeros(), telemetry_age_us: 0, local_from_agent_xy: nalgebra::Vector2::zeros() };
                 let status = VehicleStatus { last_heartbeat_us: Some(t_us), armed: true, offboard: true, on_ground: false, xy_speed_limit_mps: None };
                 let started = Instant::now();
                 let pad = lane.pipeline.process(frame, w, h, Some(&vehicle))?;

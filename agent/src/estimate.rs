@@ -16,6 +16,12 @@ pub struct VehicleSample {
     /// How far `time_us` lies beyond the latest telemetry: 0 when it was interpolated
     /// between samples, the link's latency (and more) when the telemetry is late.
     pub telemetry_age_us: u64,
+    /// What takes a horizontal position in the agent's frame (`pos_in_ned`'s: with
+    /// `VehiclePosition::Velocity` the integrated velocity's) to the autopilot's own
+    /// local frame, as its latest LOCAL_POSITION_NED gives it: what the two disagree by.
+    /// Zero with `VehiclePosition::Telemetry`. Messages that name a place for the
+    /// autopilot (LANDING_TARGET) add it.
+    pub local_from_agent_xy: Vector2<f64>,
 }
 
 /// Where the vehicle's horizontal position comes from.
@@ -112,7 +118,9 @@ impl VehicleTrack {
         let position_age_us = time_us.saturating_sub(self.position.back()?.0);
         let (pos, vel) = if position_age_us > 0 { (last_pos + last_vel * (position_age_us.min(MAX_EXTRAPOLATION_US) as f64 * 1e-6), last_vel) } else { (pos, vel) };
         let telemetry_age_us = self.age_at(time_us).unwrap_or(0);
-        Some(VehicleSample { time_us, ned_from_body: att, pos_in_ned: pos, vel_in_ned: vel, telemetry_age_us })
+        let latest = &self.position.back()?.1;
+        let local_from_agent_xy = latest.reported.xy() - latest.pos.xy();
+        Some(VehicleSample { time_us, ned_from_body: att, pos_in_ned: pos, vel_in_ned: vel, telemetry_age_us, local_from_agent_xy })
     }
 
     /// The latest telemetry, taken as the vehicle at `time_us` of another clock (a
@@ -547,6 +555,9 @@ mod tests {
         assert!((by_telemetry.at(2_000_000).unwrap().pos_in_ned - Vector3::new(1.0, 2.0, -3.1)).norm() < 1e-9);
         // Halfway between samples, interpolated as the reported positions are.
         assert!((by_velocity.at(1_950_000).unwrap().pos_in_ned.y - 2.285).abs() < 1e-9);
+        // What the two frames disagree by, to put a place back in the autopilot's.
+        assert!((end.local_from_agent_xy - Vector2::new(0.0, -0.3)).norm() < 1e-9, "{end:?}");
+        assert_eq!(by_telemetry.at(2_000_000).unwrap().local_from_agent_xy, Vector2::zeros());
     }
 
     #[test]

@@ -661,7 +661,9 @@ impl Mission {
                 self.seen_since_us = Some(now);
             }
             self.last_seen_us = Some(now);
-            let (pos, _) = self.filter.estimate(now).unwrap_or((vehicle.pos_in_ned.xy(), Vector2::zeros()));
+            let (pos_in_agent, _) = self.filter.estimate(now).unwrap_or((vehicle.pos_in_ned.xy(), Vector2::zeros()));
+            // In the autopilot's local frame, where its precision landing looks for it.
+            let pos = pos_in_agent + vehicle.local_from_agent_xy;
             let distance = pad.pos_in_ned.norm();
             out.push(Action::LandingTarget {
                 pos_in_ned: Vector3::new(pos.x, pos.y, self.filter.z_in_ned.unwrap_or(vehicle.pos_in_ned.z + pad.pos_in_ned.z)),

@@ -57,6 +57,8 @@ struct Sim {
     telemetry_age_us: u64,
     /// What the wind adds to the vehicle's velocity over its setpoint (NED, m/s).
     drift: Vector2<f64>,
+    /// Where the autopilot's local frame has the vehicle, less where the agent has it.
+    local_from_agent_xy: Vector2<f64>,
 }
 
 impl Sim {
@@ -74,6 +76,7 @@ impl Sim {
             log: Vec::new(),
             telemetry_age_us: 0,
             drift: Vector2::zeros(),
+            local_from_agent_xy: Vector2::zeros(),
         }
     }
 
@@ -86,6 +89,7 @@ impl Sim {
             pos_in_ned: Vector3::new(self.pos.x, self.pos.y, -self.height),
             vel_in_ned: Vector3::new(self.vel.x, self.vel.y, self.sink),
             telemetry_age_us: self.telemetry_age_us,
+            local_from_agent_xy: self.local_from_agent_xy,
         };
         let rel = self.pad - self.pos;
         let rel_in_heading = nalgebra::Rotation2::new(-self.yaw) * rel;
@@ -505,6 +509,25 @@ fn the_shortfall_fed_back_is_recorded_and_the_observer_only_when_it_is_on() {
     let sim = follow_in_drift(config);
     assert_eq!(last_value(&sim, "sf_ve"), None, "no shortfall with its gain at 0");
     assert!(last_value(&sim, "dob_ve").is_some(), "the observer's term is recorded when it is on");
+}
+
+#[test]
+fn the_landing_target_is_where_the_autopilots_own_frame_has_the_pad() {
+    // The autopilot's position has drifted 0.4 m north, 0.2 m west of the integrated
+    // one the agent flies in: its precision landing wants the pad in its own frame.
+    let mut sim = Sim::new(AgentConfig::default());
+    sim.local_from_agent_xy = Vector2::new(0.4, -0.2);
+    sim.run_until(Stage::Search, false, 20.0);
+    for _ in 0..60 {
+        sim.frame(true);
+    }
+    let target = sim.log.iter().rev().find_map(|a| match a {
+        Action::LandingTarget { pos_in_ned, .. } => Some(*pos_in_ned),
+        _ => None,
+    });
+    let target = target.expect("no LANDING_TARGET");
+    let in_local = sim.pad + sim.local_from_agent_xy;
+    assert!((target.xy() - in_local).norm() < 0.02, "LANDING_TARGET at {:?}, the pad at {in_local:?} in the autopilot's frame", target.xy());
 }
 
 #[test]

@@ -176,7 +176,7 @@ mod tests {
     use nalgebra::{UnitQuaternion, Vector3};
 
     fn vehicle(vel: &Vector2<f64>, telemetry_age_us: u64) -> VehicleSample {
-        VehicleSample { time_us: 0, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::zeros(), vel_in_ned: Vector3::new(vel.x, vel.y, 0.0), telemetry_age_us }
+        VehicleSample { time_us: 0, ned_from_body: UnitQuaternion::identity(), pos_in_ned: Vector3::zeros(), vel_in_ned: Vector3::new(vel.x, vel.y, 0.0), telemetry_age_us, local_from_agent_xy: Vector2::zeros() }
     }
 
     fn gain(gain: f64) -> GuidanceConfig {
