@@ -52,5 +52,16 @@ fn the_paper_table_on_px4_plans_the_built_in_tables_cells_on_px4_sitl() {
     assert_eq!(file.scenario.backend.name(), "px4-sitl");
     let agent: toml::Value = toml::from_str(&std::fs::read_to_string(file.scenario.agent.config.as_ref().unwrap()).unwrap()).unwrap();
     assert_eq!((agent["guidance"]["mode"].as_str(), agent["guidance"]["yaw_along_track"].as_bool()), (Some("pid"), Some(false)));
+    // Issue 16's gust goal on PX4: 20 seeds, the turbulence off and on.
+    let gusts = load("fast-gusts-8mps-20-seeds-px4.toml");
+    assert_eq!((gusts.cells.len(), gusts.seeds.len()), (2, 20));
+    assert_eq!(gusts.base.scenario.backend.name(), "px4-sitl");
+    // And every other sweep on PX4 loads (tests/schemas.rs loads the rest).
+    for entry in std::fs::read_dir(&root).unwrap() {
+        let path = entry.unwrap().path();
+        if path.file_stem().is_some_and(|s| s.to_string_lossy().ends_with("-px4")) {
+            rig::sweep::Sweep::load(&path).unwrap_or_else(|e| panic!("{e}"));
+        }
+    }
 }
 
