@@ -120,6 +120,26 @@ pub fn px4_mode_name(custom_mode: u32) -> String {
     name.to_string()
 }
 
+/// The main and sub mode (for MAV_CMD_DO_SET_MODE) of the mode PX4 calls `name`, as
+/// `px4_mode_name` names them: the sub mode is 0 where the main mode has none.
+pub fn px4_main_sub_of(name: &str) -> Option<(u8, u8)> {
+    px4_modes().find(|(_, _, n)| n == name).map(|(main, sub, _)| (main, sub))
+}
+
+/// Every mode's name `px4_mode_name` can give, in PX4's order.
+pub fn px4_mode_names() -> Vec<String> {
+    px4_modes().map(|(_, _, n)| n).collect()
+}
+
+/// Every (main, sub) PX4 defines, once per name: the first sub mode that gives a name.
+fn px4_modes() -> impl Iterator<Item = (u8, u8, String)> {
+    let mut seen = std::collections::HashSet::new();
+    (1..=10u8)
+        .flat_map(|main| (0..=18u8).map(move |sub| (main, sub)))
+        .map(|(main, sub)| (main, sub, px4_mode_name((main as u32) << 16 | (sub as u32) << 24)))
+        .filter(move |(_, _, name)| !name.starts_with("custom ") && seen.insert(name.clone()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -134,6 +154,16 @@ mod tests {
         assert_eq!(px4_mode_name(5 << 16), "ACRO");
         assert_eq!(px4_mode_name(0), "custom 0");
         assert_eq!(px4_mode_name(4 << 16 | 7 << 24), format!("custom {}", 4 << 16 | 7 << 24));
+        // And back: every name to the main and sub mode that gives it.
+        for name in px4_mode_names() {
+            let (main, sub) = px4_main_sub_of(&name).unwrap();
+            assert_eq!(px4_mode_name((main as u32) << 16 | (sub as u32) << 24), name);
+        }
+        assert_eq!(px4_main_sub_of("OFFBOARD"), Some((6, 0)));
+        assert_eq!(px4_main_sub_of("AUTO.MISSION"), Some((4, 4)));
+        assert_eq!(px4_main_sub_of("AUTO.EXTERNAL8"), Some((4, 18)));
+        assert_eq!(px4_main_sub_of("custom 0"), None);
+        assert_eq!(px4_mode_names().len(), 27);
     }
 
     #[test]

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::run::faults::{FaultKind, FaultParams, FaultSpec};
 use crate::scenario::{parse_comparison, Criterion, Op, METRICS};
-use crate::vehicle::modes::FlightMode;
+use crate::vehicle::modes::{px4_main_sub_of, px4_mode_names};
 
 /// One `[[steps]]` entry of a scenario.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -364,26 +364,15 @@ pub fn enum_name(value: &serde_json::Value) -> String {
     value.get("type").unwrap_or(value).as_str().unwrap_or_default().to_string()
 }
 
-/// PX4's modes that a step may name.
-pub const MODES: [FlightMode; 10] = [
-    FlightMode::Manual,
-    FlightMode::Altctl,
-    FlightMode::Posctl,
-    FlightMode::Offboard,
-    FlightMode::Stabilized,
-    FlightMode::Takeoff,
-    FlightMode::Hold,
-    FlightMode::Rtl,
-    FlightMode::Land,
-    FlightMode::Precland,
-];
-
-pub fn mode_by_name(name: &str) -> Option<FlightMode> {
-    MODES.into_iter().find(|m| m.name() == name)
+/// The main and sub mode of a mode a step names, by PX4's name for it (every mode PX4
+/// reports; the built-in vehicle denies those it does not fly, as PX4 denies a mission
+/// it does not have).
+pub fn mode_by_name(name: &str) -> Option<(u8, u8)> {
+    px4_main_sub_of(name)
 }
 
 fn mode_names() -> String {
-    MODES.iter().map(|m| m.name()).collect::<Vec<_>>().join(", ")
+    px4_mode_names().join(", ")
 }
 
 /// Whether `name` reads as a PX4 parameter name (at most 16 of A-Z, 0-9 and _).
@@ -745,6 +734,10 @@ mod tests {
         assert_eq!(result_name(MavResult::MAV_RESULT_TEMPORARILY_REJECTED), "TEMPORARILY_REJECTED");
         assert_eq!(NumberCheck::parse("4.0 +- 0.3"), Some(NumberCheck::Near { value: 4.0, tolerance: 0.3 }));
         assert!(NumberCheck::parse("4.0 +- 0.3").unwrap().holds(4.29) && !NumberCheck::parse("4.0 +- 0.3").unwrap().holds(3.6));
+        // Any mode PX4 has, not only those the built-in vehicle flies: on a board
+        // without a mission, AUTO.MISSION is denied, and a bench test may say so.
+        let s = steps("[[steps]]\naction = \"mode\"\nmode = \"AUTO.MISSION\"\nexpect = { ack = \"DENIED\" }\n\n[[steps]]\naction = \"wait\"\nhold_s = 1\nexpect = { mode = \"POSCTL.ORBIT\" }\n").unwrap();
+        assert_eq!(mode_by_name(s[0].mode.as_deref().unwrap()), Some((4, 4)));
     }
 
     #[test]

@@ -320,8 +320,7 @@ impl StepRunner {
             }
             Action::Land => Some((MavCmd::MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN])),
             Action::Rtl => Some((MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH, [0.0; 7])),
-            Action::Mode => spec.mode.as_deref().and_then(mode_by_name).map(|m| {
-                let (main, sub) = m.main_sub();
+            Action::Mode => spec.mode.as_deref().and_then(mode_by_name).map(|(main, sub)| {
                 // param1: MAV_MODE_FLAG_CUSTOM_MODE_ENABLED; PX4's main and sub mode.
                 (MavCmd::MAV_CMD_DO_SET_MODE, [1.0, main as f32, sub as f32, 0.0, 0.0, 0.0, 0.0])
             }),
