@@ -380,7 +380,7 @@ fn to_mavlink(action: &Action, time_us: u64, target: (u8, u8)) -> Option<MavMess
         Action::Arm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], target),
         Action::Disarm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0; 7], target),
         // 21196: PX4's magic number that forces it.
-        Action::ForceDisarm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0, 21196.0, 0.0, 0.0, 0.0, 0.0, 0.0], target),
+        Action::ForceDisarm => command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0, vision_contract::vehicle::PX4_FORCE_MAGIC, 0.0, 0.0, 0.0, 0.0, 0.0], target),
         Action::SetOffboard => command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0], target),
         Action::Land => command(MavCmd::MAV_CMD_NAV_LAND, [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN], target),
         Action::LandingTarget { pos_in_ned, angle_x, angle_y, distance } => {

@@ -4,6 +4,11 @@
 //! instance N is system N + 1). Until then no message counts as the vehicle's. No I/O:
 //! callers pass what a HEARTBEAT's header and `autopilot` field say.
 
+/// PX4's magic number in MAV_CMD_COMPONENT_ARM_DISARM's param2 that forces arming or
+/// disarming past its checks (the agent's forced disarm on a fast deck, the steps'
+/// `force = true`, and the built-in vehicle that honours both).
+pub const PX4_FORCE_MAGIC: f32 = 21196.0;
+
 /// MAV_AUTOPILOT_INVALID: a HEARTBEAT from something that is not a flight controller
 /// (a ground station, a companion computer, a camera).
 pub const MAV_AUTOPILOT_INVALID: u8 = 8;

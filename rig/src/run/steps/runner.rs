@@ -15,6 +15,7 @@ use super::{enum_name, mav_cmd, mav_result, mode_by_name, result_name, Action, N
 use crate::record::topics::{SeenValue, StepResult, StepVerdict};
 use crate::scenario::{parse_comparison, Criterion};
 use crate::vehicle::modes::px4_mode_name;
+use vision_contract::vehicle::PX4_FORCE_MAGIC;
 
 /// A command unacknowledged this long is sent again (as QGroundControl and MAVSDK do),
 /// at most `COMMAND_SENDS` times in all.
@@ -22,8 +23,6 @@ const COMMAND_RETRY_US: u64 = 1_000_000;
 const COMMAND_SENDS: u32 = 3;
 /// A parameter not reported yet is asked for again this often.
 const PARAM_RETRY_US: u64 = 1_000_000;
-/// PX4's magic number that forces arming or disarming.
-const FORCE_MAGIC: f32 = 21196.0;
 const DEFAULT_SETPOINT_HZ: f64 = 20.0;
 /// A STATUSTEXT's text field; a chunk shorter than this is a text's last.
 const STATUSTEXT_BYTES: usize = 50;
@@ -308,8 +307,8 @@ impl StepRunner {
         let spec = &self.specs[index];
         let home = self.seen.home_amsl_m;
         let command = match spec.action {
-            Action::Arm => Some((MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, if spec.force { FORCE_MAGIC } else { 0.0 }, 0.0, 0.0, 0.0, 0.0, 0.0])),
-            Action::Disarm => Some((MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0, if spec.force { FORCE_MAGIC } else { 0.0 }, 0.0, 0.0, 0.0, 0.0, 0.0])),
+            Action::Arm => Some((MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, if spec.force { PX4_FORCE_MAGIC } else { 0.0 }, 0.0, 0.0, 0.0, 0.0, 0.0])),
+            Action::Disarm => Some((MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0, if spec.force { PX4_FORCE_MAGIC } else { 0.0 }, 0.0, 0.0, 0.0, 0.0, 0.0])),
             Action::Takeoff => {
                 // PX4 takes the altitude above mean sea level; NaN: its MIS_TAKEOFF_ALT.
                 let amsl = match (spec.altitude_m, home) {

@@ -132,7 +132,7 @@ impl Autopilot {
         use MavResult::*;
         let result = match command {
             MAV_CMD_COMPONENT_ARM_DISARM => {
-                let force = p[1] == FORCE_MAGIC;
+                let force = p[1] == PX4_FORCE_MAGIC;
                 if p[0] == 1.0 { self.try_arm(force) } else if p[0] == 0.0 { self.try_disarm(force) } else { MAV_RESULT_DENIED }
             }
             MAV_CMD_NAV_TAKEOFF => self.command_takeoff(p[6]),

@@ -20,12 +20,11 @@ use super::params::{FlightParams, ParamSetError, ParamStore};
 use super::telemetry::{self, IntervalRequest, LinkProfile, StreamSchedule};
 use crate::world::frames::{yaw_of, GRAVITY_MPS2};
 use crate::world::multicopter::Airframe;
+use vision_contract::vehicle::PX4_FORCE_MAGIC;
 
 /// PX4's default MAV_SYS_ID; the vehicle's own is its MAV_SYS_ID at start.
 pub const SYSTEM_ID: u8 = 1;
 pub const COMPONENT_ID: u8 = 1;
-/// PX4's magic number that forces arming or disarming.
-const FORCE_MAGIC: f32 = 21196.0;
 /// Boot until "ready": PX4 reports STANDBY about 2 s after boot.
 const READY_AFTER_US: u64 = 2_000_000;
 /// The 2 Hz proof-of-life rule: a stream is alive while setpoints are < 0.5 s apart.
